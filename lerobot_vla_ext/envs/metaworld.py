@@ -1,0 +1,145 @@
+"""MetaWorld at a chosen resolution and camera, registered into LeRobot as ``--env.type=vla_ext_metaworld``.
+
+LeRobot's built-in ``metaworld`` env always renders 480x480 from ``corner2``. Policies trained on our
+datasets (``lerobot_vla_ext.data.metaworld``, e.g. 64x64) must be evaluated on the inputs they were trained
+on, so this env type renders at ``observation_height`` x ``observation_width`` from ``camera_name``. The
+dataset maker rolls its experts out in this same gym env, so dataset frames and eval observations share
+resolution, camera, orientation and feature keys by construction:
+
+    "pixels"    -> observation.image  (H, W, 3) uint8
+    "agent_pos" -> observation.state  (4,)      float: end-effector xyz + gripper opening
+    action                            (4,)      float in [-1, 1]: [dx, dy, dz, gripper]
+
+Usage:
+    lerobot-eval --policy.path=outputs/train/.../pretrained_model \
+        --env.type=vla_ext_metaworld --env.task=push-v3 --env.observation_height=64 --env.observation_width=64
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+
+ENV_TYPE = "vla_ext_metaworld"
+CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
+MIN_IMAGE_SIZE = 8
+
+
+def _metaworld_tables() -> tuple[dict[str, str], dict[str, list[str]]]:
+    """(task -> language description, group -> tasks) from LeRobot's MetaWorld tables (imports MuJoCo)."""
+    import metaworld.env_dict
+    from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS
+
+    groups = dict(DIFFICULTY_TO_TASKS)
+    groups["MT10"] = list(metaworld.env_dict.MT10_V3)
+    groups["MT50"] = list(TASK_DESCRIPTIONS)
+    return TASK_DESCRIPTIONS, groups
+
+
+def resolve_tasks(spec: str) -> list[str]:
+    """Expand a task spec into MetaWorld task names, in order, without duplicates.
+
+    ``spec`` is a comma list whose items are task names (``push-v3``; LeRobot's ``metaworld-`` prefix is
+    accepted) or groups: ``MT10``, ``MT50`` and LeRobot's difficulty groups (``easy``, ``medium``, ``hard``,
+    ``very_hard``). Unknown items raise ``ValueError`` listing what is valid.
+    """
+    descriptions, groups = _metaworld_tables()
+    tasks: list[str] = []
+    for item in (part.strip() for part in spec.split(",")):
+        if not item:
+            continue
+        name = item.removeprefix("metaworld-")
+        if name in groups:
+            tasks.extend(groups[name])
+        elif name in descriptions:
+            tasks.append(name)
+        else:
+            raise ValueError(
+                f"Unknown MetaWorld task or group {item!r} in `task`={spec!r}. Valid groups: "
+                f"{sorted(groups)}; valid tasks: {sorted(descriptions)}."
+            )
+    if not tasks:
+        raise ValueError(f"`task`={spec!r} names no MetaWorld task. Give a task such as 'push-v3' or a group.")
+    return list(dict.fromkeys(tasks))
+
+
+def validate_render_options(camera_name: str, height: int, width: int) -> None:
+    if camera_name not in CAMERAS:
+        raise ValueError(f"`camera_name` must be one of {CAMERAS}. Got {camera_name!r}.")
+    for name, value in (("observation_height", height), ("observation_width", width)):
+        if value < MIN_IMAGE_SIZE:
+            raise ValueError(f"`{name}` must be >= {MIN_IMAGE_SIZE} pixels. Got {value}.")
+
+
+def make_gym_env(task: str, **kwargs: Any) -> gym.Env:
+    """One MetaWorld gym env at the requested resolution (LeRobot's env class, rendered at that size)."""
+    from lerobot_vla_ext.envs.metaworld_gym import ResizedMetaworldEnv
+
+    return ResizedMetaworldEnv(task=task, **kwargs)
+
+
+@EnvConfig.register_subclass(ENV_TYPE)
+@dataclass
+class VlaExtMetaworldEnvConfig(EnvConfig):
+    """MetaWorld rendered at `observation_height` x `observation_width` from `camera_name`.
+
+    `task` is a task, a comma list or a group (see `resolve_tasks`); each task is evaluated as its own
+    vector env, as LeRobot's multi-task MetaWorld eval does.
+    """
+
+    task: str = "push-v3"
+    fps: int = 80
+    # Steps before truncation; MetaWorld's own limit (max_path_length) is 500.
+    episode_length: int = 500
+    obs_type: str = "pixels_agent_pos"
+    render_mode: str = "rgb_array"
+    camera_name: str = "corner2"
+    observation_height: int = 64
+    observation_width: int = 64
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
+    )
+
+    def __post_init__(self) -> None:
+        validate_render_options(self.camera_name, self.observation_height, self.observation_width)
+        if self.obs_type not in ("pixels", "pixels_agent_pos"):
+            raise ValueError(f"`obs_type` must be 'pixels' or 'pixels_agent_pos'. Got {self.obs_type!r}.")
+        if not 1 <= self.episode_length <= 500:
+            raise ValueError(f"`episode_length` must be in [1, 500]. Got {self.episode_length}.")
+        image_shape = (self.observation_height, self.observation_width, 3)
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
+            "pixels": PolicyFeature(type=FeatureType.VISUAL, shape=image_shape),
+        }
+        if self.obs_type == "pixels_agent_pos":
+            self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(4,))
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "obs_type": self.obs_type,
+            "render_mode": self.render_mode,
+            "camera_name": self.camera_name,
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "max_episode_steps": self.episode_length,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """{self.type: {task_id: VectorEnv of n_envs copies of that task}}, one entry per resolved task."""
+        env_cls = _make_vec_env_cls(use_async_envs, n_envs)
+        extra = {"context": "forkserver"} if env_cls is gym.vector.AsyncVectorEnv else {}
+        envs: dict[int, gym.vector.VectorEnv] = {}
+        for task_id, task in enumerate(resolve_tasks(self.task)):
+            factories: list[Callable[[], gym.Env]] = [
+                lambda task=task: make_gym_env(task, **self.gym_kwargs) for _ in range(n_envs)
+            ]
+            envs[task_id] = env_cls(factories, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, **extra)
+        return {self.type: envs}

@@ -1,0 +1,10 @@
+"""LeRobot plugin entry point.
+
+LeRobot's `register_third_party_plugins()` (called by lerobot-train, lerobot-eval, ...) imports every
+installed distribution whose name starts with `lerobot_policy_`; importing this module registers our
+policy types, env types and processor steps into LeRobot's registries.
+"""
+
+import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld)
+
+__all__: list[str] = []

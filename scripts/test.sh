@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Set up what is missing, then run the whole test suite on CPU, offline. Extra arguments go to pytest
+# (e.g. `scripts/test.sh -m "not slow"` for the fast inner loop).
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
+cd "$REPO_ROOT"
+# Tests must never reach the Hugging Face hub: an accidental access fails loudly.
+export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 TRANSFORMERS_OFFLINE=1 WANDB_MODE=disabled
+exec python -m pytest "$@"
