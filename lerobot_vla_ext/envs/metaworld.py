@@ -102,6 +102,8 @@ class VlaExtMetaworldEnvConfig(EnvConfig):
     camera_name: str = "corner2"
     observation_height: int = 64
     observation_width: int = 64
+    # Render without shadows and reflections (4x faster with OSMesa). Must match the dataset's setting.
+    fast_render: bool = True
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
@@ -130,6 +132,7 @@ class VlaExtMetaworldEnvConfig(EnvConfig):
             "observation_height": self.observation_height,
             "observation_width": self.observation_width,
             "max_episode_steps": self.episode_length,
+            "fast_render": self.fast_render,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:

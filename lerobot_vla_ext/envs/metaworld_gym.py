@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import metaworld
+import mujoco
 import numpy as np
 from lerobot.envs.metaworld import MetaworldEnv
 
@@ -15,9 +16,12 @@ class ResizedMetaworldEnv(MetaworldEnv):
     terminated, seeded object positions, task_description) is LeRobot's.
     """
 
-    def __init__(self, task: str, max_episode_steps: int = 500, benchmark_seed: int = 42, **kwargs):
+    def __init__(
+        self, task: str, max_episode_steps: int = 500, fast_render: bool = True, benchmark_seed: int = 42, **kwargs
+    ):
         super().__init__(task=task, **kwargs)
         self._max_episode_steps = max_episode_steps
+        self._fast_render = fast_render
         self._benchmark_seed = benchmark_seed
 
     def _ensure_env(self) -> None:
@@ -36,6 +40,12 @@ class ResizedMetaworldEnv(MetaworldEnv):
         env.reset()
         env._freeze_rand_vec = False  # new object positions at every reset ...
         env.seeded_rand_vec = True  # ... drawn from the seed given to reset(seed=...)
+        if self._fast_render:
+            # Shadows and reflections are most of OSMesa's software rendering time (64x64 on this CPU:
+            # 75 ms -> 19 ms per frame). gymnasium exposes the scene only through its viewer.
+            scene = env.mujoco_renderer._get_viewer(self.render_mode).scn
+            scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._env = env
 
     def step(self, action: np.ndarray):

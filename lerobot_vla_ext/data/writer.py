@@ -1,0 +1,67 @@
+"""Writing LeRobotDataset v3 folders so that an interrupted or failed run leaves nothing that loads.
+
+A dataset is built in a hidden staging folder beside its destination and renamed into place only once
+it is finalized; an existing dataset is replaced only when asked (`overwrite=True`). Each maker also
+records how it was made (its options, per-episode seeds, success) in `meta/vla_ext_maker.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+MAKER_RECORD = Path("meta") / "vla_ext_maker.json"
+
+
+@contextmanager
+def staged_dataset_root(root: str | Path, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a not-yet-existing folder to build the dataset in; move it to `root` on success.
+
+    Raises FileExistsError before any work when `root` exists and `overwrite` is False. On an exception
+    the staging folder is deleted and `root` is left as it was.
+    """
+    root = Path(root).expanduser().resolve()
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"Dataset folder {root} already exists. Pass overwrite=True (--overwrite) to replace it.")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging_parent = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
+    try:
+        staged = staging_parent / root.name
+        yield staged
+        if not staged.is_dir():
+            raise RuntimeError(f"The dataset maker wrote nothing to {staged}.")
+        if root.exists():
+            # Directories cannot be atomically replaced: move the old one aside first, delete it after.
+            os.replace(root, staging_parent / "replaced")
+        os.replace(staged, root)
+    finally:
+        shutil.rmtree(staging_parent, ignore_errors=True)
+
+
+def write_maker_record(dataset_root: Path, record: dict[str, Any]) -> Path:
+    """Write `record` as JSON to `<dataset_root>/meta/vla_ext_maker.json` (atomically)."""
+    path = Path(dataset_root) / MAKER_RECORD
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=2, default=str))
+    os.replace(tmp, path)
+    return path
+
+
+def read_maker_record(dataset_root: str | Path) -> dict[str, Any]:
+    return json.loads((Path(dataset_root) / MAKER_RECORD).read_text())
+
+
+def image_feature(height: int, width: int) -> dict[str, Any]:
+    """LeRobot feature spec of an RGB image stored as image files (no video decoder needed)."""
+    return {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
+
+
+def vector_feature(names: list[str]) -> dict[str, Any]:
+    return {"dtype": "float32", "shape": (len(names),), "names": list(names)}
