@@ -71,8 +71,13 @@ ensure_venv() {
   want="$(sha256sum "$REPO_ROOT/pyproject.toml" | cut -d' ' -f1)"
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     log "installing the project and its dependencies into $VENV (first time: several minutes)"
-    "$VENV/bin/python" -m pip install -q --upgrade pip
-    "$VENV/bin/python" -m pip install -q -e "$REPO_ROOT[test]"
+    local pip_log="$VENV/pip-install.log"
+    if ! { "$VENV/bin/python" -m pip install --upgrade pip && "$VENV/bin/python" -m pip install -e "$REPO_ROOT[test]"; } \
+        >"$pip_log" 2>&1; then
+      tail -n 40 "$pip_log" >&2
+      log "pip install failed; the full log is $pip_log"
+      exit 1
+    fi
     echo "$want" >"$stamp.tmp" && mv "$stamp.tmp" "$stamp"
   fi
 }

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_vla_ext.data.writer import image_feature, staged_dataset_root, vector_feature, write_maker_record
+from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
 from lerobot_vla_ext.envs.metaworld import resolve_tasks, validate_render_options
 
 STATE_NAMES = ["x", "y", "z", "gripper"]
@@ -90,10 +90,8 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
 
     rng = np.random.default_rng(cfg.seed)
     record: dict = {"maker": "metaworld", "options": asdict(cfg), "episodes": [], "failed_attempts": [], "tasks": {}}
-    with staged_dataset_root(cfg.root, cfg.overwrite) as staged:
-        dataset = LeRobotDataset.create(
-            repo_id=cfg.repo_id, fps=cfg.fps, features=_features(cfg), root=staged, robot_type="sawyer", use_videos=False
-        )
+    create = dict(repo_id=cfg.repo_id, fps=cfg.fps, features=_features(cfg), robot_type="sawyer")
+    with staged_dataset(cfg.root, cfg.overwrite, record, **create) as dataset:
         progress = tqdm(total=len(cfg.task_names) * cfg.episodes_per_task, desc="metaworld episodes", unit="ep")
         for task in cfg.task_names:
             env = ResizedMetaworldEnv(
@@ -138,8 +136,6 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
             }
             logging.info("%s: expert success %d/%d", task, sum(outcomes), attempts)
         progress.close()
-        dataset.finalize()
-        write_maker_record(staged, record)
     return LeRobotDataset(cfg.repo_id, root=cfg.root)
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from lerobot_vla_ext.data.writer import image_feature, staged_dataset_root, vector_feature, write_maker_record
+from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
 
 ACTION_LAYOUTS: dict[str, list[str]] = {
     "xyz_gripper": ["dx", "dy", "dz", "gripper"],
@@ -127,10 +127,8 @@ def make_synthetic_dataset(cfg: SyntheticMakerConfig):
 
     rng = np.random.default_rng(cfg.seed)
     record: dict = {"maker": "synthetic", "options": asdict(cfg), "episodes": []}
-    with staged_dataset_root(cfg.root, cfg.overwrite) as staged:
-        dataset = LeRobotDataset.create(
-            repo_id=cfg.repo_id, fps=cfg.fps, features=synthetic_features(cfg), root=staged, use_videos=False
-        )
+    features = synthetic_features(cfg)
+    with staged_dataset(cfg.root, cfg.overwrite, record, repo_id=cfg.repo_id, fps=cfg.fps, features=features) as dataset:
         for episode_index in range(cfg.num_episodes):
             length = int(rng.integers(cfg.min_length, cfg.max_length + 1))
             task_index = episode_index % len(cfg.tasks)
@@ -138,8 +136,6 @@ def make_synthetic_dataset(cfg: SyntheticMakerConfig):
                 dataset.add_frame(frame)
             dataset.save_episode()
             record["episodes"].append({"episode_index": episode_index, "task": cfg.tasks[task_index], "length": length})
-        dataset.finalize()
-        write_maker_record(staged, record)
     return LeRobotDataset(cfg.repo_id, root=cfg.root)
 
 

@@ -7,6 +7,7 @@ records how it was made (its options, per-episode seeds, success) in `meta/vla_e
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -42,6 +43,28 @@ def staged_dataset_root(root: str | Path, overwrite: bool = False) -> Iterator[P
         os.replace(staged, root)
     finally:
         shutil.rmtree(staging_parent, ignore_errors=True)
+
+
+@contextmanager
+def staged_dataset(root: str | Path, overwrite: bool, record: dict[str, Any], **create_kwargs: Any) -> Iterator[Any]:
+    """Yield a new image-file `LeRobotDataset` (write mode) that appears at `root` only if the body finishes.
+
+    `create_kwargs` go to `LeRobotDataset.create` (repo_id, fps, features, robot_type). On success the
+    dataset is finalized and `record` (filled in by the body) is written as its maker record.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    with staged_dataset_root(root, overwrite) as staged:
+        dataset = LeRobotDataset.create(root=staged, use_videos=False, **create_kwargs)
+        try:
+            yield dataset
+        except BaseException:
+            # Flush the writer now: left to garbage collection it would write into the deleted staging folder.
+            with contextlib.suppress(Exception):
+                dataset.finalize()
+            raise
+        dataset.finalize()
+        write_maker_record(staged, record)
 
 
 def write_maker_record(dataset_root: Path, record: dict[str, Any]) -> Path:
