@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default="button-press-v3", help="MetaWorld task(s) or group (default: %(default)s).")
     parser.add_argument("--episodes-per-task", type=int, default=30, help="Expert episodes per task (default: %(default)s).")
     parser.add_argument("--image-size", type=int, default=64, help="Square image size in pixels (default: %(default)s).")
-    parser.add_argument("--steps", type=int, default=3000, help="Training steps (default: %(default)s).")
+    parser.add_argument("--steps", type=int, default=2500, help="Training steps (default: %(default)s).")
     parser.add_argument("--eval-episodes", type=int, default=10, help="Eval episodes per task (default: %(default)s).")
     parser.add_argument("--eval-episode-length", type=int, default=200, help="Eval step limit (default: %(default)s).")
     parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
