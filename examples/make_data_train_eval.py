@@ -1,6 +1,6 @@
 """Make a small MetaWorld dataset from Python, then print the lerobot-train / lerobot-eval commands for it.
 
-    python examples/make_data_train_eval.py --root data/mw-reach
+python examples/make_data_train_eval.py --root data/mw-reach
 """
 
 import argparse

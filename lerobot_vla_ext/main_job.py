@@ -47,7 +47,9 @@ def _run(command: list[str], log_path: Path) -> None:
         process = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
     if process.returncode != 0:
         tail = "".join(log_path.read_text().splitlines(keepends=True)[-30:])
-        raise RuntimeError(f"{command[0]} failed with exit code {process.returncode}; last lines of {log_path}:\n{tail}")
+        raise RuntimeError(
+            f"{command[0]} failed with exit code {process.returncode}; last lines of {log_path}:\n{tail}"
+        )
 
 
 def make_dataset_stage(args: argparse.Namespace, root: Path) -> None:
@@ -125,12 +127,17 @@ def eval_stage(args: argparse.Namespace, checkpoint: Path, eval_dir: Path) -> di
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="lerobot-vla-main", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="lerobot-vla-main", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--output-dir", type=Path, default=Path("outputs/main"), help="Where every stage writes.")
     parser.add_argument("--tasks", default="button-press-v3", help="MetaWorld task(s) or group (default: %(default)s).")
-    parser.add_argument("--episodes-per-task", type=int, default=30, help="Expert episodes per task (default: %(default)s).")
-    parser.add_argument("--image-size", type=int, default=64, help="Square image size in pixels (default: %(default)s).")
+    parser.add_argument(
+        "--episodes-per-task", type=int, default=30, help="Expert episodes per task (default: %(default)s)."
+    )
+    parser.add_argument(
+        "--image-size", type=int, default=64, help="Square image size in pixels (default: %(default)s)."
+    )
     parser.add_argument("--steps", type=int, default=2500, help="Training steps (default: %(default)s).")
     parser.add_argument("--eval-episodes", type=int, default=10, help="Eval episodes per task (default: %(default)s).")
     parser.add_argument("--eval-episode-length", type=int, default=200, help="Eval step limit (default: %(default)s).")
@@ -172,7 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     for task, rate in per_task.items():
         print(f"  {task}: {rate:.1f}%")
-    print(f"\nSuccess rate ({overall['n_episodes']} lerobot-eval episodes on {args.tasks}): {overall['pc_success']:.1f}%")
+    print(
+        f"\nSuccess rate ({overall['n_episodes']} lerobot-eval episodes on {args.tasks}): {overall['pc_success']:.1f}%"
+    )
     print(f"Summary: {out / 'summary.json'}")
     return 0
 

@@ -49,8 +49,9 @@ def test_experts_succeed_on_five_tasks(tmp_path):
 def test_keep_failures_records_unsuccessful_episodes(tmp_path):
     # 5 steps are too few for any expert: without keep_failures nothing succeeds and the maker says so.
     with pytest.raises(RuntimeError, match=r"reach-v3 expert succeeded in 0 of 1 attempts"):
-        make_metaworld_dataset(make_metaworld_config(tmp_path / "a", episodes_per_task=1, max_episode_steps=5,
-                                                     max_attempts_per_episode=1))
+        make_metaworld_dataset(
+            make_metaworld_config(tmp_path / "a", episodes_per_task=1, max_episode_steps=5, max_attempts_per_episode=1)
+        )
     assert not (tmp_path / "a").exists()
     dataset = make_metaworld_dataset(
         make_metaworld_config(tmp_path / "b", episodes_per_task=1, max_episode_steps=5, keep_failures=True)

@@ -7,10 +7,11 @@ from conftest import make_synthetic_config
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from scipy.spatial.transform import Rotation
 
-from lerobot_vla_ext.data import ACTION_LAYOUTS, make_synthetic_dataset
+from lerobot_vla_ext.data import ACTION_FEATURE_NAMES, make_synthetic_dataset
 from lerobot_vla_ext.data import synthetic as synthetic_module
 from lerobot_vla_ext.data.cli import main as data_cli
 from lerobot_vla_ext.data.writer import read_maker_record
+from lerobot_vla_ext.transforms import ACTION_LAYOUTS
 
 
 def _episode(dataset, episode_index):
@@ -23,7 +24,7 @@ def test_loads_with_declared_features(synthetic_dataset):
     assert loaded.fps == cfg.fps
     assert loaded.num_episodes == cfg.num_episodes
     assert list(loaded.meta.tasks.index) == list(cfg.tasks)
-    assert loaded.features["action"]["names"] == ACTION_LAYOUTS["xyz_rotvec_gripper"]
+    assert loaded.features["action"]["names"] == ACTION_FEATURE_NAMES["xyz_rotvec_gripper"]
     frame = loaded[0]
     assert frame["observation.images.front"].shape == (3, 16, 24)
     assert frame["observation.state"].shape == (8,)
@@ -37,8 +38,8 @@ def test_loads_with_declared_features(synthetic_dataset):
 def test_action_layouts_and_cameras(tmp_path, layout):
     cfg = make_synthetic_config(tmp_path / "ds", action_layout=layout, cameras=("top", "wrist"), state_dim=3)
     dataset = make_synthetic_dataset(cfg)
-    assert dataset.features["action"]["names"] == ACTION_LAYOUTS[layout]
-    assert dataset[0]["action"].shape == (len(ACTION_LAYOUTS[layout]),)
+    assert dataset.features["action"]["names"] == ACTION_FEATURE_NAMES[layout]
+    assert dataset[0]["action"].shape == (ACTION_LAYOUTS[layout].dim,)
     assert dataset[0]["observation.state"].shape == (3,)
     assert {"observation.images.top", "observation.images.wrist"} <= set(dataset.features)
 
@@ -46,7 +47,7 @@ def test_action_layouts_and_cameras(tmp_path, layout):
 def test_rotation_actions_are_real_rotations(synthetic_dataset):
     # Each rotvec action w_t is the world-frame rotation that takes the state's orientation R_t to R_{t+1}.
     frames = _episode(synthetic_dataset, 0)
-    for now, nxt in zip(frames[:-1], frames[1:]):
+    for now, nxt in zip(frames[:-1], frames[1:], strict=True):
         r_now = Rotation.from_rotvec(now["observation.state"][3:6].double().numpy())
         r_next = Rotation.from_rotvec(nxt["observation.state"][3:6].double().numpy())
         expected = (r_next * r_now.inv()).as_rotvec()
@@ -57,10 +58,14 @@ def test_rotation_actions_are_real_rotations(synthetic_dataset):
 
 
 def test_rpy_layout_is_extrinsic_xyz_of_the_same_rotation(tmp_path):
-    frames = _episode(make_synthetic_dataset(make_synthetic_config(tmp_path / "ds", action_layout="xyz_rpy_gripper")), 0)
+    frames = _episode(
+        make_synthetic_dataset(make_synthetic_config(tmp_path / "ds", action_layout="xyz_rpy_gripper")), 0
+    )
     r_now = Rotation.from_rotvec(frames[0]["observation.state"][3:6].double().numpy())
     r_next = Rotation.from_rotvec(frames[1]["observation.state"][3:6].double().numpy())
-    np.testing.assert_allclose(frames[0]["action"][3:6].double().numpy(), (r_next * r_now.inv()).as_euler("xyz"), atol=1e-5)
+    np.testing.assert_allclose(
+        frames[0]["action"][3:6].double().numpy(), (r_next * r_now.inv()).as_euler("xyz"), atol=1e-5
+    )
 
 
 def test_same_seed_same_data(tmp_path):

@@ -37,11 +37,15 @@ def test_conversions_match_scipy(ours_from, ours_to, scipy_from, scipy_to):
     rotation = _random()
     reference = Rotation.from_matrix(rotation.numpy())
     ours = ours_to(rotation)
-    theirs = torch.from_numpy(getattr(reference, scipy_to)("xyz") if scipy_to == "as_euler" else getattr(reference, scipy_to)())
+    theirs = torch.from_numpy(
+        getattr(reference, scipy_to)("xyz") if scipy_to == "as_euler" else getattr(reference, scipy_to)()
+    )
     if scipy_to == "as_quat":  # q and -q are the same rotation
         theirs = theirs * torch.sign((theirs * ours).sum(-1, keepdim=True))
     torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)
-    torch.testing.assert_close(ours_from(ours), torch.from_numpy(scipy_from(ours.numpy()).as_matrix()), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        ours_from(ours), torch.from_numpy(scipy_from(ours.numpy()).as_matrix()), atol=1e-5, rtol=0
+    )
 
 
 def test_rpy_is_extrinsic_xyz():

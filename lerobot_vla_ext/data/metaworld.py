@@ -45,7 +45,8 @@ class MetaworldMakerConfig:
     image_height: int = field(default=64, metadata={"help": "Rendered image height in pixels (>= 8)."})
     image_width: int = field(default=64, metadata={"help": "Rendered image width in pixels (>= 8)."})
     camera_name: str = field(
-        default="corner2", metadata={"help": "MetaWorld camera: corner, corner2, corner3, topview, behindGripper, gripperPOV."}
+        default="corner2",
+        metadata={"help": "MetaWorld camera: corner, corner2, corner3, topview, behindGripper, gripperPOV."},
     )
     fast_render: bool = field(
         default=True,
@@ -162,7 +163,9 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     from lerobot_vla_ext.data.options import add_dataclass_arguments
 
     parser = subparsers.add_parser(
-        "metaworld", help="Scripted-expert MetaWorld demonstrations.", description=__doc__,
+        "metaworld",
+        help="Scripted-expert MetaWorld demonstrations.",
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_dataclass_arguments(parser, MetaworldMakerConfig)

@@ -28,8 +28,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
+from lerobot_vla_ext.transforms import ACTION_LAYOUTS
 
-ACTION_LAYOUTS: dict[str, list[str]] = {
+# Feature names per layout of `lerobot_vla_ext.transforms.ACTION_LAYOUTS` (which says where each part sits).
+ACTION_FEATURE_NAMES: dict[str, list[str]] = {
     "xyz_gripper": ["dx", "dy", "dz", "gripper"],
     "xyz_rotvec_gripper": ["dx", "dy", "dz", "rx", "ry", "rz", "gripper"],
     "xyz_rpy_gripper": ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"],
@@ -45,11 +47,15 @@ class SyntheticMakerConfig:
     repo_id: str = field(default="local/synthetic", metadata={"help": "repo_id recorded in the dataset."})
     num_episodes: int = field(default=4, metadata={"help": "Number of episodes."})
     min_length: int = field(default=10, metadata={"help": "Shortest episode, in frames."})
-    max_length: int = field(default=20, metadata={"help": "Longest episode, in frames (lengths are uniform in between)."})
+    max_length: int = field(
+        default=20, metadata={"help": "Longest episode, in frames (lengths are uniform in between)."}
+    )
     cameras: tuple[str, ...] = field(default=("front",), metadata={"help": "Camera names (observation.images.<name>)."})
     image_height: int = field(default=32, metadata={"help": "Image height in pixels (>= 8)."})
     image_width: int = field(default=32, metadata={"help": "Image width in pixels (>= 8)."})
-    state_dim: int = field(default=8, metadata={"help": "observation.state size (>= 1; first 7 are xyz, rotvec, gripper)."})
+    state_dim: int = field(
+        default=8, metadata={"help": "observation.state size (>= 1; first 7 are xyz, rotvec, gripper)."}
+    )
     action_layout: str = field(
         default="xyz_rotvec_gripper", metadata={"help": f"Action layout: one of {sorted(ACTION_LAYOUTS)}."}
     )
@@ -81,7 +87,7 @@ def synthetic_features(cfg: SyntheticMakerConfig) -> dict:
     state_names += [f"clock_{i}" for i in range(max(0, cfg.state_dim - len(state_names)))]
     features = {f"observation.images.{cam}": image_feature(cfg.image_height, cfg.image_width) for cam in cfg.cameras}
     features["observation.state"] = vector_feature(state_names[: cfg.state_dim])
-    features["action"] = vector_feature(ACTION_LAYOUTS[cfg.action_layout])
+    features["action"] = vector_feature(ACTION_FEATURE_NAMES[cfg.action_layout])
     return features
 
 
@@ -97,9 +103,14 @@ def synthetic_episode(cfg: SyntheticMakerConfig, task_index: int, length: int, r
         gripper = 1.0 if t >= length // 2 else -1.0
         translation = np.clip(0.3 * (goal - position) + rng.normal(0, 0.01, 3), -0.2, 0.2)
         delta = Rotation.from_rotvec(angular_velocity + rng.normal(0, 0.01, 3))
-        rotation_part = {"xyz_gripper": [], "xyz_rotvec_gripper": delta.as_rotvec(), "xyz_rpy_gripper": delta.as_euler("xyz")}
+        rotation_part = {
+            "xyz_gripper": [],
+            "xyz_rotvec_gripper": delta.as_rotvec(),
+            "xyz_rpy_gripper": delta.as_euler("xyz"),
+        }
         action = np.concatenate([translation, rotation_part[cfg.action_layout], [gripper]]).astype(np.float32)
-        clock = [f(2 * np.pi * t / length * (i // 2 + 1)) for i, f in zip(range(cfg.state_dim), [np.sin, np.cos] * cfg.state_dim)]
+        phase = 2 * np.pi * t / length
+        clock = [(np.sin if i % 2 == 0 else np.cos)(phase * (i // 2 + 1)) for i in range(max(0, cfg.state_dim - 7))]
         state = np.concatenate([position, orientation.as_rotvec(), [gripper], clock])[: cfg.state_dim]
         frame = {"observation.state": state.astype(np.float32), "action": action, "task": cfg.tasks[task_index]}
         for cam_index, cam in enumerate(cfg.cameras):
@@ -128,7 +139,9 @@ def make_synthetic_dataset(cfg: SyntheticMakerConfig):
     rng = np.random.default_rng(cfg.seed)
     record: dict = {"maker": "synthetic", "options": asdict(cfg), "episodes": []}
     features = synthetic_features(cfg)
-    with staged_dataset(cfg.root, cfg.overwrite, record, repo_id=cfg.repo_id, fps=cfg.fps, features=features) as dataset:
+    with staged_dataset(
+        cfg.root, cfg.overwrite, record, repo_id=cfg.repo_id, fps=cfg.fps, features=features
+    ) as dataset:
         for episode_index in range(cfg.num_episodes):
             length = int(rng.integers(cfg.min_length, cfg.max_length + 1))
             task_index = episode_index % len(cfg.tasks)
@@ -143,7 +156,9 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     from lerobot_vla_ext.data.options import add_dataclass_arguments
 
     parser = subparsers.add_parser(
-        "synthetic", help="A fast synthetic dataset for tests.", description=__doc__,
+        "synthetic",
+        help="A fast synthetic dataset for tests.",
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_dataclass_arguments(parser, SyntheticMakerConfig)
