@@ -7,19 +7,38 @@ import logging
 import sys
 
 from lerobot_vla_ext.data import metaworld, synthetic
-from lerobot_vla_ext.data.options import dataclass_from_args
+from lerobot_vla_ext.data.options import add_dataclass_arguments, dataclass_from_args
+
+# name -> (module whose docstring is the maker's --help text, its options dataclass, its make function, summary)
+MAKERS = {
+    "metaworld": (
+        metaworld,
+        metaworld.MetaworldMakerConfig,
+        metaworld.make_metaworld_dataset,
+        "Scripted-expert MetaWorld demonstrations.",
+    ),
+    "synthetic": (
+        synthetic,
+        synthetic.SyntheticMakerConfig,
+        synthetic.make_synthetic_dataset,
+        "A fast synthetic dataset for tests.",
+    ),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lerobot-vla-data", description=__doc__)
-    subparsers = parser.add_subparsers(dest="maker", required=True, metavar="{metaworld,synthetic}")
-    metaworld.add_cli(subparsers)
-    synthetic.add_cli(subparsers)
+    subparsers = parser.add_subparsers(dest="maker", required=True, metavar="{" + ",".join(MAKERS) + "}")
+    for name, (module, config_cls, make, summary) in MAKERS.items():
+        sub = subparsers.add_parser(
+            name, help=summary, description=module.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        )
+        add_dataclass_arguments(sub, config_cls)
+        sub.set_defaults(config_cls=config_cls, make=make)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
-        cfg = dataclass_from_args(args.config_cls, args)
-        dataset = args.make(cfg)
+        dataset = args.make(dataclass_from_args(args.config_cls, args))
     except (ValueError, FileExistsError, RuntimeError) as error:
         print(f"lerobot-vla-data {args.maker}: error: {error}", file=sys.stderr)
         return 2

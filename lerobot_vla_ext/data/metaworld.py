@@ -17,7 +17,6 @@ Only successful episodes are kept unless `keep_failures` is set.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -157,16 +156,3 @@ def _rollout(env, expert, seed: int, max_steps: int, dataset) -> tuple[bool, int
         if terminated or truncated:
             return bool(info["is_success"]), step + 1
     return False, max_steps
-
-
-def add_cli(subparsers: argparse._SubParsersAction) -> None:
-    from lerobot_vla_ext.data.options import add_dataclass_arguments
-
-    parser = subparsers.add_parser(
-        "metaworld",
-        help="Scripted-expert MetaWorld demonstrations.",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_dataclass_arguments(parser, MetaworldMakerConfig)
-    parser.set_defaults(config_cls=MetaworldMakerConfig, make=make_metaworld_dataset)

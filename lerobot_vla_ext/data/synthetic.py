@@ -20,7 +20,6 @@ The state's orientation is R_t as a rotation vector. Gripper: -1 open, +1 closed
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -150,16 +149,3 @@ def make_synthetic_dataset(cfg: SyntheticMakerConfig):
             dataset.save_episode()
             record["episodes"].append({"episode_index": episode_index, "task": cfg.tasks[task_index], "length": length})
     return LeRobotDataset(cfg.repo_id, root=cfg.root)
-
-
-def add_cli(subparsers: argparse._SubParsersAction) -> None:
-    from lerobot_vla_ext.data.options import add_dataclass_arguments
-
-    parser = subparsers.add_parser(
-        "synthetic",
-        help="A fast synthetic dataset for tests.",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_dataclass_arguments(parser, SyntheticMakerConfig)
-    parser.set_defaults(config_cls=SyntheticMakerConfig, make=make_synthetic_dataset)
