@@ -7,7 +7,7 @@ Stages write under `--output-dir` and are skipped when already finished, so an i
     eval/eval_info.json lerobot-eval --env.type=vla_ext_metaworld at the dataset's resolution and camera
     summary.json        what was run and the success rates
 
-    scripts/main.sh                 # default: about 10 minutes on a 2-core CPU
+    scripts/main.sh                 # default: 10-20 minutes on a 2-core CPU
     scripts/main.sh --quick         # a 1-2 minute smoke run of every stage
 """
 
