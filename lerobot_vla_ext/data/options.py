@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import typing
-from pathlib import Path
 from typing import Any
 
 
@@ -28,9 +27,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif typing.get_origin(kind) is tuple:
             kwargs.update(nargs="+", type=typing.get_args(kind)[0])
-        elif kind in (Path, Path | None):
-            kwargs["type"] = Path
-        else:
+        else:  # int, float, str, Path: argparse converts with the type itself
             kwargs["type"] = kind
         if not required:
             kwargs["default"] = default

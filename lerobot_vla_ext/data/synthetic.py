@@ -96,18 +96,19 @@ def synthetic_episode(cfg: SyntheticMakerConfig, task_index: int, length: int, r
     position = rng.uniform(-0.5, 0.5, size=3)
     orientation = Rotation.from_rotvec(rng.normal(0, 0.5, size=3))
     angular_velocity = rng.normal(0, 0.15, size=3)  # rad per step, world frame
-    colour = np.array([255, 60, 60]) if task_index % 3 == 0 else np.roll([255, 60, 60], task_index % 3)
+    colour = np.roll([255, 60, 60], task_index % 3)  # red, green, blue by task
     frames = []
     for t in range(length):
         gripper = 1.0 if t >= length // 2 else -1.0
         translation = np.clip(0.3 * (goal - position) + rng.normal(0, 0.01, 3), -0.2, 0.2)
         delta = Rotation.from_rotvec(angular_velocity + rng.normal(0, 0.01, 3))
-        rotation_part = {
-            "xyz_gripper": [],
-            "xyz_rotvec_gripper": delta.as_rotvec(),
-            "xyz_rpy_gripper": delta.as_euler("xyz"),
-        }
-        action = np.concatenate([translation, rotation_part[cfg.action_layout], [gripper]]).astype(np.float32)
+        if cfg.action_layout == "xyz_rotvec_gripper":
+            rotation_part = delta.as_rotvec()
+        elif cfg.action_layout == "xyz_rpy_gripper":
+            rotation_part = delta.as_euler("xyz")
+        else:
+            rotation_part = []
+        action = np.concatenate([translation, rotation_part, [gripper]]).astype(np.float32)
         phase = 2 * np.pi * t / length
         clock = [(np.sin if i % 2 == 0 else np.cos)(phase * (i // 2 + 1)) for i in range(max(0, cfg.state_dim - 7))]
         state = np.concatenate([position, orientation.as_rotvec(), [gripper], clock])[: cfg.state_dim]
