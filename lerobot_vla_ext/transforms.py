@@ -1,4 +1,4 @@
-"""SO(3) trajectory augmentation (MVP, paper 003 Sec. 3.2, eq. 5): the functional API.
+"""LeRobot processor steps: SO(3) trajectory augmentation (MVP, paper 003 Sec. 3.2, eq. 5) and perturbations.
 
 Rotating the action frame by R maps each action's translation d to R d and its rotation to R dR R^T
 (for a rotation vector w: w -> R w); gripper and any other dims are untouched. One R per sample, the same
@@ -12,13 +12,29 @@ Layouts name which dims are what (`ACTION_LAYOUTS`, or an `ActionLayout` of your
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
 
+import numpy as np
 import torch
+from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.processor import (
+    DataProcessorPipeline,
+    EnvTransition,
+    NormalizerProcessorStep,
+    ObservationProcessorStep,
+    ProcessorStep,
+    ProcessorStepRegistry,
+    TransitionKey,
+)
+from lerobot.utils.constants import OBS_IMAGE, OBS_STATE
 
-from lerobot_vla_ext import so3
+from lerobot_vla_ext import perturbations, so3
 
 ROTATION_REPRS = ("rotvec", "rpy")
+# Registry names are prefixed with the package; no "/" since LeRobot puts them into state file names.
+SO3_STEP_NAME = "lerobot_vla_ext_so3_augmentation"
+PERTURBATION_STEP_NAME = "lerobot_vla_ext_nonstationary_perturbation"
 
 
 @dataclass(frozen=True)
@@ -91,3 +107,227 @@ def rotate_actions(actions: torch.Tensor, rotation: torch.Tensor, layout: Action
             conjugated = rotation[:, None] @ delta @ rotation[:, None].transpose(-1, -2)  # R dR R^T
             out[..., r] = so3.matrix_to_rpy(conjugated)
     return out.squeeze(1) if squeeze else out
+
+
+def resolve_layout(action_layout: str | dict | ActionLayout, field_name: str = "action_layout") -> ActionLayout:
+    """An `ActionLayout` from a preset name (`ACTION_LAYOUTS`), a dict of its fields, or a layout."""
+    if isinstance(action_layout, ActionLayout):
+        return action_layout
+    if isinstance(action_layout, dict):
+        return ActionLayout(**action_layout)
+    if action_layout not in ACTION_LAYOUTS:
+        raise ValueError(
+            f"`{field_name}` must be a preset in {sorted(ACTION_LAYOUTS)} or a dict of ActionLayout fields. "
+            f"Got {action_layout!r}."
+        )
+    return ACTION_LAYOUTS[action_layout]
+
+
+@ProcessorStepRegistry.register(SO3_STEP_NAME)
+@dataclass
+class SO3AugmentationStep(ProcessorStep):
+    """SO(3) feedback-learning augmentation (MVP eq. 5) as a preprocessor step, for any LeRobot policy.
+
+    Each sample of the batch gets one rotation R (`mode`, `max_angle_deg`), applied by `rotate_actions` to
+    every time step of `action` (B, T, A) -- history and future chunk when the policy's action delta indices
+    hold both -- and of each key in `observation_action_keys` (past actions kept in the observation).
+
+    When it acts (training only): all of
+      1. `enabled` and `training` are True and `mode` != "off" (`set_so3_training(pipeline, False)` flips
+         `training` for evaluation code of your own);
+      2. the transition carries an action: LeRobot never sends one through the preprocessor at inference
+         (`select_action` gets observations only), so a checkpoint's preprocessor, which records this step,
+         leaves inference untouched;
+      3. autograd is enabled: LeRobot's validation pass (`--eval_steps`) and any evaluation under
+         `torch.no_grad()` / `torch.inference_mode()` see the actions unrotated.
+
+    Before normalization (`insert_so3_augmentation` puts it there): R acts on physical vectors, d -> R d.
+    A per-dim normalization (x - mean) / std does not commute with R unless the three scales are equal,
+    so rotating normalized values would rotate a distorted vector. The normalizer then maps R d with the
+    dataset's (unrotated) statistics, as it would map any other action.
+
+    The generator state is part of `state_dict`, so a resumed run continues the same rotation sequence.
+    """
+
+    enabled: bool = True
+    mode: str = "z"
+    max_angle_deg: float = 45.0
+    action_layout: str | dict = "xyz_rotvec_gripper"
+    observation_action_keys: list[str] = field(default_factory=list)
+    seed: int = 0
+    training: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mode not in so3.AXIS_MODES:
+            raise ValueError(f"`mode` must be one of {so3.AXIS_MODES}. Got {self.mode!r}.")
+        if not 0.0 <= self.max_angle_deg <= 180.0:
+            raise ValueError(f"`max_angle_deg` must be in [0, 180]. Got {self.max_angle_deg}.")
+        self.layout = resolve_layout(self.action_layout)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.last_rotation: torch.Tensor | None = None  # (B, 3, 3) of the last augmented batch
+
+    def is_active(self, transition: EnvTransition) -> bool:
+        return (
+            self.enabled
+            and self.training
+            and self.mode != "off"
+            and transition.get(TransitionKey.ACTION) is not None
+            and torch.is_grad_enabled()
+        )
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        if not self.is_active(transition):
+            return transition
+        action = transition[TransitionKey.ACTION]
+        self.layout.check(action.shape[-1])
+        rotation = so3.sample_rotations(action.shape[0], self.mode, self.max_angle_deg, generator=self.generator)
+        rotation = rotation.to(action.device)
+        new = dict(transition)
+        new[TransitionKey.ACTION] = rotate_actions(action, rotation, self.layout)
+        if self.observation_action_keys:
+            observation = dict(new[TransitionKey.OBSERVATION])
+            for key in self.observation_action_keys:
+                if key not in observation:
+                    raise KeyError(f"`observation_action_keys` names {key!r}, absent from {sorted(observation)}.")
+                self.layout.check(observation[key].shape[-1], key=key)
+                observation[key] = rotate_actions(observation[key], rotation, self.layout)
+            new[TransitionKey.OBSERVATION] = observation
+        self.last_rotation = rotation
+        return new
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "enabled": self.enabled,
+            "mode": self.mode,
+            "max_angle_deg": self.max_angle_deg,
+            "action_layout": self.action_layout if isinstance(self.action_layout, str) else asdict(self.layout),
+            "observation_action_keys": list(self.observation_action_keys),
+            "seed": self.seed,
+            "training": self.training,
+        }
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {"generator_state": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.generator.set_state(state["generator_state"].to(torch.uint8))
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features  # shapes and types unchanged
+
+
+def insert_so3_augmentation(preprocessor: DataProcessorPipeline, step: SO3AugmentationStep) -> int:
+    """Insert `step` right before the preprocessor's first normalizer (see the step's docstring); returns its index.
+
+    A pipeline without a `NormalizerProcessorStep` gets it appended last (its actions stay physical).
+    """
+    steps = list(preprocessor.steps)
+    index = next((i for i, s in enumerate(steps) if isinstance(s, NormalizerProcessorStep)), len(steps))
+    steps.insert(index, step)
+    preprocessor.steps = steps
+    return index
+
+
+def set_so3_training(pipeline: DataProcessorPipeline, training: bool) -> None:
+    """Switch every `SO3AugmentationStep` of `pipeline` to training (on) or evaluation (off)."""
+    for step in pipeline.steps:
+        if isinstance(step, SO3AugmentationStep):
+            step.training = training
+
+
+@ProcessorStepRegistry.register(PERTURBATION_STEP_NAME)
+@dataclass
+class NonStationaryPerturbationStep(ObservationProcessorStep):
+    """The non-stationary perturbation (`lerobot_vla_ext.perturbations`) on LeRobot-format observations.
+
+    For processor pipelines without a gym env (a robot's observation pipeline, a custom rollout loop); with
+    ``lerobot-eval`` use ``--env.perturbation.*``, whose gym wrappers know each sub-env's episode boundaries.
+    Images are float (B, C, H, W) in [0, 1] (keys starting with `image_prefix`), the state (B, D) is
+    `state_key`. Each batch row is one env: it draws its own coefficients at the first call after `reset()`
+    (call the pipeline's `reset()` at each episode start) and t counts calls since then. Episode e of a run
+    draws from a generator seeded by (seed, e), so runs with the same seed are identical.
+    """
+
+    kind: str = "cosine"
+    mean: float = 0.01
+    std: float = 0.5
+    per_dim: bool = False
+    modalities: list[str] = field(default_factory=lambda: list(perturbations.MODALITIES))
+    time_unit: str = "step"
+    fps: float | None = None
+    seed: int = 0
+    image_prefix: str = OBS_IMAGE
+    state_key: str = OBS_STATE
+
+    def __post_init__(self) -> None:
+        self.config = perturbations.PerturbationConfig(
+            kind=self.kind,
+            mean=self.mean,
+            std=self.std,
+            per_dim=self.per_dim,
+            modalities=list(self.modalities),
+            time_unit=self.time_unit,
+            seed=self.seed,
+        )
+        if self.time_unit == "second" and not self.fps:
+            raise ValueError("`time_unit`='second' needs `fps` (the control frequency). Got none.")
+        self._episode = 0
+        self._step = 0
+        self._coefficients: dict[str, torch.Tensor] = {}  # modality -> (4, B, n)
+
+    def reset(self) -> None:
+        self._episode += 1
+        self._step = 0
+        self._coefficients = {}
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if not self.config.active:
+            return observation
+        image_keys = [k for k in observation if k.startswith(self.image_prefix)] if "image" in self.modalities else []
+        state_keys = [self.state_key] if "state" in self.modalities and self.state_key in observation else []
+        if not self._coefficients:
+            self._coefficients = self._draw(observation, image_keys, state_keys)
+        batch = next(iter(self._coefficients.values())).shape[1]
+        for key in image_keys + state_keys:
+            if observation[key].shape[0] != batch:
+                raise ValueError(
+                    f"`{key}` has batch size {observation[key].shape[0]} but this episode's coefficients were "
+                    f"drawn for {batch} envs. Call the pipeline's reset() at each episode start."
+                )
+        t = self._step / self.fps if self.time_unit == "second" else float(self._step)
+        self._step += 1
+        observation = dict(observation)
+        for key in image_keys:
+            image = observation[key]
+            delta = perturbations.offset(self._coefficients["image"].to(image), t, self.kind)  # (B, n)
+            observation[key] = (image + delta[:, :, None, None]).clamp(0.0, 1.0)
+        for key in state_keys:
+            state = observation[key]
+            observation[key] = state + perturbations.offset(self._coefficients["state"].to(state), t, self.kind)
+        return observation
+
+    def _draw(self, observation: dict[str, Any], image_keys: list[str], state_keys: list[str]) -> dict:
+        rng = np.random.default_rng([self.seed, self._episode])
+        sizes = {}
+        if image_keys:
+            sizes["image"] = observation[image_keys[0]].shape[1]  # channels
+        if state_keys:
+            sizes["state"] = observation[state_keys[0]].shape[-1]
+        batch = next(iter(observation[k] for k in image_keys + state_keys)).shape[0]
+        return {
+            modality: torch.as_tensor(
+                np.stack([perturbations.draw_coefficients(rng, self.config, n) for _ in range(batch)]),
+                dtype=torch.float32,
+            ).transpose(0, 1)  # (4, B, n): offset() unpacks c1..c4 along dim 0
+            for modality, n in sizes.items()
+        }
+
+    def get_config(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features

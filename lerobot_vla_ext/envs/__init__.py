@@ -1,6 +1,8 @@
 """Env types registered into LeRobot (importing this package registers them; no simulator is imported)."""
 
+from lerobot_vla_ext.envs.libero import ENV_TYPE as LIBERO_ENV_TYPE
+from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
 from lerobot_vla_ext.envs.metaworld import ENV_TYPE as METAWORLD_ENV_TYPE
 from lerobot_vla_ext.envs.metaworld import VlaExtMetaworldEnvConfig, resolve_tasks
 
-__all__ = ["METAWORLD_ENV_TYPE", "VlaExtMetaworldEnvConfig", "resolve_tasks"]
+__all__ = ["LIBERO_ENV_TYPE", "METAWORLD_ENV_TYPE", "VlaExtLiberoEnvConfig", "VlaExtMetaworldEnvConfig", "resolve_tasks"]

@@ -13,6 +13,10 @@ resolution, camera, orientation and feature keys by construction:
 Usage:
     lerobot-eval --policy.path=outputs/train/.../pretrained_model \
         --env.type=vla_ext_metaworld --env.task=push-v3 --env.observation_height=64 --env.observation_width=64
+
+Robustness tests (`lerobot_vla_ext.perturbations`): ``--env.perturbation.kind=cosine|sine|cosine_sine`` adds
+the non-stationary signal to the image and state (``--env.perturbation.modalities='[image]'``, ``.std``,
+``.per_dim``, ``.seed`` ...); ``--env.action_rotation.mode=z|xyz|uniform`` executes R_test^T a.
 """
 
 from __future__ import annotations
@@ -25,6 +29,9 @@ import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+
+from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig, wrap_env_factories
+from lerobot_vla_ext.transforms import ACTION_LAYOUTS
 
 ENV_TYPE = "vla_ext_metaworld"
 CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
@@ -104,6 +111,9 @@ class VlaExtMetaworldEnvConfig(EnvConfig):
     observation_width: int = 64
     # Render without shadows and reflections (4x faster with OSMesa). Must match the dataset's setting.
     fast_render: bool = True
+    # Non-stationary observation perturbation and action-frame rotation; both off by default.
+    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
+    action_rotation: ActionRotationConfig = field(default_factory=ActionRotationConfig)
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
@@ -137,8 +147,16 @@ class VlaExtMetaworldEnvConfig(EnvConfig):
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{self.type: {task_id: VectorEnv of n_envs copies of that task}}, one entry per resolved task."""
-        env_cls = _make_vec_env_cls(use_async_envs, n_envs)
-        extra = {"context": "forkserver"} if env_cls is gym.vector.AsyncVectorEnv else {}
+        env_cls = wrap_env_factories(
+            _make_vec_env_cls(use_async_envs, n_envs),
+            self.perturbation,
+            self.action_rotation,
+            layout=ACTION_LAYOUTS["xyz_gripper"],
+            image_keys=("pixels",),
+            state_keys=("agent_pos",) if self.obs_type == "pixels_agent_pos" else (),
+            fps=self.fps,
+        )
+        extra = {"context": "forkserver"} if use_async_envs and n_envs > 1 else {}
         envs: dict[int, gym.vector.VectorEnv] = {}
         for task_id, task in enumerate(resolve_tasks(self.task)):
             factories: list[Callable[[], gym.Env]] = [

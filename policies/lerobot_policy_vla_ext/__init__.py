@@ -5,6 +5,7 @@ installed distribution whose name starts with `lerobot_policy_`; importing this 
 policy types, env types and processor steps into LeRobot's registries.
 """
 
-import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld)
+import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld, vla_ext_libero)
+import lerobot_vla_ext.transforms  # noqa: F401  (registers the lerobot_vla_ext_* processor steps)
 
 __all__: list[str] = []

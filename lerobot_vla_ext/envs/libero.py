@@ -1,0 +1,62 @@
+"""LeRobot's LIBERO env with our perturbations, registered as ``--env.type=vla_ext_libero``.
+
+Everything of LeRobot's ``--env.type=libero`` works unchanged (it is a subclass; the env building is
+LeRobot's ``create_libero_envs``, given a vector-env class that wraps each sub-env). Added flags:
+
+    --env.perturbation.kind=cosine|sine|cosine_sine   images of both cameras and the 8-D state the policy
+                                                      sees (eef pos, eef axis-angle, gripper qpos)
+    --env.action_rotation.mode=z|xyz|uniform          the env executes R_test^T a on [dx, dy, dz, rotvec, gripper]
+
+LIBERO itself (hf-libero and its assets) is needed only when envs are created.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+from lerobot.envs.configs import EnvConfig, LiberoEnv, _make_vec_env_cls
+
+from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig, wrap_env_factories
+from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+
+ENV_TYPE = "vla_ext_libero"
+# Raw LIBERO observation paths whose concatenation LeRobot's LiberoProcessorStep turns into observation.state.
+STATE_KEYS = ("robot_state/eef/pos", "robot_state/eef/quat", "robot_state/gripper/qpos")
+
+
+@EnvConfig.register_subclass(ENV_TYPE)
+@dataclass
+class VlaExtLiberoEnvConfig(LiberoEnv):
+    """LeRobot's `LiberoEnv` plus `perturbation` and `action_rotation` (both off by default)."""
+
+    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
+    action_rotation: ActionRotationConfig = field(default_factory=ActionRotationConfig)
+
+    def wrapped_env_cls(self, use_async_envs: bool, n_envs: int):
+        """LeRobot's vector-env class for these options, wrapping each sub-env with the active wrappers."""
+        return wrap_env_factories(
+            _make_vec_env_cls(use_async_envs, n_envs),
+            self.perturbation,
+            self.action_rotation,
+            layout=ACTION_LAYOUTS["xyz_rotvec_gripper"],
+            image_keys=("pixels",),
+            state_keys=STATE_KEYS if self.obs_type == "pixels_agent_pos" else (),
+            fps=self.fps,
+        )
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        from lerobot.envs.libero import create_libero_envs
+
+        return create_libero_envs(
+            task=self.task,
+            n_envs=n_envs,
+            camera_name=self.camera_name,
+            init_states=self.init_states,
+            gym_kwargs=self.gym_kwargs,
+            env_cls=self.wrapped_env_cls(use_async_envs, n_envs),
+            control_mode=self.control_mode,
+            episode_length=self.episode_length,
+            camera_name_mapping=self.camera_name_mapping,
+            is_libero_plus=self.is_libero_plus,
+        )
