@@ -102,7 +102,9 @@ def _normalizer(stats):
 def test_rotation_happens_before_normalization_and_the_model_sees_normalized_rotated_actions():
     mean = torch.tensor([0.1, -0.2, 0.3, 0.0, 0.0, 0.0, 0.5])
     std = torch.tensor([0.5, 2.0, 1.0, 0.3, 0.3, 0.3, 0.5])  # anisotropic: rotation and scaling do not commute
-    pipeline = DataProcessorPipeline(steps=[_normalizer({ACTION: {"mean": mean, "std": std}})], to_transition=lambda x: x, to_output=lambda x: x)
+    pipeline = DataProcessorPipeline(
+        steps=[_normalizer({ACTION: {"mean": mean, "std": std}})], to_transition=lambda x: x, to_output=lambda x: x
+    )
     step = SO3AugmentationStep(mode="uniform")
     assert insert_so3_augmentation(pipeline, step) == 0
     transition = _transition()

@@ -5,4 +5,10 @@ from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
 from lerobot_vla_ext.envs.metaworld import ENV_TYPE as METAWORLD_ENV_TYPE
 from lerobot_vla_ext.envs.metaworld import VlaExtMetaworldEnvConfig, resolve_tasks
 
-__all__ = ["LIBERO_ENV_TYPE", "METAWORLD_ENV_TYPE", "VlaExtLiberoEnvConfig", "VlaExtMetaworldEnvConfig", "resolve_tasks"]
+__all__ = [
+    "LIBERO_ENV_TYPE",
+    "METAWORLD_ENV_TYPE",
+    "VlaExtLiberoEnvConfig",
+    "VlaExtMetaworldEnvConfig",
+    "resolve_tasks",
+]
