@@ -33,9 +33,10 @@ def _run(command: list[str], cwd: Path) -> str:
     return output
 
 
-@pytest.mark.slow
-def test_lerobot_train_then_lerobot_eval(metaworld_dataset, tmp_path):
-    train_dir = tmp_path / "train"
+@pytest.fixture(scope="module")
+def tiny_act_checkpoint(metaworld_dataset, tmp_path_factory):
+    """lerobot-train for 2 steps of a tiny ACT on the made MetaWorld data; its last checkpoint."""
+    train_dir = tmp_path_factory.mktemp("cli") / "train"
     # --env.type of ours only parses if lerobot-train's plugin discovery imported the project.
     _run(
         [
@@ -54,14 +55,13 @@ def test_lerobot_train_then_lerobot_eval(metaworld_dataset, tmp_path):
             "--wandb.enable=false",
             f"--output_dir={train_dir}",
         ],
-        cwd=tmp_path,
+        cwd=train_dir.parent,
     )
-    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json"} <= {p.name for p in checkpoint.iterdir()}
-    assert json.loads((checkpoint / "train_config.json").read_text())["env"]["type"] == "vla_ext_metaworld"
+    return train_dir / "checkpoints" / "last" / "pretrained_model"
 
-    eval_dir = tmp_path / "eval"
-    _run(
+
+def _eval(checkpoint: Path, output_dir: Path, *flags: str) -> tuple[dict, str]:
+    output = _run(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
@@ -69,14 +69,61 @@ def test_lerobot_train_then_lerobot_eval(metaworld_dataset, tmp_path):
             f"--env.task={MW_TASK}",
             f"--env.observation_height={MW_HEIGHT}",
             f"--env.observation_width={MW_WIDTH}",
-            "--env.episode_length=5",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
-            f"--output_dir={eval_dir}",
+            "--env.episode_length=8",  # ACT queries at t = 0 and 5: sine is 0 at t = 0
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            f"--output_dir={output_dir}",
+            *flags,
         ],
-        cwd=tmp_path,
+        cwd=output_dir.parent,
     )
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
-    assert len(info["per_task"]) == 1
+    return json.loads((output_dir / "eval_info.json").read_text()), output
+
+
+def _sum_rewards(info: dict) -> list[float]:
+    (task,) = info["per_task"]
+    return task["metrics"]["sum_rewards"]
+
+
+@pytest.fixture(scope="module")
+def clean_eval(tiny_act_checkpoint, tmp_path_factory) -> dict:
+    info, _ = _eval(tiny_act_checkpoint, tmp_path_factory.mktemp("eval") / "clean")
+    return info
+
+
+@pytest.mark.slow
+def test_lerobot_train_then_lerobot_eval(tiny_act_checkpoint, clean_eval, tmp_path):
+    checkpoint = tiny_act_checkpoint
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json"} <= {p.name for p in checkpoint.iterdir()}
+    assert json.loads((checkpoint / "train_config.json").read_text())["env"]["type"] == "vla_ext_metaworld"
+    assert clean_eval["overall"]["n_episodes"] == 2
+    assert 0.0 <= clean_eval["overall"]["pc_success"] <= 100.0
+    # Same checkpoint, same env seeds: lerobot-eval is deterministic (the perturbation test relies on it).
+    again, _ = _eval(checkpoint, tmp_path / "again")
+    assert _sum_rewards(again) == _sum_rewards(clean_eval)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "flags, logged",
+    [
+        (["--env.perturbation.kind=cosine"], ["'kind': 'cosine'"]),
+        (
+            ["--env.perturbation.kind=sine", "--env.perturbation.modalities=[state]"],
+            ["'kind': 'sine'", "'modalities': ['state']"],
+        ),
+        (
+            ["--env.perturbation.kind=cosine_sine", "--env.perturbation.per_dim=true", "--env.perturbation.seed=3"],
+            ["'kind': 'cosine_sine'", "'per_dim': True", "'seed': 3"],
+        ),
+        (["--env.action_rotation.mode=z", "--env.action_rotation.max_angle_deg=45"], ["'mode': 'z'"]),
+    ],
+    ids=["cosine", "sine-state", "cosine_sine-per_dim", "action_rotation"],
+)
+def test_lerobot_eval_with_each_perturbation_flag(tiny_act_checkpoint, clean_eval, tmp_path, flags, logged):
+    info, output = _eval(tiny_act_checkpoint, tmp_path / "eval", *flags)
+    assert info["overall"]["n_episodes"] == 2
+    for text in logged:  # lerobot-eval logs its parsed config
+        assert text in output
+    # The perturbation reached the rollout: same seeds as the clean run, different rewards.
+    assert _sum_rewards(info) != _sum_rewards(clean_eval)
