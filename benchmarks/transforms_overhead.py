@@ -1,0 +1,162 @@
+"""Overhead of the transforms, as ratios measured side by side in one run.
+
+1. MetaWorld env steps per second without wrappers and with each perturbation wrapper
+   (``--env.perturbation.kind=...``, ``--env.action_rotation.mode=z``), rendering at 64x64 as in training.
+2. Training data throughput: samples per second of a LeRobot DataLoader over a made dataset (action chunks of
+   16), without and with the SO(3) augmentation step applied to each batch as lerobot-train's loop would.
+
+Configurations are interleaved over several rounds and the median round is reported, so slow drift of the
+machine affects both sides alike. Writes a Markdown table (``--output``) with the machine it ran on.
+
+    python benchmarks/transforms_overhead.py --output benchmarks/results/transforms_overhead.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+ENV_CASES = {
+    "no wrapper": {},
+    "cosine": {"perturbation": {"kind": "cosine"}},
+    "sine": {"perturbation": {"kind": "sine"}},
+    "cosine_sine": {"perturbation": {"kind": "cosine_sine", "per_dim": True}},
+    "action rotation (z)": {"action_rotation": {"mode": "z"}},
+    "cosine_sine + action rotation": {"perturbation": {"kind": "cosine_sine"}, "action_rotation": {"mode": "z"}},
+}
+
+
+def env_steps_per_second(case: dict, steps: int, size: int) -> float:
+    from lerobot_vla_ext.envs import VlaExtMetaworldEnvConfig
+    from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig
+
+    config = VlaExtMetaworldEnvConfig(
+        task="reach-v3",
+        observation_height=size,
+        observation_width=size,
+        perturbation=PerturbationConfig(**case.get("perturbation", {})),
+        action_rotation=ActionRotationConfig(**case.get("action_rotation", {})),
+    )
+    env = config.create_envs(n_envs=1)["vla_ext_metaworld"][0]
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(steps, 1, 4)).astype(np.float32)
+    try:
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for action in actions:
+            env.step(action)
+        return steps / (time.perf_counter() - start)
+    finally:
+        env.close()
+
+
+def make_dataset(root: Path):
+    from lerobot_vla_ext.data import SyntheticMakerConfig, make_synthetic_dataset
+
+    return make_synthetic_dataset(
+        SyntheticMakerConfig(root=root, num_episodes=20, min_length=40, max_length=60, image_height=64, image_width=64)
+    )
+
+
+def loader_samples_per_second(dataset, step, batches: int, batch_size: int, num_workers: int) -> float:
+    from lerobot.processor import TransitionKey, create_transition
+
+    generator = torch.Generator().manual_seed(0)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, num_workers=num_workers, generator=generator
+    )
+    iterator = iter(loader)
+    next(iterator)  # worker start-up is not throughput
+    start = time.perf_counter()
+    for _ in range(batches):
+        batch = next(iterator)
+        if step is not None:
+            transition = create_transition(observation={}, action=batch["action"])
+            batch["action"] = step(transition)[TransitionKey.ACTION]
+    return batches * batch_size / (time.perf_counter() - start)
+
+
+def interleaved(cases: dict, measure, rounds: int) -> dict[str, float]:
+    results: dict[str, list[float]] = {name: [] for name in cases}
+    for _ in range(rounds):
+        for name, case in cases.items():
+            results[name].append(measure(case))
+    return {name: statistics.median(values) for name, values in results.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--env-steps", type=int, default=300)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--batches", type=int, default=30)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--num-workers", type=int, default=0)
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_vla_ext.transforms import SO3AugmentationStep
+
+    env = interleaved(ENV_CASES, lambda case: env_steps_per_second(case, args.env_steps, args.image_size), args.rounds)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        made = make_dataset(Path(tmp) / "synthetic")
+        chunk = {"action": [i / made.meta.fps for i in range(16)]}
+        dataset = LeRobotDataset(made.meta.repo_id, root=made.meta.root, delta_timestamps=chunk)
+        steps = {"without SO(3) step": None, "with SO(3) step (z, 45 deg)": SO3AugmentationStep(mode="z")}
+        loader = interleaved(
+            steps,
+            lambda step: loader_samples_per_second(dataset, step, args.batches, args.batch_size, args.num_workers),
+            args.rounds,
+        )
+
+    lines = [
+        "# Transform overhead",
+        "",
+        f"Machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} CPU cores, no GPU used),"
+        f" torch {torch.__version__}, {time.strftime('%Y-%m-%d')}. Median of {args.rounds} interleaved rounds.",
+        "",
+        f"## MetaWorld env steps/s (reach-v3, {args.image_size}x{args.image_size}, 1 env, "
+        f"{args.env_steps} steps/round)",
+        "",
+        "| wrapper | steps/s | ratio to no wrapper | overhead |",
+        "|---|---:|---:|---:|",
+    ]
+    base = env["no wrapper"]
+    for name, value in env.items():
+        lines.append(f"| {name} | {value:.1f} | {value / base:.3f} | {100 * (1 - value / base):+.1f} % |")
+    lines += [
+        "",
+        f"## DataLoader samples/s (synthetic 64x64, action chunk 16, batch {args.batch_size}, "
+        f"{args.num_workers} workers, {args.batches} batches/round)",
+        "",
+        "| pipeline | samples/s | ratio | overhead |",
+        "|---|---:|---:|---:|",
+    ]
+    base = loader["without SO(3) step"]
+    for name, value in loader.items():
+        lines.append(f"| {name} | {value:.1f} | {value / base:.3f} | {100 * (1 - value / base):+.1f} % |")
+    report = "\n".join(lines) + "\n"
+    print(report)
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        tmp_file = args.output.with_suffix(".tmp")
+        tmp_file.write_text(report)
+        tmp_file.replace(args.output)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,217 @@
+"""GateFlow: transport-guided gating (paper 000, Sec. 4.3, eqs. 6-8, Algorithms 1-2 of appendix B.1).
+
+    X    = P_obs(H)                                     Alg. 1 line 1   observation tokens -> transport space
+    Y*   = P_act(A*)                                    Alg. 1 line 2   action chunk -> transport space
+    W    = 1/K sum_k W_2^2(<X, u_k>, <Y*, u_k>)         eq. 6, lines 6-13   (sliced, squared 1-D Wasserstein)
+    g    = exp(-W / tau)                                eq. 7, line 14
+    H^   = H + gamma * E(X * g)                         eq. 8 / line 15   (E: transport width -> model width)
+
+The action side is either Algorithm 1's mean-pooled chunk broadcast to every observation token
+(``action_pooling="mean"``), or the chunk's L action embeddings as an empirical distribution
+(``"tokens"``, DiG-Flow's reading). The gate is one number per batch (``gate_scope="batch"``, the paper:
+the point sets are all B x T tokens of the batch) or one per sample (``"sample"``). Padding tokens are left
+out of both sets (zero weight). With equal set sizes, W_2^2 of two 1-D empirical measures is the mean squared
+difference of the sorted values (line 12); `wasserstein_1d` handles any sizes and weights through their
+quantile functions, which reduces to exactly that.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+GATE_MODES = ("transport", "fixed", "random", "off")  # Table 2's ablations: fixed g = 0.5, random g ~ U(0, 1)
+ACTION_POOLINGS = ("mean", "tokens")
+GATE_SCOPES = ("batch", "sample")
+ENHANCE_INPUTS = ("projected", "hidden")
+
+
+def sample_directions(
+    num: int, dim: int, generator: torch.Generator | None = None, device=None, dtype=torch.float32
+) -> torch.Tensor:
+    """(num, dim) directions uniform on the unit sphere S^{dim-1} (normalized Gaussians)."""
+    u = torch.randn(num, dim, generator=generator, device=device, dtype=dtype)
+    return u / u.norm(dim=-1, keepdim=True)
+
+
+def wasserstein_1d(x: torch.Tensor, y: torch.Tensor, x_weights: torch.Tensor, y_weights: torch.Tensor) -> torch.Tensor:
+    """Squared 2-Wasserstein distance between 1-D weighted empirical measures, batched over leading dims.
+
+    W_2^2 = int_0^1 (F_x^{-1}(q) - F_y^{-1}(q))^2 dq, integrated exactly over the pieces where both quantile
+    functions are constant. Args: x (..., n), y (..., m) values; weights (..., n) / (..., m), each summing to 1
+    (zero weight = excluded point). Returns (...).
+    """
+    x_sorted, x_order = x.sort(dim=-1)
+    y_sorted, y_order = y.sort(dim=-1)
+    x_cdf = x_weights.gather(-1, x_order).cumsum(-1)
+    y_cdf = y_weights.gather(-1, y_order).cumsum(-1)
+    breaks, _ = torch.cat([x_cdf, y_cdf], dim=-1).sort(dim=-1)  # (..., n + m) right ends of the pieces
+    widths = torch.diff(breaks, dim=-1, prepend=torch.zeros_like(breaks[..., :1])).clamp_min(0)
+    middles = (breaks - widths / 2).contiguous()
+    x_index = torch.searchsorted(x_cdf.contiguous(), middles).clamp_max(x.shape[-1] - 1)
+    y_index = torch.searchsorted(y_cdf.contiguous(), middles).clamp_max(y.shape[-1] - 1)
+    difference = x_sorted.gather(-1, x_index) - y_sorted.gather(-1, y_index)
+    return (widths * difference.square()).sum(-1)
+
+
+def _uniform_weights(mask: torch.Tensor) -> torch.Tensor:
+    """(..., n) bool -> weights 1/count on True entries, 0 elsewhere."""
+    mask = mask.float()
+    return mask / mask.sum(-1, keepdim=True).clamp_min(1.0)
+
+
+def sliced_wasserstein(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    directions: torch.Tensor,
+    x_mask: torch.Tensor | None = None,
+    y_mask: torch.Tensor | None = None,
+    scope: str = "batch",
+) -> torch.Tensor:
+    """W of eq. 6: mean over the K directions of the squared 1-D Wasserstein distance of the projections.
+
+    Args:
+        x: (B, T, d) observation points; y: (B, L, d) action points (L = T after broadcasting, or L tokens).
+        directions: (K, d) unit vectors u_k.
+        x_mask, y_mask: (B, T) / (B, L) True for real points (None: all real).
+        scope: "batch" pools the points of all samples into one pair of sets (the paper; returns ()),
+            "sample" gives one distance per sample (returns (B,)).
+    """
+    if scope not in GATE_SCOPES:
+        raise ValueError(f"`scope` must be one of {GATE_SCOPES}. Got {scope!r}.")
+    if x.shape[-1] != directions.shape[-1] or y.shape[-1] != directions.shape[-1]:
+        raise ValueError(
+            f"x {tuple(x.shape)}, y {tuple(y.shape)} and directions {tuple(directions.shape)} must share the last dim."
+        )
+    x_mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device) if x_mask is None else x_mask
+    y_mask = torch.ones(y.shape[:2], dtype=torch.bool, device=y.device) if y_mask is None else y_mask
+    x_proj = torch.einsum("btd,kd->kbt", x, directions)  # (K, B, T) <X_bt, u_k>
+    y_proj = torch.einsum("bld,kd->kbl", y, directions)  # (K, B, L)
+    if scope == "batch":  # one set of B*T points per direction
+        x_proj, y_proj = x_proj.flatten(1), y_proj.flatten(1)  # (K, B*T), (K, B*L)
+        x_mask, y_mask = x_mask.flatten(), y_mask.flatten()
+    x_w = _uniform_weights(x_mask).expand_as(x_proj)
+    y_w = _uniform_weights(y_mask).expand_as(y_proj)
+    return wasserstein_1d(x_proj, y_proj, x_w, y_w).mean(0)  # average over K -> () or (B,)
+
+
+class GateFlow(nn.Module):
+    """The GateFlow block: P_obs, P_act, E and the gate (see the module docstring for the math).
+
+    Args:
+        model_dim: width D of the hidden states H.
+        action_dim: width of the (normalized, padded) actions A.
+        transport_dim: width of the transport space (not given by the paper; 256 by default in the config).
+        num_projections: K. temperature: tau. gamma: enhancement strength.
+        gate_mode, action_pooling, gate_scope, enhance_input: see the module constants and the config docs.
+        resample_directions: sample u_k at every call (Algorithm 1) or once at construction (appendix B.1's
+            "pre-sampled and reused"; stored as a buffer, so saved with the weights).
+    """
+
+    def __init__(
+        self,
+        model_dim: int,
+        action_dim: int,
+        transport_dim: int = 256,
+        num_projections: int = 32,
+        temperature: float = 1.0,
+        gamma: float = 0.4,
+        gate_mode: str = "transport",
+        action_pooling: str = "mean",
+        gate_scope: str = "batch",
+        enhance_input: str = "projected",
+        resample_directions: bool = True,
+        enhancement_hidden_dim: int | None = None,
+    ):
+        super().__init__()
+        for name, value, valid in [
+            ("gate_mode", gate_mode, GATE_MODES),
+            ("action_pooling", action_pooling, ACTION_POOLINGS),
+            ("gate_scope", gate_scope, GATE_SCOPES),
+            ("enhance_input", enhance_input, ENHANCE_INPUTS),
+        ]:
+            if value not in valid:
+                raise ValueError(f"`{name}` must be one of {valid}. Got {value!r}.")
+        if num_projections < 1 or temperature <= 0:
+            raise ValueError(
+                f"Need `num_projections` >= 1 and `temperature` > 0. Got {num_projections}, {temperature}."
+            )
+        self.num_projections, self.temperature, self.gamma = num_projections, temperature, gamma
+        self.gate_mode, self.action_pooling, self.gate_scope = gate_mode, action_pooling, gate_scope
+        self.enhance_input, self.resample_directions = enhance_input, resample_directions
+        self.p_obs = nn.Linear(model_dim, transport_dim)  # P_obs
+        self.p_act = nn.Linear(action_dim, transport_dim)  # P_act
+        enhance_in = transport_dim if enhance_input == "projected" else model_dim
+        hidden = enhancement_hidden_dim or enhance_in
+        self.enhance = nn.Sequential(nn.Linear(enhance_in, hidden), nn.GELU(), nn.Linear(hidden, model_dim))  # E
+        nn.init.zeros_(self.enhance[-1].weight)  # E starts at zero: H^ = H, the base model exactly
+        nn.init.zeros_(self.enhance[-1].bias)
+        self.register_buffer("directions", sample_directions(num_projections, transport_dim), persistent=True)
+
+    def transport_distance(
+        self, x: torch.Tensor, actions: torch.Tensor, x_mask: torch.Tensor | None, action_mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """W between X (B, T, d) and the action side built from actions (B, L, A); () or (B,)."""
+        y = self.p_act(actions)  # Y = P_act(A), (B, L, d)
+        if self.action_pooling == "mean":  # Alg. 1 lines 3-4: mean over the chunk, broadcast to the T tokens
+            weights = _uniform_weights(action_mask) if action_mask is not None else None
+            pooled = y.mean(1) if weights is None else torch.einsum("bl,bld->bd", weights, y)
+            y, action_mask = pooled[:, None].expand_as(x), x_mask
+        directions = self.directions
+        if self.resample_directions:
+            directions = sample_directions(self.num_projections, x.shape[-1], device=x.device, dtype=x.dtype)
+        return sliced_wasserstein(x, y, directions.to(x.dtype), x_mask, action_mask, scope=self.gate_scope)
+
+    def forward(
+        self,
+        hidden: torch.Tensor,
+        actions: torch.Tensor,
+        hidden_mask: torch.Tensor | None = None,
+        action_mask: torch.Tensor | None = None,
+        gamma: float | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """H^ and telemetry from H (B, T, D) and the (pseudo-)target actions (B, L, A).
+
+        `gamma` overrides the configured strength (the policy's warmup schedule passes it). Telemetry: W,
+        g mean/min/max and the mean norm of the enhancement gamma * E(.) per token (detached).
+        """
+        gamma = self.gamma if gamma is None else gamma
+        x = self.p_obs(hidden)  # X = P_obs(H), (B, T, d)
+        batch = hidden.shape[0]
+        if self.gate_mode == "transport":
+            w = self.transport_distance(x.float(), actions.float(), hidden_mask, action_mask)
+            gate = torch.exp(-w / self.temperature)  # g = exp(-W / tau), eq. 7
+        elif self.gate_mode == "fixed":
+            w, gate = None, torch.full((), 0.5, device=x.device)
+        elif self.gate_mode == "random":
+            w, gate = None, torch.rand((batch,) if self.gate_scope == "sample" else (), device=x.device)
+        else:  # off: no enhancement at all
+            w, gate = None, torch.zeros((), device=x.device)
+        if self.gate_mode == "off":
+            enhancement = torch.zeros_like(hidden)
+        else:
+            gate_b = gate.reshape(-1, 1, 1) if gate.ndim else gate  # (B, 1, 1) or ()
+            source = x if self.enhance_input == "projected" else hidden
+            enhancement = gamma * self.enhance(source * gate_b.to(source.dtype))  # gamma * E(X * g)
+        if hidden_mask is not None:
+            enhancement = enhancement * hidden_mask[..., None].to(enhancement.dtype)  # padding stays as it was
+        telemetry = {
+            "gateflow/gate_mean": gate.detach().float().mean(),
+            "gateflow/gate_min": gate.detach().float().min(),
+            "gateflow/gate_max": gate.detach().float().max(),
+            "gateflow/enhancement_norm": enhancement.detach().float().norm(dim=-1).mean(),
+        }
+        if w is not None:
+            telemetry["gateflow/wasserstein"] = w.detach().float().mean()
+        return hidden + enhancement.to(hidden.dtype), telemetry
+
+
+def warmup_gamma(gamma: float, step: int, warmup_steps: int, schedule: str) -> float:
+    """Enhancement strength at training step `step` ("linear": ramp 0 -> gamma; "step": 0 then gamma)."""
+    if warmup_steps <= 0 or step >= warmup_steps:
+        return gamma
+    if schedule == "linear":
+        return gamma * step / warmup_steps
+    if schedule == "step":
+        return 0.0
+    raise ValueError(f"`refinement_warmup_schedule` must be 'linear' or 'step'. Got {schedule!r}.")

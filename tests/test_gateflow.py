@@ -1,0 +1,126 @@
+"""GateFlow's math against POT, its invariances, the gate modes and the zero-initialized identity."""
+
+import numpy as np
+import ot
+import pytest
+import torch
+
+from lerobot_vla_ext.gateflow import (
+    GATE_MODES,
+    GateFlow,
+    sample_directions,
+    sliced_wasserstein,
+    warmup_gamma,
+    wasserstein_1d,
+)
+
+
+def _points(*shape, seed=0, scale=1.0, shift=0.0):
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) * scale + shift
+
+
+@pytest.mark.parametrize("n, m", [(5, 5), (4, 7), (1, 3)])
+def test_wasserstein_1d_is_the_exact_optimal_transport_cost(n, m):
+    x, y = _points(n, seed=1).numpy(), _points(m, seed=2, shift=0.5).numpy()
+    a = np.random.default_rng(0).uniform(0.1, 1, n)
+    b = np.random.default_rng(1).uniform(0.1, 1, m)
+    a, b = a / a.sum(), b / b.sum()
+    exact = ot.emd2(a, b, ot.dist(x[:, None], y[:, None], metric="sqeuclidean"))  # LP solution
+    ours = wasserstein_1d(*(torch.as_tensor(v) for v in (x, y, a, b)))
+    assert ours.item() == pytest.approx(exact, rel=1e-9, abs=1e-12)
+
+
+def test_equal_sizes_reduce_to_sorted_mean_squared_difference():
+    x, y = _points(3, 9, seed=3), _points(3, 9, seed=4)
+    weights = torch.full((3, 9), 1 / 9, dtype=torch.float64)
+    expected = (x.sort(-1).values - y.sort(-1).values).square().mean(-1)
+    torch.testing.assert_close(wasserstein_1d(x, y, weights, weights), expected)
+
+
+@pytest.mark.parametrize("scope", ["batch", "sample"])
+def test_sliced_wasserstein_matches_pot_with_the_same_projections(scope):
+    x, y = _points(2, 6, 5, seed=5), _points(2, 4, 5, seed=6, shift=0.3)
+    directions = sample_directions(16, 5, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    ours = sliced_wasserstein(x, y, directions, scope=scope)
+    pairs = [(x.reshape(-1, 5), y.reshape(-1, 5))] if scope == "batch" else list(zip(x, y, strict=True))
+    # POT returns (mean_k W_2^2)^(1/2); eq. 6's W is the squared convention.
+    pot = [
+        ot.sliced_wasserstein_distance(a.numpy(), b.numpy(), projections=directions.T.numpy()) ** 2 for a, b in pairs
+    ]
+    np.testing.assert_allclose(ours.reshape(-1).numpy(), pot, rtol=1e-6)  # POT interpolates quantiles
+
+
+def test_padding_is_excluded_and_permutations_do_not_matter():
+    x, y = _points(2, 6, 4, seed=7), _points(2, 6, 4, seed=8)
+    directions = sample_directions(8, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    mask[1, 4:] = False
+    garbage = x.clone()
+    garbage[1, 4:] = 1e3  # padded tokens hold anything
+    masked = sliced_wasserstein(garbage, y, directions, x_mask=mask, scope="sample")
+    torch.testing.assert_close(masked[1], sliced_wasserstein(x[1:, :4], y[1:], directions, scope="sample")[0])
+    permuted = x[:, torch.randperm(6, generator=torch.Generator().manual_seed(2))]
+    torch.testing.assert_close(sliced_wasserstein(permuted, y, directions), sliced_wasserstein(x, y, directions))
+    assert sliced_wasserstein(x, x, directions).item() == 0.0
+
+
+def test_gate_decreases_with_the_transport_distance():
+    block = GateFlow(model_dim=8, action_dim=3, transport_dim=4, resample_directions=False)
+    hidden = _points(2, 5, 8, seed=9).float()
+    gates, distances = [], []
+    for shift in (0.0, 1.0, 3.0):
+        actions = _points(2, 4, 3, seed=10).float() + shift
+        _, telemetry = block(hidden, actions)
+        gates.append(telemetry["gateflow/gate_mean"].item())
+        distances.append(telemetry["gateflow/wasserstein"].item())
+    assert distances == sorted(distances) and gates == sorted(gates, reverse=True)
+    np.testing.assert_allclose(gates, np.exp(-np.array(distances)), rtol=1e-5)
+
+
+@pytest.mark.parametrize("mode", GATE_MODES)
+@pytest.mark.parametrize("pooling", ["mean", "tokens"])
+def test_zero_initialized_block_is_the_identity_and_gradients_reach_every_part(mode, pooling):
+    block = GateFlow(model_dim=8, action_dim=3, transport_dim=4, gate_mode=mode, action_pooling=pooling)
+    hidden = _points(2, 5, 8, seed=11).float().requires_grad_()
+    actions = _points(2, 4, 3, seed=12).float()
+    out, telemetry = block(hidden, actions)
+    torch.testing.assert_close(out, hidden, atol=0, rtol=0)  # E's last layer is zero
+    assert 0.0 <= telemetry["gateflow/gate_min"] <= telemetry["gateflow/gate_max"] <= 1.0
+    if mode == "fixed":
+        assert telemetry["gateflow/gate_mean"].item() == 0.5
+    if mode == "off":
+        return
+    out.square().sum().backward()
+    assert block.enhance[-1].weight.grad.abs().sum() > 0
+    # Once E is non-zero, the gradient reaches P_obs and (through the gate) P_act.
+    torch.nn.init.normal_(block.enhance[-1].weight, std=0.1)
+    block.zero_grad()
+    out, _ = block(hidden, actions)
+    out.square().sum().backward()
+    assert block.p_obs.weight.grad.abs().sum() > 0
+    if mode == "transport":
+        assert block.p_act.weight.grad.abs().sum() > 0
+        assert not torch.allclose(out, hidden)
+
+
+def test_per_sample_gate_and_bad_options():
+    block = GateFlow(model_dim=8, action_dim=3, transport_dim=4, gate_scope="sample")
+    _, telemetry = block(_points(3, 5, 8, seed=13).float(), _points(3, 4, 3, seed=14).float())
+    assert telemetry["gateflow/gate_min"] < telemetry["gateflow/gate_max"]
+    for kwargs, match in [
+        ({"gate_mode": "soft"}, "`gate_mode` must be one of"),
+        ({"action_pooling": "max"}, "`action_pooling` must be one of"),
+        ({"gate_scope": "token"}, "`gate_scope` must be one of"),
+        ({"temperature": 0.0}, "`temperature` > 0"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            GateFlow(model_dim=8, action_dim=3, **kwargs)
+
+
+def test_warmup_schedules():
+    assert warmup_gamma(0.4, 0, 1000, "linear") == 0.0
+    assert warmup_gamma(0.4, 500, 1000, "linear") == pytest.approx(0.2)
+    assert warmup_gamma(0.4, 999, 1000, "step") == 0.0
+    assert warmup_gamma(0.4, 1000, 1000, "step") == 0.4
+    with pytest.raises(ValueError, match="refinement_warmup_schedule"):
+        warmup_gamma(0.4, 1, 10, "cosine")
