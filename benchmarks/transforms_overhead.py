@@ -61,6 +61,40 @@ def env_steps_per_second(case: dict, steps: int, size: int) -> float:
         env.close()
 
 
+def wrapper_own_seconds(case: dict, calls: int, size: int) -> float:
+    """Seconds per step spent in the wrappers themselves, on a recorded observation (no simulation)."""
+    from lerobot_vla_ext.perturbations import (
+        ActionFrameRotation,
+        ActionRotationConfig,
+        NonStationaryObservation,
+        PerturbationConfig,
+    )
+    from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+
+    obs = {"pixels": np.zeros((size, size, 3), np.uint8), "agent_pos": np.zeros(4)}
+    action = np.zeros(4, np.float32)
+    perturbation = PerturbationConfig(**case.get("perturbation", {}))
+    rotation = ActionRotationConfig(**case.get("action_rotation", {}))
+    start = time.perf_counter()
+    if perturbation.active:
+        wrapper = NonStationaryObservation.__new__(NonStationaryObservation)  # no env needed to time _perturb
+        wrapper.config, wrapper.image_keys, wrapper.state_keys, wrapper.fps = (
+            perturbation,
+            ("pixels",),
+            ("agent_pos",),
+            80,
+        )
+        wrapper._coefficients, wrapper._step = {"image": np.ones((4, 1)), "state": np.ones((4, 1))}, 3
+        for _ in range(calls):
+            wrapper._perturb(obs)
+    if rotation.active:
+        wrapper = ActionFrameRotation.__new__(ActionFrameRotation)
+        wrapper.layout, wrapper.rotation = ACTION_LAYOUTS["xyz_gripper"], np.eye(3)
+        for _ in range(calls):
+            wrapper.action(action)
+    return (time.perf_counter() - start) / calls
+
+
 def make_dataset(root: Path):
     from lerobot_vla_ext.data import SyntheticMakerConfig, make_synthetic_dataset
 
@@ -87,6 +121,20 @@ def loader_samples_per_second(dataset, step, batches: int, batch_size: int, num_
     return batches * batch_size / (time.perf_counter() - start)
 
 
+def step_own_seconds(batch_size: int, calls: int) -> float:
+    """Seconds per batch spent in the SO(3) step alone (action chunk of 16, 7-D)."""
+    from lerobot.processor import create_transition
+
+    from lerobot_vla_ext.transforms import SO3AugmentationStep
+
+    step = SO3AugmentationStep(mode="z")
+    transition = create_transition(observation={}, action=torch.randn(batch_size, 16, 7))
+    start = time.perf_counter()
+    for _ in range(calls):
+        step(transition)
+    return (time.perf_counter() - start) / calls
+
+
 def interleaved(cases: dict, measure, rounds: int) -> dict[str, float]:
     results: dict[str, list[float]] = {name: [] for name in cases}
     for _ in range(rounds):
@@ -111,6 +159,7 @@ def main() -> None:
     from lerobot_vla_ext.transforms import SO3AugmentationStep
 
     env = interleaved(ENV_CASES, lambda case: env_steps_per_second(case, args.env_steps, args.image_size), args.rounds)
+    own = {name: wrapper_own_seconds(case, 2000, args.image_size) for name, case in ENV_CASES.items()}
 
     with tempfile.TemporaryDirectory() as tmp:
         made = make_dataset(Path(tmp) / "synthetic")
@@ -132,12 +181,15 @@ def main() -> None:
         f"## MetaWorld env steps/s (reach-v3, {args.image_size}x{args.image_size}, 1 env, "
         f"{args.env_steps} steps/round)",
         "",
-        "| wrapper | steps/s | ratio to no wrapper | overhead |",
-        "|---|---:|---:|---:|",
+        "| wrapper | steps/s | ratio to no wrapper | overhead | wrapper's own time per step | own / env step |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     base = env["no wrapper"]
     for name, value in env.items():
-        lines.append(f"| {name} | {value:.1f} | {value / base:.3f} | {100 * (1 - value / base):+.1f} % |")
+        lines.append(
+            f"| {name} | {value:.1f} | {value / base:.3f} | {100 * (1 - value / base):+.1f} % | "
+            f"{1e6 * own[name]:.0f} us | {100 * own[name] * base:.2f} % |"
+        )
     lines += [
         "",
         f"## DataLoader samples/s (synthetic 64x64, action chunk 16, batch {args.batch_size}, "
@@ -146,9 +198,17 @@ def main() -> None:
         "| pipeline | samples/s | ratio | overhead |",
         "|---|---:|---:|---:|",
     ]
+    step_seconds = step_own_seconds(args.batch_size, 200)
     base = loader["without SO(3) step"]
     for name, value in loader.items():
         lines.append(f"| {name} | {value:.1f} | {value / base:.3f} | {100 * (1 - value / base):+.1f} % |")
+    lines += [
+        "",
+        f"The SO(3) step's own time: {1e6 * step_seconds:.0f} us per batch of {args.batch_size} "
+        f"(= {100 * step_seconds * base / args.batch_size:.2f} % of the loader's time per batch).",
+        "Ratios within a few percent of 1 are inside this machine's run-to-run noise (shared 2-core VM); the",
+        "wrappers' and the step's own times, measured alone, bound the true overhead.",
+    ]
     report = "\n".join(lines) + "\n"
     print(report)
     if args.output:
