@@ -5,8 +5,9 @@
 2. Training data throughput: samples per second of a LeRobot DataLoader over a made dataset (action chunks of
    16), without and with the SO(3) augmentation step applied to each batch as lerobot-train's loop would.
 
-Configurations are interleaved over several rounds and the median round is reported, so slow drift of the
-machine affects both sides alike. Writes a Markdown table (``--output``) with the machine it ran on.
+Configurations are interleaved over several rounds, in a new random order each round, and the median is
+reported, so slow drift of the machine affects all sides alike. Writes a Markdown table (``--output``)
+with the machine it ran on.
 
     python benchmarks/transforms_overhead.py --output benchmarks/results/transforms_overhead.md
 """
@@ -136,10 +137,12 @@ def step_own_seconds(batch_size: int, calls: int) -> float:
 
 
 def interleaved(cases: dict, measure, rounds: int) -> dict[str, float]:
+    """Median per case over `rounds`; each round runs every case once, in a fresh random order."""
     results: dict[str, list[float]] = {name: [] for name in cases}
+    order = np.random.default_rng(0)
     for _ in range(rounds):
-        for name, case in cases.items():
-            results[name].append(measure(case))
+        for name in order.permutation(list(cases)):
+            results[name].append(measure(cases[name]))
     return {name: statistics.median(values) for name, values in results.items()}
 
 
@@ -176,7 +179,8 @@ def main() -> None:
         "# Transform overhead",
         "",
         f"Machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} CPU cores, no GPU used),"
-        f" torch {torch.__version__}, {time.strftime('%Y-%m-%d')}. Median of {args.rounds} interleaved rounds.",
+        f" torch {torch.__version__}, {time.strftime('%Y-%m-%d')}. "
+        f"Median of {args.rounds} rounds, cases in random order each round.",
         "",
         f"## MetaWorld env steps/s (reach-v3, {args.image_size}x{args.image_size}, 1 env, "
         f"{args.env_steps} steps/round)",
