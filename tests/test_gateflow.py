@@ -65,16 +65,23 @@ def test_padding_is_excluded_and_permutations_do_not_matter():
 
 
 def test_gate_decreases_with_the_transport_distance():
-    block = GateFlow(model_dim=8, action_dim=3, transport_dim=4, resample_directions=False)
+    torch.manual_seed(0)  # the block's initialization
+    block = GateFlow(model_dim=8, action_dim=3, transport_dim=4, temperature=2.0, resample_directions=False)
     hidden = _points(2, 5, 8, seed=9).float()
     gates, distances = [], []
-    for shift in (0.0, 1.0, 3.0):
-        actions = _points(2, 4, 3, seed=10).float() + shift
+    for seed, shift in [(10, 0.0), (11, 1.0), (12, 3.0), (13, -2.0)]:
+        actions = _points(2, 4, 3, seed=seed).float() + shift
         _, telemetry = block(hidden, actions)
         gates.append(telemetry["gateflow/gate_mean"].item())
         distances.append(telemetry["gateflow/wasserstein"].item())
-    assert distances == sorted(distances) and gates == sorted(gates, reverse=True)
-    np.testing.assert_allclose(gates, np.exp(-np.array(distances)), rtol=1e-5)
+        # W is eq. 6 between X = P_obs(H) and the broadcast mean of P_act(A), with the block's directions.
+        x, y = block.p_obs(hidden), block.p_act(actions).mean(1, keepdim=True).expand(2, 5, 4)
+        expected = sliced_wasserstein(x, y, block.directions)
+        assert distances[-1] == pytest.approx(expected.item(), rel=1e-5)
+    order = np.argsort(distances)
+    assert len(set(distances)) == 4
+    assert list(np.array(gates)[order]) == sorted(gates, reverse=True)  # g strictly decreasing in W
+    np.testing.assert_allclose(gates, np.exp(-np.array(distances) / 2.0), rtol=1e-5)  # g = exp(-W / tau)
 
 
 @pytest.mark.parametrize("mode", GATE_MODES)
