@@ -70,7 +70,7 @@ def wrapper_own_seconds(case: dict, calls: int, size: int) -> float:
         NonStationaryObservation,
         PerturbationConfig,
     )
-    from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+    from lerobot_vla_ext.transforms import ACTION_LAYOUTS, rotate_actions
 
     obs = {"pixels": np.zeros((size, size, 3), np.uint8), "agent_pos": np.zeros(4)}
     action = np.zeros(4, np.float32)
@@ -90,7 +90,7 @@ def wrapper_own_seconds(case: dict, calls: int, size: int) -> float:
             wrapper._perturb(obs)
     if rotation.active:
         wrapper = ActionFrameRotation.__new__(ActionFrameRotation)
-        wrapper.layout, wrapper.rotation = ACTION_LAYOUTS["xyz_gripper"], np.eye(3)
+        wrapper.layout, wrapper.rotation, wrapper._rotate = ACTION_LAYOUTS["xyz_gripper"], np.eye(3), rotate_actions
         for _ in range(calls):
             wrapper.action(action)
     return (time.perf_counter() - start) / calls

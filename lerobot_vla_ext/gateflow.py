@@ -176,17 +176,17 @@ class GateFlow(nn.Module):
         g mean/min/max and the mean norm of the enhancement gamma * E(.) per token (detached).
         """
         gamma = self.gamma if gamma is None else gamma
-        x = self.p_obs(hidden)  # X = P_obs(H), (B, T, d)
         batch = hidden.shape[0]
+        x = None if self.gate_mode == "off" else self.p_obs(hidden)  # X = P_obs(H), (B, T, d); unused when off
         if self.gate_mode == "transport":
             w = self.transport_distance(x.float(), actions.float(), hidden_mask, action_mask)
             gate = torch.exp(-w / self.temperature)  # g = exp(-W / tau), eq. 7
         elif self.gate_mode == "fixed":
-            w, gate = None, torch.full((), 0.5, device=x.device)
+            w, gate = None, torch.full((), 0.5, device=hidden.device)
         elif self.gate_mode == "random":
-            w, gate = None, torch.rand((batch,) if self.gate_scope == "sample" else (), device=x.device)
+            w, gate = None, torch.rand((batch,) if self.gate_scope == "sample" else (), device=hidden.device)
         else:  # off: no enhancement at all
-            w, gate = None, torch.zeros((), device=x.device)
+            w, gate = None, torch.zeros((), device=hidden.device)
         if self.gate_mode == "off":
             enhancement = torch.zeros_like(hidden)
         else:

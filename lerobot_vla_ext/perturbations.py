@@ -275,8 +275,11 @@ class ActionFrameRotation(gym.ActionWrapper):
     """
 
     def __init__(self, env: gym.Env, config: ActionRotationConfig, layout, index: int = 0):
+        from lerobot_vla_ext.transforms import rotate_actions  # here, not at the top: transforms imports this module
+
         super().__init__(env)
         layout.check(int(np.prod(env.action_space.shape)), key="env action")
+        self._rotate = rotate_actions  # resolved once, not on every step
         self.config, self.layout, self.index = config, layout, index
         self._rng = _episode_rng(config.seed, None, index, _ACTION_STREAM)
         self.rotation = np.eye(3)
@@ -291,11 +294,9 @@ class ActionFrameRotation(gym.ActionWrapper):
         return self.env.reset(seed=seed, options=options)
 
     def action(self, action):
-        from lerobot_vla_ext.transforms import rotate_actions
-
         a = torch.as_tensor(np.asarray(action, dtype=np.float64))[None]  # (1, A)
         r_t = torch.as_tensor(self.rotation.T)[None]  # R_test^T, (1, 3, 3)
-        return rotate_actions(a, r_t, self.layout)[0].numpy().astype(np.asarray(action).dtype)
+        return self._rotate(a, r_t, self.layout)[0].numpy().astype(np.asarray(action).dtype)
 
 
 def wrap_env_factories(
