@@ -148,8 +148,23 @@ class GateFlow(nn.Module):
         nn.init.zeros_(self.enhance[-1].bias)
         self.register_buffer("directions", sample_directions(num_projections, transport_dim), persistent=True)
 
+    def draw_directions(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        """The K directions u_k of one call: fresh ones (`resample_directions`) or the saved buffer."""
+        if self.resample_directions:
+            return sample_directions(self.num_projections, self.directions.shape[-1], device=device, dtype=dtype)
+        return self.directions.to(device=device, dtype=dtype)
+
+    def draw_random_gate(self, batch: int, device=None) -> torch.Tensor:
+        """g ~ U(0, 1) for gate_mode="random": () per batch or (B,) per sample."""
+        return torch.rand((batch,) if self.gate_scope == "sample" else (), device=device)
+
     def transport_distance(
-        self, x: torch.Tensor, actions: torch.Tensor, x_mask: torch.Tensor | None, action_mask: torch.Tensor | None
+        self,
+        x: torch.Tensor,
+        actions: torch.Tensor,
+        x_mask: torch.Tensor | None,
+        action_mask: torch.Tensor | None,
+        directions: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """W between X (B, T, d) and the action side built from actions (B, L, A); () or (B,)."""
         y = self.p_act(actions)  # Y = P_act(A), (B, L, d)
@@ -157,10 +172,8 @@ class GateFlow(nn.Module):
             weights = _uniform_weights(action_mask) if action_mask is not None else None
             pooled = y.mean(1) if weights is None else torch.einsum("bl,bld->bd", weights, y)
             y, action_mask = pooled[:, None].expand_as(x), x_mask
-        directions = self.directions
-        if self.resample_directions:
-            directions = sample_directions(self.num_projections, x.shape[-1], device=x.device, dtype=x.dtype)
-        return sliced_wasserstein(x, y, directions.to(x.dtype), x_mask, action_mask, scope=self.gate_scope)
+        directions = self.draw_directions(x.device, x.dtype) if directions is None else directions.to(x.dtype)
+        return sliced_wasserstein(x, y, directions, x_mask, action_mask, scope=self.gate_scope)
 
     def forward(
         self,
@@ -169,22 +182,26 @@ class GateFlow(nn.Module):
         hidden_mask: torch.Tensor | None = None,
         action_mask: torch.Tensor | None = None,
         gamma: float | None = None,
+        directions: torch.Tensor | None = None,
+        random_gate: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """H^ and telemetry from H (B, T, D) and the (pseudo-)target actions (B, L, A).
 
-        `gamma` overrides the configured strength (the policy's warmup schedule passes it). Telemetry: W,
-        g mean/min/max and the mean norm of the enhancement gamma * E(.) per token (detached).
+        `gamma` overrides the configured strength (the policy's warmup schedule passes it). `directions` /
+        `random_gate` fix the call's random draws (see `draw_directions` / `draw_random_gate`; drawn here when
+        None), so a recomputation (gradient checkpointing) repeats the same call. Telemetry: W, g
+        mean/min/max and the mean norm of the enhancement gamma * E(.) per token (detached).
         """
         gamma = self.gamma if gamma is None else gamma
         batch = hidden.shape[0]
         x = None if self.gate_mode == "off" else self.p_obs(hidden)  # X = P_obs(H), (B, T, d); unused when off
         if self.gate_mode == "transport":
-            w = self.transport_distance(x.float(), actions.float(), hidden_mask, action_mask)
+            w = self.transport_distance(x.float(), actions.float(), hidden_mask, action_mask, directions)
             gate = torch.exp(-w / self.temperature)  # g = exp(-W / tau), eq. 7
         elif self.gate_mode == "fixed":
             w, gate = None, torch.full((), 0.5, device=hidden.device)
         elif self.gate_mode == "random":
-            w, gate = None, torch.rand((batch,) if self.gate_scope == "sample" else (), device=hidden.device)
+            w, gate = None, self.draw_random_gate(batch, hidden.device) if random_gate is None else random_gate
         else:  # off: no enhancement at all
             w, gate = None, torch.zeros((), device=hidden.device)
         if self.gate_mode == "off":

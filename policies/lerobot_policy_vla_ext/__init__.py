@@ -6,6 +6,11 @@ policy types, env types and processor steps into LeRobot's registries.
 """
 
 import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld, vla_ext_libero)
+import lerobot_vla_ext.tiny  # noqa: F401  (registers the offline tokenizer step)
 import lerobot_vla_ext.transforms  # noqa: F401  (registers the lerobot_vla_ext_* processor steps)
 
-__all__: list[str] = []
+from .configuration_gf_vla import GFVLAConfig
+from .configuration_vla_ext_pi05 import VLAExtPI05Config
+from .processor_vla_ext_pi05 import TextPromptProcessorStep  # noqa: F401  (registers its step)
+
+__all__ = ["GFVLAConfig", "VLAExtPI05Config"]

@@ -1,0 +1,246 @@
+"""Backbone sizes for pi0-family models beyond LeRobot's two Gemma variants, and an offline tokenizer.
+
+LeRobot's `PaliGemmaWithExpertModel.__init__` builds PaliGemma from two named Gemma variants and hard-codes
+the rest: SigLIP so400m (27 layers, width 1152, 14 px patches), a 2048-wide projection and the 257,152-token
+PaliGemma vocabulary. Tests and CPU runs need the same architecture at a few hundred thousand parameters, so
+this module owns only that config building:
+
+- `gemma_config(variant)`: LeRobot's "gemma_2b" / "gemma_300m", or one of `GEMMA_VARIANTS` below;
+- `paligemma_hf_config(...)` / `expert_hf_config(...)`: the transformers configs LeRobot builds, with the
+  vision tower and vocabulary as parameters (for LeRobot's own sizes they equal LeRobot's, field by field:
+  tests/test_tiny.py checks that on the meta device);
+- `ConfigurablePaliGemmaWithExpert`: LeRobot's module, constructed from those configs. Every method
+  (forward, embedding, precision, freezing) is LeRobot's.
+
+The offline tokenizer ("lerobot_vla_ext/byte-tokenizer") maps each UTF-8 byte to one token, plus <pad>,
+<eos>, <bos>, <unk>: 260 tokens, built in code, so a saved processor re-creates it anywhere without files or
+the hub. `OfflineTokenizerProcessorStep` is LeRobot's TokenizerProcessorStep with that tokenizer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+
+from lerobot.policies.pi05.modeling_pi05 import GemmaConfig, PaliGemmaWithExpertModel, get_gemma_config
+from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM
+from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
+from torch import nn
+from transformers import PreTrainedTokenizerFast
+from transformers.models.auto import CONFIG_MAPPING
+
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
+PALIGEMMA_VOCAB_SIZE = 257_152
+BYTE_TOKENIZER = "lerobot_vla_ext/byte-tokenizer"
+LEROBOT_GEMMA_VARIANTS = ("gemma_2b", "gemma_300m")
+
+# All variants keep LeRobot's 8 query heads and 1 key-value head (`compute_layer_complete` reshapes the joint
+# attention output with a literal 8), and a VLM / expert pair must share depth and head_dim (joint attention).
+GEMMA_VARIANTS: dict[str, GemmaConfig] = {
+    "gemma_tiny": GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=8),
+    "gemma_tiny_expert": GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=8, num_kv_heads=1, head_dim=8),
+    "gemma_small": GemmaConfig(width=128, depth=4, mlp_dim=256, num_heads=8, num_kv_heads=1, head_dim=16),
+    "gemma_small_expert": GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
+}
+
+
+@dataclass(frozen=True)
+class VisionVariant:
+    """SigLIP sizes (patches of `patch_size` px; image_size / patch_size squared image tokens)."""
+
+    hidden_size: int
+    num_hidden_layers: int
+    num_attention_heads: int
+    intermediate_size: int
+    patch_size: int
+
+
+VISION_VARIANTS: dict[str, VisionVariant] = {
+    # What LeRobot builds (PaliGemma's SigLIP so400m default with LeRobot's intermediate size 4304).
+    "siglip_so400m": VisionVariant(1152, 27, 16, 4304, 14),
+    "siglip_tiny": VisionVariant(32, 1, 2, 64, 8),
+    "siglip_small": VisionVariant(64, 2, 4, 128, 8),
+}
+
+
+def _check_choice(field: str, value: str, valid) -> None:
+    if value not in valid:
+        raise ValueError(f"`{field}` must be one of {sorted(valid)}. Got {value!r}.")
+
+
+def gemma_config(variant: str) -> GemmaConfig:
+    """LeRobot's Gemma variants by LeRobot's own table, the project's from `GEMMA_VARIANTS`."""
+    if variant in LEROBOT_GEMMA_VARIANTS:
+        return get_gemma_config(variant)
+    _check_choice("variant", variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    return GEMMA_VARIANTS[variant]
+
+
+def check_architecture(paligemma_variant: str, action_expert_variant: str, vision_variant: str) -> None:
+    """Raise on unknown names and on VLM / expert pairs joint attention cannot run."""
+    _check_choice("paligemma_variant", paligemma_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    _check_choice("action_expert_variant", action_expert_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    _check_choice("vision_variant", vision_variant, VISION_VARIANTS)
+    vlm, expert = gemma_config(paligemma_variant), gemma_config(action_expert_variant)
+    for name in ("depth", "head_dim", "num_heads", "num_kv_heads"):
+        if getattr(vlm, name) != getattr(expert, name):
+            raise ValueError(
+                f"`paligemma_variant` {paligemma_variant!r} and `action_expert_variant` {action_expert_variant!r} "
+                f"must share {name} (joint attention): {getattr(vlm, name)} != {getattr(expert, name)}."
+            )
+    if vlm.num_heads != 8:
+        raise ValueError(f"LeRobot's joint attention needs 8 query heads; {paligemma_variant!r} has {vlm.num_heads}.")
+
+
+def paligemma_hf_config(
+    vlm: GemmaConfig, vision_variant: str, vocab_size: int, image_size: int, use_adarms: bool
+) -> object:
+    """The PaliGemma config `PaliGemmaWithExpertModel.__init__` builds, with vision tower and vocab as inputs."""
+    vision = VISION_VARIANTS[vision_variant]
+    config = CONFIG_MAPPING["paligemma"]()
+    config._vocab_size = vocab_size  # noqa: SLF001
+    config.image_token_index = vocab_size
+    text = config.text_config
+    text.hidden_size, text.intermediate_size = vlm.width, vlm.mlp_dim
+    text.num_attention_heads, text.head_dim = vlm.num_heads, vlm.head_dim
+    text.num_hidden_layers, text.num_key_value_heads = vlm.depth, vlm.num_kv_heads
+    text.hidden_activation, text.dtype, text.vocab_size = "gelu_pytorch_tanh", "float32", vocab_size
+    text.use_adarms, text.adarms_cond_dim = use_adarms, vlm.width if use_adarms else None
+    visual = config.vision_config
+    visual.image_size, visual.intermediate_size = image_size, vision.intermediate_size
+    if vision_variant != "siglip_so400m":  # LeRobot leaves these at PaliGemma's SigLIP defaults
+        visual.hidden_size, visual.num_hidden_layers = vision.hidden_size, vision.num_hidden_layers
+        visual.num_attention_heads, visual.patch_size = vision.num_attention_heads, vision.patch_size
+    visual.projection_dim = vlm.width  # LeRobot: 2048 = gemma_2b's width; the projector feeds the text model
+    visual.projector_hidden_act, visual.dtype = "gelu_fast", "float32"
+    return config
+
+
+def expert_hf_config(expert: GemmaConfig, vocab_size: int, use_adarms: bool) -> object:
+    """The action expert's Gemma config, as LeRobot builds it."""
+    return CONFIG_MAPPING["gemma"](
+        head_dim=expert.head_dim,
+        hidden_size=expert.width,
+        intermediate_size=expert.mlp_dim,
+        num_attention_heads=expert.num_heads,
+        num_hidden_layers=expert.depth,
+        num_key_value_heads=expert.num_kv_heads,
+        vocab_size=vocab_size,
+        hidden_activation="gelu_pytorch_tanh",
+        dtype="float32",
+        use_adarms=use_adarms,
+        adarms_cond_dim=expert.width if use_adarms else None,
+    )
+
+
+class ConfigurablePaliGemmaWithExpert(PaliGemmaWithExpertModel):
+    """LeRobot's PaliGemma + action expert, built from `paligemma_hf_config` / `expert_hf_config`.
+
+    Same module tree and parameter names as LeRobot's (so checkpoints load either way); only the sizes LeRobot
+    hard-codes become arguments. All behaviour is inherited.
+    """
+
+    def __init__(
+        self,
+        vlm_config: GemmaConfig,
+        action_expert_config: GemmaConfig,
+        vision_variant: str = "siglip_so400m",
+        vocab_size: int = PALIGEMMA_VOCAB_SIZE,
+        use_adarms: tuple[bool, bool] = (False, True),
+        precision: str = "bfloat16",
+        image_size: int = 224,
+        freeze_vision_encoder: bool = False,
+        train_expert_only: bool = False,
+    ):
+        nn.Module.__init__(self)  # the parent's __init__ would build the hard-coded sizes
+        self.freeze_vision_encoder = freeze_vision_encoder
+        self.train_expert_only = train_expert_only
+        vlm_hf = paligemma_hf_config(vlm_config, vision_variant, vocab_size, image_size, use_adarms[0])
+        self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=vlm_hf)
+        self.gemma_expert = PiGemmaForCausalLM(config=expert_hf_config(action_expert_config, vocab_size, use_adarms[1]))
+        self.gemma_expert.model.embed_tokens = None
+        self.to_bfloat16_for_selected_params(precision)
+        self._set_requires_grad()
+
+
+# --- offline tokenizer -------------------------------------------------------------------------------------
+
+
+@cache
+def _byte_tokenizer_object():
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
+
+    specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
+    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())  # the 256 byte symbols
+    vocab = {token: index for index, token in enumerate(specials + alphabet)}
+    tokenizer = Tokenizer(models.BPE(vocab=vocab, merges=[], unk_token="<unk>"))  # no merges: one token per byte
+    tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    tokenizer.decoder = decoders.ByteLevel()
+    tokenizer.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
+    return tokenizer.to_str()
+
+
+def make_byte_tokenizer() -> PreTrainedTokenizerFast:
+    """The 260-token byte tokenizer (<pad>=0, <eos>=1, <bos>=2 prepended like PaliGemma's, <unk>=3)."""
+    from tokenizers import Tokenizer
+
+    return PreTrainedTokenizerFast(
+        tokenizer_object=Tokenizer.from_str(_byte_tokenizer_object()),
+        pad_token="<pad>",
+        eos_token="<eos>",
+        bos_token="<bos>",
+        unk_token="<unk>",
+    )
+
+
+OFFLINE_TOKENIZERS = {BYTE_TOKENIZER: make_byte_tokenizer}
+
+
+def tokenizer_vocab_size(tokenizer_name: str) -> int:
+    """Embedding rows a model needs for `tokenizer_name` (PaliGemma's 257,152 for hub tokenizers)."""
+    return len(OFFLINE_TOKENIZERS[tokenizer_name]()) if tokenizer_name in OFFLINE_TOKENIZERS else PALIGEMMA_VOCAB_SIZE
+
+
+@ProcessorStepRegistry.register(name="lerobot_vla_ext_tokenizer")
+@dataclass
+class OfflineTokenizerProcessorStep(TokenizerProcessorStep):
+    """LeRobot's TokenizerProcessorStep with a tokenizer the project builds in code (`OFFLINE_TOKENIZERS`).
+
+    The saved config keeps `tokenizer_name`, so a saved pipeline rebuilds the same tokenizer offline.
+    """
+
+    tokenizer_name: str | None = BYTE_TOKENIZER
+
+    def __post_init__(self):
+        _check_choice("tokenizer_name", self.tokenizer_name, OFFLINE_TOKENIZERS)
+        self.tokenizer = OFFLINE_TOKENIZERS[self.tokenizer_name]()
+        super().__post_init__()
+
+    def get_config(self) -> dict:
+        return {**super().get_config(), "tokenizer_name": self.tokenizer_name}
+
+
+def make_tokenizer_step(tokenizer_name: str, **kwargs) -> TokenizerProcessorStep:
+    """Our offline step for our tokenizer names, LeRobot's own step (hub) for any other name."""
+    if tokenizer_name in OFFLINE_TOKENIZERS:
+        return OfflineTokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
+    return TokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+__all__ = [
+    "BYTE_TOKENIZER",
+    "GEMMA_VARIANTS",
+    "VISION_VARIANTS",
+    "ConfigurablePaliGemmaWithExpert",
+    "OfflineTokenizerProcessorStep",
+    "check_architecture",
+    "count_parameters",
+    "gemma_config",
+    "make_byte_tokenizer",
+    "make_tokenizer_step",
+    "tokenizer_vocab_size",
+]

@@ -1,0 +1,106 @@
+"""`gf_vla`: GateFlow (paper 000_433f20573090148b, Sec. 4.3, Algorithms 1-2) on LeRobot's pi0.5.
+
+Defaults are the paper's Table 4 (LIBERO): K = 32 projections, gamma = 0.4, tau = 1.0, 2 refinement
+iterations, 1,000 refinement warmup steps, action horizon 10, peak lr 5e-5 with cosine decay and 10k warmup,
+grad clip 1.0, bfloat16, no discrete state input. Batch 256 and 30k steps are `lerobot-train` flags
+(`--batch_size`, `--steps`); configs/gf_vla_libero.json sets them.
+"""
+
+from dataclasses import dataclass
+
+from lerobot.configs import PreTrainedConfig
+
+from lerobot_vla_ext.gateflow import ACTION_POOLINGS, ENHANCE_INPUTS, GATE_MODES, GATE_SCOPES
+from lerobot_vla_ext.tiny import gemma_config
+
+from .configuration_vla_ext_pi05 import VLAExtPI05Config
+
+REFINEMENT_NOISE = ("same", "fresh")
+WARMUP_SCHEDULES = ("linear", "step")
+
+
+@PreTrainedConfig.register_subclass("gf_vla")
+@dataclass
+class GFVLAConfig(VLAExtPI05Config):
+    # --- Table 4 values that are also pi0.5 fields -------------------------------------------------------
+    chunk_size: int = 10  # "Action horizon 10"
+    n_action_steps: int = 10
+    dtype: str = "bfloat16"  # "Training precision bfloat16"
+    discrete_state_input: bool = False  # "Discrete state input False"
+    optimizer_lr: float = 5e-5  # peak; cosine decay to `scheduler_decay_lr` (not in the paper: pi0.5's 2.5e-6)
+    scheduler_warmup_steps: int = 10_000
+    scheduler_decay_steps: int = 30_000
+    optimizer_grad_clip_norm: float = 1.0
+    # "EMA decay 0.999": LeRobot 0.6.1's trainer has no weight EMA, so it is not applied (see docs/gf_vla.md).
+
+    # --- GateFlow ------------------------------------------------------------------------------------------
+    # Where H is taken: the prefix residual stream entering VLM decoder layer `gate_layer` (0 = the token
+    # embeddings entering the first layer; negative counts from the end, -1 = entering the last layer). H^
+    # replaces it, so layers gate_layer.. (and the action expert, which attends to their keys/values) see
+    # the enhanced stream. Default -1: the paper puts GateFlow "between the VLM backbone and the action head";
+    # in pi0.5 the expert reads every layer's prefix keys/values and never the VLM's final output, so the
+    # last layer's input is the latest point that still reaches the expert.
+    gate_layer: int = -1
+    transport_dim: int = 256  # width of the transport space of P_obs / P_act (not given by the paper)
+    num_projections: int = 32  # K
+    gamma: float = 0.4  # enhancement strength
+    temperature: float = 1.0  # tau in g = exp(-W / tau)
+    gate_mode: str = "transport"  # transport | fixed (g = 0.5) | random (g ~ U(0, 1)) | off (Table 2)
+    action_pooling: str = "mean"  # mean: Alg. 1 lines 3-4 | tokens: the chunk as a distribution (DiG-Flow)
+    gate_scope: str = "batch"  # batch: one W over all B x T tokens (paper) | sample: one W per sample
+    # E's input: "projected" = X * g (Alg. 1 line 15, E maps the transport width back to the model width) |
+    # "hidden" = H * g (eq. 8 read literally).
+    enhance_input: str = "projected"
+    # True: new u_k ~ U(S^{d-1}) at every call (Alg. 1 line 7); False: sampled once and saved with the
+    # weights (appendix B.1: "the random directions can be pre-sampled and reused").
+    resample_directions: bool = True
+
+    # --- Refinement (Algorithm 2) --------------------------------------------------------------------------
+    refinement_iterations: int = 2  # N: a_0 without enhancement, then N gated re-predictions
+    # "same": every refinement integrates from the noise of a_0, so a_n differs from a_{n-1} only through the
+    # gate (and a zero enhancement reproduces a_0 exactly); "fresh": new noise per refinement.
+    refinement_noise: str = "same"
+    # True: layers below `gate_layer` run once per observation and their key/value cache is reused; only the
+    # layers from the gate up are recomputed per refinement. False: the whole prefix is recomputed (reference
+    # for the benchmark; both give the same actions).
+    refinement_kv_reuse: bool = True
+    # "Refinement warmup steps 1,000", read as: the enhancement that refinement relies on is warmed up over the
+    # first 1,000 optimizer steps: gamma_t = gamma * t / 1000 ("linear"), or 0 before step 1000 and gamma
+    # after ("step"). At inference gamma is always the full `gamma`. Steps are counted by `update()` (called
+    # by lerobot-train after each optimizer step) in a saved buffer, so `--resume` continues the schedule.
+    refinement_warmup_steps: int = 1_000
+    refinement_warmup_schedule: str = "linear"
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name, valid in [
+            ("gate_mode", GATE_MODES),
+            ("action_pooling", ACTION_POOLINGS),
+            ("gate_scope", GATE_SCOPES),
+            ("enhance_input", ENHANCE_INPUTS),
+            ("refinement_noise", REFINEMENT_NOISE),
+            ("refinement_warmup_schedule", WARMUP_SCHEDULES),
+        ]:
+            if getattr(self, name) not in valid:
+                raise ValueError(f"`{name}` must be one of {valid}. Got {getattr(self, name)!r}.")
+        for name in ("transport_dim", "num_projections"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
+        if self.temperature <= 0:
+            raise ValueError(f"`temperature` must be > 0. Got {self.temperature}.")
+        if self.refinement_iterations < 0 or self.refinement_warmup_steps < 0:
+            raise ValueError(
+                "`refinement_iterations` and `refinement_warmup_steps` must be >= 0. "
+                f"Got {self.refinement_iterations} and {self.refinement_warmup_steps}."
+            )
+        depth = gemma_config(self.paligemma_variant).depth
+        if not -depth <= self.gate_layer < depth:
+            raise ValueError(
+                f"`gate_layer` must be in [{-depth}, {depth - 1}] for {self.paligemma_variant!r} ({depth} layers). "
+                f"Got {self.gate_layer}."
+            )
+
+    @property
+    def resolved_gate_layer(self) -> int:
+        """`gate_layer` as a non-negative index of the VLM decoder layer whose input is gated."""
+        return self.gate_layer % gemma_config(self.paligemma_variant).depth

@@ -1,0 +1,263 @@
+"""`gf_vla`: GateFlow inside LeRobot's pi0.5 (paper 000_433f20573090148b, Algorithms 1 and 2).
+
+H is the prefix (image + language) residual stream entering VLM layer `gate_layer` (config docs);
+GateFlow (lerobot_vla_ext/gateflow.py) replaces it by H^ = H + gamma * E(X * g).
+
+Training (Algorithm 1): the joint prefix + suffix layer loop of `PaliGemmaWithExpertModel.forward` is
+re-stated in `GateFlowPaliGemmaWithExpert.forward` with one addition, the transform of the prefix stream
+before layer `gate_layer`; each layer is still LeRobot's `compute_layer_complete`. A* is the normalized,
+padded ground-truth chunk; padded chunk steps (`action_is_pad`) are left out of the action side.
+
+Inference (Algorithm 2): a_0 is sampled from the unenhanced prefix; then for n = 1..N, H^(n) gates with
+a_{n-1} as pseudo-target, only the VLM layers from `gate_layer` up are recomputed on H^(n) (the key/value
+cache of the layers below is computed once per observation), and a_n is integrated again with LeRobot's
+`denoise_step` over the new cache. Flow time is LeRobot's: t = 1 is noise, t = 0 the actions (the paper writes
+the other direction); nothing here depends on it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from contextlib import contextmanager
+
+import torch
+from lerobot.policies.common.flow_matching import euler_integrate
+from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+from lerobot.policies.pi05.modeling_pi05 import compute_layer_complete
+from lerobot.policies.pi_gemma import layernorm_forward
+from lerobot.utils.constants import ACTION
+from torch import Tensor
+from transformers import DynamicCache
+
+from lerobot_vla_ext.gateflow import GateFlow, warmup_gamma
+from lerobot_vla_ext.tiny import ConfigurablePaliGemmaWithExpert, gemma_config
+
+from .configuration_gf_vla import GFVLAConfig
+from .modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch
+
+PrefixTransform = Callable[[Tensor, Tensor], Tensor]  # (H (B, T, D), real-token mask (B, T)) -> H^
+
+
+class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
+    """PaliGemma + expert whose joint pass transforms the prefix stream before layer `gate_layer`.
+
+    `prefix_transform` is set by `GFVLAPytorch.forward` for each training batch and left in place until the
+    next one: under gradient checkpointing the joint pass is recomputed during backward and must apply the
+    same transform (its random draws are fixed in the closure).
+    """
+
+    gate_layer: int = 0
+    prefix_transform: PrefixTransform | None = None
+
+    def forward(self, attention_mask=None, position_ids=None, past_key_values=None, inputs_embeds=None,
+                use_cache=None, adarms_cond=None):  # fmt: skip
+        if self.prefix_transform is None or inputs_embeds[0] is None or inputs_embeds[1] is None:
+            return super().forward(attention_mask, position_ids, past_key_values, inputs_embeds, use_cache, adarms_cond)
+        adarms_cond = [None, None] if adarms_cond is None else adarms_cond
+        language_model, expert = self.paligemma.model.language_model, self.gemma_expert.model
+        checkpointing = self.training and (getattr(expert, "gradient_checkpointing", False) or
+                                           getattr(self, "gradient_checkpointing", False))  # fmt: skip
+        # A prefix token is real iff it may attend to itself (make_att_2d_masks = causal blocks & pad x pad).
+        prefix_len = inputs_embeds[0].shape[1]
+        prefix_mask = attention_mask[:, 0].diagonal(dim1=-2, dim2=-1)[:, :prefix_len] == 0  # (B, T)
+        for index, layers in enumerate(zip(language_model.layers, expert.layers, strict=True)):
+            if index == self.gate_layer:
+                inputs_embeds = [self.prefix_transform(inputs_embeds[0], prefix_mask), inputs_embeds[1]]  # H -> H^
+            args = (inputs_embeds, attention_mask, position_ids, adarms_cond)
+            kwargs = {"layers": layers, "rotary_emb": language_model.rotary_emb}
+            if checkpointing:
+                inputs_embeds = torch.utils.checkpoint.checkpoint(
+                    compute_layer_complete, *args, use_reentrant=False, preserve_rng_state=False, **kwargs
+                )
+            else:
+                inputs_embeds = compute_layer_complete(*args, **kwargs)
+        norms = (language_model.norm, expert.norm)
+        outputs = [layernorm_forward(norm, h, cond)[0] for norm, h, cond in zip(norms, inputs_embeds, adarms_cond)]
+        return outputs, None
+
+    def run_prefix_layers(
+        self, hidden: Tensor, start: int, stop: int, attention_mask: Tensor, position_ids: Tensor, cache: DynamicCache
+    ) -> Tensor:
+        """Prefix-only pass through VLM layers [start, stop), filling their entries of `cache`.
+
+        The calls PiGemmaModel.forward makes for each layer (same mask, rotary embedding and cache
+        positions), restricted to a layer range. Returns the residual stream after layer stop - 1.
+        """
+        language_model = self.paligemma.model.language_model
+        if language_model.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16:
+            hidden = hidden.to(torch.bfloat16)
+        position_embeddings = language_model.rotary_emb(hidden, position_ids)
+        cache_position = torch.arange(hidden.shape[1], device=hidden.device)
+        for layer in language_model.layers[start:stop]:
+            hidden = layer(
+                hidden,
+                attention_mask=attention_mask,
+                position_ids=position_ids,
+                past_key_values=cache,
+                use_cache=True,
+                cache_position=cache_position,
+                position_embeddings=position_embeddings,
+            )
+        return hidden
+
+
+def _merge_caches(lower: DynamicCache, upper: DynamicCache, split: int) -> DynamicCache:
+    """Layers [0, split) from `lower`, [split, depth) from `upper` (references, no copies)."""
+    entries = [(layer.keys, layer.values) for layer in lower.layers[:split]]
+    entries += [(layer.keys, layer.values) for layer in upper.layers[split:]]
+    return DynamicCache(entries)
+
+
+class GFVLAPytorch(VLAExtPI05Pytorch):
+    """PI05's model plus the GateFlow block (`gateflow`) and the training-step counter of the warmup."""
+
+    paligemma_with_expert_class = GateFlowPaliGemmaWithExpert
+
+    def __init__(self, config: GFVLAConfig, rtc_processor=None):
+        super().__init__(config, rtc_processor=rtc_processor)
+        self.paligemma_with_expert.gate_layer = config.resolved_gate_layer
+        self.gateflow = GateFlow(
+            model_dim=gemma_config(config.paligemma_variant).width,
+            action_dim=config.max_action_dim,
+            transport_dim=config.transport_dim,
+            num_projections=config.num_projections,
+            temperature=config.temperature,
+            gamma=config.gamma,
+            gate_mode=config.gate_mode,
+            action_pooling=config.action_pooling,
+            gate_scope=config.gate_scope,
+            enhance_input=config.enhance_input,
+            resample_directions=config.resample_directions,
+        )
+        self.register_buffer("train_steps", torch.zeros((), dtype=torch.long))  # optimizer steps, for the warmup
+        self.action_mask: Tensor | None = None  # (B, L) real chunk steps of the current training batch
+        self.telemetry: dict[str, Tensor] = {}  # of the last training forward
+        self.refinement_telemetry: list[dict[str, Tensor]] = []  # of the last sample_actions, one per refinement
+
+    @property
+    def gamma(self) -> float:
+        """Enhancement strength: warmed up in training (config docs), the full gamma otherwise."""
+        if not self.training:
+            return self.config.gamma
+        steps = int(self.train_steps)
+        return warmup_gamma(
+            self.config.gamma, steps, self.config.refinement_warmup_steps, self.config.refinement_warmup_schedule
+        )
+
+    def _gate(self, hidden: Tensor, actions: Tensor, hidden_mask: Tensor, action_mask: Tensor | None,
+              gamma: float, draws: dict) -> tuple[Tensor, dict]:  # fmt: skip
+        """GateFlow in float32 on H of any dtype; H^ in H's dtype (bfloat16 models keep bfloat16 streams)."""
+        enhanced, telemetry = self.gateflow(
+            hidden.float(), actions.float(), hidden_mask, action_mask, gamma=gamma, **draws
+        )
+        return enhanced.to(hidden.dtype), telemetry
+
+    def _draws(self, batch: int, device) -> dict:
+        return {
+            "directions": self.gateflow.draw_directions(device),
+            "random_gate": self.gateflow.draw_random_gate(batch, device),
+        }
+
+    def forward(self, images, img_masks, tokens, masks, actions, noise, time) -> Tensor:
+        """PI05's training loss with the prefix stream gated by the ground-truth chunk A* (Algorithm 1)."""
+        gamma, draws, action_mask, telemetry = self.gamma, self._draws(actions.shape[0], actions.device), self.action_mask, {}
+
+        def transform(hidden: Tensor, hidden_mask: Tensor) -> Tensor:
+            enhanced, values = self._gate(hidden, actions, hidden_mask, action_mask, gamma, draws)
+            telemetry.update(values)
+            return enhanced
+
+        self.paligemma_with_expert.prefix_transform = transform
+        losses = super().forward(images, img_masks, tokens, masks, actions, noise, time)
+        self.telemetry = {**telemetry, "gateflow/gamma": torch.tensor(gamma)}
+        return losses
+
+    def _pseudo_target(self, actions: Tensor) -> Tensor:
+        """a_{n-1} as the training targets look: padded action dims are zero in A*, so zero them here."""
+        action_dim = self.config.output_features[ACTION].shape[0]
+        target = actions.clone()
+        target[..., action_dim:] = 0
+        return target
+
+    @torch.no_grad()
+    def sample_actions(self, images, img_masks, tokens, masks, noise=None, num_steps=None, **kwargs) -> Tensor:
+        """Algorithm 2: a_0 without enhancement, then `refinement_iterations` gated re-predictions."""
+        config, pwe = self.config, self.paligemma_with_expert
+        num_steps = config.num_inference_steps if num_steps is None else num_steps
+        batch, device = tokens.shape[0], tokens.device
+        if noise is None:
+            noise = self.sample_noise((batch, config.chunk_size, config.max_action_dim), device)
+        # 1. prefix embeddings, masks and positions, as PI05Pytorch.sample_actions builds them
+        prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(images, img_masks, tokens, masks)
+        mask_4d = prepare_attention_masks_4d(make_att_2d_masks(prefix_pad_masks, prefix_att_masks))
+        position_ids = torch.cumsum(prefix_pad_masks, dim=1) - 1
+        pwe.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001  (as LeRobot)
+        pwe.gemma_expert.model.config._attn_implementation = "eager"  # noqa: SLF001
+        gate, depth = pwe.gate_layer, len(pwe.paligemma.model.language_model.layers)
+        # 2. layers below the gate, once per observation: H and their key/value cache
+        lower = DynamicCache()
+        hidden = pwe.run_prefix_layers(prefix_embs, 0, gate, mask_4d, position_ids, lower)
+
+        def integrate(cache: DynamicCache, x_1: Tensor) -> Tensor:
+            return euler_integrate(
+                lambda x_t, t: self.denoise_step(prefix_pad_masks, cache, x_t, t),
+                x_1,
+                num_steps,
+                rtc_processor=self.rtc_processor,
+                rtc_enabled=self._rtc_enabled(),
+                inference_delay=kwargs.get("inference_delay"),
+                prev_chunk_left_over=kwargs.get("prev_chunk_left_over"),
+                execution_horizon=kwargs.get("execution_horizon"),
+            )
+
+        def cache_for(stream: Tensor) -> DynamicCache:  # layers gate.. on H or H^(n)
+            if config.refinement_kv_reuse:
+                upper = DynamicCache()
+                pwe.run_prefix_layers(stream, gate, depth, mask_4d, position_ids, upper)
+                return _merge_caches(lower, upper, gate)
+            full = DynamicCache()  # reference path: recompute the layers below the gate as well (same values)
+            pwe.run_prefix_layers(prefix_embs, 0, gate, mask_4d, position_ids, full)
+            pwe.run_prefix_layers(stream, gate, depth, mask_4d, position_ids, full)
+            return full
+
+        # 3. a_0 from the unenhanced prefix, then N refinements (none when the gate is off: H^ = H)
+        actions = integrate(cache_for(hidden), noise)
+        self.refinement_telemetry = []
+        iterations = 0 if config.gate_mode == "off" else config.refinement_iterations
+        for _ in range(iterations):
+            enhanced, telemetry = self._gate(
+                hidden, self._pseudo_target(actions), prefix_pad_masks, None, config.gamma, self._draws(batch, device)
+            )
+            self.refinement_telemetry.append(telemetry)
+            x_1 = noise if config.refinement_noise == "same" else self.sample_noise(noise.shape, device)
+            actions = integrate(cache_for(enhanced), x_1)
+        return actions
+
+
+class GFVLAPolicy(VLAExtPI05Policy):
+    """LeRobot policy `gf_vla`: PI05Policy with `GFVLAPytorch`, warmup counting and GateFlow telemetry."""
+
+    config_class = GFVLAConfig
+    name = "gf_vla"
+    model_class = GFVLAPytorch
+    new_parameter_prefixes = ("model.gateflow.", "model.train_steps")
+
+    @contextmanager
+    def _action_mask(self, batch: dict[str, Tensor]):
+        pad = batch.get(f"{ACTION}_is_pad")
+        self.model.action_mask = None if pad is None else ~pad.bool()
+        try:
+            yield
+        finally:
+            self.model.action_mask = None
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """PI05's loss; the output dict adds W, g mean/min/max, the enhancement norm and gamma."""
+        with self._action_mask(batch):
+            loss, loss_dict = super().forward(batch, reduction=reduction)
+        loss_dict.update({name: float(value) for name, value in self.model.telemetry.items()})
+        return loss, loss_dict
+
+    def update(self) -> None:
+        """Called by lerobot-train after each optimizer step: advances the refinement warmup."""
+        self.model.train_steps += 1

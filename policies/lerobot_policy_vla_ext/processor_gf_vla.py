@@ -1,0 +1,9 @@
+"""Pre/post-processing for `gf_vla`: the pi0.5 pipeline of `vla_ext_pi05` (GateFlow needs no extra step)."""
+
+from .configuration_gf_vla import GFVLAConfig
+from .processor_vla_ext_pi05 import make_vla_ext_pi05_pre_post_processors
+
+
+def make_gf_vla_pre_post_processors(config: GFVLAConfig, dataset_stats=None):
+    """See `make_vla_ext_pi05_pre_post_processors`."""
+    return make_vla_ext_pi05_pre_post_processors(config, dataset_stats)

@@ -1,0 +1,98 @@
+"""Pre/post-processing for `vla_ext_pi05` (and its subclasses): LeRobot's PI05 pipeline, step for step.
+
+Two differences, both from config fields: the tokenizer step is built from `config.tokenizer_name` (our
+offline byte tokenizer, or LeRobot's hub tokenizer), and `discrete_state_input=False` writes openpi's
+state-free prompt.
+"""
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.lerobot_types import EnvTransition, TransitionKey
+from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
+from lerobot.processor import (
+    AbsoluteActionsProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    ProcessorStepRegistry,
+    RelativeActionsProcessorStep,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
+
+from lerobot_vla_ext.tiny import make_tokenizer_step
+
+from .configuration_vla_ext_pi05 import VLAExtPI05Config
+
+
+@ProcessorStepRegistry.register(name="lerobot_vla_ext_text_prompt")
+@dataclass
+class TextPromptProcessorStep(ProcessorStep):
+    """openpi's prompt without discrete state: the cleaned task text followed by "\\n"."""
+
+    task_key: str = "task"
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        tasks = transition.get(TransitionKey.COMPLEMENTARY_DATA, {}).get(self.task_key)
+        if tasks is None:
+            raise ValueError(f"No `{self.task_key}` in the transition's complementary data.")
+        tasks = [tasks] if isinstance(tasks, str) else tasks
+        transition = transition.copy()
+        transition[TransitionKey.COMPLEMENTARY_DATA] = {
+            **transition[TransitionKey.COMPLEMENTARY_DATA],
+            self.task_key: [task.strip().replace("_", " ").replace("\n", " ") + "\n" for task in tasks],
+        }
+        return transition
+
+    def get_config(self) -> dict[str, Any]:
+        return {"task_key": self.task_key}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
+def make_vla_ext_pi05_pre_post_processors(
+    config: VLAExtPI05Config,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """LeRobot's `make_pi05_pre_post_processors` order: rename, batch, relative, normalize, prompt, tokenize,
+    device | unnormalize, absolute, cpu."""
+    relative_step = RelativeActionsProcessorStep(
+        enabled=config.use_relative_actions,
+        exclude_joints=getattr(config, "relative_exclude_joints", []),
+        action_names=getattr(config, "action_feature_names", None),
+    )
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    prompt_step = (
+        Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim)  # needs the normalized state
+        if config.discrete_state_input
+        else TextPromptProcessorStep()
+    )
+    input_steps: list[ProcessorStep] = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        relative_step,
+        steps.normalize,
+        prompt_step,
+        make_tokenizer_step(
+            config.tokenizer_name,
+            max_length=config.tokenizer_max_length,
+            padding_side="right",
+            padding="max_length",
+        ),
+        steps.to_device,
+    ]
+    output_steps: list[ProcessorStep] = [
+        steps.unnormalize,
+        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
+        steps.to_cpu,
+    ]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
