@@ -92,6 +92,12 @@ def check_architecture(paligemma_variant: str, action_expert_variant: str, visio
         raise ValueError(f"LeRobot's joint attention needs 8 query heads; {paligemma_variant!r} has {vlm.num_heads}.")
 
 
+def check_tokenizer_name(tokenizer_name: str) -> None:
+    """Names under "lerobot_vla_ext/" are the project's offline tokenizers; any other name is a hub tokenizer."""
+    if tokenizer_name.startswith("lerobot_vla_ext/"):
+        _check_choice("tokenizer_name", tokenizer_name, OFFLINE_TOKENIZERS)
+
+
 def paligemma_hf_config(
     vlm: GemmaConfig, vision_variant: str, vocab_size: int, image_size: int, use_adarms: bool
 ) -> object:
@@ -238,6 +244,7 @@ __all__ = [
     "ConfigurablePaliGemmaWithExpert",
     "OfflineTokenizerProcessorStep",
     "check_architecture",
+    "check_tokenizer_name",
     "count_parameters",
     "gemma_config",
     "make_byte_tokenizer",

@@ -11,6 +11,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
 
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
@@ -21,6 +23,18 @@ from lerobot_vla_ext.data import (  # noqa: E402
     make_metaworld_dataset,
     make_synthetic_dataset,
 )
+
+BIN = Path(sys.executable).parent  # the venv's console scripts (lerobot-train, lerobot-eval, ...)
+
+
+def run_cli(command: list[str], cwd: Path) -> str:
+    """Run a CLI offline; fail with the tail of its output unless it exits 0. Returns stdout + stderr."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, f"{command[0]} failed:\n{output[-4000:]}"
+    return output
+
 
 # A non-square image catches height/width swaps.
 MW_TASK = "reach-v3"
@@ -50,3 +64,63 @@ def synthetic_dataset(tmp_path_factory):
 @pytest.fixture(scope="session")
 def metaworld_dataset(tmp_path_factory):
     return make_metaworld_dataset(make_metaworld_config(tmp_path_factory.mktemp("data") / "metaworld"))
+
+
+# --- tiny pi0.5-architecture policies (vla_ext_pi05, gf_vla) ----------------------------------------------
+PI_IMAGE = 32  # px, square (PaliGemma); 8 px patches -> 16 image tokens
+PI_TOKENS = 48  # tokenizer_max_length
+PI_CHUNK = 5
+PI_STATE, PI_ACTION = 4, 4
+TINY_PI05 = dict(
+    paligemma_variant="gemma_tiny",
+    action_expert_variant="gemma_tiny_expert",
+    vision_variant="siglip_tiny",
+    tokenizer_name="lerobot_vla_ext/byte-tokenizer",
+    image_resolution=(PI_IMAGE, PI_IMAGE),
+    dtype="float32",
+    tokenizer_max_length=PI_TOKENS,
+    chunk_size=PI_CHUNK,
+    n_action_steps=PI_CHUNK,
+    num_inference_steps=3,
+    device="cpu",
+)
+TINY_GF_VLA = dict(TINY_PI05, transport_dim=16, num_projections=8)
+
+
+def pi_features() -> dict:
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    return dict(
+        input_features={
+            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, PI_IMAGE, PI_IMAGE)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (PI_STATE,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (PI_ACTION,))},
+    )
+
+
+def make_pi_config(policy_type: str = "gf_vla", **overrides):
+    """A tiny `vla_ext_pi05` or `gf_vla` config with `pi_features()`."""
+    import lerobot_policy_vla_ext  # noqa: F401  (registers the types)
+    from lerobot.policies.factory import make_policy_config
+
+    options = dict(TINY_GF_VLA if policy_type == "gf_vla" else TINY_PI05, **pi_features())
+    options.update(overrides)
+    return make_policy_config(policy_type, **options)
+
+
+def make_pi_batch(batch_size: int = 3, seed: int = 0) -> dict:
+    """A preprocessed batch (what the policies' forward / predict_action_chunk receive), 2 padded tokens."""
+    import torch
+
+    generator = torch.Generator().manual_seed(seed)
+    mask = torch.ones(batch_size, PI_TOKENS, dtype=torch.bool)
+    mask[:, PI_TOKENS - 12 :] = False  # right padding
+    return {
+        "observation.images.front": torch.rand(batch_size, 3, PI_IMAGE, PI_IMAGE, generator=generator),
+        "observation.state": torch.rand(batch_size, PI_STATE, generator=generator) * 2 - 1,
+        "observation.language.tokens": torch.randint(4, 260, (batch_size, PI_TOKENS), generator=generator),
+        "observation.language.attention_mask": mask,
+        "action": torch.randn(batch_size, PI_CHUNK, PI_ACTION, generator=generator),
+        "action_is_pad": torch.zeros(batch_size, PI_CHUNK, dtype=torch.bool),
+    }

@@ -1,15 +1,11 @@
 """The real CLIs as subprocesses: lerobot-train on a made dataset, then lerobot-eval in our env type."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from conftest import MW_HEIGHT, MW_TASK, MW_WIDTH
+from conftest import BIN, MW_HEIGHT, MW_TASK, MW_WIDTH, run_cli
 
-BIN = Path(sys.executable).parent
 TINY_ACT = [
     "--policy.type=act",
     "--policy.device=cpu",
@@ -25,20 +21,12 @@ TINY_ACT = [
 ]
 
 
-def _run(command: list[str], cwd: Path) -> str:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    output = result.stdout + result.stderr
-    assert result.returncode == 0, f"{command[0]} failed:\n{output[-4000:]}"
-    return output
-
-
 @pytest.fixture(scope="module")
 def tiny_act_checkpoint(metaworld_dataset, tmp_path_factory):
     """lerobot-train for 2 steps of a tiny ACT on the made MetaWorld data; its last checkpoint."""
     train_dir = tmp_path_factory.mktemp("cli") / "train"
     # --env.type of ours only parses if lerobot-train's plugin discovery imported the project.
-    _run(
+    run_cli(
         [
             str(BIN / "lerobot-train"),
             *TINY_ACT,
@@ -61,7 +49,7 @@ def tiny_act_checkpoint(metaworld_dataset, tmp_path_factory):
 
 
 def _eval(checkpoint: Path, output_dir: Path, *flags: str) -> tuple[dict, str]:
-    output = _run(
+    output = run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",

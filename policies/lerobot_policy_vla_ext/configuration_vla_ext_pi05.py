@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from lerobot_vla_ext.tiny import PALIGEMMA_TOKENIZER, check_architecture
+from lerobot_vla_ext.tiny import PALIGEMMA_TOKENIZER, check_architecture, check_tokenizer_name
 
 
 @PreTrainedConfig.register_subclass("vla_ext_pi05")
@@ -39,5 +39,6 @@ class VLAExtPI05Config(PI05Config):
         if self.dtype not in ("bfloat16", "float32"):
             raise ValueError(f"`dtype` must be 'bfloat16' or 'float32'. Got {self.dtype!r}.")
         check_architecture(self.paligemma_variant, self.action_expert_variant, self.vision_variant)
+        check_tokenizer_name(self.tokenizer_name)
         if self.image_resolution[0] != self.image_resolution[1]:
             raise ValueError(f"`image_resolution` must be square (PaliGemma). Got {self.image_resolution}.")

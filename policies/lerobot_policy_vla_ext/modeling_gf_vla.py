@@ -72,7 +72,8 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
             else:
                 inputs_embeds = compute_layer_complete(*args, **kwargs)
         norms = (language_model.norm, expert.norm)
-        outputs = [layernorm_forward(norm, h, cond)[0] for norm, h, cond in zip(norms, inputs_embeds, adarms_cond)]
+        streams = zip(norms, inputs_embeds, adarms_cond, strict=True)
+        outputs = [layernorm_forward(norm, hidden, cond)[0] for norm, hidden, cond in streams]  # final norms
         return outputs, None
 
     def run_prefix_layers(
@@ -160,7 +161,8 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
 
     def forward(self, images, img_masks, tokens, masks, actions, noise, time) -> Tensor:
         """PI05's training loss with the prefix stream gated by the ground-truth chunk A* (Algorithm 1)."""
-        gamma, draws, action_mask, telemetry = self.gamma, self._draws(actions.shape[0], actions.device), self.action_mask, {}
+        gamma, action_mask, telemetry = self.gamma, self.action_mask, {}
+        draws = self._draws(actions.shape[0], actions.device)  # fixed here: a checkpointed recompute repeats them
 
         def transform(hidden: Tensor, hidden_mask: Tensor) -> Tensor:
             enhanced, values = self._gate(hidden, actions, hidden_mask, action_mask, gamma, draws)

@@ -99,7 +99,7 @@ class VLAExtPI05Policy(PI05Policy):
         state_dict = model._fix_pytorch_state_dict_keys(state_dict, model.config)  # openpi / older LeRobot names
         state_dict = {key if key.startswith("model.") else f"model.{key}": value for key, value in state_dict.items()}
         missing, unexpected = model.load_state_dict(state_dict, strict=False)
-        new = [key for key in missing if key.startswith(cls.new_parameter_prefixes)] if cls.new_parameter_prefixes else []
+        new = [key for key in missing if cls.new_parameter_prefixes and key.startswith(cls.new_parameter_prefixes)]
         absent = sorted(set(missing) - set(new))
         if absent or unexpected:
             raise ValueError(
@@ -109,5 +109,5 @@ class VLAExtPI05Policy(PI05Policy):
                 f"{len(absent)} missing keys {absent[:5]}, {len(unexpected)} unexpected keys {sorted(unexpected)[:5]}."
             )
         if new:
-            logger.info("Initialized %d parameters new to the checkpoint: %s", len(new), ", ".join(sorted(new)))
+            logger.info("Initialized %d tensors new to the checkpoint: %s", len(new), ", ".join(sorted(new)))
         return model

@@ -1,0 +1,273 @@
+"""gf_vla: GateFlow inside PI05 (zero-init equality, gradients, gate modes, refinement, loading, errors)."""
+
+import logging
+
+import pytest
+import torch
+from conftest import PI_CHUNK, make_pi_batch, make_pi_config
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
+from lerobot_policy_vla_ext.configuration_gf_vla import GFVLAConfig
+from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy, GFVLAPytorch
+from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from lerobot_vla_ext.tiny import count_parameters
+
+GATEFLOW_KEYS = {
+    "model.train_steps",
+    "model.gateflow.directions",
+    *(f"model.gateflow.{m}.{p}" for m in ("p_obs", "p_act", "enhance.0", "enhance.2") for p in ("weight", "bias")),
+}
+
+
+def make_pair(seed: int = 0, **gf_overrides) -> tuple[VLAExtPI05Policy, GFVLAPolicy]:
+    """A tiny PI05 and a GF-VLA holding the same PI05 weights (GateFlow freshly initialized)."""
+    torch.manual_seed(seed)
+    base = VLAExtPI05Policy(make_pi_config("vla_ext_pi05"))
+    gf = GFVLAPolicy(make_pi_config("gf_vla", **gf_overrides))
+    missing, unexpected = gf.load_state_dict(base.state_dict(), strict=False)
+    assert set(missing) == GATEFLOW_KEYS and not unexpected
+    gf.model.train_steps.fill_(10_000)  # past the warmup: full gamma
+    return base, gf
+
+
+def activate_enhancement(policy: GFVLAPolicy, seed: int = 1) -> None:
+    """Give E a non-zero last layer (as training would)."""
+    torch.manual_seed(seed)
+    nn.init.normal_(policy.model.gateflow.enhance[-1].weight, std=0.5)
+
+
+def loss(policy, batch, seed: int = 7) -> torch.Tensor:
+    policy.train()
+    torch.manual_seed(seed)
+    return policy.forward(batch)[0]
+
+
+def chunk(policy, batch, seed: int = 7) -> torch.Tensor:
+    policy.eval()
+    torch.manual_seed(seed)
+    noise = torch.randn(batch["action"].shape[0], PI_CHUNK, policy.config.max_action_dim)
+    return policy.predict_action_chunk(batch, noise=noise)
+
+
+def test_defaults_are_table_4():
+    config = GFVLAConfig()
+    assert (config.num_projections, config.gamma, config.temperature) == (32, 0.4, 1.0)
+    assert (config.refinement_iterations, config.refinement_warmup_steps) == (2, 1000)
+    assert (config.chunk_size, config.n_action_steps, config.dtype) == (10, 10, "bfloat16")
+    assert config.discrete_state_input is False
+    assert (config.optimizer_lr, config.scheduler_warmup_steps, config.optimizer_grad_clip_norm) == (5e-5, 10_000, 1.0)
+    assert (config.paligemma_variant, config.action_expert_variant, config.vision_variant) == (
+        "gemma_2b",
+        "gemma_300m",
+        "siglip_so400m",
+    )
+    assert config.gate_mode == "transport" and config.action_pooling == "mean" and config.gate_scope == "batch"
+    assert config.resolved_gate_layer == 17  # -1: the input of the last of gemma_2b's 18 layers
+
+
+def _shapes(module: nn.Module) -> dict:
+    return {name: (tuple(t.shape), t.dtype) for name, t in module.state_dict().items()}
+
+
+def test_default_sizes_build_lerobot_pi05_module_tree_on_meta():
+    """Same parameter names, shapes and dtypes as LeRobot's PI05 (so pi05_base loads), plus GateFlow's."""
+    with torch.device("meta"):
+        reference = _shapes(PI05Pytorch(PI05Config()))
+        ours = _shapes(VLAExtPI05Pytorch(make_pi_config("vla_ext_pi05", **_lerobot_sizes())))
+        gateflow = _shapes(GFVLAPytorch(make_pi_config("gf_vla", **_lerobot_sizes())))
+    assert ours == reference
+    assert {f"model.{k}" for k in set(gateflow) - set(reference)} == GATEFLOW_KEYS
+    assert all(gateflow[k] == reference[k] for k in reference)
+
+
+def _lerobot_sizes() -> dict:
+    return dict(
+        paligemma_variant="gemma_2b",
+        action_expert_variant="gemma_300m",
+        vision_variant="siglip_so400m",
+        tokenizer_name="google/paligemma-3b-pt-224",
+        image_resolution=(224, 224),
+        dtype="float32",  # PI05Config's default
+        chunk_size=50,
+        n_action_steps=50,
+    )
+
+
+def test_tiny_config_is_well_under_10m_parameters():
+    base, gf = make_pair()
+    assert count_parameters(base) < 1_000_000
+    assert count_parameters(gf) - count_parameters(base) == sum(p.numel() for p in gf.model.gateflow.parameters())
+
+
+def test_zero_initialized_gf_vla_is_exactly_pi05():
+    """E starts at zero: same training loss and same actions as PI05 for the same weights and noise."""
+    base, gf = make_pair()
+    batch = make_pi_batch()
+    assert torch.equal(loss(base, batch), loss(gf, batch))
+    assert torch.equal(chunk(base, batch), chunk(gf, batch))  # a_0 and both refinements
+    base.reset(), gf.reset()
+    for _ in range(PI_CHUNK + 1):  # through the action queue, across one re-plan
+        torch.manual_seed(3)
+        expected = base.select_action(batch)
+        torch.manual_seed(3)
+        assert torch.equal(gf.select_action(batch), expected)
+
+
+def test_gradients_reach_e_p_obs_and_p_act():
+    _, gf = make_pair()
+    activate_enhancement(gf)
+    loss(gf, make_pi_batch()).backward()
+    gateflow = gf.model.gateflow
+    for name, module in [("E[0]", gateflow.enhance[0]), ("E[2]", gateflow.enhance[2]),
+                         ("P_obs", gateflow.p_obs), ("P_act", gateflow.p_act)]:  # fmt: skip
+        assert module.weight.grad is not None and module.weight.grad.abs().sum() > 0, name
+    # ... and through H^ into the VLM layers below the gate
+    first_layer = gf.model.paligemma_with_expert.paligemma.model.language_model.layers[0]
+    assert first_layer.mlp.up_proj.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("mode", ["transport", "fixed", "random", "off"])
+def test_each_gate_mode(mode):
+    base, gf = make_pair(gate_mode=mode)
+    activate_enhancement(gf)
+    batch = make_pi_batch()
+    value = loss(gf, batch)
+    _, output = gf.forward(batch)
+    assert {"loss", "gateflow/gate_mean", "gateflow/enhancement_norm", "gateflow/gamma"} <= set(output)
+    assert ("gateflow/wasserstein" in output) == (mode == "transport")
+    if mode == "off":  # no enhancement at all: PI05's loss even with E non-zero, and no refinement
+        assert torch.equal(value, loss(base, batch)) and output["gateflow/enhancement_norm"] == 0
+        assert torch.equal(chunk(gf, batch), chunk(base, batch))
+    else:
+        assert not torch.equal(value, loss(base, batch)) and output["gateflow/enhancement_norm"] > 0
+    if mode == "fixed":
+        assert output["gateflow/gate_mean"] == 0.5
+    if mode == "transport":
+        w = output["gateflow/wasserstein"]
+        assert output["gateflow/gate_mean"] == pytest.approx(torch.exp(torch.tensor(-w)).item(), rel=1e-5)
+
+
+def test_padded_chunk_steps_are_left_out_of_the_action_side():
+    _, gf = make_pair(resample_directions=False)
+    batch = make_pi_batch()
+    w_full = gf.forward(batch)[1]["gateflow/wasserstein"]
+    padded = dict(batch, action_is_pad=torch.zeros_like(batch["action_is_pad"]))
+    padded["action_is_pad"][:, 2:] = True
+    w_padded = gf.forward(padded)[1]["gateflow/wasserstein"]
+    changed = dict(padded, action=padded["action"].clone())
+    changed["action"][:, 2:] += 10.0  # values behind the padding do not reach W
+    assert w_padded != w_full
+    assert w_padded == pytest.approx(gf.forward(changed)[1]["gateflow/wasserstein"], rel=1e-6)
+
+
+def test_refinement_changes_actions_once_e_is_non_zero_and_kv_reuse_changes_nothing():
+    base, gf = make_pair()
+    activate_enhancement(gf)
+    batch = make_pi_batch()
+    refined = chunk(gf, batch)
+    assert len(gf.model.refinement_telemetry) == 2
+    assert not torch.allclose(refined, chunk(base, batch), atol=1e-4)
+    gf.config.refinement_iterations = 0  # a_0 only: PI05's actions
+    assert torch.equal(chunk(gf, batch), chunk(base, batch))
+    gf.config.refinement_iterations = 2
+    gf.config.refinement_kv_reuse = False  # recompute the whole prefix per refinement
+    torch.testing.assert_close(chunk(gf, batch), refined, rtol=0, atol=1e-6)
+    gf.config.refinement_kv_reuse, gf.config.refinement_noise = True, "fresh"
+    assert not torch.allclose(chunk(gf, batch), refined, atol=1e-4)
+
+
+def test_gate_layer_selects_where_h_is_taken():
+    batch = make_pi_batch()
+    values = {}
+    for layer in (0, 1, -1):
+        _, gf = make_pair(gate_layer=layer)
+        activate_enhancement(gf)
+        values[layer] = loss(gf, batch)
+    assert torch.equal(values[1], values[-1])  # -1 = the last of the 2 tiny layers
+    assert not torch.equal(values[0], values[1])
+    with pytest.raises(ValueError, match=r"`gate_layer` must be in \[-2, 1\].*Got 2"):
+        make_pi_config("gf_vla", gate_layer=2)
+
+
+def test_warmup_counts_optimizer_steps():
+    torch.manual_seed(0)
+    gf = GFVLAPolicy(make_pi_config("gf_vla", refinement_warmup_steps=10))
+    batch = make_pi_batch()
+    gammas = []
+    for _ in range(3):
+        gammas.append(gf.forward(batch)[1]["gateflow/gamma"])
+        gf.update()  # what lerobot-train calls after optimizer.step()
+    assert gammas == pytest.approx([0.0, 0.04, 0.08])
+    assert int(gf.model.train_steps) == 3
+    gf.eval()
+    assert gf.model.gamma == 0.4  # inference uses the full strength
+
+
+def test_save_load_round_trip(tmp_path):
+    _, gf = make_pair(resample_directions=False)
+    activate_enhancement(gf)
+    gf.save_pretrained(tmp_path)
+    assert (tmp_path / "config.json").read_text().count('"type": "gf_vla"') == 1
+    assert set(load_file(tmp_path / "model.safetensors")) == set(gf.state_dict())
+    loaded = GFVLAPolicy.from_pretrained(tmp_path)
+    assert isinstance(loaded.config, GFVLAConfig) and loaded.config.transport_dim == gf.config.transport_dim
+    for name, tensor in gf.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], tensor), name
+    batch = make_pi_batch()
+    assert torch.equal(chunk(loaded, batch), chunk(gf, batch))
+
+
+def test_pi05_checkpoint_loads_into_gf_vla_and_logs_the_new_keys(tmp_path, caplog):
+    base, _ = make_pair()
+    base.save_pretrained(tmp_path)
+    with caplog.at_level(logging.INFO):
+        gf = GFVLAPolicy.from_pretrained(tmp_path, config=make_pi_config("gf_vla"))
+    message = next(r.getMessage() for r in caplog.records if "new to the checkpoint" in r.getMessage())
+    assert message.startswith("Initialized 10 tensors") and all(key in message for key in GATEFLOW_KEYS)
+    batch = make_pi_batch()
+    assert torch.equal(chunk(gf, batch), chunk(base, batch))  # it acts exactly like the pi0.5 it came from
+
+
+def test_checkpoints_that_do_not_match_raise(tmp_path):
+    base, _ = make_pair()
+    base.save_pretrained(tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    save_file({**weights, "model.extra.weight": torch.zeros(2)}, tmp_path / "model.safetensors")
+    with pytest.raises(ValueError, match=r"1 unexpected keys \['model.extra.weight'\]"):
+        GFVLAPolicy.from_pretrained(tmp_path, config=make_pi_config("gf_vla"))
+    del weights["model.action_out_proj.bias"]
+    save_file(weights, tmp_path / "model.safetensors")
+    with pytest.raises(ValueError, match=r"1 missing keys \['model.action_out_proj.bias'\]"):
+        VLAExtPI05Policy.from_pretrained(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(gate_mode="soft"), r"`gate_mode` must be one of \('transport', 'fixed', 'random', 'off'\). Got 'soft'"),
+        (dict(action_pooling="max"), r"`action_pooling` must be one of"),
+        (dict(refinement_noise="new"), r"`refinement_noise` must be one of \('same', 'fresh'\)"),
+        (dict(temperature=0.0), r"`temperature` must be > 0. Got 0.0"),
+        (dict(refinement_iterations=-1), r"must be >= 0"),
+        (dict(paligemma_variant="gemma_7b"), r"`paligemma_variant` must be one of .*Got 'gemma_7b'"),
+        (dict(action_expert_variant="gemma_small_expert"), r"must share depth"),
+        (dict(vision_variant="siglip_huge"), r"`vision_variant` must be one of"),
+        (dict(image_resolution=(32, 48)), r"`image_resolution` must be square"),
+        (dict(n_action_steps=PI_CHUNK + 1), r"`n_action_steps` \(6\) cannot be greater than `chunk_size` \(5\)"),
+        (dict(tokenizer_name="lerobot_vla_ext/words"), r"`tokenizer_name` must be one of \['lerobot_vla_ext/byte"),
+    ],
+)
+def test_bad_config_values_name_the_field(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        make_pi_config("gf_vla", **overrides)
+
+
+def test_pinned_loss():
+    """Regression pin: a refactor that changes GF-VLA's computation changes this number."""
+    _, gf = make_pair()
+    activate_enhancement(gf)
+    value = loss(gf, make_pi_batch()).item()
+    assert value == pytest.approx(2.140991, rel=1e-5), value
