@@ -271,3 +271,27 @@ def test_pinned_loss():
     activate_enhancement(gf)
     value = loss(gf, make_pi_batch()).item()
     assert value == pytest.approx(2.140991, rel=1e-5), value
+
+
+def test_gradient_checkpointing_gives_the_same_gradients():
+    """The checkpointed joint pass is recomputed in backward with the same GateFlow draws."""
+    grads = []
+    for checkpointing in (False, True):
+        _, gf = make_pair(gradient_checkpointing=checkpointing, gate_mode="random")
+        activate_enhancement(gf)
+        loss(gf, make_pi_batch()).backward()
+        grads.append({n: p.grad.clone() for n, p in gf.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for name, grad in grads[0].items():
+        torch.testing.assert_close(grads[1][name], grad, rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_bfloat16_model_trains_and_samples():
+    torch.manual_seed(0)
+    gf = GFVLAPolicy(make_pi_config("gf_vla", dtype="bfloat16"))
+    activate_enhancement(gf)
+    batch = make_pi_batch()
+    value = loss(gf, batch)
+    value.backward()
+    assert torch.isfinite(value) and gf.model.gateflow.p_obs.weight.grad is not None
+    assert torch.isfinite(chunk(gf, batch)).all()

@@ -1,0 +1,49 @@
+"""Every configs/*.json parses as lerobot-train's config and builds its policy (tiny sizes for GPU configs)."""
+
+import dataclasses
+from pathlib import Path
+
+import draccus
+import lerobot_policy_vla_ext  # noqa: F401  (registers our policy and env types)
+import pytest
+import torch
+from conftest import TINY_GF_VLA, TINY_PI05, pi_features
+from lerobot.configs.train import TrainPipelineConfig
+from lerobot.policies.factory import get_policy_class
+
+CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.json"))
+TINY = {"gf_vla": TINY_GF_VLA, "vla_ext_pi05": TINY_PI05}
+
+
+def parse(path: Path) -> TrainPipelineConfig:
+    return draccus.parse(config_class=TrainPipelineConfig, config_path=str(path), args=["--dataset.repo_id=local/x"])
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_config_parses_and_builds_its_policy(path):
+    policy_config = parse(path).policy
+    if policy_config.type in TINY and policy_config.paligemma_variant.startswith("gemma_2"):  # a GPU config
+        policy_config = dataclasses.replace(policy_config, **{**TINY[policy_config.type], "chunk_size": 10,
+                                                              "n_action_steps": 10})  # fmt: skip
+    if hasattr(policy_config, "pretrained_backbone_weights"):
+        policy_config.pretrained_backbone_weights = None  # no hub download
+    features = pi_features()
+    policy_config.input_features, policy_config.output_features = (
+        features["input_features"],
+        features["output_features"],
+    )
+    policy = get_policy_class(policy_config.type)(policy_config)
+    assert sum(p.numel() for p in policy.parameters()) > 0 and isinstance(next(policy.parameters()), torch.Tensor)
+
+
+def test_gf_vla_libero_is_the_papers_setting():
+    """Table 4 of the GateFlow paper (EMA aside: LeRobot 0.6.1's trainer has none)."""
+    cfg = parse(next(p for p in CONFIGS if p.stem == "gf_vla_libero"))
+    policy = cfg.policy
+    assert (cfg.batch_size, cfg.steps, cfg.num_workers) == (256, 30_000, 2)
+    assert str(policy.pretrained_path) == "lerobot/pi05_base" and policy.dtype == "bfloat16"
+    assert (policy.optimizer_lr, policy.scheduler_warmup_steps, policy.optimizer_grad_clip_norm) == (5e-5, 10_000, 1.0)
+    assert (policy.chunk_size, policy.discrete_state_input) == (10, False)
+    assert (policy.num_projections, policy.gamma, policy.temperature) == (32, 0.4, 1.0)
+    assert (policy.refinement_iterations, policy.refinement_warmup_steps) == (2, 1000)
+    assert cfg.env.type == "libero"
