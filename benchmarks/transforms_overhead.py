@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -28,6 +26,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _common import interleaved, machine_line  # noqa: E402
 
 ENV_CASES = {
     "no wrapper": {},
@@ -136,16 +135,6 @@ def step_own_seconds(batch_size: int, calls: int) -> float:
     return (time.perf_counter() - start) / calls
 
 
-def interleaved(cases: dict, measure, rounds: int) -> dict[str, float]:
-    """Median per case over `rounds`; each round runs every case once, in a fresh random order."""
-    results: dict[str, list[float]] = {name: [] for name in cases}
-    order = np.random.default_rng(0)
-    for _ in range(rounds):
-        for name in order.permutation(list(cases)):
-            results[name].append(measure(cases[name]))
-    return {name: statistics.median(values) for name, values in results.items()}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=5)
@@ -178,9 +167,7 @@ def main() -> None:
     lines = [
         "# Transform overhead",
         "",
-        f"Machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} CPU cores, no GPU used),"
-        f" torch {torch.__version__}, {time.strftime('%Y-%m-%d')}. "
-        f"Median of {args.rounds} rounds, cases in random order each round.",
+        machine_line(args.rounds),
         "",
         f"## MetaWorld env steps/s (reach-v3, {args.image_size}x{args.image_size}, 1 env, "
         f"{args.env_steps} steps/round)",

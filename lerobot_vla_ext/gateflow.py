@@ -90,9 +90,25 @@ def sliced_wasserstein(
     if scope == "batch":  # one set of B*T points per direction
         x_proj, y_proj = x_proj.flatten(1), y_proj.flatten(1)  # (K, B*T), (K, B*L)
         x_mask, y_mask = x_mask.flatten(), y_mask.flatten()
+    if x_mask.shape == y_mask.shape and torch.equal(x_mask, y_mask):  # e.g. the broadcast mean-pooled chunk
+        return _same_support_w2(x_proj, y_proj, x_mask).mean(0)
     x_w = _uniform_weights(x_mask).expand_as(x_proj)
     y_w = _uniform_weights(y_mask).expand_as(y_proj)
     return wasserstein_1d(x_proj, y_proj, x_w, y_w).mean(0)  # average over K -> () or (B,)
+
+
+def _same_support_w2(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Algorithm 1 line 12 when both sets have the same real positions: equal sizes, equal weights.
+
+    x, y (..., n) projections; mask (n,) or (..., n) real points. The n_real smallest sorted values of each
+    are the real ones (pads are moved to the end as +inf); W_2^2 = mean over them of the squared difference.
+    """
+    x_sorted = x.masked_fill(~mask, torch.inf).sort(dim=-1).values
+    y_sorted = y.masked_fill(~mask, torch.inf).sort(dim=-1).values
+    count = mask.sum(-1, keepdim=True)  # (..., 1)
+    real = torch.arange(x.shape[-1], device=x.device) < count
+    difference = torch.where(real, x_sorted - y_sorted, torch.zeros((), dtype=x.dtype, device=x.device))
+    return difference.square().sum(-1) / count.squeeze(-1).clamp_min(1).to(x.dtype)
 
 
 class GateFlow(nn.Module):

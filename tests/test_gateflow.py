@@ -131,3 +131,20 @@ def test_warmup_schedules():
     assert warmup_gamma(0.4, 1000, 1000, "step") == 0.4
     with pytest.raises(ValueError, match="refinement_warmup_schedule"):
         warmup_gamma(0.4, 1, 10, "cosine")
+
+
+@pytest.mark.parametrize("scope", ["batch", "sample"])
+def test_same_support_fast_path_equals_the_general_quantile_path(scope):
+    """Identical masks (the broadcast mean-pooled chunk) take the sorted-difference path of line 12."""
+    torch.manual_seed(0)
+    x, y = torch.randn(4, 12, 6, requires_grad=True), torch.randn(4, 12, 6)
+    directions, mask = sample_directions(5, 6), torch.rand(4, 12) > 0.3
+    fast = sliced_wasserstein(x, y, directions, mask, mask.clone(), scope=scope)
+    x_proj, y_proj = torch.einsum("btd,kd->kbt", x, directions), torch.einsum("btd,kd->kbt", y, directions)
+    weights = mask.float() / mask.sum(-1, keepdim=True)
+    if scope == "batch":
+        x_proj, y_proj, weights = x_proj.flatten(1), y_proj.flatten(1), (mask.flatten().float() / mask.sum())
+    general = wasserstein_1d(x_proj, y_proj, weights.expand_as(x_proj), weights.expand_as(y_proj)).mean(0)
+    torch.testing.assert_close(fast, general, rtol=1e-6, atol=1e-7)
+    fast.sum().backward()
+    assert torch.isfinite(x.grad).all() and (x.grad[~mask] == 0).all()  # pads get no gradient

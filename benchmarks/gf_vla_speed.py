@@ -1,0 +1,206 @@
+"""GF-VLA vs PI05: training-step time and action-chunk latency, as ratios measured side by side in one run.
+
+Both policies are built from the same config sizes and hold the same PI05 weights (GF-VLA adds GateFlow, E
+made non-zero so the enhancement is really computed). Measured on this machine, per size preset:
+
+1. training step: forward + backward + AdamW step on one batch (lerobot-train's update without data loading);
+2. `predict_action_chunk` (what `select_action` runs once per `n_action_steps` env steps): PI05; GF-VLA with
+   no refinement; GF-VLA with N = 2 refinements reusing the key/value cache below the gate (the default);
+   GF-VLA with N = 2 recomputing the whole prefix per refinement (`refinement_kv_reuse=false`).
+
+Tiny presets are dominated by the action expert's Euler steps, which every refinement repeats; pi0.5 at its
+real size is dominated by the 2B-parameter prefix. The report therefore adds an analytic estimate for the
+paper's sizes from exact parameter counts (built on the meta device): matmul FLOPs 2 x params x tokens,
+attention scores ignored.
+
+    python benchmarks/gf_vla_speed.py --output benchmarks/results/gf_vla_speed.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+from _common import interleaved, machine_line  # noqa: E402
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.policies.factory import make_policy_config  # noqa: E402
+from torch import nn  # noqa: E402
+
+import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
+from lerobot_vla_ext.tiny import BYTE_TOKENIZER, gemma_config  # noqa: E402
+
+PRESETS = {
+    "tiny": dict(paligemma_variant="gemma_tiny", action_expert_variant="gemma_tiny_expert",
+                 vision_variant="siglip_tiny", image_resolution=(32, 32), transport_dim=32),
+    "small": dict(paligemma_variant="gemma_small", action_expert_variant="gemma_small_expert",
+                  vision_variant="siglip_small", image_resolution=(64, 64), transport_dim=64),
+}  # fmt: skip
+COMMON = dict(tokenizer_name=BYTE_TOKENIZER, tokenizer_max_length=48, dtype="float32", device="cpu",
+              chunk_size=10, n_action_steps=10, num_inference_steps=10)  # fmt: skip
+STATE, ACTION, TOKENS = 8, 7, 48
+
+
+def features(size: int) -> dict:
+    return dict(
+        input_features={
+            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))},
+    )
+
+
+def make_policies(preset: dict):
+    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
+    from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+
+    size = preset["image_resolution"][0]
+    base_options = {k: v for k, v in preset.items() if k != "transport_dim"}
+    torch.manual_seed(0)
+    base = VLAExtPI05Policy(make_policy_config("vla_ext_pi05", **base_options, **COMMON, **features(size)))
+    gf = GFVLAPolicy(make_policy_config("gf_vla", **preset, **COMMON, **features(size)))
+    gf.load_state_dict(base.state_dict(), strict=False)
+    gf.model.train_steps.fill_(10_000)
+    nn.init.normal_(gf.model.gateflow.enhance[-1].weight, std=0.02)
+    return base, gf
+
+
+def make_batch(batch_size: int, size: int) -> dict:
+    return {
+        "observation.images.front": torch.rand(batch_size, 3, size, size),
+        "observation.state": torch.rand(batch_size, STATE) * 2 - 1,
+        "observation.language.tokens": torch.randint(4, 260, (batch_size, TOKENS)),
+        "observation.language.attention_mask": torch.ones(batch_size, TOKENS, dtype=torch.bool),
+        "action": torch.randn(batch_size, COMMON["chunk_size"], ACTION),
+        "action_is_pad": torch.zeros(batch_size, COMMON["chunk_size"], dtype=torch.bool),
+    }
+
+
+def train_step_seconds(policy, optimizer, batch: dict, steps: int) -> float:
+    policy.train()
+    start = time.perf_counter()
+    for _ in range(steps):
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+    return (time.perf_counter() - start) / steps
+
+
+def chunk_seconds(policy, options: dict, batch: dict, calls: int) -> float:
+    for name, value in options.items():
+        setattr(policy.config, name, value)
+    policy.eval()
+    start = time.perf_counter()
+    for _ in range(calls):
+        policy.predict_action_chunk(batch)
+    return (time.perf_counter() - start) / calls
+
+
+def paper_scale_estimate(refinements: int = 2) -> dict[str, float]:
+    """Matmul FLOPs per chunk prediction / training step at gemma_2b + gemma_300m + so400m, 2 cameras."""
+    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPytorch
+
+    config = make_policy_config("gf_vla", device="cpu", dtype="float32", **features(224))
+    with torch.device("meta"):
+        model = GFVLAPytorch(config)
+    pwe = model.paligemma_with_expert
+    count = lambda module: sum(p.numel() for p in module.parameters())  # noqa: E731
+    vision = count(pwe.paligemma.model.vision_tower) + count(pwe.paligemma.model.multi_modal_projector)
+    vlm_layers = count(pwe.paligemma.model.language_model.layers)
+    expert_layers = count(pwe.gemma_expert.model.layers)
+    image_tokens, text_tokens, chunk, steps = 2 * 256, config.tokenizer_max_length, config.chunk_size, 10
+    prefix_tokens = image_tokens + text_tokens
+    depth = gemma_config(config.paligemma_variant).depth
+    upper = (depth - config.resolved_gate_layer) / depth  # share of the VLM layers from the gate up
+    vision_flops = 2 * vision * 256 * 2
+    prefix_flops = 2 * vlm_layers * prefix_tokens
+    expert_flops = 2 * expert_layers * chunk * steps
+    gateflow_flops = 2 * count(model.gateflow) * prefix_tokens
+    base = vision_flops + prefix_flops + expert_flops
+    reuse = base + refinements * (upper * prefix_flops + gateflow_flops + expert_flops)
+    full = base + refinements * (prefix_flops + gateflow_flops + expert_flops)
+    train_base = 3 * (vision_flops + prefix_flops + 2 * expert_layers * chunk)  # fwd + bwd, one flow step
+    return {
+        "chunk, N = 2, KV reuse": reuse / base,
+        "chunk, N = 2, full prefix": full / base,
+        "training step": (train_base + 3 * gateflow_flops) / train_base,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--train-steps", type=int, default=10)
+    parser.add_argument("--chunk-calls", type=int, default=5)
+    parser.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+
+    lines = ["# GF-VLA vs PI05 speed", "", machine_line(args.rounds), ""]
+    for preset_name in args.presets:
+        preset = PRESETS[preset_name]
+        base, gf = make_policies(preset)
+        batch = make_batch(args.batch_size, preset["image_resolution"][0])
+        optimizers = {id(p): torch.optim.AdamW(p.parameters(), lr=1e-5) for p in (base, gf)}
+        train = interleaved(
+            {"PI05": base, "GF-VLA": gf},
+            lambda policy: train_step_seconds(policy, optimizers[id(policy)], batch, args.train_steps),
+            args.rounds,
+        )
+        chunk_cases = {
+            "PI05": (base, {}),
+            "GF-VLA, no refinement": (gf, {"refinement_iterations": 0}),
+            "GF-VLA, N = 2, KV reuse": (gf, {"refinement_iterations": 2, "refinement_kv_reuse": True}),
+            "GF-VLA, N = 2, full prefix": (gf, {"refinement_iterations": 2, "refinement_kv_reuse": False}),
+        }
+        chunk = interleaved(chunk_cases, lambda case: chunk_seconds(*case, batch, args.chunk_calls), args.rounds)
+        params = sum(p.numel() for p in base.parameters())
+        lines += [
+            f"## Preset `{preset_name}` ({preset['paligemma_variant']} + {preset['action_expert_variant']}, "
+            f"{preset['vision_variant']}, {preset['image_resolution'][0]} px, {params / 1e6:.2f} M parameters; "
+            f"batch {args.batch_size}, chunk 10, 10 Euler steps)",
+            "",
+            "| measurement | PI05 | GF-VLA | ratio GF-VLA / PI05 |",
+            "|---|---:|---:|---:|",
+            f"| training step | {1e3 * train['PI05']:.1f} ms | {1e3 * train['GF-VLA']:.1f} ms | "
+            f"{train['GF-VLA'] / train['PI05']:.3f} |",
+        ]
+        for name in list(chunk_cases)[1:]:
+            lines.append(
+                f"| predict_action_chunk: {name} | {1e3 * chunk['PI05']:.1f} ms | {1e3 * chunk[name]:.1f} ms | "
+                f"{chunk[name] / chunk['PI05']:.3f} |"
+            )
+        lines.append("")
+        del base, gf, optimizers
+    estimate = paper_scale_estimate()
+    lines += [
+        "## Estimate at the paper's size (gemma_2b + gemma_300m + SigLIP so400m, 2 cameras, gate at the last layer)",
+        "",
+        "Matmul FLOPs from exact parameter counts, attention scores ignored; not a measurement.",
+        "",
+        "| ratio GF-VLA / PI05 | estimate |",
+        "|---|---:|",
+        *(f"| {name} | {value:.4f} |" for name, value in estimate.items()),
+        "",
+        "`select_action` runs `predict_action_chunk` once every `n_action_steps` calls (10 here) and pops the",
+        "queue otherwise, so its amortized ratio equals the chunk ratio.",
+    ]
+    report = "\n".join(lines) + "\n"
+    print(report)
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.output.with_suffix(".tmp")
+        tmp.write_text(report)
+        tmp.replace(args.output)
+
+
+if __name__ == "__main__":
+    main()
