@@ -25,13 +25,13 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
 from _common import interleaved, machine_line  # noqa: E402
 from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 from torch import nn  # noqa: E402
 
-import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 from lerobot_vla_ext.tiny import BYTE_TOKENIZER, gemma_config  # noqa: E402
 
 PRESETS = {
@@ -133,6 +133,33 @@ def paper_scale_estimate(refinements: int = 2) -> dict[str, float]:
     }
 
 
+CHUNK_CASES = {
+    "PI05": ("base", {}),
+    "GF-VLA, no refinement": ("gf", {"refinement_iterations": 0}),
+    "GF-VLA, N = 2, KV reuse": ("gf", {"refinement_iterations": 2, "refinement_kv_reuse": True}),
+    "GF-VLA, N = 2, full prefix": ("gf", {"refinement_iterations": 2, "refinement_kv_reuse": False}),
+}
+
+
+def measure_preset(preset: dict, args) -> tuple[dict, dict, int]:
+    """Median seconds per training step and per chunk for each case; the base's parameter count."""
+    base, gf = make_policies(preset)
+    policies = {"base": base, "gf": gf, "PI05": base, "GF-VLA": gf}
+    batch = make_batch(args.batch_size, preset["image_resolution"][0])
+    optimizers = {name: torch.optim.AdamW(policies[name].parameters(), lr=1e-5) for name in ("PI05", "GF-VLA")}
+    train = interleaved(
+        {name: name for name in optimizers},
+        lambda name: train_step_seconds(policies[name], optimizers[name], batch, args.train_steps),
+        args.rounds,
+    )
+    chunk = interleaved(
+        CHUNK_CASES,
+        lambda case: chunk_seconds(policies[case[0]], case[1], batch, args.chunk_calls),
+        args.rounds,
+    )
+    return train, chunk, sum(p.numel() for p in base.parameters())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=5)
@@ -147,22 +174,7 @@ def main() -> None:
     lines = ["# GF-VLA vs PI05 speed", "", machine_line(args.rounds), ""]
     for preset_name in args.presets:
         preset = PRESETS[preset_name]
-        base, gf = make_policies(preset)
-        batch = make_batch(args.batch_size, preset["image_resolution"][0])
-        optimizers = {id(p): torch.optim.AdamW(p.parameters(), lr=1e-5) for p in (base, gf)}
-        train = interleaved(
-            {"PI05": base, "GF-VLA": gf},
-            lambda policy: train_step_seconds(policy, optimizers[id(policy)], batch, args.train_steps),
-            args.rounds,
-        )
-        chunk_cases = {
-            "PI05": (base, {}),
-            "GF-VLA, no refinement": (gf, {"refinement_iterations": 0}),
-            "GF-VLA, N = 2, KV reuse": (gf, {"refinement_iterations": 2, "refinement_kv_reuse": True}),
-            "GF-VLA, N = 2, full prefix": (gf, {"refinement_iterations": 2, "refinement_kv_reuse": False}),
-        }
-        chunk = interleaved(chunk_cases, lambda case: chunk_seconds(*case, batch, args.chunk_calls), args.rounds)
-        params = sum(p.numel() for p in base.parameters())
+        train, chunk, params = measure_preset(preset, args)
         lines += [
             f"## Preset `{preset_name}` ({preset['paligemma_variant']} + {preset['action_expert_variant']}, "
             f"{preset['vision_variant']}, {preset['image_resolution'][0]} px, {params / 1e6:.2f} M parameters; "
@@ -173,13 +185,12 @@ def main() -> None:
             f"| training step | {1e3 * train['PI05']:.1f} ms | {1e3 * train['GF-VLA']:.1f} ms | "
             f"{train['GF-VLA'] / train['PI05']:.3f} |",
         ]
-        for name in list(chunk_cases)[1:]:
+        for name in list(chunk)[1:]:
             lines.append(
                 f"| predict_action_chunk: {name} | {1e3 * chunk['PI05']:.1f} ms | {1e3 * chunk[name]:.1f} ms | "
                 f"{chunk[name] / chunk['PI05']:.3f} |"
             )
         lines.append("")
-        del base, gf, optimizers
     estimate = paper_scale_estimate()
     lines += [
         "## Estimate at the paper's size (gemma_2b + gemma_300m + SigLIP so400m, 2 cameras, gate at the last layer)",

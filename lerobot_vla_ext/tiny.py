@@ -9,8 +9,8 @@ this module owns only that config building:
 - `paligemma_hf_config(...)` / `expert_hf_config(...)`: the transformers configs LeRobot builds, with the
   vision tower and vocabulary as parameters (for LeRobot's own sizes they equal LeRobot's, field by field:
   tests/test_tiny.py checks that on the meta device);
-- `ConfigurablePaliGemmaWithExpert`: LeRobot's module, constructed from those configs. Every method
-  (forward, embedding, precision, freezing) is LeRobot's.
+- `ConfigurablePaliGemmaWithExpert` (pi0.5) / `ConfigurablePI0PaliGemmaWithExpert` (pi0): LeRobot's modules,
+  constructed from those configs. Every method (forward, embedding, precision, freezing) is LeRobot's.
 
 The offline tokenizer ("lerobot_vla_ext/byte-tokenizer") maps each UTF-8 byte to one token, plus <pad>,
 <eos>, <bos>, <unk>: 260 tokens, built in code, so a saved processor re-creates it anywhere without files or
@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cache
 
+from lerobot.policies.pi0.modeling_pi0 import PaliGemmaWithExpertModel as PI0PaliGemmaWithExpertModel
 from lerobot.policies.pi05.modeling_pi05 import GemmaConfig, PaliGemmaWithExpertModel, get_gemma_config
 from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM
 from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
@@ -139,12 +140,10 @@ def expert_hf_config(expert: GemmaConfig, vocab_size: int, use_adarms: bool) -> 
     )
 
 
-class ConfigurablePaliGemmaWithExpert(PaliGemmaWithExpertModel):
-    """LeRobot's PaliGemma + action expert, built from `paligemma_hf_config` / `expert_hf_config`.
-
-    Same module tree and parameter names as LeRobot's (so checkpoints load either way); only the sizes LeRobot
-    hard-codes become arguments. All behaviour is inherited.
-    """
+class ConfigurableSizesMixin:
+    """`__init__` of LeRobot's PaliGemmaWithExpertModel (pi0's or pi0.5's), built from `paligemma_hf_config` /
+    `expert_hf_config`: same module tree and parameter names as LeRobot's (so checkpoints load either way); only
+    the sizes LeRobot hard-codes become arguments. All behaviour is inherited from the LeRobot class."""
 
     def __init__(
         self,
@@ -158,7 +157,7 @@ class ConfigurablePaliGemmaWithExpert(PaliGemmaWithExpertModel):
         freeze_vision_encoder: bool = False,
         train_expert_only: bool = False,
     ):
-        nn.Module.__init__(self)  # the parent's __init__ would build the hard-coded sizes
+        nn.Module.__init__(self)  # LeRobot's __init__ would build the hard-coded sizes
         self.freeze_vision_encoder = freeze_vision_encoder
         self.train_expert_only = train_expert_only
         vlm_hf = paligemma_hf_config(vlm_config, vision_variant, vocab_size, image_size, use_adarms[0])
@@ -167,6 +166,28 @@ class ConfigurablePaliGemmaWithExpert(PaliGemmaWithExpertModel):
         self.gemma_expert.model.embed_tokens = None
         self.to_bfloat16_for_selected_params(precision)
         self._set_requires_grad()
+
+
+class ConfigurablePaliGemmaWithExpert(ConfigurableSizesMixin, PaliGemmaWithExpertModel):
+    """pi0.5's PaliGemma + action expert (adaRMS expert) with configurable sizes."""
+
+
+class ConfigurablePI0PaliGemmaWithExpert(ConfigurableSizesMixin, PI0PaliGemmaWithExpertModel):
+    """pi0's PaliGemma + action expert with configurable sizes (pass `use_adarms=(False, False)`)."""
+
+
+def check_pi_config(config) -> None:
+    """The checks of LeRobot's PI0Config / PI05Config.__post_init__, with the project's sizes allowed."""
+    if config.n_action_steps > config.chunk_size:
+        raise ValueError(
+            f"`n_action_steps` ({config.n_action_steps}) cannot be greater than `chunk_size` ({config.chunk_size})."
+        )
+    if config.dtype not in ("bfloat16", "float32"):
+        raise ValueError(f"`dtype` must be 'bfloat16' or 'float32'. Got {config.dtype!r}.")
+    check_architecture(config.paligemma_variant, config.action_expert_variant, config.vision_variant)
+    check_tokenizer_name(config.tokenizer_name)
+    if config.image_resolution[0] != config.image_resolution[1]:
+        raise ValueError(f"`image_resolution` must be square (PaliGemma). Got {config.image_resolution}.")
 
 
 # --- offline tokenizer -------------------------------------------------------------------------------------
@@ -241,7 +262,9 @@ __all__ = [
     "BYTE_TOKENIZER",
     "GEMMA_VARIANTS",
     "VISION_VARIANTS",
+    "ConfigurablePI0PaliGemmaWithExpert",
     "ConfigurablePaliGemmaWithExpert",
+    "check_pi_config",
     "OfflineTokenizerProcessorStep",
     "check_architecture",
     "check_tokenizer_name",

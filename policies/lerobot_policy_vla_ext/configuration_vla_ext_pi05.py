@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from lerobot_vla_ext.tiny import PALIGEMMA_TOKENIZER, check_architecture, check_tokenizer_name
+from lerobot_vla_ext.tiny import PALIGEMMA_TOKENIZER, check_pi_config
 
 
 @PreTrainedConfig.register_subclass("vla_ext_pi05")
@@ -30,15 +30,6 @@ class VLAExtPI05Config(PI05Config):
     discrete_state_input: bool = True
 
     def __post_init__(self):
-        # PI05Config.__post_init__ accepts only LeRobot's two variant names; this repeats its other checks.
+        # PI05Config.__post_init__ accepts only LeRobot's two variant names; check_pi_config repeats its checks.
         PreTrainedConfig.__post_init__(self)
-        if self.n_action_steps > self.chunk_size:
-            raise ValueError(
-                f"`n_action_steps` ({self.n_action_steps}) cannot be greater than `chunk_size` ({self.chunk_size})."
-            )
-        if self.dtype not in ("bfloat16", "float32"):
-            raise ValueError(f"`dtype` must be 'bfloat16' or 'float32'. Got {self.dtype!r}.")
-        check_architecture(self.paligemma_variant, self.action_expert_variant, self.vision_variant)
-        check_tokenizer_name(self.tokenizer_name)
-        if self.image_resolution[0] != self.image_resolution[1]:
-            raise ValueError(f"`image_resolution` must be square (PaliGemma). Got {self.image_resolution}.")
+        check_pi_config(self)

@@ -22,7 +22,6 @@ from contextlib import contextmanager
 
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from lerobot.policies.pi05.modeling_pi05 import compute_layer_complete
 from lerobot.policies.pi_gemma import layernorm_forward
 from lerobot.utils.constants import ACTION
@@ -31,6 +30,7 @@ from transformers import DynamicCache
 
 from lerobot_vla_ext.gateflow import GateFlow, warmup_gamma
 from lerobot_vla_ext.tiny import ConfigurablePaliGemmaWithExpert, gemma_config
+from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
 
 from .configuration_gf_vla import GFVLAConfig
 from .modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch
@@ -75,31 +75,6 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
         streams = zip(norms, inputs_embeds, adarms_cond, strict=True)
         outputs = [layernorm_forward(norm, hidden, cond)[0] for norm, hidden, cond in streams]  # final norms
         return outputs, None
-
-    def run_prefix_layers(
-        self, hidden: Tensor, start: int, stop: int, attention_mask: Tensor, position_ids: Tensor, cache: DynamicCache
-    ) -> Tensor:
-        """Prefix-only pass through VLM layers [start, stop), filling their entries of `cache`.
-
-        The calls PiGemmaModel.forward makes for each layer (same mask, rotary embedding and cache
-        positions), restricted to a layer range. Returns the residual stream after layer stop - 1.
-        """
-        language_model = self.paligemma.model.language_model
-        if language_model.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16:
-            hidden = hidden.to(torch.bfloat16)
-        position_embeddings = language_model.rotary_emb(hidden, position_ids)
-        cache_position = torch.arange(hidden.shape[1], device=hidden.device)
-        for layer in language_model.layers[start:stop]:
-            hidden = layer(
-                hidden,
-                attention_mask=attention_mask,
-                position_ids=position_ids,
-                past_key_values=cache,
-                use_cache=True,
-                cache_position=cache_position,
-                position_embeddings=position_embeddings,
-            )
-        return hidden
 
 
 def _merge_caches(lower: DynamicCache, upper: DynamicCache, split: int) -> DynamicCache:
@@ -191,14 +166,13 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             noise = self.sample_noise((batch, config.chunk_size, config.max_action_dim), device)
         # 1. prefix embeddings, masks and positions, as PI05Pytorch.sample_actions builds them
         prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(images, img_masks, tokens, masks)
-        mask_4d = prepare_attention_masks_4d(make_att_2d_masks(prefix_pad_masks, prefix_att_masks))
-        position_ids = torch.cumsum(prefix_pad_masks, dim=1) - 1
-        pwe.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001  (as LeRobot)
-        pwe.gemma_expert.model.config._attn_implementation = "eager"  # noqa: SLF001
-        gate, depth = pwe.gate_layer, len(pwe.paligemma.model.language_model.layers)
+        mask_4d, position_ids = prefix_attention(prefix_pad_masks, prefix_att_masks)
+        pwe.gemma_expert.model.config._attn_implementation = "eager"  # noqa: SLF001  (as LeRobot)
+        language_model = pwe.paligemma.model.language_model
+        gate, depth = pwe.gate_layer, len(language_model.layers)
         # 2. layers below the gate, once per observation: H and their key/value cache
         lower = DynamicCache()
-        hidden = pwe.run_prefix_layers(prefix_embs, 0, gate, mask_4d, position_ids, lower)
+        hidden = run_vlm_layers(language_model, prefix_embs, 0, gate, mask_4d, position_ids, lower)
 
         def integrate(cache: DynamicCache, x_1: Tensor) -> Tensor:
             return euler_integrate(
@@ -215,11 +189,11 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         def cache_for(stream: Tensor) -> DynamicCache:  # layers gate.. on H or H^(n)
             if config.refinement_kv_reuse:
                 upper = DynamicCache()
-                pwe.run_prefix_layers(stream, gate, depth, mask_4d, position_ids, upper)
+                run_vlm_layers(language_model, stream, gate, depth, mask_4d, position_ids, upper)
                 return _merge_caches(lower, upper, gate)
             full = DynamicCache()  # reference path: recompute the layers below the gate as well (same values)
-            pwe.run_prefix_layers(prefix_embs, 0, gate, mask_4d, position_ids, full)
-            pwe.run_prefix_layers(stream, gate, depth, mask_4d, position_ids, full)
+            run_vlm_layers(language_model, prefix_embs, 0, gate, mask_4d, position_ids, full)
+            run_vlm_layers(language_model, stream, gate, depth, mask_4d, position_ids, full)
             return full
 
         # 3. a_0 from the unenhanced prefix, then N refinements (none when the gate is off: H^ = H)

@@ -1,0 +1,68 @@
+"""What `vla_ext_pi0` and `vla_ext_pi05` (and their subclasses) share: construction and strict loading.
+
+LeRobot's PI0Policy / PI05Policy `__init__` name their model class directly, so `ConfigurableSizesPolicy`
+re-states it with the class as an attribute (`model_class`). Their `from_pretrained` prints, rather than
+raises, when keys do not match, and returns a model without weights; here every checkpoint key must load,
+and the only tensors allowed to be missing are those a subclass adds (`new_parameter_prefixes`, e.g.
+GateFlow's or SWOL's predictor), which are logged as newly initialized.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import ClassVar
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.import_utils import require_package
+from safetensors.torch import load_file
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+
+class ConfigurableSizesPolicy:
+    """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
+
+    model_class: ClassVar[type[nn.Module]]
+    # State-dict key prefixes of tensors a base checkpoint lacks; loading initializes them fresh.
+    new_parameter_prefixes: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, config, **kwargs):
+        require_package("transformers", extra="pi")
+        PreTrainedPolicy.__init__(self, config)  # LeRobot's __init__ would build its own model class
+        config.validate_features()
+        self.config = config
+        self.init_rtc_processor()
+        self.model = self.model_class(config, rtc_processor=self.rtc_processor)
+        if config.gradient_checkpointing:
+            self.model.gradient_checkpointing_enable()
+        self.model.to(config.device)
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
+        """PreTrainedPolicy's loading (local folder or hub repo) with the strict `_load_as_safetensor` below.
+
+        `pretrained_name_or_path` may hold a checkpoint of the base or of any of our subclasses; `config`
+        (e.g. from `--policy.type=gf_vla --policy.pretrained_path=...`) decides what is built.
+        """
+        return PreTrainedPolicy.from_pretrained.__func__(cls, pretrained_name_or_path, config=config, **kwargs)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        state_dict = load_file(model_file, device=str(map_location) if map_location else "cpu")
+        state_dict = model._fix_pytorch_state_dict_keys(state_dict, model.config)  # openpi / older LeRobot names
+        state_dict = {key if key.startswith("model.") else f"model.{key}": value for key, value in state_dict.items()}
+        missing, unexpected = model.load_state_dict(state_dict, strict=False)
+        new = [key for key in missing if cls.new_parameter_prefixes and key.startswith(cls.new_parameter_prefixes)]
+        absent = sorted(set(missing) - set(new))
+        if absent or unexpected:
+            raise ValueError(
+                f"Checkpoint {model_file} does not match `{cls.name}` "
+                f"({model.config.paligemma_variant} + {model.config.action_expert_variant}, "
+                f"{model.config.vision_variant}, tokenizer {model.config.tokenizer_name}): "
+                f"{len(absent)} missing keys {absent[:5]}, {len(unexpected)} unexpected keys {sorted(unexpected)[:5]}."
+            )
+        if new:
+            logger.info("Initialized %d tensors new to the checkpoint: %s", len(new), ", ".join(sorted(new)))
+        return model

@@ -1,0 +1,54 @@
+"""Pre/post-processing for `vla_ext_pi0`: LeRobot's PI0 pipeline, step for step, with the tokenizer step built
+from `config.tokenizer_name` (our offline byte tokenizer, or LeRobot's hub tokenizer)."""
+
+from typing import Any
+
+import torch
+from lerobot.policies.pi0.processor_pi0 import Pi0NewLineProcessor
+from lerobot.processor import (
+    AbsoluteActionsProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    RelativeActionsProcessorStep,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
+
+from lerobot_vla_ext.tiny import make_tokenizer_step
+
+from .configuration_vla_ext_pi0 import VLAExtPI0Config
+
+
+def make_vla_ext_pi0_pre_post_processors(
+    config: VLAExtPI0Config,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """LeRobot's `make_pi0_pre_post_processors` order: rename, batch, newline, tokenize, device, relative,
+    normalize | unnormalize, absolute, cpu."""
+    relative_step = RelativeActionsProcessorStep(
+        enabled=config.use_relative_actions,
+        exclude_joints=getattr(config, "relative_exclude_joints", []),
+        action_names=getattr(config, "action_feature_names", None),
+    )
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    input_steps: list[ProcessorStep] = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        Pi0NewLineProcessor(),
+        make_tokenizer_step(
+            config.tokenizer_name, max_length=config.tokenizer_max_length, padding_side="right", padding="max_length"
+        ),
+        steps.to_device,
+        relative_step,
+        steps.normalize,
+    ]
+    output_steps: list[ProcessorStep] = [
+        steps.unnormalize,
+        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
+        steps.to_cpu,
+    ]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
