@@ -6,12 +6,15 @@ policy types, env types and processor steps into LeRobot's registries.
 """
 
 import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld, vla_ext_libero)
+import lerobot_vla_ext.swol  # noqa: F401  (registers SWOL's processor steps)
 import lerobot_vla_ext.tiny  # noqa: F401  (registers the offline tokenizer step)
 import lerobot_vla_ext.transforms  # noqa: F401  (registers the lerobot_vla_ext_* processor steps)
 
 from .configuration_gf_vla import GFVLAConfig
+from .configuration_swol_pi0 import SWOLPI0Config
+from .configuration_swol_pi05 import SWOLPI05Config
 from .configuration_vla_ext_pi0 import VLAExtPI0Config
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 from .processor_vla_ext_pi05 import TextPromptProcessorStep  # noqa: F401  (registers its step)
 
-__all__ = ["GFVLAConfig", "VLAExtPI0Config", "VLAExtPI05Config"]
+__all__ = ["GFVLAConfig", "SWOLPI0Config", "SWOLPI05Config", "VLAExtPI0Config", "VLAExtPI05Config"]

@@ -1,0 +1,10 @@
+"""`swol_pi0`: the base policy with SWOL's training loss (lerobot_vla_ext/swol.py); inference is the base's."""
+
+from .configuration_swol_pi0 import SWOLPI0Config
+from .modeling_vla_ext_pi0 import VLAExtPI0Policy
+from .swol_common import SWOLPolicy
+
+
+class SWOLPI0Policy(SWOLPolicy, VLAExtPI0Policy):
+    config_class = SWOLPI0Config
+    name = "swol_pi0"

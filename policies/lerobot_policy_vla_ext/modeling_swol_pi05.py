@@ -1,0 +1,10 @@
+"""`swol_pi05`: the base policy with SWOL's training loss (lerobot_vla_ext/swol.py); inference is the base's."""
+
+from .configuration_swol_pi05 import SWOLPI05Config
+from .modeling_vla_ext_pi05 import VLAExtPI05Policy
+from .swol_common import SWOLPolicy
+
+
+class SWOLPI05Policy(SWOLPolicy, VLAExtPI05Policy):
+    config_class = SWOLPI05Config
+    name = "swol_pi05"

@@ -1,0 +1,162 @@
+"""What every SWOL-augmented type shares: its config fields, the training loss and the processor steps.
+
+A SWOL type is its base (`vla_ext_pi0`, `vla_ext_pi05`: LeRobot's PI0 / PI05 at any size) plus
+`SWOLConfigFields` in the config and `SWOLPolicy` before the base policy in the bases. Only `forward`
+(training) changes; `select_action` / `predict_action_chunk` are the base's, and the predictor is never
+called there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from torch import Tensor
+
+from lerobot_vla_ext.swol import (
+    MODES,
+    PREDICTORS,
+    TOKEN_SETS,
+    Predictor,
+    SWOLFuturePromptStep,
+    SWOLSplitFutureStep,
+    capture_stream,
+    future_is_pad,
+    resolve_layers,
+    split_future,
+    swol_loss,
+)
+from lerobot_vla_ext.tiny import gemma_config
+from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
+
+
+@dataclass
+class SWOLConfigFields:
+    """SWOL's hyperparameters (paper defaults: Tables 3, 8-11; module docstring of lerobot_vla_ext.swol)."""
+
+    # "swol" | "dwm" (input and target: layer 1) | "dwmd" (input and target: layer L), Table 11.
+    swol_mode: str = "swol"
+    swol_weight: float = 1e-4  # w of L_base + w * L_SWOL (Table 10)
+    # Layers (lerobot_vla_ext.vlm_layers convention: l = output of block l, 0 = embeddings, negative counts
+    # from L + 1, so -1 = L, the last block's output). Used by mode "swol"; "dwm" / "dwmd" fix both.
+    swol_input_layer: int = -1  # Z^L_P, current observation
+    swol_target_layer: int = 9  # Z^l_P', observation at t + c ("layer 9" of pi0's 18, Table 8)
+    swol_predictor: str = "mlp"  # mlp (one hidden layer, width d) | linear | transformer (Table 9)
+    swol_predictor_hidden_dim: int | None = None  # None: d, the VLM width (appendix C.3)
+    swol_predictor_heads: int = 8  # transformer predictor only
+    # c: how far ahead the target frame is. None: the chunk length (`chunk_size`), as in the paper.
+    swol_future_offset: int | None = None
+    # Perception tokens in the loss: "all" (image and language tokens, the paper) | "image". Tokens are compared
+    # position by position; with state in the prompt (pi0.5) the prompt lengths of t and t + c can differ.
+    swol_tokens: str = "all"
+
+    def validate_swol(self) -> None:
+        for name, valid in [("swol_mode", MODES), ("swol_predictor", PREDICTORS), ("swol_tokens", TOKEN_SETS)]:
+            if getattr(self, name) not in valid:
+                raise ValueError(f"`{name}` must be one of {valid}. Got {getattr(self, name)!r}.")
+        if self.swol_weight < 0:
+            raise ValueError(f"`swol_weight` must be >= 0. Got {self.swol_weight}.")
+        depth = gemma_config(self.paligemma_variant).depth
+        for name in ("swol_input_layer", "swol_target_layer"):
+            if not -(depth + 1) <= getattr(self, name) <= depth:
+                raise ValueError(
+                    f"`{name}` must be in [{-(depth + 1)}, {depth}] for {self.paligemma_variant!r} ({depth} layers). "
+                    f"Got {getattr(self, name)}."
+                )
+        if self.swol_future_offset is not None and self.swol_future_offset < 1:
+            raise ValueError(f"`swol_future_offset` must be >= 1 or None. Got {self.swol_future_offset}.")
+        if self.use_relative_actions:
+            raise ValueError("`use_relative_actions` is not supported with SWOL (two-frame observations).")
+
+    @property
+    def swol_layers(self) -> tuple[int, int]:
+        """(input layer, target layer) as indices in 0..L."""
+        depth = gemma_config(self.paligemma_variant).depth
+        return resolve_layers(self.swol_mode, self.swol_input_layer, self.swol_target_layer, depth)
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        """Frames t and t + c of every observation key (LeRobot adds `<key>_is_pad`)."""
+        return [0, self.chunk_size if self.swol_future_offset is None else self.swol_future_offset]
+
+
+class SWOLPolicy:
+    """Mixin before a `vla_ext_pi0` / `vla_ext_pi05` policy: adds P_pred and the SWOL term to `forward`."""
+
+    new_parameter_prefixes: ClassVar[tuple[str, ...]] = ("model.swol_predictor.",)
+
+    def __init__(self, config, **kwargs):
+        super().__init__(config, **kwargs)
+        width = gemma_config(config.paligemma_variant).width
+        predictor = Predictor(
+            width, config.swol_predictor, config.swol_predictor_hidden_dim, config.swol_predictor_heads
+        )
+        self.model.swol_predictor = predictor.to(config.device)  # under `model.` like every PI0/PI05 weight
+
+    @property
+    def _language_model(self):
+        return self.model.paligemma_with_expert.paligemma.model.language_model
+
+    @torch.no_grad()
+    def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor]:
+        """Z^l_P' of the observation at t + c (stops after block l) and its prefix pad mask (B, T)."""
+        images, img_masks = self._preprocess_images(future)
+        tokens = future.get(OBS_LANGUAGE_TOKENS, batch[OBS_LANGUAGE_TOKENS])  # the same prompt unless state is in it
+        masks = future.get(OBS_LANGUAGE_ATTENTION_MASK, batch[OBS_LANGUAGE_ATTENTION_MASK])
+        embeddings, pad_masks, att_masks = self.model.embed_prefix(images, img_masks, tokens, masks)
+        mask_4d, position_ids = prefix_attention(pad_masks, att_masks)
+        return run_vlm_layers(self._language_model, embeddings, 0, target_layer, mask_4d, position_ids), pad_masks
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """L_base + w * L_SWOL; the output dict has both terms ("base_loss", "swol_loss") and "loss"."""
+        future = split_future(batch)
+        if not future:
+            raise ValueError(
+                "SWOL training batches need the observation at t + c under 'swol_future.<key>': train with the "
+                "policy's own processors (they split LeRobot's two-frame `observation_delta_indices`)."
+            )
+        input_layer, target_layer = self.config.swol_layers
+        with capture_stream(self._language_model, input_layer) as captured:  # Z^L_P of the base's own pass
+            base_per_sample, loss_dict = super().forward(batch, reduction="none")
+        target, future_pad = self._auxiliary_pass(batch, future, target_layer)
+        language = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
+        images = future_pad.shape[1] - language.shape[1]  # image tokens come first, identical masks at t, t + c
+        current_pad = torch.cat([future_pad[:, :images], language], dim=1)
+        token_mask = current_pad & future_pad
+        if self.config.swol_tokens == "image":
+            token_mask[:, images:] = False
+        padded = future_is_pad(batch, list(self.config.input_features))
+        sample_mask = torch.ones_like(language[:, 0]) if padded is None else ~padded
+        prediction = self.model.swol_predictor(captured[0], current_pad)
+        swol_per_sample, swol = swol_loss(prediction, target, token_mask, sample_mask)
+        weight = self.config.swol_weight
+        loss_dict.update(base_loss=loss_dict["loss"], swol_loss=swol.item(), swol_samples=int(sample_mask.sum()))
+        if reduction == "none":
+            per_sample = base_per_sample + weight * swol_per_sample
+            loss_dict["loss"] = per_sample.mean().item()
+            return per_sample, loss_dict
+        loss = base_per_sample.mean() + weight * swol
+        loss_dict["loss"] = loss.item()
+        return loss, loss_dict
+
+
+def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt: bool) -> PolicyProcessorPipeline:
+    """Insert the future split right after the normalizer (so t + c is normalized like t) and, when the
+    base's prompt carries state, the future prompt step right after it."""
+    steps = list(preprocessor.steps)
+    index = next(i for i, step in enumerate(steps) if isinstance(step, NormalizerProcessorStep)) + 1
+    ndims = {key: len(feature.shape) for key, feature in config.input_features.items()}
+    new = [SWOLSplitFutureStep(feature_ndims=ndims)]
+    if future_prompt:
+        new.append(
+            SWOLFuturePromptStep(
+                tokenizer_name=config.tokenizer_name,
+                max_length=config.tokenizer_max_length,
+                max_state_dim=config.max_state_dim,
+            )
+        )
+    preprocessor.steps = steps[:index] + new + steps[index:]
+    return preprocessor
