@@ -66,6 +66,47 @@ def metaworld_dataset(tmp_path_factory):
     return make_metaworld_dataset(make_metaworld_config(tmp_path_factory.mktemp("data") / "metaworld"))
 
 
+PI_TINY_FLAGS = [
+    "--policy.paligemma_variant=gemma_tiny",
+    "--policy.action_expert_variant=gemma_tiny_expert",
+    "--policy.vision_variant=siglip_tiny",
+    "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer",
+    "--policy.image_resolution=[32,32]",
+    "--policy.dtype=float32",
+    "--policy.tokenizer_max_length=64",
+    "--policy.chunk_size=5",
+    "--policy.n_action_steps=5",
+    "--policy.num_inference_steps=2",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+]
+
+
+def train_cli(dataset, output_dir, policy_type: str, steps: int, *flags: str) -> str:
+    """lerobot-train of a tiny pi-family policy on a made MetaWorld dataset; its output."""
+    return run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            f"--policy.type={policy_type}",
+            *PI_TINY_FLAGS,
+            *flags,
+            "--dataset.repo_id=local/metaworld",
+            f"--dataset.root={dataset.root}",
+            "--env.type=vla_ext_metaworld",
+            f"--env.task={MW_TASK}",
+            "--env_eval_freq=0",
+            f"--steps={steps}",
+            "--batch_size=2",
+            "--num_workers=0",
+            f"--save_freq={steps}",
+            "--log_freq=1",
+            "--wandb.enable=false",
+            f"--output_dir={output_dir}",
+        ],
+        cwd=output_dir.parent,
+    )
+
+
 # --- tiny pi0.5-architecture policies (vla_ext_pi05, gf_vla) ----------------------------------------------
 PI_IMAGE = 32  # px, square (PaliGemma); 8 px patches -> 16 image tokens
 PI_TOKENS = 48  # tokenizer_max_length
@@ -85,6 +126,7 @@ TINY_PI05 = dict(
     device="cpu",
 )
 TINY_GF_VLA = dict(TINY_PI05, transport_dim=16, num_projections=8)
+TINY_SWOL = dict(TINY_PI05, swol_target_layer=1)  # the paper's layer 9 of 18 does not exist in 2 layers
 
 
 def pi_features() -> dict:
@@ -100,11 +142,12 @@ def pi_features() -> dict:
 
 
 def make_pi_config(policy_type: str = "gf_vla", **overrides):
-    """A tiny `vla_ext_pi05` or `gf_vla` config with `pi_features()`."""
+    """A tiny config of one of our pi types (vla_ext_pi0/pi05, gf_vla, swol_pi0/pi05) with `pi_features()`."""
     import lerobot_policy_vla_ext  # noqa: F401  (registers the types)
     from lerobot.policies.factory import make_policy_config
 
-    options = dict(TINY_GF_VLA if policy_type == "gf_vla" else TINY_PI05, **pi_features())
+    tiny = {"gf_vla": TINY_GF_VLA, "swol_pi0": TINY_SWOL, "swol_pi05": TINY_SWOL}.get(policy_type, TINY_PI05)
+    options = dict(tiny, **pi_features())
     options.update(overrides)
     return make_policy_config(policy_type, **options)
 
