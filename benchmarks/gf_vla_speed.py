@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -28,31 +27,13 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
 from _common import interleaved, machine_line  # noqa: E402
-from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 from torch import nn  # noqa: E402
 
-from lerobot_vla_ext.tiny import BYTE_TOKENIZER, gemma_config  # noqa: E402
+from lerobot_vla_ext.tiny import gemma_config  # noqa: E402
 
-PRESETS = {
-    "tiny": dict(paligemma_variant="gemma_tiny", action_expert_variant="gemma_tiny_expert",
-                 vision_variant="siglip_tiny", image_resolution=(32, 32), transport_dim=32),
-    "small": dict(paligemma_variant="gemma_small", action_expert_variant="gemma_small_expert",
-                  vision_variant="siglip_small", image_resolution=(64, 64), transport_dim=64),
-}  # fmt: skip
-COMMON = dict(tokenizer_name=BYTE_TOKENIZER, tokenizer_max_length=48, dtype="float32", device="cpu",
-              chunk_size=10, n_action_steps=10, num_inference_steps=10)  # fmt: skip
-STATE, ACTION, TOKENS = 8, 7, 48
-
-
-def features(size: int) -> dict:
-    return dict(
-        input_features={
-            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (STATE,)),
-        },
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))},
-    )
+TRANSPORT_DIM = {"gemma_tiny": 32, "gemma_small": 64}  # half the VLM width
 
 
 def make_policies(preset: dict):
@@ -60,46 +41,14 @@ def make_policies(preset: dict):
     from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
 
     size = preset["image_resolution"][0]
-    base_options = {k: v for k, v in preset.items() if k != "transport_dim"}
     torch.manual_seed(0)
-    base = VLAExtPI05Policy(make_policy_config("vla_ext_pi05", **base_options, **COMMON, **features(size)))
-    gf = GFVLAPolicy(make_policy_config("gf_vla", **preset, **COMMON, **features(size)))
+    base = VLAExtPI05Policy(make_policy_config("vla_ext_pi05", **preset, **COMMON, **features(size)))
+    transport = TRANSPORT_DIM[preset["paligemma_variant"]]
+    gf = GFVLAPolicy(make_policy_config("gf_vla", **preset, **COMMON, **features(size), transport_dim=transport))
     gf.load_state_dict(base.state_dict(), strict=False)
     gf.model.train_steps.fill_(10_000)
     nn.init.normal_(gf.model.gateflow.enhance[-1].weight, std=0.02)
     return base, gf
-
-
-def make_batch(batch_size: int, size: int) -> dict:
-    return {
-        "observation.images.front": torch.rand(batch_size, 3, size, size),
-        "observation.state": torch.rand(batch_size, STATE) * 2 - 1,
-        "observation.language.tokens": torch.randint(4, 260, (batch_size, TOKENS)),
-        "observation.language.attention_mask": torch.ones(batch_size, TOKENS, dtype=torch.bool),
-        "action": torch.randn(batch_size, COMMON["chunk_size"], ACTION),
-        "action_is_pad": torch.zeros(batch_size, COMMON["chunk_size"], dtype=torch.bool),
-    }
-
-
-def train_step_seconds(policy, optimizer, batch: dict, steps: int) -> float:
-    policy.train()
-    start = time.perf_counter()
-    for _ in range(steps):
-        loss, _ = policy.forward(batch)
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad()
-    return (time.perf_counter() - start) / steps
-
-
-def chunk_seconds(policy, options: dict, batch: dict, calls: int) -> float:
-    for name, value in options.items():
-        setattr(policy.config, name, value)
-    policy.eval()
-    start = time.perf_counter()
-    for _ in range(calls):
-        policy.predict_action_chunk(batch)
-    return (time.perf_counter() - start) / calls
 
 
 def paper_scale_estimate(refinements: int = 2) -> dict[str, float]:

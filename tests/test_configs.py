@@ -7,12 +7,12 @@ import draccus
 import lerobot_policy_vla_ext  # noqa: F401  (registers our policy and env types)
 import pytest
 import torch
-from conftest import TINY_GF_VLA, TINY_PI05, pi_features
+from conftest import TINY_GF_VLA, TINY_PI05, TINY_SWOL, pi_features
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.factory import get_policy_class
 
 CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.json"))
-TINY = {"gf_vla": TINY_GF_VLA, "vla_ext_pi05": TINY_PI05}
+TINY = {"gf_vla": TINY_GF_VLA, "vla_ext_pi05": TINY_PI05, "vla_ext_pi0": TINY_PI05, "swol_pi0": TINY_SWOL, "swol_pi05": TINY_SWOL}
 
 
 def parse(path: Path) -> TrainPipelineConfig:
@@ -47,3 +47,14 @@ def test_gf_vla_libero_is_the_papers_setting():
     assert (policy.num_projections, policy.gamma, policy.temperature) == (32, 0.4, 1.0)
     assert (policy.refinement_iterations, policy.refinement_warmup_steps) == (2, 1000)
     assert cfg.env.type == "libero"
+
+
+def test_swol_pi0_paper_is_the_papers_setting():
+    """Table 4 of the SWOL paper (pi0 on CALVIN; the dataset is the user's) and SWOL's defaults (Tables 3, 8-10)."""
+    cfg = parse(next(p for p in CONFIGS if p.stem == "swol_pi0_paper"))
+    policy = cfg.policy
+    assert (cfg.batch_size, cfg.steps) == (64, 10_000)
+    assert (policy.optimizer_lr, policy.scheduler_warmup_steps, policy.scheduler_decay_lr) == (2.5e-5, 1000, 2.5e-6)
+    assert policy.scheduler_decay_steps == 30_000 and policy.chunk_size == 10
+    assert (policy.swol_weight, policy.swol_layers, policy.swol_predictor) == (1e-4, (18, 9), "mlp")
+    assert str(policy.pretrained_path) == "lerobot/pi0_base"

@@ -1,0 +1,71 @@
+"""Shared pieces of the pi-family benchmarks: size presets, features, batches and the timed loops."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+
+from lerobot_vla_ext.tiny import BYTE_TOKENIZER
+
+PRESETS = {
+    "tiny": dict(paligemma_variant="gemma_tiny", action_expert_variant="gemma_tiny_expert",
+                 vision_variant="siglip_tiny", image_resolution=(32, 32)),
+    "small": dict(paligemma_variant="gemma_small", action_expert_variant="gemma_small_expert",
+                  vision_variant="siglip_small", image_resolution=(64, 64)),
+}  # fmt: skip
+COMMON = dict(tokenizer_name=BYTE_TOKENIZER, tokenizer_max_length=48, dtype="float32", device="cpu",
+              chunk_size=10, n_action_steps=10, num_inference_steps=10)  # fmt: skip
+STATE, ACTION, TOKENS = 8, 7, 48
+IMAGE = "observation.images.front"
+
+
+def features(size: int) -> dict:
+    return dict(
+        input_features={
+            IMAGE: PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))},
+    )
+
+
+def make_batch(batch_size: int, size: int, future: bool = False) -> dict:
+    """A preprocessed training batch; `future` adds SWOL's frame at t + c (as its processor step leaves it)."""
+    batch = {
+        IMAGE: torch.rand(batch_size, 3, size, size),
+        "observation.state": torch.rand(batch_size, STATE) * 2 - 1,
+        "observation.language.tokens": torch.randint(4, 260, (batch_size, TOKENS)),
+        "observation.language.attention_mask": torch.ones(batch_size, TOKENS, dtype=torch.bool),
+        "action": torch.randn(batch_size, COMMON["chunk_size"], ACTION),
+        "action_is_pad": torch.zeros(batch_size, COMMON["chunk_size"], dtype=torch.bool),
+    }
+    if future:
+        batch["swol_future." + IMAGE] = torch.rand(batch_size, 3, size, size)
+        batch["swol_future.observation.state"] = torch.rand(batch_size, STATE) * 2 - 1
+    return batch
+
+
+def train_step_seconds(policy, optimizer, batch: dict, steps: int) -> float:
+    """Forward + backward + optimizer step, as lerobot-train's update (without data loading)."""
+    policy.train()
+    start = time.perf_counter()
+    for _ in range(steps):
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+    return (time.perf_counter() - start) / steps
+
+
+def chunk_seconds(policy, options: dict, batch: dict, calls: int) -> float:
+    """predict_action_chunk latency after setting `options` on the policy's config."""
+    for name, value in options.items():
+        setattr(policy.config, name, value)
+    policy.eval()
+    start = time.perf_counter()
+    with torch.no_grad():
+        for _ in range(calls):
+            policy.predict_action_chunk(batch)
+    return (time.perf_counter() - start) / calls
