@@ -12,7 +12,13 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.factory import get_policy_class
 
 CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.json"))
-TINY = {"gf_vla": TINY_GF_VLA, "vla_ext_pi05": TINY_PI05, "vla_ext_pi0": TINY_PI05, "swol_pi0": TINY_SWOL, "swol_pi05": TINY_SWOL}
+TINY = {
+    "gf_vla": TINY_GF_VLA,
+    "vla_ext_pi05": TINY_PI05,
+    "vla_ext_pi0": TINY_PI05,
+    "swol_pi0": TINY_SWOL,
+    "swol_pi05": TINY_SWOL,
+}
 
 
 def parse(path: Path) -> TrainPipelineConfig:

@@ -1,0 +1,174 @@
+"""`lerobot-vla-probe`: per-layer semantic and dynamics probes of one checkpoint, or two overlaid.
+
+    lerobot-vla-probe --policy.path=outputs/base/checkpoints/last/pretrained_model \\
+        --compare.path=outputs/swol/checkpoints/last/pretrained_model \\
+        --dataset.root=data/mw --layers=all --output-dir=outputs/probes
+
+Writes, under --output-dir: `features_<name>.safetensors` (cached per checkpoint; reused when the
+checkpoint, dataset and layers match, unless --recompute), `probes.csv`, `probes.md` and `probes.png`
+(accuracy and MSE per layer, train dashed and test solid, one colour per checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+from tqdm import tqdm
+
+from lerobot_vla_ext.probes import ProbeConfig, dynamics_probe, episode_split, next_frame_pairs, prefix_layer_features
+
+
+def parse_layers(text: str, depth: int) -> list[int]:
+    if text == "all":
+        return list(range(depth + 1))
+    try:
+        layers = sorted({int(part) for part in text.split(",")})
+    except ValueError as error:
+        raise ValueError(f"`--layers` must be 'all' or comma-separated integers. Got {text!r}.") from error
+    if layers[0] < 0 or layers[-1] > depth:
+        raise ValueError(f"`--layers` must lie in [0, {depth}] (layer 0 = embeddings). Got {text!r}.")
+    return layers
+
+
+def load_policy(path: str, device: str):
+    import lerobot_policy_vla_ext  # noqa: F401  (registers our types)
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    config = PreTrainedConfig.from_pretrained(path)
+    config.device = device
+    policy = get_policy_class(config.type).from_pretrained(path, config=config)
+    if not hasattr(policy.model, "paligemma_with_expert"):
+        raise ValueError(f"{path}: `{config.type}` is not a pi0 / pi0.5-family policy (no PaliGemma VLM to probe).")
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=path)
+    return policy.eval(), preprocessor
+
+
+def extract_features(policy_path: str, dataset, layer_text: str, batch_size: int, max_frames: int | None,
+                     device: str) -> dict[str, torch.Tensor]:  # fmt: skip
+    """Each requested layer's perception features on the dataset's frames (float16), with the frames' pad
+    masks, episode / frame / task indices and normalized actions."""
+    policy, preprocessor = load_policy(policy_path, device)
+    depth = len(policy.model.paligemma_with_expert.paligemma.model.language_model.layers)
+    layers = parse_layers(layer_text, depth)
+    count = len(dataset) if max_frames is None else min(max_frames, len(dataset))
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, range(count)), batch_size=batch_size)
+    parts: dict[str, list[torch.Tensor]] = {}
+    for raw in tqdm(loader, desc=f"features {Path(policy_path).name}"):
+        batch = preprocessor(dict(raw))
+        features, mask = prefix_layer_features(policy, batch, layers)
+        values = {f"layer_{layer}": features[layer].to("cpu", torch.float16) for layer in layers}
+        values |= {"mask": mask.cpu(), "action": batch["action"].cpu().float()}
+        values |= {key: raw[key].long() for key in ("episode_index", "frame_index", "task_index")}
+        for key, value in values.items():
+            parts.setdefault(key, []).append(value)
+    return {key: torch.cat(value) for key, value in parts.items()}
+
+
+def cached_features(args, policy_path: str, name: str, dataset) -> dict[str, torch.Tensor]:
+    """Features from `features_<name>.safetensors` when it was made from the same inputs, else extracted."""
+    path = args.output_dir / f"features_{name}.safetensors"
+    key = {"policy": str(Path(policy_path).resolve()), "dataset": str(Path(args.dataset_root).resolve()),
+           "layers": args.layers, "max_frames": str(args.max_frames)}  # fmt: skip
+    if path.exists() and not args.recompute:
+        with safe_open(str(path), "pt") as handle:
+            if handle.metadata() == key:
+                return {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118
+    features = extract_features(policy_path, dataset, args.layers, args.batch_size, args.max_frames, args.device)
+    tmp = path.with_suffix(".tmp")
+    save_file({k: v.contiguous() for k, v in features.items()}, str(tmp), metadata=key)
+    os.replace(tmp, path)  # atomic: a crash never leaves a half-written cache
+    return features
+
+
+def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig) -> list[dict]:
+    from lerobot_vla_ext.probes import semantic_probe
+
+    test = episode_split(features["episode_index"], features["task_index"], config.test_fraction, config.seed)
+    if not test.any():
+        raise ValueError("No task has two or more episodes: the episode split leaves nothing to test on.")
+    pairs = next_frame_pairs(features["episode_index"], features["frame_index"])
+    layers = sorted(int(k.removeprefix("layer_")) for k in features if k.startswith("layer_"))
+    rows = []
+    for layer in tqdm(layers, desc="probes"):
+        x, mask = features[f"layer_{layer}"], features["mask"]
+        row = {"layer": layer, **semantic_probe(x, mask, features["task_index"], test, config)}
+        rows.append(row | dynamics_probe(x, mask, features["action"], pairs, test, config))
+    return rows
+
+
+def write_report(results: dict[str, list[dict]], output_dir: Path, header: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fields = ["train_accuracy", "test_accuracy", "train_mse", "test_mse"]
+    with open(output_dir / "probes.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["checkpoint", "layer", *fields])
+        for name, rows in results.items():
+            for row in rows:
+                writer.writerow([name, row["layer"], *(f"{row[f]:.4f}" for f in fields)])
+    lines = [f"# Layer-wise probes\n\n{header}\n", "| checkpoint | layer | semantic acc. train | test | dynamics MSE train | test |",
+             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for name, rows in results.items():
+        lines += [f"| {name} | {r['layer']} | " + " | ".join(f"{r[f]:.3f}" for f in fields) + " |" for r in rows]
+    (output_dir / "probes.md").write_text("\n".join(lines) + "\n")
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    for (name, rows), colour in zip(results.items(), ("tab:blue", "tab:orange"), strict=False):
+        layers = [r["layer"] for r in rows]
+        for axis, metric in ((left, "accuracy"), (right, "mse")):
+            axis.plot(layers, [r[f"test_{metric}"] for r in rows], "-o", color=colour, label=f"{name} test")
+            axis.plot(layers, [r[f"train_{metric}"] for r in rows], "--", color=colour, label=f"{name} train")
+    left.set(title="semantic probe (task)", xlabel="layer (0 = embeddings)", ylabel="accuracy")
+    right.set(title="dynamics probe (action from t, t+1)", xlabel="layer (0 = embeddings)", ylabel="MSE")
+    left.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(output_dir / "probes.png", dpi=120)
+    plt.close(figure)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy.path", dest="policy_path", required=True)
+    parser.add_argument("--compare.path", dest="compare_path", default=None, help="a second checkpoint to overlay")
+    parser.add_argument("--dataset.root", dest="dataset_root", required=True)
+    parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/probe")
+    parser.add_argument("--layers", default="all", help="'all' or e.g. '0,9,18'")
+    parser.add_argument("--output-dir", type=Path, default=Path("outputs/probes"))
+    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--semantic-epochs", type=int, default=ProbeConfig.semantic_epochs)
+    parser.add_argument("--dynamics-epochs", type=int, default=ProbeConfig.dynamics_epochs)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--recompute", action="store_true", help="ignore cached features")
+    args = parser.parse_args(argv)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    args.output_dir.mkdir(parents=True, exist_ok=True)
+    dataset = LeRobotDataset(args.repo_id, root=args.dataset_root)
+    config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed)
+    checkpoints = {"policy": args.policy_path} | ({"compare": args.compare_path} if args.compare_path else {})
+    results = {}
+    for role, path in checkpoints.items():
+        name = f"{role}_{json.loads((Path(path) / 'config.json').read_text())['type']}"
+        results[name] = probe_all(cached_features(args, path, name, dataset), config)
+    header = (f"Dataset {args.dataset_root} ({len(dataset)} frames, {dataset.meta.total_episodes} episodes, "
+              f"{dataset.meta.total_tasks} tasks); split by episode, {config.test_fraction:.0%} test; "
+              f"epochs {config.semantic_epochs} / {config.dynamics_epochs}.")  # fmt: skip
+    write_report(results, args.output_dir, header)
+    print((args.output_dir / "probes.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
