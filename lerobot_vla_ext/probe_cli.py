@@ -117,8 +117,11 @@ def write_report(results: dict[str, list[dict]], output_dir: Path, header: str) 
         for name, rows in results.items():
             for row in rows:
                 writer.writerow([name, row["layer"], *(f"{row[f]:.4f}" for f in fields)])
-    lines = [f"# Layer-wise probes\n\n{header}\n", "| checkpoint | layer | semantic acc. train | test | dynamics MSE train | test |",
-             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines = [
+        f"# Layer-wise probes\n\n{header}\n",
+        "| checkpoint | layer | semantic acc. train | test | dynamics MSE train | test |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for name, rows in results.items():
         lines += [f"| {name} | {r['layer']} | " + " | ".join(f"{r[f]:.3f}" for f in fields) + " |" for r in rows]
     (output_dir / "probes.md").write_text("\n".join(lines) + "\n")
