@@ -11,10 +11,11 @@ import lerobot_vla_ext.tiny  # noqa: F401  (registers the offline tokenizer step
 import lerobot_vla_ext.transforms  # noqa: F401  (registers the lerobot_vla_ext_* processor steps)
 
 from .configuration_gf_vla import GFVLAConfig
+from .configuration_mvp import MVPConfig
 from .configuration_swol_pi0 import SWOLPI0Config
 from .configuration_swol_pi05 import SWOLPI05Config
 from .configuration_vla_ext_pi0 import VLAExtPI0Config
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 from .processor_vla_ext_pi05 import TextPromptProcessorStep  # noqa: F401  (registers its step)
 
-__all__ = ["GFVLAConfig", "SWOLPI0Config", "SWOLPI05Config", "VLAExtPI0Config", "VLAExtPI05Config"]
+__all__ = ["GFVLAConfig", "MVPConfig", "SWOLPI0Config", "SWOLPI05Config", "VLAExtPI0Config", "VLAExtPI05Config"]

@@ -1,0 +1,130 @@
+"""MVP's backbones: vision encoders giving patch-token grids, and the causal LM, by hub name or local preset.
+
+A name containing "/" is a hub model (`from_pretrained`, never with remote code); any other name is one of the
+presets below, built from a transformers config without weights (tests, CPU runs, offline) or the small CNN.
+DINOv2 drops its CLS and register tokens; SigLIP has none; the CNN's last feature map is the grid.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F  # noqa: N812
+from transformers import AutoConfig, AutoModel
+
+VISION_PRESETS: dict[str, dict] = {
+    "dinov2_tiny": dict(model_type="dinov2", hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                        intermediate_size=64, patch_size=8, image_size=32),
+    "siglip_tiny": dict(model_type="siglip_vision_model", hidden_size=32, num_hidden_layers=1,
+                        num_attention_heads=2, intermediate_size=64, patch_size=8, image_size=32),
+    "cnn": dict(model_type="cnn", channels=(16, 32, 64), image_size=64),
+    "cnn_tiny": dict(model_type="cnn", channels=(8, 16), image_size=32),
+}  # fmt: skip
+LM_PRESETS: dict[str, dict] = {
+    "llama_tiny": dict(model_type="llama", hidden_size=32, num_hidden_layers=1, num_attention_heads=4,
+                       num_key_value_heads=4, intermediate_size=64, vocab_size=260, max_position_embeddings=2048),
+    "llama_small": dict(model_type="llama", hidden_size=128, num_hidden_layers=4, num_attention_heads=4,
+                        num_key_value_heads=4, intermediate_size=256, vocab_size=260, max_position_embeddings=4096),
+}  # fmt: skip
+# Pixel normalization each family was trained with (images arrive in [0, 1]).
+PIXEL_STATS = {
+    "dinov2": ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225)),
+    "siglip_vision_model": ((0.5,) * 3, (0.5,) * 3),
+}
+
+
+def _check_name(kind: str, name: str, presets: dict) -> None:
+    if "/" not in name and name not in presets:
+        raise ValueError(f"`{kind}` {name!r} is neither a hub name (owner/model) nor a preset {sorted(presets)}.")
+
+
+class SmallCNN(nn.Module):
+    """Strided 3x3 conv blocks (each halves the resolution): (B, 3, H, W) -> (B, C, H / 2^n, W / 2^n)."""
+
+    def __init__(self, channels: tuple[int, ...]):
+        super().__init__()
+        layers, previous = [], 3
+        for width in channels:
+            layers += [nn.Conv2d(previous, width, 3, stride=2, padding=1), nn.GroupNorm(1, width), nn.GELU()]
+            previous = width
+        self.net = nn.Sequential(*layers)
+        self.out_dim = previous
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.net(images)
+
+
+class VisionEncoder(nn.Module):
+    """One backbone: images (B, 3, H, W) in [0, 1] -> patch-token grid (B, h, w, C)."""
+
+    def __init__(self, name: str):
+        super().__init__()
+        _check_name("vision_backbones", name, VISION_PRESETS)
+        preset = VISION_PRESETS.get(name)
+        self.kind = preset["model_type"] if preset else None
+        if self.kind == "cnn":
+            self.model = SmallCNN(tuple(preset["channels"]))
+            self.image_size, self.out_dim, self.skip = preset["image_size"], self.model.out_dim, 0
+            mean, std = (0.0,) * 3, (1.0,) * 3
+        else:
+            if preset:
+                options = {k: v for k, v in preset.items() if k != "model_type"}
+                self.model = AutoModel.from_config(AutoConfig.for_model(preset["model_type"], **options))
+            else:
+                self.model = AutoModel.from_pretrained(name)
+            config = self.model.config
+            self.kind = config.model_type
+            self.image_size, self.out_dim = config.image_size, config.hidden_size
+            self.skip = 1 + getattr(config, "num_register_tokens", 0) if self.kind == "dinov2" else 0  # CLS, registers
+            mean, std = PIXEL_STATS.get(self.kind, ((0.5,) * 3, (0.5,) * 3))
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: Tensor) -> Tensor:
+        if images.shape[-2:] != (self.image_size, self.image_size):
+            images = F.interpolate(
+                images, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False
+            )
+        pixels = (images - self.mean) / self.std
+        if self.kind == "cnn":
+            return self.model(pixels).permute(0, 2, 3, 1)  # (B, h, w, C)
+        tokens = self.model(pixel_values=pixels).last_hidden_state[:, self.skip :]  # (B, h * w, C)
+        side = math.isqrt(tokens.shape[1])
+        return tokens.reshape(tokens.shape[0], side, side, tokens.shape[-1])
+
+
+class VisualFeatures(nn.Module):
+    """Eq. 6: f_o = MLP(Concat(encoder_1(o), encoder_2(o), ...)) per patch; grids are pooled to the first's."""
+
+    def __init__(self, names: tuple[str, ...], out_dim: int):
+        super().__init__()
+        if not names:
+            raise ValueError("`vision_backbones` needs at least one name.")
+        self.encoders = nn.ModuleList(VisionEncoder(name) for name in names)
+        width = sum(encoder.out_dim for encoder in self.encoders)
+        self.mlp = nn.Sequential(nn.Linear(width, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
+
+    def forward(self, images: Tensor) -> Tensor:
+        """(B, 3, H, W) -> (B, h, w, D)."""
+        grids = [encoder(images) for encoder in self.encoders]
+        h, w = grids[0].shape[1:3]
+        grids = [g if g.shape[1:3] == (h, w) else adaptive_pool_grid(g, (h, w)) for g in grids]
+        return self.mlp(torch.cat(grids, dim=-1))
+
+
+def adaptive_pool_grid(grid: Tensor, size: tuple[int, int]) -> Tensor:
+    """Adaptive average pooling of a token grid (B, h, w, C) -> (B, size[0], size[1], C)."""
+    return F.adaptive_avg_pool2d(grid.permute(0, 3, 1, 2), size).permute(0, 2, 3, 1)
+
+
+def build_language_model(name: str) -> nn.Module:
+    """The causal LM's base model (no LM head): we read hidden states and feed `inputs_embeds`."""
+    _check_name("language_model", name, LM_PRESETS)
+    if name in LM_PRESETS:
+        preset = LM_PRESETS[name]
+        config = AutoConfig.for_model(preset["model_type"], **{k: v for k, v in preset.items() if k != "model_type"})
+        config._attn_implementation = "eager"  # noqa: SLF001  (attention weights for the analysis)
+        return AutoModel.from_config(config)
+    return AutoModel.from_pretrained(name, attn_implementation="eager")

@@ -1,0 +1,171 @@
+"""`mvp`: MVP's model (vision -> memory -> causal LM -> cognition feature -> DiT head) and LeRobot policy.
+
+Batch contract in training (LeRobot delta indices, K = history_length):
+    "observation.images.<cam>": (B, K + 1, 3, H, W) frames t - sK .. t - s, t   ((B, 3, H, W) when K = 0)
+    "observation.images.<cam>_is_pad": (B, K + 1)                               True before the episode start
+    "action": (B, K + N, A) past actions a_{t-sK} .. a_{t-s}, then the chunk a_t .. a_{t+N-1} (normalized)
+    "action_is_pad": (B, K + N)
+    "observation.language.tokens" / "...attention_mask": (B, L)
+At inference the batch holds the current frame only; past frames and executed actions come from the
+policy's `HistoryBuffer`, so each step encodes one new frame.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from torch import Tensor, nn
+
+from lerobot_vla_ext.dit import DiTActionHead
+from lerobot_vla_ext.memory import HistoryBuffer, interleave, shorter_history
+from lerobot_vla_ext.mvp_backbones import VisualFeatures, adaptive_pool_grid, build_language_model
+
+from .configuration_mvp import MVPConfig
+
+
+class MVPModel(nn.Module):
+    def __init__(self, config: MVPConfig):
+        super().__init__()
+        self.config = config
+        self.language_model = build_language_model(config.language_model)
+        width = self.language_model.config.hidden_size
+        action_dim = config.action_feature.shape[0]
+        self.visual = VisualFeatures(tuple(config.vision_backbones), width)  # eq. 6
+        self.action_embed = nn.Sequential(nn.Linear(action_dim, width), nn.GELU(), nn.Linear(width, width))  # eq. 7
+        self.cognition = nn.Parameter(torch.randn(width) * 0.02)
+        self.head = DiTActionHead(
+            action_dim,
+            config.chunk_size,
+            width,
+            width=config.dit_width,
+            depth=config.dit_depth,
+            num_heads=config.dit_heads,
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            num_inference_steps=config.num_inference_steps,
+            cfg_scale=config.cfg_scale,
+            cond_dropout=config.cond_dropout,
+            repeated_diffusion_steps=config.repeated_diffusion_steps,
+        )
+
+    def encode_frames(self, images: list[Tensor]) -> tuple[Tensor, Tensor]:
+        """Per-camera images (B', 3, H, W) -> full tokens (B', T, D) and pooled tokens (B', P, D), cameras
+        concatenated along the tokens."""
+        full, pooled = [], []
+        for camera in images:
+            grid = self.visual(camera)  # (B', h, w, D)
+            full.append(grid.flatten(1, 2))
+            pooled.append(adaptive_pool_grid(grid, tuple(self.config.pool_size)).flatten(1, 2))
+        return torch.cat(full, dim=1), torch.cat(pooled, dim=1)
+
+    def cognition_feature(self, tokens, token_mask, past_frames, past_actions, history_mask, current,
+                          output_attentions: bool = False):  # fmt: skip
+        """f_t (B, D) of eq. 9, plus (attentions, segments, mask) when `output_attentions`."""
+        language = self.language_model.get_input_embeddings()(tokens)
+        embeddings, mask, segments = interleave(
+            language, token_mask, past_frames, self.action_embed(past_actions), history_mask, current, self.cognition
+        )
+        out = self.language_model(
+            inputs_embeds=embeddings, attention_mask=mask.long(), output_attentions=output_attentions
+        )
+        feature = out.last_hidden_state[:, -1]  # the cognition token's last hidden state
+        return feature, ((out.attentions, segments, mask) if output_attentions else None)
+
+
+class MVPPolicy(PreTrainedPolicy):
+    config_class = MVPConfig
+    name = "mvp"
+
+    def __init__(self, config: MVPConfig, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = MVPModel(config)
+        self.to(config.device)
+        self.reset()
+
+    def get_optim_params(self):
+        return self.parameters()
+
+    def reset(self):
+        """Clears the action queue and the memory (called by lerobot-eval at each rollout's start)."""
+        self._queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self.memory = HistoryBuffer(self.config.history_length, self.config.history_stride)
+
+    # --- training -------------------------------------------------------------------------------------------
+    def _training_inputs(self, batch: dict[str, Tensor]):
+        config, history = self.config, self.config.history_length
+        cameras = config.image_keys
+        first = batch[cameras[0]]
+        if history and first.ndim != 5:
+            raise ValueError(
+                f"`{cameras[0]}` must hold K + 1 = {history + 1} frames (B, K + 1, 3, H, W) for history_length "
+                f"{history}; got {tuple(first.shape)}. Train with the policy's delta indices (lerobot-train does)."
+            )
+        batch_size = first.shape[0]
+        frames = [batch[key].reshape(-1, *batch[key].shape[-3:]) for key in cameras]  # (B (K+1), 3, H, W)
+        full, pooled = self.model.encode_frames(frames)
+        steps = history + 1
+        current = full.view(batch_size, steps, *full.shape[1:])[:, -1]
+        past_frames = pooled.view(batch_size, steps, *pooled.shape[1:])[:, :history]
+        actions = batch[ACTION]
+        action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(actions.shape[:2], dtype=torch.bool))
+        pad = batch.get(f"{cameras[0]}_is_pad")
+        history_mask = ~action_pad[:, :history].bool()
+        if pad is not None and history:
+            history_mask &= ~pad[:, :history].bool()
+        if self.training:
+            history_mask = shorter_history(history_mask, config.shorter_history_prob)
+        return current, past_frames, actions[:, :history], history_mask, actions[:, history:], ~action_pad[:, history:]
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        current, past_frames, past_actions, history_mask, chunk, chunk_mask = self._training_inputs(batch)
+        feature, _ = self.model.cognition_feature(
+            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], past_frames, past_actions, history_mask,
+            current,
+        )  # fmt: skip
+        per_sample = self.model.head.loss(chunk, feature, chunk_mask)
+        output = {"history_steps": float(history_mask.float().sum(-1).mean()) if history_mask.numel() else 0.0}
+        if reduction == "none":
+            output["loss"] = per_sample.mean().item()
+            return per_sample, output
+        loss = per_sample.mean()
+        output["loss"] = loss.item()
+        return loss, output
+
+    # --- inference ------------------------------------------------------------------------------------------
+    def _current(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        return self.model.encode_frames([batch[key] for key in self.config.image_keys])
+
+    def _chunk(self, batch: dict[str, Tensor], current: Tensor, pooled: Tensor, noise: Tensor | None = None):
+        action_dim = self.config.action_feature.shape[0]
+        frames, actions, mask = self.memory.history(
+            current.shape[0], tuple(pooled.shape[1:]), action_dim, current.device, current.dtype
+        )
+        feature, _ = self.model.cognition_feature(
+            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], frames, actions, mask, current
+        )
+        return self.model.head.sample(feature, noise=noise)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """The chunk (B, N, A) for the current frame and the memory so far (the memory is not advanced)."""
+        self.eval()
+        current, pooled = self._current(batch)
+        return self._chunk(batch, current, pooled, noise)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """One action (B, A); encodes the new frame, re-plans when the queue is empty, then remembers the
+        pooled frame and the action it returns (the one the env executes)."""
+        self.eval()
+        current, pooled = self._current(batch)
+        if not self._queue:
+            chunk = self._chunk(batch, current, pooled, noise)[:, : self.config.n_action_steps]
+            self._queue.extend(chunk.transpose(0, 1))
+        action = self._queue.popleft()
+        self.memory.push(pooled, action)
+        return action

@@ -1,0 +1,48 @@
+"""Pre/post-processing for `mvp`: rename, batch, SO(3) feedback-learning augmentation (training batches only),
+normalize (actions q01/q99), tokenize the task, device | unnormalize, cpu."""
+
+from typing import Any
+
+import torch
+from lerobot.processor import (
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
+
+from lerobot_vla_ext.tiny import make_tokenizer_step
+from lerobot_vla_ext.transforms import SO3AugmentationStep
+
+from .configuration_mvp import MVPConfig
+
+
+def make_mvp_pre_post_processors(
+    config: MVPConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """The SO(3) step rotates every action of a training sample (its K past actions and its chunk, one R per
+    sample) in physical units, before normalization; it never acts at inference (no action in the batch)."""
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    input_steps: list[ProcessorStep] = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        SO3AugmentationStep(
+            enabled=config.so3_mode != "off",
+            mode=config.so3_mode,
+            max_angle_deg=config.so3_max_angle_deg,
+            action_layout=config.action_layout,
+            seed=config.so3_seed,
+        ),
+        steps.normalize,
+        make_tokenizer_step(
+            config.tokenizer_name, max_length=config.tokenizer_max_length, padding_side="right", padding="max_length"
+        ),
+        steps.to_device,
+    ]
+    output_steps: list[ProcessorStep] = [steps.unnormalize, steps.to_cpu]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)

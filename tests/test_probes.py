@@ -1,0 +1,154 @@
+"""Layer-wise probes: extraction returns the layer asked for, the episode split, probes find the right layer, CLI."""
+
+import csv
+
+import lerobot_policy_vla_ext  # noqa: F401  (registers the policy types)
+import pytest
+import torch
+from conftest import BIN, make_pi_batch, make_pi_config, make_synthetic_config, run_cli
+from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
+from safetensors import safe_open
+
+from lerobot_vla_ext.data import make_synthetic_dataset
+from lerobot_vla_ext.probe_cli import main as probe_main
+from lerobot_vla_ext.probe_cli import parse_layers
+from lerobot_vla_ext.probes import (
+    ProbeConfig,
+    dynamics_probe,
+    episode_split,
+    next_frame_pairs,
+    prefix_layer_features,
+    semantic_probe,
+)
+from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
+
+
+@pytest.mark.parametrize("policy_type", ["vla_ext_pi05", "swol_pi0", "gf_vla"])
+def test_extraction_returns_the_layer_asked_for(policy_type):
+    torch.manual_seed(0)
+    policy = get_policy_class(policy_type)(make_pi_config(policy_type)).eval()
+    batch = make_pi_batch()
+    features, mask = prefix_layer_features(policy, batch, [0, 1, 2])
+    images, img_masks = policy._preprocess_images(batch)
+    with torch.no_grad():
+        embs, pad, att = policy.model.embed_prefix(
+            images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+        )
+        mask_4d, position_ids = prefix_attention(pad, att)
+        lm = policy.model.paligemma_with_expert.paligemma.model.language_model
+        reference = lm(inputs_embeds=embs, attention_mask=mask_4d, position_ids=position_ids, output_hidden_states=True)
+        last = run_vlm_layers(lm, embs, 0, 2, mask_4d, position_ids)
+    assert torch.equal(mask, pad)
+    for layer in (0, 1):
+        torch.testing.assert_close(features[layer], reference.hidden_states[layer], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(features[2], last, rtol=1e-6, atol=1e-6)
+
+
+def test_episode_split_keeps_episodes_whole_and_tasks_on_both_sides():
+    episodes = torch.tensor([e for e in range(12) for _ in range(5)])
+    tasks = episodes % 3  # 4 episodes per task
+    tasks[episodes == 11] = 3  # a task with a single episode stays in train
+    test = episode_split(episodes, tasks, 0.2, seed=0)
+    assert not set(episodes[test].tolist()) & set(episodes[~test].tolist())
+    for task in (0, 1, 2):
+        assert (test & (tasks == task)).any() and (~test & (tasks == task)).any()
+    assert not (test & (tasks == 3)).any()
+    assert torch.equal(test, episode_split(episodes, tasks, 0.2, seed=0))  # seeded
+
+
+def test_next_frame_pairs_stay_inside_episodes():
+    episodes = torch.tensor([0, 0, 0, 1, 1, 2])
+    frames = torch.tensor([0, 1, 2, 0, 1, 0])
+    first, second = next_frame_pairs(episodes, frames)
+    assert list(zip(first.tolist(), second.tolist(), strict=True)) == [(0, 1), (1, 2), (3, 4)]
+
+
+def test_probes_find_the_layer_that_encodes_the_label():
+    """Synthetic 'layers': the task label is linearly encoded in layer 1's tokens only; the action only in
+    layer 2's frame difference."""
+    generator = torch.Generator().manual_seed(0)
+    episodes = torch.arange(24).repeat_interleave(10)  # 24 episodes x 10 frames
+    frames = torch.arange(10).repeat(24)
+    tasks = episodes % 3
+    actions = torch.randn(len(episodes), 2, generator=generator)
+    noise = lambda: torch.randn(len(episodes), 4, 8, generator=generator)  # noqa: E731
+    direction = torch.randn(3, 8, generator=generator) * 3
+    layer_1 = noise() + direction[tasks][:, None]  # label in layer 1
+    # layer 2: frame t + 1 carries a_t, so the pair (t, t + 1) determines it; frame 0 carries nothing
+    carried = torch.zeros_like(actions)
+    carried[1:] = actions[:-1] * (frames[1:, None] > 0)
+    layer_2 = noise() * 0.1
+    layer_2[..., :2] += carried[:, None] * 3
+    mask = torch.ones(len(episodes), 4, dtype=torch.bool)
+    test = episode_split(episodes, tasks, 0.25, seed=0)
+    pairs = next_frame_pairs(episodes, frames)
+    config = ProbeConfig(embed_dim=32, ffn_dim=32, semantic_epochs=15, dynamics_epochs=25, batch_size=32, lr=3e-3)
+    accuracy = {
+        n: semantic_probe(x, mask, tasks, test, config)["test_accuracy"] for n, x in ((1, layer_1), (2, layer_2))
+    }
+    mse = {
+        n: dynamics_probe(x, mask, actions, pairs, test, config)["test_mse"] for n, x in ((1, layer_1), (2, layer_2))
+    }
+    assert accuracy[1] > 0.9 and accuracy[2] < 0.6, accuracy  # chance is 1/3
+    assert mse[2] < 0.5 * mse[1], mse  # predicting the mean gives ~1 (unit-variance actions)
+
+
+def test_parse_layers_and_bad_values():
+    assert parse_layers("all", 2) == [0, 1, 2] and parse_layers("2,0", 2) == [0, 2]
+    with pytest.raises(ValueError, match=r"`--layers` must lie in \[0, 2\]"):
+        parse_layers("3", 2)
+    with pytest.raises(ValueError, match=r"'all' or comma-separated integers. Got 'last'"):
+        parse_layers("last", 2)
+    with pytest.raises(ValueError, match=r"`test_fraction` must be in \(0, 1\)"):
+        ProbeConfig(test_fraction=1.0)
+
+
+def _checkpoint(policy_type: str, dataset, path):
+    config = make_pi_config(policy_type, input_features={}, output_features={})
+    torch.manual_seed(0)
+    policy = make_policy(config, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def probe_setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("probe")
+    dataset = make_synthetic_dataset(
+        make_synthetic_config(root / "data", num_episodes=6, tasks=("reach the red goal", "reach the blue goal"))
+    )
+    return (
+        dataset,
+        _checkpoint("vla_ext_pi05", dataset, root / "base"),
+        _checkpoint("swol_pi05", dataset, root / "swol"),
+    )
+
+
+def test_cli_end_to_end_with_overlay_and_cache(probe_setup, tmp_path):
+    dataset, base, swol = probe_setup
+    args = [f"--policy.path={base}", f"--compare.path={swol}", f"--dataset.root={dataset.root}", "--layers=all",
+            f"--output-dir={tmp_path}", "--semantic-epochs=2", "--dynamics-epochs=2"]  # fmt: skip
+    assert probe_main(args) == 0
+    with open(tmp_path / "probes.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert {r["checkpoint"] for r in rows} == {"policy_vla_ext_pi05", "compare_swol_pi05"}
+    assert sorted({int(r["layer"]) for r in rows}) == [0, 1, 2]
+    assert all(0 <= float(r["test_accuracy"]) <= 1 and float(r["test_mse"]) >= 0 for r in rows)
+    assert (tmp_path / "probes.png").stat().st_size > 1000 and "| layer |" in (tmp_path / "probes.md").read_text()
+    cache = tmp_path / "features_policy_vla_ext_pi05.safetensors"
+    with safe_open(str(cache), "pt") as handle:
+        assert handle.get_tensor("layer_1").shape[0] == dataset.meta.total_frames
+        assert handle.get_tensor("layer_1").dtype == torch.float16
+    stamp = cache.stat().st_mtime_ns
+    assert probe_main(args) == 0 and cache.stat().st_mtime_ns == stamp  # reused, not recomputed
+
+
+@pytest.mark.slow
+def test_console_script(probe_setup, tmp_path):
+    dataset, base, _ = probe_setup
+    output = run_cli([str(BIN / "lerobot-vla-probe"), f"--policy.path={base}", f"--dataset.root={dataset.root}",
+                      "--layers=0,2", f"--output-dir={tmp_path}", "--semantic-epochs=1", "--dynamics-epochs=1"],
+                     cwd=tmp_path)  # fmt: skip
+    assert "# Layer-wise probes" in output and (tmp_path / "probes.png").exists()
