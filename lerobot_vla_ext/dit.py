@@ -1,6 +1,7 @@
 """DiT action head of CogACT / MVP (paper 003_33b091b8aeb1cc26, eqs. 10-11), with diffusers' schedulers.
 
-    training (eq. 11):  L = E || eps - eps_theta(a~^tau, tau, f_t) ||^2,  a~^tau = sqrt(alpha^tau) a^0 + sqrt(1 - alpha^tau) eps
+    training (eq. 11):  L = E || eps - eps_theta(a~^tau, tau, f_t) ||^2
+                        with a~^tau = sqrt(alpha^tau) a^0 + sqrt(1 - alpha^tau) eps
     sampling (eq. 10):  DDIM from a~^T ~ N(0, I) over `num_inference_steps`, eta = 0 (deterministic for a seed)
 
 CogACT's defaults: 100 training timesteps, squaredcos_cap_v2 betas, epsilon prediction, DDIM 10 steps,
