@@ -122,6 +122,7 @@ class MVPPolicy(PreTrainedPolicy):
         return current, past_frames, actions[:, :history], history_mask, actions[:, history:], ~action_pad[:, history:]
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Eq. 11 on the chunk, conditioned on f_t of the history-augmented sequence (eq. 9)."""
         current, past_frames, past_actions, history_mask, chunk, chunk_mask = self._training_inputs(batch)
         feature, _ = self.model.cognition_feature(
             batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], past_frames, past_actions, history_mask,
@@ -140,14 +141,26 @@ class MVPPolicy(PreTrainedPolicy):
     def _current(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         return self.model.encode_frames([batch[key] for key in self.config.image_keys])
 
-    def _chunk(self, batch: dict[str, Tensor], current: Tensor, pooled: Tensor, noise: Tensor | None = None):
+    def memory_feature(self, batch: dict[str, Tensor], current: Tensor, pooled: Tensor, **kwargs):
+        """f_t from the current frame's tokens and the memory (past pooled frames, executed actions)."""
         action_dim = self.config.action_feature.shape[0]
         frames, actions, mask = self.memory.history(
             current.shape[0], tuple(pooled.shape[1:]), action_dim, current.device, current.dtype
         )
-        feature, _ = self.model.cognition_feature(
-            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], frames, actions, mask, current
+        return self.model.cognition_feature(
+            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], frames, actions, mask, current, **kwargs
         )
+
+    def training_feature(self, batch: dict[str, Tensor], **kwargs):
+        """f_t of a training-format batch (history from delta indices), as `forward` computes it."""
+        current, past_frames, past_actions, history_mask, _, _ = self._training_inputs(batch)
+        return self.model.cognition_feature(
+            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], past_frames, past_actions, history_mask,
+            current, **kwargs,
+        )  # fmt: skip
+
+    def _chunk(self, batch: dict[str, Tensor], current: Tensor, pooled: Tensor, noise: Tensor | None = None):
+        feature, _ = self.memory_feature(batch, current, pooled)
         return self.model.head.sample(feature, noise=noise)
 
     @torch.no_grad()
