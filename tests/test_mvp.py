@@ -123,7 +123,10 @@ def test_ring_buffer_equals_recomputing_the_history(stride):
                 IMAGE: frames[indices].transpose(0, 1),
                 f"{IMAGE}_is_pad": pad.expand(2, -1),
                 "action": torch.stack(
-                    [executed[i] if t + o >= 0 else torch.zeros(2, ACTION_DIM) for o, i in zip(offsets[:-1], indices)]
+                    [
+                        executed[i] if t + o >= 0 else torch.zeros(2, ACTION_DIM)
+                        for o, i in zip(offsets[:-1], indices, strict=False)
+                    ]
                     + [torch.zeros(2, ACTION_DIM)] * CHUNK,
                     dim=1,
                 ),  # fmt: skip
