@@ -25,6 +25,8 @@ VISION_PRESETS: dict[str, dict] = {
 LM_PRESETS: dict[str, dict] = {
     "llama_tiny": dict(model_type="llama", hidden_size=32, num_hidden_layers=1, num_attention_heads=4,
                        num_key_value_heads=4, intermediate_size=64, vocab_size=260, max_position_embeddings=2048),
+    "llama_mini": dict(model_type="llama", hidden_size=64, num_hidden_layers=2, num_attention_heads=4,
+                       num_key_value_heads=4, intermediate_size=128, vocab_size=260, max_position_embeddings=4096),
     "llama_small": dict(model_type="llama", hidden_size=128, num_hidden_layers=4, num_attention_heads=4,
                         num_key_value_heads=4, intermediate_size=256, vocab_size=260, max_position_embeddings=4096),
 }  # fmt: skip

@@ -55,6 +55,7 @@ class MemoryCueEnv(gym.Env):
             obs_type,
         )
         self.task, self.task_description = "memory_cue", TASK
+        self._max_episode_steps = max_episode_steps  # read by lerobot-eval's rollout
         spaces = {"pixels": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)}
         if obs_type == "pixels_agent_pos":
             spaces["agent_pos"] = gym.spaces.Box(-2, 2, (4,), np.float32)
