@@ -24,4 +24,4 @@ done
 lerobot-vla-probe --policy.path="$OUT/vla_ext_pi0/checkpoints/last/pretrained_model" \
     --compare.path="$OUT/swol_pi0/checkpoints/last/pretrained_model" \
     --dataset.root="$OUT/data" --layers=all --output-dir="$OUT/probes" \
-    --semantic-epochs=50 --dynamics-epochs=50
+    --semantic-epochs=${EPOCHS:-15} --dynamics-epochs=${EPOCHS:-15}

@@ -281,3 +281,41 @@ def test_defaults_are_the_papers():
         "z", 45.0, 2e-5, 0.0,
     )  # fmt: skip
     assert config.get_scheduler_preset() is None and config.normalization_mapping["ACTION"].value == "QUANTILES"
+
+
+def test_attention_shares_sum_and_masked_history_gets_none():
+    from lerobot_vla_ext.attention import cognition_attention_shares
+
+    policy = make_policy(3).eval()
+    batch = training_batch(3, pad_first=3)  # sample 0: no history at all
+    with torch.no_grad():
+        _, (attentions, segments, mask) = policy.training_feature(batch, output_attentions=True)
+    shares = cognition_attention_shares(attentions, segments)
+    assert shares.shape == (2, 4) and (shares >= 0).all() and (shares.sum(-1) <= 1 + 1e-5).all()
+    assert shares[0, 1] == 0 and shares[0, 2] == 0  # past frames, past actions of a padded history
+    assert shares[1, 1] > 0 and shares[1, 2] > 0
+    with pytest.raises(ValueError, match=r"`layers` must be 'all' or 'last'"):
+        cognition_attention_shares(attentions, segments, "first")
+
+
+def test_attention_cli(tmp_path, capsys):
+    import json
+
+    from lerobot.policies.factory import make_policy as build
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_vla_ext.attention import main as attention_main
+    from lerobot_vla_ext.data.memory_cue import MemoryCueMakerConfig, make_memory_cue_dataset
+
+    dataset = make_memory_cue_dataset(MemoryCueMakerConfig(root=tmp_path / "cue", episodes=3))
+    config = make_config(2, input_features={}, output_features={}, vision_backbones=("cnn_tiny",))
+    policy = build(config, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(tmp_path / "ckpt")
+    out = tmp_path / "shares.json"
+    assert attention_main([f"--policy.path={tmp_path / 'ckpt'}", f"--dataset.root={dataset.root}",
+                           "--num-samples=4", f"--output={out}"]) == 0  # fmt: skip
+    shares = next(iter(json.loads(out.read_text()).values()))
+    assert set(shares) == {"current frame", "past frames", "past actions", "language"}
+    assert "| current frame |" in capsys.readouterr().out

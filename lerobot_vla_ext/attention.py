@@ -1,0 +1,107 @@
+"""MVP's attention analysis (paper 003_33b091b8aeb1cc26, appendix A.4, Fig. 5) and `lerobot-vla-attention`.
+
+The share of the cognition token's attention (the query whose last hidden state is f_t) on the current frame,
+the past frames, the past actions and the language, averaged over heads, over the LM's layers (`layers="all"`,
+default) or the last one, and over frames. Padded history gets no attention (it is masked), so frames are
+taken where the whole history exists (frame index >= sK).
+
+    lerobot-vla-attention --policy.path=outputs/mvp_so3/.../pretrained_model \\
+        --compare.path=outputs/mvp_noso3/.../pretrained_model --dataset.root=data/cue --num-samples 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from lerobot_vla_ext.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
+
+REPORTED = (CURRENT, PAST_FRAME, PAST_ACTION, LANGUAGE)
+
+
+def cognition_attention_shares(attentions: tuple[Tensor, ...], segments: Tensor, layers: str = "all") -> Tensor:
+    """(B, len(REPORTED)) attention shares of the last query (the cognition token) per segment.
+
+    attentions: per LM layer (B, heads, S, S) softmax weights; segments (S,) segment ids of the keys.
+    """
+    if layers not in ("all", "last"):
+        raise ValueError(f"`layers` must be 'all' or 'last'. Got {layers!r}.")
+    chosen = attentions if layers == "all" else attentions[-1:]
+    weights = torch.stack([a[:, :, -1].float() for a in chosen]).mean(dim=(0, 2))  # (B, S): layers, heads
+    return torch.stack([weights[:, segments == seg].sum(-1) for seg in REPORTED], dim=-1)
+
+
+@torch.no_grad()
+def attention_shares(policy, batches, layers: str = "all") -> dict[str, float]:
+    """Mean shares over the samples of `batches` (preprocessed training-format batches, with history)."""
+    policy.eval()
+    rows = []
+    for batch in batches:
+        _, (attentions, segments, _) = policy.training_feature(batch, output_attentions=True)
+        rows.append(cognition_attention_shares(attentions, segments, layers))
+    shares = torch.cat(rows).mean(0)
+    return {SEGMENT_NAMES[seg]: float(value) for seg, value in zip(REPORTED, shares, strict=True)}
+
+
+def sample_batches(policy_path: str, dataset_root: str, repo_id: str, num_samples: int, batch_size: int = 10):
+    """Preprocessed batches of `num_samples` frames spread over the dataset, each with its whole history."""
+    import lerobot_policy_vla_ext  # noqa: F401
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    config = PreTrainedConfig.from_pretrained(policy_path)
+    config.device = "cpu"
+    if config.type != "mvp":
+        raise ValueError(f"{policy_path}: the attention analysis is for `mvp` checkpoints, not `{config.type}`.")
+    policy = get_policy_class(config.type).from_pretrained(policy_path, config=config)
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=policy_path)
+    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(config, meta))
+    reach = config.history_length * config.history_stride
+    eligible = [i for i in range(len(dataset)) if int(dataset.hf_dataset[i]["frame_index"]) >= reach]
+    if not eligible:
+        raise ValueError(f"No frame of {dataset_root} has a full history of {reach} steps.")
+    step = max(1, len(eligible) // num_samples)
+    chosen = eligible[::step][:num_samples]
+    batches = []
+    for start in range(0, len(chosen), batch_size):
+        items = [dataset[i] for i in chosen[start : start + batch_size]]
+        raw = torch.utils.data.default_collate(items)
+        batches.append(preprocessor(dict(raw)))
+    return policy, batches
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy.path", dest="policy_path", required=True)
+    parser.add_argument("--compare.path", dest="compare_path", default=None)
+    parser.add_argument("--dataset.root", dest="dataset_root", required=True)
+    parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/attention")
+    parser.add_argument("--num-samples", type=int, default=20)
+    parser.add_argument("--layers", choices=("all", "last"), default="all")
+    parser.add_argument("--output", type=Path, default=None, help="write the shares as JSON here")
+    args = parser.parse_args(argv)
+    results = {}
+    for path in filter(None, (args.policy_path, args.compare_path)):
+        policy, batches = sample_batches(path, args.dataset_root, args.repo_id, args.num_samples)
+        results[path] = attention_shares(policy, batches, args.layers)
+    names = [SEGMENT_NAMES[s] for s in REPORTED]
+    print("| checkpoint | " + " | ".join(names) + " |\n|---|" + "---:|" * len(names))
+    for path, shares in results.items():
+        print(f"| {path} | " + " | ".join(f"{100 * shares[n]:.1f} %" for n in names) + " |")
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.output.with_suffix(".tmp")
+        tmp.write_text(json.dumps(results, indent=2))
+        tmp.replace(args.output)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
