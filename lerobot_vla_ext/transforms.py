@@ -218,6 +218,34 @@ class SO3AugmentationStep(ProcessorStep):
         return features  # shapes and types unchanged
 
 
+def rotation_covering_stats(stats: dict, layout: ActionLayout | str, mode: str) -> dict:
+    """Action stats whose per-dim ranges survive the rotations of `mode` (for normalizing after SO(3) aug.).
+
+    Per-dim quantiles of unrotated data do not bound rotated data: a dim that is nearly constant (q01 = q99)
+    becomes a mix of dims after R and normalizes to huge values. Each rotated block (translation; rotation
+    vector) therefore gets one symmetric range +-r on all the dims R mixes (x, y for "z"; x, y, z otherwise),
+    r = the norm of the block's per-dim bounds max(|low|, |high|), for q01/q99 and min/max. R preserves the
+    norm, so every rotation of a training action inside the per-dim bounds stays inside +-r. Other dims
+    (gripper, z under "z") keep their stats. rpy blocks are treated like rotation vectors (exact for small
+    angles). Returns a new dict; `stats` is not modified.
+    """
+    if mode == "off":
+        return stats
+    layout = ACTION_LAYOUTS[layout] if isinstance(layout, str) else layout
+    action = {key: torch.as_tensor(value, dtype=torch.float32).clone() for key, value in stats.items()}
+    mixed = 2 if mode == "z" else 3
+    for start in (layout.translation_start, layout.rotation_start):
+        if start is None:
+            continue
+        dims = slice(start, start + mixed)
+        for low_key, high_key in (("q01", "q99"), ("min", "max")):
+            if low_key in action and high_key in action:
+                bound = torch.maximum(action[low_key][dims].abs(), action[high_key][dims].abs())
+                radius = bound.norm()
+                action[low_key][dims], action[high_key][dims] = -radius, radius
+    return action
+
+
 def insert_so3_augmentation(preprocessor: DataProcessorPipeline, step: SO3AugmentationStep) -> int:
     """Insert `step` right before the preprocessor's first normalizer (see the step's docstring); returns its index.
 

@@ -196,3 +196,26 @@ def test_layout_that_does_not_fit_the_action_dim_is_a_clear_error():
 def test_bad_config_is_rejected(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SO3AugmentationStep(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "mode, layout", [("z", "xyz_gripper"), ("xyz", "xyz_rotvec_gripper"), ("uniform", "xyz_rpy_gripper")]
+)
+def test_rotation_covering_stats_bound_every_rotated_action(mode, layout):
+    """Per-dim quantiles of unrotated data do not bound rotated data; the covering ranges do."""
+    from lerobot_vla_ext.so3 import sample_rotations
+    from lerobot_vla_ext.transforms import ACTION_LAYOUTS, rotate_actions, rotation_covering_stats
+
+    dim = ACTION_LAYOUTS[layout].dim
+    generator = torch.Generator().manual_seed(0)
+    actions = torch.rand(256, 1, dim, generator=generator) * 0.2 + 0.1  # one-sided, narrow: rotation leaves it
+    actions[:, :, 1] = 1.0  # a constant dim: q01 = q99
+    stats = {"q01": actions.amin((0, 1)), "q99": actions.amax((0, 1)), "min": actions.amin((0, 1)),
+             "max": actions.amax((0, 1))}  # fmt: skip
+    covering = rotation_covering_stats(stats, layout, mode)
+    rotations = sample_rotations(256, mode, 45.0, generator=generator)
+    rotated = rotate_actions(actions, rotations, ACTION_LAYOUTS[layout])
+    assert ((rotated < stats["q01"] - 1e-6) | (rotated > stats["q99"] + 1e-6)).any()  # the raw stats fail
+    assert ((rotated >= covering["q01"] - 1e-5) & (rotated <= covering["q99"] + 1e-5)).all()
+    assert torch.equal(covering["q99"][-1], stats["q99"][-1])  # the gripper keeps its stats
+    assert rotation_covering_stats(stats, layout, "off") is stats
