@@ -131,6 +131,8 @@ def write_report(results: dict[str, list[dict]], output_dir: Path, header: str) 
         for axis, metric in ((left, "accuracy"), (right, "mse")):
             axis.plot(layers, [r[f"test_{metric}"] for r in rows], "-o", color=colour, label=f"{name} test")
             axis.plot(layers, [r[f"train_{metric}"] for r in rows], "--", color=colour, label=f"{name} train")
+    for axis in (left, right):
+        axis.set_xticks(sorted({r["layer"] for rows in results.values() for r in rows}))
     left.set(title="semantic probe (task)", xlabel="layer (0 = embeddings)", ylabel="accuracy")
     right.set(title="dynamics probe (action from t, t+1)", xlabel="layer (0 = embeddings)", ylabel="MSE")
     left.legend(fontsize=8)
