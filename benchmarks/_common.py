@@ -29,3 +29,14 @@ def machine_line(rounds: int) -> str:
         f" torch {torch.__version__}, {time.strftime('%Y-%m-%d')}. "
         f"Median of {rounds} rounds, cases in random order each round."
     )
+
+
+def publish(lines: list[str], output) -> None:
+    """Print the report and, when `output` is given, write it there atomically."""
+    report = "\n".join(lines) + "\n"
+    print(report)
+    if output:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        tmp = output.with_suffix(".tmp")
+        tmp.write_text(report)
+        tmp.replace(output)

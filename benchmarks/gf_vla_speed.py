@@ -26,7 +26,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
-from _common import interleaved, machine_line  # noqa: E402
+from _common import interleaved, machine_line, publish  # noqa: E402
 from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 from torch import nn  # noqa: E402
@@ -153,13 +153,7 @@ def main() -> None:
         "`select_action` runs `predict_action_chunk` once every `n_action_steps` calls (10 here) and pops the",
         "queue otherwise, so its amortized ratio equals the chunk ratio.",
     ]
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.output.with_suffix(".tmp")
-        tmp.write_text(report)
-        tmp.replace(args.output)
+    publish(lines, args.output)
 
 
 if __name__ == "__main__":

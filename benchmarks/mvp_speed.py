@@ -82,7 +82,7 @@ def main() -> None:
         child(args.child, args.steps)
         return
     sys.path.insert(0, str(Path(__file__).parent))
-    from _common import interleaved, machine_line
+    from _common import interleaved, machine_line, publish
 
     replan = interleaved({k: k for k in args.lengths}, lambda k: measure(k, 1, args.steps), args.rounds)
     chunked = interleaved({k: k for k in args.lengths}, lambda k: measure(k, 2, args.steps), args.rounds)
@@ -107,13 +107,7 @@ def main() -> None:
             f"| {k} | {1e3 * replan[k]:.1f} ms | {replan[k] / replan[base]:.3f} | {1e3 * chunked[k]:.1f} ms | "
             f"{chunked[k] / chunked[base]:.3f} | {peaks[k]:.0f} MB |"
         )
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.output.with_suffix(".tmp")
-        tmp.write_text(report)
-        tmp.replace(args.output)
+    publish(lines, args.output)
 
 
 if __name__ == "__main__":

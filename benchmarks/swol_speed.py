@@ -22,7 +22,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
-from _common import interleaved, machine_line  # noqa: E402
+from _common import interleaved, machine_line, publish  # noqa: E402
 from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_policy_config  # noqa: E402
 
@@ -117,13 +117,7 @@ def main() -> None:
         f"Estimate at pi0's size (matmul FLOPs from exact parameter counts, not a measurement): training step "
         f"{paper_scale_estimate():.3f}x; inference 1.000x (the same computation).",
     ]
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.output.with_suffix(".tmp")
-        tmp.write_text(report)
-        tmp.replace(args.output)
+    publish(lines, args.output)
 
 
 if __name__ == "__main__":

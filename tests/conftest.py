@@ -107,6 +107,29 @@ def train_cli(dataset, output_dir, policy_type: str, steps: int, *flags: str) ->
     )
 
 
+def eval_metaworld_cli(checkpoint, output_dir, *flags: str) -> dict:
+    """lerobot-eval of a checkpoint in our MetaWorld env (2 short episodes); its eval_info.json."""
+    import json
+
+    run_cli(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--env.type=vla_ext_metaworld",
+            f"--env.task={MW_TASK}",
+            f"--env.observation_height={MW_HEIGHT}",
+            f"--env.observation_width={MW_WIDTH}",
+            "--env.episode_length=6",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            f"--output_dir={output_dir}",
+            *flags,
+        ],
+        cwd=output_dir.parent,
+    )
+    return json.loads((output_dir / "eval_info.json").read_text())
+
+
 # --- tiny pi0.5-architecture policies (vla_ext_pi05, gf_vla) ----------------------------------------------
 PI_IMAGE = 32  # px, square (PaliGemma); 8 px patches -> 16 image tokens
 PI_TOKENS = 48  # tokenizer_max_length

@@ -3,7 +3,7 @@
 import json
 
 import pytest
-from conftest import BIN, MW_HEIGHT, MW_TASK, MW_WIDTH, run_cli, train_cli
+from conftest import eval_metaworld_cli, train_cli
 
 
 @pytest.mark.slow
@@ -18,19 +18,5 @@ def test_train_swol_then_eval_in_our_metaworld_env(metaworld_dataset, tmp_path, 
     steps = [s["registry_name"] for s in json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]]
     assert "lerobot_vla_ext_swol_split_future" in steps
     assert ("lerobot_vla_ext_swol_future_prompt" in steps) == (base == "pi05")
-    run_cli(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={checkpoint}",
-            "--env.type=vla_ext_metaworld",
-            f"--env.task={MW_TASK}",
-            f"--env.observation_height={MW_HEIGHT}",
-            f"--env.observation_width={MW_WIDTH}",
-            "--env.episode_length=6",
-            "--eval.n_episodes=2",
-            "--eval.batch_size=2",
-            f"--output_dir={tmp_path / 'eval'}",
-        ],
-        cwd=tmp_path,
-    )
-    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 2
+    info = eval_metaworld_cli(checkpoint, tmp_path / "eval")
+    assert info["overall"]["n_episodes"] == 2

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from typing import ClassVar
 
-import torch
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy, PI0Pytorch
 from torch import nn
 
-from lerobot_vla_ext.tiny import ConfigurablePI0PaliGemmaWithExpert, gemma_config, tokenizer_vocab_size
+from lerobot_vla_ext.tiny import ConfigurablePI0PaliGemmaWithExpert
 
 from .configuration_vla_ext_pi0 import VLAExtPI0Config
-from .pi_common import ConfigurableSizesPolicy
+from .pi_common import ConfigurableSizesPolicy, build_pi_backbone, finish_pi_model
 
 
 class VLAExtPI0Pytorch(PI0Pytorch):
@@ -21,31 +20,11 @@ class VLAExtPI0Pytorch(PI0Pytorch):
     paligemma_with_expert_class: ClassVar[type] = ConfigurablePI0PaliGemmaWithExpert
 
     def __init__(self, config: VLAExtPI0Config, rtc_processor=None):
-        nn.Module.__init__(self)
-        self.config = config
-        self.rtc_processor = rtc_processor
-        expert = gemma_config(config.action_expert_variant)
-        self.paligemma_with_expert = self.paligemma_with_expert_class(
-            gemma_config(config.paligemma_variant),
-            expert,
-            vision_variant=config.vision_variant,
-            vocab_size=tokenizer_vocab_size(config.tokenizer_name),
-            use_adarms=(False, False),
-            precision=config.dtype,
-            image_size=config.image_resolution[0],
-            freeze_vision_encoder=config.freeze_vision_encoder,
-            train_expert_only=config.train_expert_only,
-        )
-        self.action_in_proj = nn.Linear(config.max_action_dim, expert.width)
-        self.action_out_proj = nn.Linear(expert.width, config.max_action_dim)
+        expert = build_pi_backbone(self, config, rtc_processor, use_adarms=(False, False))
         self.state_proj = nn.Linear(config.max_state_dim, expert.width)
         self.action_time_mlp_in = nn.Linear(2 * expert.width, expert.width)
         self.action_time_mlp_out = nn.Linear(expert.width, expert.width)
-        self.gradient_checkpointing_enabled = False
-        if config.compile_model:
-            torch.set_float32_matmul_precision("high")
-            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
-            self.forward = torch.compile(self.forward, mode=config.compile_mode)
+        finish_pi_model(self, config)
 
 
 class VLAExtPI0Policy(ConfigurableSizesPolicy, PI0Policy):

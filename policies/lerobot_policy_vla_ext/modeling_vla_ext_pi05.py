@@ -12,14 +12,13 @@ from __future__ import annotations
 
 from typing import ClassVar
 
-import torch
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
 from torch import nn
 
-from lerobot_vla_ext.tiny import ConfigurablePaliGemmaWithExpert, gemma_config, tokenizer_vocab_size
+from lerobot_vla_ext.tiny import ConfigurablePaliGemmaWithExpert
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
-from .pi_common import ConfigurableSizesPolicy
+from .pi_common import ConfigurableSizesPolicy, build_pi_backbone, finish_pi_model
 
 
 class VLAExtPI05Pytorch(PI05Pytorch):
@@ -29,30 +28,10 @@ class VLAExtPI05Pytorch(PI05Pytorch):
     paligemma_with_expert_class: ClassVar[type[ConfigurablePaliGemmaWithExpert]] = ConfigurablePaliGemmaWithExpert
 
     def __init__(self, config: VLAExtPI05Config, rtc_processor=None):
-        nn.Module.__init__(self)
-        self.config = config
-        self.rtc_processor = rtc_processor
-        expert = gemma_config(config.action_expert_variant)
-        self.paligemma_with_expert = self.paligemma_with_expert_class(
-            gemma_config(config.paligemma_variant),
-            expert,
-            vision_variant=config.vision_variant,
-            vocab_size=tokenizer_vocab_size(config.tokenizer_name),
-            use_adarms=(False, True),
-            precision=config.dtype,
-            image_size=config.image_resolution[0],
-            freeze_vision_encoder=config.freeze_vision_encoder,
-            train_expert_only=config.train_expert_only,
-        )
-        self.action_in_proj = nn.Linear(config.max_action_dim, expert.width)
-        self.action_out_proj = nn.Linear(expert.width, config.max_action_dim)
+        expert = build_pi_backbone(self, config, rtc_processor, use_adarms=(False, True))
         self.time_mlp_in = nn.Linear(expert.width, expert.width)
         self.time_mlp_out = nn.Linear(expert.width, expert.width)
-        self.gradient_checkpointing_enabled = False
-        if config.compile_model:
-            torch.set_float32_matmul_precision("high")
-            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
-            self.forward = torch.compile(self.forward, mode=config.compile_mode)
+        finish_pi_model(self, config)
 
 
 class VLAExtPI05Policy(ConfigurableSizesPolicy, PI05Policy):

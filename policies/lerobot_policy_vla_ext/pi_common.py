@@ -20,6 +20,42 @@ from torch import nn
 logger = logging.getLogger(__name__)
 
 
+def build_pi_backbone(model: nn.Module, config, rtc_processor, use_adarms: tuple[bool, bool]):
+    """The first half of PI0Pytorch / PI05Pytorch.__init__ with configurable sizes: config, RTC processor,
+    `paligemma_with_expert` (from `model.paligemma_with_expert_class`) and the action in/out projections.
+    Returns the action expert's GemmaConfig (its width sizes the base's remaining layers)."""
+    from lerobot_vla_ext.tiny import gemma_config, tokenizer_vocab_size
+
+    nn.Module.__init__(model)
+    model.config, model.rtc_processor = config, rtc_processor
+    expert = gemma_config(config.action_expert_variant)
+    model.paligemma_with_expert = model.paligemma_with_expert_class(
+        gemma_config(config.paligemma_variant),
+        expert,
+        vision_variant=config.vision_variant,
+        vocab_size=tokenizer_vocab_size(config.tokenizer_name),
+        use_adarms=use_adarms,
+        precision=config.dtype,
+        image_size=config.image_resolution[0],
+        freeze_vision_encoder=config.freeze_vision_encoder,
+        train_expert_only=config.train_expert_only,
+    )
+    model.action_in_proj = nn.Linear(config.max_action_dim, expert.width)
+    model.action_out_proj = nn.Linear(expert.width, config.max_action_dim)
+    return expert
+
+
+def finish_pi_model(model: nn.Module, config) -> None:
+    """The end of PI0Pytorch / PI05Pytorch.__init__: the checkpointing flag and optional torch.compile."""
+    import torch
+
+    model.gradient_checkpointing_enabled = False
+    if config.compile_model:
+        torch.set_float32_matmul_precision("high")
+        model.sample_actions = torch.compile(model.sample_actions, mode=config.compile_mode)
+        model.forward = torch.compile(model.forward, mode=config.compile_mode)
+
+
 class ConfigurableSizesPolicy:
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
