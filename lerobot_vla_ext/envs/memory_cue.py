@@ -24,11 +24,11 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
+from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig, wrap_env_factories
-from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+from lerobot_vla_ext.envs.metaworld import pixels_agent_pos_vector_env
+from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig
 
 ENV_TYPE = "vla_ext_memory_cue"
 TASK = "reach the target the cue pointed to"
@@ -170,15 +170,5 @@ class VlaExtMemoryCueEnvConfig(EnvConfig):
                 "max_episode_steps": self.episode_length, "obs_type": self.obs_type}  # fmt: skip
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        env_cls = wrap_env_factories(
-            _make_vec_env_cls(use_async_envs, n_envs),
-            self.perturbation,
-            self.action_rotation,
-            layout=ACTION_LAYOUTS["xyz_gripper"],
-            image_keys=("pixels",),
-            state_keys=("agent_pos",) if self.obs_type == "pixels_agent_pos" else (),
-            fps=self.fps,
-        )
         factories: list[Callable[[], gym.Env]] = [lambda: MemoryCueEnv(**self.gym_kwargs) for _ in range(n_envs)]
-        extra = {"context": "forkserver"} if use_async_envs and n_envs > 1 else {}
-        return {self.type: {0: env_cls(factories, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, **extra)}}
+        return {self.type: {0: pixels_agent_pos_vector_env(self, n_envs, use_async_envs)(factories)}}

@@ -84,6 +84,22 @@ def validate_render_options(camera_name: str, height: int, width: int) -> None:
             raise ValueError(f"`{name}` must be >= {MIN_IMAGE_SIZE} pixels. Got {value}.")
 
 
+def pixels_agent_pos_vector_env(config, n_envs: int, use_async_envs: bool) -> Callable[[list], gym.vector.VectorEnv]:
+    """factories -> LeRobot's vector env of our "pixels" + "agent_pos" envs (4-D xyz + gripper actions),
+    wrapped with the config's perturbation and action rotation (`config.perturbation`, `.action_rotation`)."""
+    env_cls = wrap_env_factories(
+        _make_vec_env_cls(use_async_envs, n_envs),
+        config.perturbation,
+        config.action_rotation,
+        layout=ACTION_LAYOUTS["xyz_gripper"],
+        image_keys=("pixels",),
+        state_keys=("agent_pos",) if config.obs_type == "pixels_agent_pos" else (),
+        fps=config.fps,
+    )
+    extra = {"context": "forkserver"} if use_async_envs and n_envs > 1 else {}
+    return lambda factories: env_cls(factories, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, **extra)
+
+
 def make_gym_env(task: str, **kwargs: Any) -> gym.Env:
     """One MetaWorld gym env at the requested resolution (LeRobot's env class, rendered at that size)."""
     from lerobot_vla_ext.envs.metaworld_gym import ResizedMetaworldEnv
@@ -147,20 +163,11 @@ class VlaExtMetaworldEnvConfig(EnvConfig):
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{self.type: {task_id: VectorEnv of n_envs copies of that task}}, one entry per resolved task."""
-        env_cls = wrap_env_factories(
-            _make_vec_env_cls(use_async_envs, n_envs),
-            self.perturbation,
-            self.action_rotation,
-            layout=ACTION_LAYOUTS["xyz_gripper"],
-            image_keys=("pixels",),
-            state_keys=("agent_pos",) if self.obs_type == "pixels_agent_pos" else (),
-            fps=self.fps,
-        )
-        extra = {"context": "forkserver"} if use_async_envs and n_envs > 1 else {}
+        make_vector_env = pixels_agent_pos_vector_env(self, n_envs, use_async_envs)
         envs: dict[int, gym.vector.VectorEnv] = {}
         for task_id, task in enumerate(resolve_tasks(self.task)):
             factories: list[Callable[[], gym.Env]] = [
                 lambda task=task: make_gym_env(task, **self.gym_kwargs) for _ in range(n_envs)
             ]
-            envs[task_id] = env_cls(factories, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, **extra)
+            envs[task_id] = make_vector_env(factories)
         return {self.type: envs}
