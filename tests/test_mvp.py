@@ -237,6 +237,8 @@ def test_save_load_round_trip_and_feedback_learning_step(tmp_path):
     out = pre(dict(raw))
     rotation = so3.last_rotation  # one R per sample, applied to its past actions and its chunk alike
     expected = torch.einsum("bij,btj->bti", rotation, raw["action"][..., :3])
+    # normalized with the rotation-covering range: x, y (mixed by z rotations) share +-sqrt(1^2 + 1^2)
+    expected[..., :2] /= 2**0.5
     torch.testing.assert_close(out["action"][..., :3], expected, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["action"][..., 3], raw["action"][..., 3])  # gripper untouched
 
