@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # MVP on the cue-memory task (issue 6's experiments), on a CPU:
 #   1. memory: K = 8 vs K = 0 (Markovian), both with SO(3) feedback learning (z, +-45 deg), clean evaluation;
+#      and the same pair without SO(3);
 #   2. feedback learning: K = 8 with vs without SO(3) augmentation, evaluated under the action-frame rotation
 #      perturbation (the env executes R^T a, R about z within +-45 deg per episode) and clean.
 #   examples/mvp_memory_experiment.sh [output_dir] [steps] [eval_episodes]
@@ -25,7 +26,8 @@ evaluate() {  # name, tag, extra flags...
 train k8_so3 --policy.history_length=8
 train k0_so3 --policy.history_length=0
 train k8_noso3 --policy.history_length=8 --policy.so3_mode=off
-for name in k8_so3 k0_so3 k8_noso3; do
+train k0_noso3 --policy.history_length=0 --policy.so3_mode=off
+for name in k8_so3 k0_so3 k8_noso3 k0_noso3; do
   evaluate "$name" clean
   evaluate "$name" rotated --env.action_rotation.mode=z --env.action_rotation.max_angle_deg=45
 done
