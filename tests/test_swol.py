@@ -263,3 +263,14 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(base):
     assert grads0.keys() == grads1.keys() and any(k.startswith("model.swol_predictor") for k in grads0)
     for name, grad in grads0.items():
         torch.testing.assert_close(grads1[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
+@pytest.mark.parametrize("base", BASES)
+def test_bfloat16_base_trains_with_swol(base):
+    torch.manual_seed(0)
+    policy = get_policy_class(f"swol_{base}")(make_pi_config(f"swol_{base}", dtype="bfloat16"))
+    policy.train()
+    loss, output = policy.forward(training_batch())
+    loss.backward()
+    assert torch.isfinite(loss) and output["swol_loss"] > 0
+    assert policy.model.swol_predictor.net[0].weight.grad is not None

@@ -130,7 +130,9 @@ class SWOLPolicy:
             token_mask[:, images:] = False
         padded = future_is_pad(batch, list(self.config.input_features))
         sample_mask = torch.ones_like(language[:, 0]) if padded is None else ~padded
-        prediction = self.model.swol_predictor(captured[0], current_pad)
+        predictor = self.model.swol_predictor
+        dtype = next(predictor.parameters()).dtype  # bfloat16 VLMs hand over bfloat16 streams
+        prediction = predictor(captured[0].to(dtype), current_pad)
         swol_per_sample, swol = swol_loss(prediction, target, token_mask, sample_mask)
         weight = self.config.swol_weight
         loss_dict.update(base_loss=loss_dict["loss"], swol_loss=swol.item(), swol_samples=int(sample_mask.sum()))
