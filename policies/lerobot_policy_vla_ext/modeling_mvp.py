@@ -112,7 +112,9 @@ class MVPPolicy(PreTrainedPolicy):
         current = full.view(batch_size, steps, *full.shape[1:])[:, -1]
         past_frames = pooled.view(batch_size, steps, *pooled.shape[1:])[:, :history]
         actions = batch[ACTION]
-        action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(actions.shape[:2], dtype=torch.bool))
+        action_pad = batch.get(f"{ACTION}_is_pad")
+        if action_pad is None:
+            action_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
         pad = batch.get(f"{cameras[0]}_is_pad")
         history_mask = ~action_pad[:, :history].bool()
         if pad is not None and history:
