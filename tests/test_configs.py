@@ -64,3 +64,18 @@ def test_swol_pi0_paper_is_the_papers_setting():
     assert policy.scheduler_decay_steps == 30_000 and policy.chunk_size == 10
     assert (policy.swol_weight, policy.swol_layers, policy.swol_predictor) == (1e-4, (18, 9), "mlp")
     assert str(policy.pretrained_path) == "lerobot/pi0_base"
+
+
+@pytest.mark.parametrize("policy_type", ["vla_ext_pi0", "vla_ext_pi05", "gf_vla", "swol_pi0", "swol_pi05", "mvp"])
+def test_declared_fsdp_wrap_units_exist(policy_type):
+    """Every class named in `_fsdp_wrap_modules` is a module class of the built policy (no rotting names)."""
+    if policy_type == "mvp":
+        from test_mvp import make_policy
+
+        policy = make_policy(2)
+    else:
+        from conftest import make_pi_config
+
+        policy = get_policy_class(policy_type)(make_pi_config(policy_type))
+    present = {type(module).__name__ for module in policy.modules()}
+    assert set(policy._fsdp_wrap_modules) <= present, set(policy._fsdp_wrap_modules) - present

@@ -13,6 +13,7 @@ policy's `HistoryBuffer`, so each step encodes one new frame.
 from __future__ import annotations
 
 from collections import deque
+from typing import ClassVar
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -78,6 +79,11 @@ class MVPModel(nn.Module):
 class MVPPolicy(PreTrainedPolicy):
     config_class = MVPConfig
     name = "mvp"
+    # FSDP wrap units (LeRobot after 0.6.1): the default backbones' blocks and the DiT's. Another LM by name
+    # needs `--accelerator.fsdp.wrap_modules` with its decoder layer class.
+    _fsdp_wrap_modules: ClassVar[list[str]] = [
+        "Dinov2Layer", "SiglipEncoderLayer", "LlamaDecoderLayer", "TransformerEncoderLayer",
+    ]  # fmt: skip
 
     def __init__(self, config: MVPConfig, **kwargs):
         super().__init__(config)

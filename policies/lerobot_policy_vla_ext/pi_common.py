@@ -60,6 +60,9 @@ class ConfigurableSizesPolicy:
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
     model_class: ClassVar[type[nn.Module]]
+    # FSDP wrap units (read by LeRobot releases after 0.6.1 for `--parallelism.dp_shard`): the PaliGemma /
+    # expert decoder layers (LeRobot's PiGemma layer class) and the SigLIP encoder layers.
+    _fsdp_wrap_modules: ClassVar[list[str]] = ["_PiGemmaDecoderLayerBase", "SiglipEncoderLayer"]
     # State-dict key prefixes of tensors a base checkpoint lacks; loading initializes them fresh.
     new_parameter_prefixes: ClassVar[tuple[str, ...]] = ()
 
