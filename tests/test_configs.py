@@ -31,6 +31,10 @@ def test_config_parses_and_builds_its_policy(path):
     if policy_config.type in TINY and policy_config.paligemma_variant.startswith("gemma_2"):  # a GPU config
         policy_config = dataclasses.replace(policy_config, **{**TINY[policy_config.type], "chunk_size": 10,
                                                               "n_action_steps": 10})  # fmt: skip
+    if policy_config.type == "mvp" and "/" in policy_config.language_model:  # hub backbones: tiny presets instead
+        policy_config = dataclasses.replace(policy_config, vision_backbones=("cnn_tiny",), language_model="llama_tiny",
+                                            tokenizer_name="lerobot_vla_ext/byte-tokenizer", dit_width=32, dit_depth=1,
+                                            dit_heads=4, history_length=2, action_layout="xyz_gripper")  # fmt: skip
     if hasattr(policy_config, "pretrained_backbone_weights"):
         policy_config.pretrained_backbone_weights = None  # no hub download
     features = pi_features()
@@ -79,3 +83,16 @@ def test_declared_fsdp_wrap_units_exist(policy_type):
         policy = get_policy_class(policy_type)(make_pi_config(policy_type))
     present = {type(module).__name__ for module in policy.modules()}
     assert set(policy._fsdp_wrap_modules) <= present, set(policy._fsdp_wrap_modules) - present
+
+
+def test_mvp_paper_configs_are_table_7():
+    pretrain = parse(next(p for p in CONFIGS if p.stem == "mvp_pretrain_paper"))
+    finetune = parse(next(p for p in CONFIGS if p.stem == "mvp_finetune_paper"))
+    # batch_size is per process: x 8 GPUs (accelerate launch --num_processes 8) = Table 7's 256 and 16
+    assert (pretrain.steps, pretrain.batch_size * 8, pretrain.policy.history_length) == (18_000, 256, 8)
+    assert tuple(pretrain.policy.pool_size) == (4, 4) and tuple(finetune.policy.pool_size) == (2, 2)
+    assert (finetune.steps, finetune.batch_size * 8, finetune.policy.history_length) == (20_000, 16, 128)
+    for cfg in (pretrain, finetune):
+        policy = cfg.policy
+        assert (policy.optimizer_lr, policy.optimizer_weight_decay, policy.optimizer_grad_clip_norm) == (2e-5, 0.0, 1.0)
+        assert policy.get_scheduler_preset() is None  # constant, no warmup
