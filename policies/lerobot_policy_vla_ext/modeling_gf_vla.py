@@ -129,9 +129,11 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         return enhanced.to(hidden.dtype), telemetry
 
     def _draws(self, batch: int, device) -> dict:
+        """The random draws of one GateFlow call (only those its gate mode uses)."""
+        mode = self.config.gate_mode
         return {
-            "directions": self.gateflow.draw_directions(device),
-            "random_gate": self.gateflow.draw_random_gate(batch, device),
+            "directions": self.gateflow.draw_directions(device) if mode == "transport" else None,
+            "random_gate": self.gateflow.draw_random_gate(batch, device) if mode == "random" else None,
         }
 
     def forward(self, images, img_masks, tokens, masks, actions, noise, time) -> Tensor:
