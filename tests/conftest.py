@@ -107,11 +107,11 @@ def train_cli(dataset, output_dir, policy_type: str, steps: int, *flags: str) ->
     )
 
 
-def eval_metaworld_cli(checkpoint, output_dir, *flags: str) -> dict:
-    """lerobot-eval of a checkpoint in our MetaWorld env (2 short episodes); its eval_info.json."""
+def eval_metaworld_cli(checkpoint, output_dir, *flags: str, episode_length: int = 6) -> tuple[dict, str]:
+    """lerobot-eval of a checkpoint in our MetaWorld env (2 short episodes); its eval_info.json and output."""
     import json
 
-    run_cli(
+    output = run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
@@ -119,7 +119,7 @@ def eval_metaworld_cli(checkpoint, output_dir, *flags: str) -> dict:
             f"--env.task={MW_TASK}",
             f"--env.observation_height={MW_HEIGHT}",
             f"--env.observation_width={MW_WIDTH}",
-            "--env.episode_length=6",
+            f"--env.episode_length={episode_length}",
             "--eval.n_episodes=2",
             "--eval.batch_size=2",
             f"--output_dir={output_dir}",
@@ -127,7 +127,7 @@ def eval_metaworld_cli(checkpoint, output_dir, *flags: str) -> dict:
         ],
         cwd=output_dir.parent,
     )
-    return json.loads((output_dir / "eval_info.json").read_text())
+    return json.loads((output_dir / "eval_info.json").read_text()), output
 
 
 # --- tiny pi0.5-architecture policies (vla_ext_pi05, gf_vla) ----------------------------------------------

@@ -4,7 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import BIN, MW_HEIGHT, MW_TASK, MW_WIDTH, run_cli
+from conftest import BIN, MW_TASK, eval_metaworld_cli, run_cli
 
 TINY_ACT = [
     "--policy.type=act",
@@ -49,23 +49,8 @@ def tiny_act_checkpoint(metaworld_dataset, tmp_path_factory):
 
 
 def _eval(checkpoint: Path, output_dir: Path, *flags: str) -> tuple[dict, str]:
-    output = run_cli(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={checkpoint}",
-            "--env.type=vla_ext_metaworld",
-            f"--env.task={MW_TASK}",
-            f"--env.observation_height={MW_HEIGHT}",
-            f"--env.observation_width={MW_WIDTH}",
-            "--env.episode_length=8",  # ACT queries at t = 0 and 5: sine is 0 at t = 0
-            "--eval.n_episodes=2",
-            "--eval.batch_size=2",
-            f"--output_dir={output_dir}",
-            *flags,
-        ],
-        cwd=output_dir.parent,
-    )
-    return json.loads((output_dir / "eval_info.json").read_text()), output
+    # ACT queries at t = 0 and 5 of 8 steps: sine is 0 at t = 0
+    return eval_metaworld_cli(checkpoint, output_dir, *flags, episode_length=8)
 
 
 def _sum_rewards(info: dict) -> list[float]:

@@ -19,7 +19,7 @@ def test_train_gf_vla_then_eval_in_our_metaworld_env(metaworld_dataset, tmp_path
         if s["registry_name"] == "lerobot_vla_ext_tokenizer"
     )  # fmt: skip
     assert tokenizer_step["config"]["tokenizer_name"] == "lerobot_vla_ext/byte-tokenizer"
-    info = eval_metaworld_cli(checkpoint, tmp_path / "eval")
+    info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2
 
 

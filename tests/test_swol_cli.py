@@ -18,5 +18,5 @@ def test_train_swol_then_eval_in_our_metaworld_env(metaworld_dataset, tmp_path, 
     steps = [s["registry_name"] for s in json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]]
     assert "lerobot_vla_ext_swol_split_future" in steps
     assert ("lerobot_vla_ext_swol_future_prompt" in steps) == (base == "pi05")
-    info = eval_metaworld_cli(checkpoint, tmp_path / "eval")
+    info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2
