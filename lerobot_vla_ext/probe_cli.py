@@ -22,7 +22,14 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from lerobot_vla_ext.probes import ProbeConfig, dynamics_probe, episode_split, next_frame_pairs, prefix_layer_features
+from lerobot_vla_ext.probes import (
+    ProbeConfig,
+    dynamics_probe,
+    episode_split,
+    next_frame_pairs,
+    prefix_layer_features,
+    semantic_probe,
+)
 
 
 def parse_layers(text: str, depth: int) -> list[int]:
@@ -89,8 +96,6 @@ def cached_features(args, policy_path: str, name: str, dataset) -> dict[str, tor
 
 
 def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig) -> list[dict]:
-    from lerobot_vla_ext.probes import semantic_probe
-
     test = episode_split(features["episode_index"], features["task_index"], config.test_fraction, config.seed)
     if not test.any():
         raise ValueError("No task has two or more episodes: the episode split leaves nothing to test on.")

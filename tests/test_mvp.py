@@ -76,7 +76,8 @@ def test_shapes_for_several_k(history):
     per_sample, _ = policy.forward(batch, reduction="none")
     loss.backward()
     assert torch.isfinite(loss) and per_sample.shape == (2,)
-    assert policy.model.action_embed[0].weight.grad is not None if history else True
+    if history:  # past actions reach the loss through eq. 7's MLP
+        assert policy.model.action_embed[0].weight.grad is not None
     policy.reset()
     assert policy.predict_action_chunk(current(batch, history)).shape == (2, CHUNK, ACTION_DIM)
     for _ in range(3):
@@ -149,7 +150,6 @@ def test_ddim_is_deterministic_and_cfg_changes_the_sample():
     g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
     assert torch.equal(head.sample(cond, generator=g1), head.sample(cond, generator=g2))
     batches = []
-    hook = head.register_forward_pre_hook(lambda m, a: None)
     original = head.predict_noise
     head.predict_noise = lambda x, t, c: batches.append(x.shape[0]) or original(x, t, c)
     unguided = head.sample(cond, noise=noise, cfg_scale=1.0)
@@ -157,7 +157,6 @@ def test_ddim_is_deterministic_and_cfg_changes_the_sample():
     batches.clear()
     guided = head.sample(cond, noise=noise, cfg_scale=1.5)
     assert set(batches) == {6}  # conditional + unconditional, batched
-    hook.remove()
     assert not torch.allclose(guided, unguided)
     with pytest.raises(ValueError, match=r"`cond_dropout` must be in \[0, 1\)"):
         DiTActionHead(ACTION_DIM, CHUNK, 16, cond_dropout=1.0)
