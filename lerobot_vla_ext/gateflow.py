@@ -13,11 +13,17 @@ the point sets are all B x T tokens of the batch) or one per sample (``"sample"`
 out of both sets (zero weight). With equal set sizes, W_2^2 of two 1-D empirical measures is the mean squared
 difference of the sorted values (line 12); `wasserstein_1d` handles any sizes and weights through their
 quantile functions, which reduces to exactly that.
+
+Under data parallelism each rank sees its own slice of the batch, so a batch-scope W is per rank unless
+``gather_ranks`` is set: then the point sets of every rank are gathered (differentiably) into one pair of sets,
+every rank uses rank 0's random draws, and all ranks compute the same W and g, the gate of the global batch.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
+import torch.distributed.nn.functional as dist_fn
 from torch import nn
 
 GATE_MODES = ("transport", "fixed", "random", "off")  # Table 2's ablations: fixed g = 0.5, random g ~ U(0, 1)
@@ -97,6 +103,65 @@ def sliced_wasserstein(
     return wasserstein_1d(x_proj, y_proj, x_w, y_w).mean(0)  # average over K -> () or (B,)
 
 
+def _distributed() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+_GATHER_GROUPS: dict = {}
+
+
+def _gather_group():
+    """A process group of its own for GateFlow's collectives, so that its all_gather (and the all_to_all of its
+    backward) are never matched against DDP's gradient all-reduces on the default group. Created at the first
+    gathering call, which every rank reaches in the same training step."""
+    world = dist.group.WORLD
+    if world not in _GATHER_GROUPS:
+        _GATHER_GROUPS[world] = dist.new_group(backend=dist.get_backend())
+    return _GATHER_GROUPS[world]
+
+
+def broadcast_from_rank0(tensor: torch.Tensor) -> torch.Tensor:
+    """Rank 0's value of `tensor` on every rank (unchanged without an initialized multi-rank process group)."""
+    if _distributed():
+        tensor = tensor.contiguous()
+        dist.broadcast(tensor, src=0, group=_gather_group())
+    return tensor
+
+
+def gather_point_sets(
+    x: torch.Tensor, x_mask: torch.Tensor, y: torch.Tensor, y_mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every rank's point sets x (B_r, T_r, d), y (B_r, L_r, d) and masks concatenated along the batch.
+
+    Ranks may hold different B_r (an epoch's last batch), T_r and L_r; all are padded to the largest with
+    masked points. x and y travel in one differentiable all_gather (`torch.distributed.nn.functional`), so
+    backward runs one collective per call, in the same order on every rank, and each rank's points receive
+    the gradients that every rank's loss sends them. Unchanged without a multi-rank process group.
+    """
+    if not _distributed():
+        return x, x_mask, y, y_mask
+    group = _gather_group()
+    sizes = torch.tensor([x.shape[0], x.shape[1], y.shape[1]], device=x.device)
+    all_sizes = [torch.empty_like(sizes) for _ in range(dist.get_world_size())]
+    dist.all_gather(all_sizes, sizes, group=group)
+    batch, x_len, y_len = (int(v) for v in torch.stack(all_sizes).amax(0))
+    pad_b = batch - x.shape[0]
+    x = nn.functional.pad(x, (0, 0, 0, x_len - x.shape[1], 0, pad_b))
+    y = nn.functional.pad(y, (0, 0, 0, y_len - y.shape[1], 0, pad_b))
+    mask = torch.cat(
+        [
+            nn.functional.pad(x_mask, (0, x_len - x_mask.shape[1], 0, pad_b), value=False),
+            nn.functional.pad(y_mask, (0, y_len - y_mask.shape[1], 0, pad_b), value=False),
+        ],
+        dim=1,
+    ).contiguous()
+    masks = [torch.empty_like(mask) for _ in all_sizes]
+    dist.all_gather(masks, mask, group=group)
+    points = torch.cat(dist_fn.all_gather(torch.cat([x, y], dim=1), group=group), dim=0)
+    mask = torch.cat(masks, dim=0)
+    return points[:, :x_len], mask[:, :x_len], points[:, x_len:], mask[:, x_len:]
+
+
 def _same_support_w2(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Algorithm 1 line 12 when both sets have the same real positions: equal sizes, equal weights.
 
@@ -122,6 +187,8 @@ class GateFlow(nn.Module):
         gate_mode, action_pooling, gate_scope, enhance_input: see the module constants and the config docs.
         resample_directions: sample u_k at every call (Algorithm 1) or once at construction (appendix B.1's
             "pre-sampled and reused"; stored as a buffer, so saved with the weights).
+        gather_ranks: in training under an initialized multi-rank process group, compute a batch-scope gate
+            over the points of all ranks (module docstring); per rank otherwise.
     """
 
     def __init__(
@@ -138,6 +205,7 @@ class GateFlow(nn.Module):
         enhance_input: str = "projected",
         resample_directions: bool = True,
         enhancement_hidden_dim: int | None = None,
+        gather_ranks: bool = False,
     ):
         super().__init__()
         for name, value, valid in [
@@ -152,6 +220,12 @@ class GateFlow(nn.Module):
             raise ValueError(
                 f"Need `num_projections` >= 1 and `temperature` > 0. Got {num_projections}, {temperature}."
             )
+        if gather_ranks and gate_scope != "batch":
+            raise ValueError(
+                f"`gather_ranks=True` gathers the batch-scope point sets; with `gate_scope={gate_scope!r}` every "
+                "sample has its own gate and nothing would be gathered. Use gate_scope='batch' or gather_ranks=False."
+            )
+        self.gather_ranks = gather_ranks
         self.num_projections, self.temperature, self.gamma = num_projections, temperature, gamma
         self.gate_mode, self.action_pooling, self.gate_scope = gate_mode, action_pooling, gate_scope
         self.enhance_input, self.resample_directions = enhance_input, resample_directions
@@ -166,13 +240,19 @@ class GateFlow(nn.Module):
 
     def draw_directions(self, device=None, dtype=torch.float32) -> torch.Tensor:
         """The K directions u_k of one call: fresh ones (`resample_directions`) or the saved buffer."""
-        if self.resample_directions:
-            return sample_directions(self.num_projections, self.directions.shape[-1], device=device, dtype=dtype)
-        return self.directions.to(device=device, dtype=dtype)
+        if not self.resample_directions:
+            return self.directions.to(device=device, dtype=dtype)
+        directions = sample_directions(self.num_projections, self.directions.shape[-1], device=device, dtype=dtype)
+        return broadcast_from_rank0(directions) if self._gathering else directions
+
+    @property
+    def _gathering(self) -> bool:
+        return self.gather_ranks and self.training and _distributed()
 
     def draw_random_gate(self, batch: int, device=None) -> torch.Tensor:
         """g ~ U(0, 1) for gate_mode="random": () per batch or (B,) per sample."""
-        return torch.rand((batch,) if self.gate_scope == "sample" else (), device=device)
+        gate = torch.rand((batch,) if self.gate_scope == "sample" else (), device=device)
+        return broadcast_from_rank0(gate) if self._gathering else gate
 
     def transport_distance(
         self,
@@ -188,6 +268,12 @@ class GateFlow(nn.Module):
             weights = _uniform_weights(action_mask) if action_mask is not None else None
             pooled = y.mean(1) if weights is None else torch.einsum("bl,bld->bd", weights, y)
             y, action_mask = pooled[:, None].expand_as(x), x_mask
+        if self._gathering:
+            if x_mask is None:
+                x_mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+            if action_mask is None:
+                action_mask = torch.ones(y.shape[:2], dtype=torch.bool, device=y.device)
+            x, x_mask, y, action_mask = gather_point_sets(x, x_mask, y, action_mask)
         directions = self.draw_directions(x.device, x.dtype) if directions is None else directions.to(x.dtype)
         return sliced_wasserstein(x, y, directions, x_mask, action_mask, scope=self.gate_scope)
 

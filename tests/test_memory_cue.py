@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import BIN, run_cli
+from conftest import BIN, MVP_TINY, run_cli
 
 from lerobot_vla_ext.data.memory_cue import MemoryCueMakerConfig, make_memory_cue_dataset
 from lerobot_vla_ext.envs.memory_cue import MemoryCueEnv, MemoryCueExpert, VlaExtMemoryCueEnvConfig
@@ -56,15 +56,6 @@ def test_maker_writes_the_env_features(tmp_path):
     assert set(env_config.features_map.values()) >= {"observation.image", "observation.state", "action"}
     with pytest.raises(ValueError, match=r"`approach_steps` \(2\) must be >= `cue_steps` \(3\)"):
         MemoryCueMakerConfig(root=tmp_path / "x", approach_steps=2)
-
-
-MVP_TINY = [
-    "--policy.type=mvp", "--policy.vision_backbones=[cnn_tiny]", "--policy.language_model=llama_tiny",
-    "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer", "--policy.pool_size=[2,2]", "--policy.dit_width=32",
-    "--policy.dit_depth=1", "--policy.dit_heads=4", "--policy.chunk_size=4", "--policy.n_action_steps=2",
-    "--policy.action_layout=xyz_gripper", "--policy.history_length=4", "--policy.repeated_diffusion_steps=2",
-    "--policy.device=cpu", "--policy.push_to_hub=false",
-]  # fmt: skip
 
 
 @pytest.mark.slow

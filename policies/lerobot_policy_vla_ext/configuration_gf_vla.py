@@ -54,6 +54,11 @@ class GFVLAConfig(VLAExtPI05Config):
     # True: new u_k ~ U(S^{d-1}) at every call (Alg. 1 line 7); False: sampled once and saved with the
     # weights (appendix B.1: "the random directions can be pre-sampled and reused").
     resample_directions: bool = True
+    # Data parallelism (accelerate launch): False = each rank's gate is computed over its own slice of the batch
+    # (per-rank statistics, no communication); True = the batch-scope point sets of all ranks are gathered
+    # (differentiably), all ranks use rank 0's directions / random gate, so every rank computes the gate of the
+    # global batch, as a single process with the effective batch would. Needs gate_scope="batch".
+    gate_across_ranks: bool = False
 
     # --- Refinement (Algorithm 2) --------------------------------------------------------------------------
     refinement_iterations: int = 2  # N: a_0 without enhancement, then N gated re-predictions
@@ -83,6 +88,11 @@ class GFVLAConfig(VLAExtPI05Config):
         ]:
             if getattr(self, name) not in valid:
                 raise ValueError(f"`{name}` must be one of {valid}. Got {getattr(self, name)!r}.")
+        if self.gate_across_ranks and self.gate_scope != "batch":
+            raise ValueError(
+                f"`gate_across_ranks=True` needs `gate_scope='batch'` (one gate over the global batch); got "
+                f"gate_scope={self.gate_scope!r}, where every sample has its own gate and nothing is gathered."
+            )
         for name in ("transport_dim", "num_projections"):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")

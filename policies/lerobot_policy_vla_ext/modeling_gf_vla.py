@@ -104,6 +104,7 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             gate_scope=config.gate_scope,
             enhance_input=config.enhance_input,
             resample_directions=config.resample_directions,
+            gather_ranks=config.gate_across_ranks,
         )
         self.register_buffer("train_steps", torch.zeros((), dtype=torch.long))  # optimizer steps, for the warmup
         self.action_mask: Tensor | None = None  # (B, L) real chunk steps of the current training batch
