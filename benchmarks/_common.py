@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import platform
 import statistics
-import time
 from collections.abc import Callable
 
 import numpy as np
-import torch
+
+from lerobot_vla_ext.io import write_text_atomic
+from lerobot_vla_ext.report import machine_description
 
 
 def interleaved(cases: dict, measure: Callable, rounds: int) -> dict[str, float]:
@@ -23,12 +22,7 @@ def interleaved(cases: dict, measure: Callable, rounds: int) -> dict[str, float]
 
 
 def machine_line(rounds: int) -> str:
-    device = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU used"
-    return (
-        f"Machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} CPU cores, {device}),"
-        f" torch {torch.__version__}, {time.strftime('%Y-%m-%d')}. "
-        f"Median of {rounds} rounds, cases in random order each round."
-    )
+    return f"Machine: {machine_description()}. Median of {rounds} rounds, cases in random order each round."
 
 
 def publish(lines: list[str], output) -> None:
@@ -36,7 +30,4 @@ def publish(lines: list[str], output) -> None:
     report = "\n".join(lines) + "\n"
     print(report)
     if output:
-        output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = output.with_suffix(".tmp")
-        tmp.write_text(report)
-        tmp.replace(output)
+        write_text_atomic(output, report)

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 
 REPORTED = (CURRENT, PAST_FRAME, PAST_ACTION, LANGUAGE)
@@ -96,10 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     for path, shares in results.items():
         print(f"| {path} | " + " | ".join(f"{100 * shares[n]:.1f} %" for n in names) + " |")
     if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.output.with_suffix(".tmp")
-        tmp.write_text(json.dumps(results, indent=2))
-        tmp.replace(args.output)
+        write_text_atomic(args.output, json.dumps(results, indent=2))
     return 0
 
 

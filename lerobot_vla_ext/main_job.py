@@ -1,14 +1,19 @@
-"""The main job: make MetaWorld demonstrations, train a policy with lerobot-train, evaluate it with
-lerobot-eval in the matching simulator, and print the success rate.
+"""The main job: the three methods trained and evaluated against their bases, side by side, in one command.
 
-Stages write under `--output-dir` and are skipped when already finished, so an interrupted run continues:
-    dataset/            lerobot-vla-data metaworld (scripted experts)
-    train/              lerobot-train --config_path=configs/act_metaworld_cpu.json (resumed with --resume)
-    eval/eval_info.json lerobot-eval --env.type=vla_ext_metaworld at the dataset's resolution and camera
-    summary.json        what was run and the success rates
+    datasets   lerobot-vla-data makers: MetaWorld scripted experts, and MVP's memory-cue task
+    train      lerobot-train of every run with the same data, steps and seed (CPU presets in configs/):
+               PI05 vs GF-VLA vs SWOL-PI05 and MVP K=8 vs K=0 on MetaWorld; MVP K=8 vs K=0 on the memory task
+    eval       lerobot-eval of every checkpoint without perturbation and with each perturbation kind
+               (cosine, sine, cosine+sine observation signals; the per-episode action-frame rotation)
+    report     report.md, success.png (95 % Wilson intervals), training.png (loss, GateFlow's gate, SWOL
+               loss), summary.json
 
-    scripts/main.sh                 # default: 10-20 minutes on a 2-core CPU
-    scripts/main.sh --quick         # a 1-2 minute smoke run of every stage
+Every stage writes under --output-dir and is skipped when finished, so an interrupted run continues from
+the last finished stage: datasets and finished checkpoints are reused, an unfinished training resumes from
+its last checkpoint through `lerobot-train --resume=true`, finished evaluations are kept.
+
+    scripts/main.sh --quick     # every stage at smoke size: under 10 minutes on a 2-core CPU
+    scripts/main.sh             # the full comparison (prints its expected time first)
 """
 
 from __future__ import annotations
@@ -16,23 +21,97 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_vla_ext.data.metaworld import MetaworldMakerConfig, make_metaworld_dataset
 from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.envs.metaworld import resolve_tasks
+from lerobot_vla_ext.io import write_json_atomic
+from lerobot_vla_ext.report import START_MARKER, machine_description, parse_train_log, write_report
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_TRAIN_CONFIG = REPO_ROOT / "configs" / "act_metaworld_cpu.json"
-QUICK = {"episodes_per_task": 2, "steps": 10, "eval_episodes": 1, "eval_episode_length": 10}
+CONFIGS = REPO_ROOT / "configs"
+
+
+@dataclass(frozen=True)
+class Run:
+    """One lerobot-train run: a config of configs/ plus flags, on one of the job's datasets."""
+
+    name: str
+    label: str
+    config: str
+    dataset: str  # "metaworld" | "memory_cue"
+    flags: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One evaluation setting: lerobot-eval flags added to every run's evaluation."""
+
+    name: str
+    label: str
+    flags: tuple[str, ...] = ()
+
+
+MVP_CPU = "mvp_memory_cue_cpu.json"  # MVP's CPU preset (cnn_tiny + llama_mini, DiT 64 x 2)
+RUNS = {
+    run.name: run
+    for run in [
+        Run("pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "metaworld"),
+        Run("gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "metaworld"),
+        Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld"),
+        Run("pi0", "PI0 (base)", "vla_ext_pi0_tiny_cpu.json", "metaworld"),
+        Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld"),
+        Run("mvp_k8", "MVP K=8", MVP_CPU, "metaworld", ("--policy.history_length=8",)),
+        Run("mvp_k0", "MVP K=0 (no memory)", MVP_CPU, "metaworld", ("--policy.history_length=0",)),
+        Run("cue_mvp_k8", "MVP K=8 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=8",)),
+        Run("cue_mvp_k0", "MVP K=0 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=0",)),
+    ]
+}
+DEFAULT_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
+CONDITIONS = {
+    condition.name: condition
+    for condition in [
+        Condition("clean", "no perturbation"),
+        Condition("cosine", "cosine", ("--env.perturbation.kind=cosine",)),
+        Condition("sine", "sine", ("--env.perturbation.kind=sine",)),
+        Condition("cosine_sine", "cosine+sine", ("--env.perturbation.kind=cosine_sine",)),
+        Condition("rotation", "action rotation z +-45", ("--env.action_rotation.mode=z",)),
+    ]
+}
+DATASETS = {
+    "metaworld": {
+        "title": "MetaWorld",
+        "description": "Scripted-expert demonstrations made locally (`lerobot-vla-data metaworld`), evaluated with "
+        "`lerobot-eval --env.type=vla_ext_metaworld` at the dataset's resolution.",
+    },
+    "memory_cue": {
+        "title": "Memory cue task",
+        "description": "MVP's memory-dependent task (`lerobot-vla-data memory_cue`, `--env.type=vla_ext_memory_cue`): "
+        "the goal is shown for the first steps only, so a Markovian policy can do no better than guessing.",
+    },
+}
+MODES = {
+    "quick": dict(tasks="reach-v3", episodes_per_task=4, steps=20, cue_episodes=20, cue_steps=20,
+                  eval_episodes=2, eval_episode_length=30),
+    "full": dict(tasks="reach-v3,push-v3,button-press-v3", episodes_per_task=30, steps=3000, cue_episodes=200,
+                 cue_steps=1500, eval_episodes=20, eval_episode_length=150),
+}  # fmt: skip
+CUE_IMAGE_SIZE = 32  # the memory-cue env's default resolution, which its evaluation uses
+
+# Rates measured on a 2-core CPU (the quick run of docs/results/main_quick): seconds per training step at the
+# configs' batch size 16, per evaluated env step (inference included), per expert episode, and per process start.
+SECONDS = {"train_step": {"pi05": 0.25, "gf_vla": 0.3, "swol_pi05": 0.35, "pi0": 0.25, "swol_pi0": 0.35,
+                          "mvp": 0.25}, "eval_step": 0.05, "expert_episode": 2.5, "process": 15.0}  # fmt: skip
 
 
 def _cli(name: str) -> str:
-    """The console script `name` of this Python environment (lerobot-train, lerobot-eval)."""
+    """The console script `name` of this Python environment (lerobot-train, ...)."""
     beside = Path(sys.executable).with_name(name)
     found = str(beside) if beside.exists() else shutil.which(name)
     if found is None:
@@ -40,149 +119,306 @@ def _cli(name: str) -> str:
     return found
 
 
-def _run(command: list[str], log_path: Path) -> None:
-    print(f"$ {' '.join(command)}\n  (log: {log_path})", flush=True)
-    env = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", **os.environ}
+# Off-screen rendering and no hub or wandb, unless the caller's environment says otherwise.
+ENV_DEFAULTS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+
+
+def _run(command: list[str], log_path: Path, progress: str = "", capture: bool = True) -> None:
+    """Run `command` with its output appended to `log_path` (or shown, capture=False); raise with the log's
+    tail if it fails. While it runs, the last logged training step is printed every 30 s (`progress`)."""
+    print(f"    $ {shlex.join(command)}\n      log: {log_path}", flush=True)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
-        process = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
+        output = {"stdout": log, "stderr": subprocess.STDOUT} if capture else {}
+        process = subprocess.Popen(command, **output)
+        last_report = time.monotonic()
+        while process.poll() is None:
+            time.sleep(1)
+            if progress and time.monotonic() - last_report > 30:
+                last_report = time.monotonic()
+                lines = [line for line in log_path.read_text(errors="replace").splitlines() if " step:" in line]
+                if lines:
+                    fields = " ".join(f for f in lines[-1].split() if f.startswith(("step:", "loss:")))
+                    print(f"      {progress}: {fields}", flush=True)
     if process.returncode != 0:
-        tail = "".join(log_path.read_text().splitlines(keepends=True)[-30:])
-        raise RuntimeError(
-            f"{command[0]} failed with exit code {process.returncode}; last lines of {log_path}:\n{tail}"
-        )
+        tail = "".join(log_path.read_text(errors="replace").splitlines(keepends=True)[-30:])
+        raise RuntimeError(f"{command[0]} failed with exit code {process.returncode}; end of {log_path}:\n{tail}")
 
 
-def make_dataset_stage(args: argparse.Namespace, root: Path) -> None:
-    cfg = MetaworldMakerConfig(
-        root=root,
-        tasks=args.tasks,
-        episodes_per_task=args.episodes_per_task,
-        image_height=args.image_size,
-        image_width=args.image_size,
-        seed=args.seed,
-    )
-    if root.exists():
-        made_with = read_maker_record(root)["options"]
-        wanted = {"tasks": args.tasks, "episodes_per_task": args.episodes_per_task, "image_height": args.image_size}
-        if any(made_with[key] != value for key, value in wanted.items()):
-            raise ValueError(
-                f"{root} was made with {made_with}, not {wanted}. Use another --output-dir or delete {root}."
-            )
-        print(f"[dataset] reusing {root}")
-        return
-    print(f"[dataset] {args.episodes_per_task} expert episodes per task for {args.tasks} -> {root}", flush=True)
-    make_metaworld_dataset(cfg)
-    record = read_maker_record(root)
-    for task, stats in record["tasks"].items():
-        print(f"[dataset]   {task}: expert success {stats['successes']}/{stats['attempts']}")
+class MainJob:
+    """The stages of one output directory (see the module docstring)."""
 
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.out = args.output_dir.resolve()
+        self.runs = [RUNS[name] for name in args.runs]
+        self.conditions = [CONDITIONS[name] for name in args.conditions]
+        self.datasets = list(dict.fromkeys(run.dataset for run in self.runs))
+        self.started = time.monotonic()
+        self.stage, self.total = 0, len(self.datasets) + 2 * len(self.runs) + 1
 
-def train_stage(args: argparse.Namespace, dataset_root: Path, train_dir: Path) -> Path:
-    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
-    state = train_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
-    if state.exists() and json.loads(state.read_text())["step"] >= args.steps:
-        print(f"[train] reusing {checkpoint}")
-        return checkpoint
-    if state.exists():
-        print(f"[train] resuming {train_dir}", flush=True)
-        command = [_cli("lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
-    else:
-        if train_dir.exists():
-            shutil.rmtree(train_dir)  # started but never reached its first checkpoint: nothing to resume
-        command = [
-            _cli("lerobot-train"),
-            f"--config_path={args.train_config}",
-            "--dataset.repo_id=local/metaworld",
-            f"--dataset.root={dataset_root}",
-            f"--steps={args.steps}",
-            f"--save_freq={min(args.steps, 1000)}",
-            f"--seed={args.seed}",
-            f"--output_dir={train_dir}",
-        ]
-    _run(command, train_dir.parent / "train.log")
-    return checkpoint
+    # --- progress ------------------------------------------------------------------------------------------
+    def announce(self, what: str) -> None:
+        self.stage += 1
+        elapsed = time.monotonic() - self.started
+        print(f"[{self.stage}/{self.total}] {what}  (elapsed {elapsed / 60:.1f} min)", flush=True)
 
+    def expected_seconds(self) -> float:
+        """A rough wall time from the rates in SECONDS (measured on a 2-core CPU)."""
+        a, rate = self.args, SECONDS
+        n_tasks = len(resolve_tasks(a.tasks))
+        total = 0.0
+        if "metaworld" in self.datasets:
+            total += n_tasks * a.episodes_per_task * rate["expert_episode"] * 1.3  # ~30 % failed attempts
+        for run in self.runs:
+            steps = a.steps if run.dataset == "metaworld" else a.cue_steps
+            family = "mvp" if run.config == MVP_CPU else run.name
+            total += rate["process"] + steps * rate["train_step"][family]
+            episodes = a.eval_episodes * (n_tasks if run.dataset == "metaworld" else 1)
+            length = a.eval_episode_length if run.dataset == "metaworld" else 40
+            total += rate["process"] + len(self.conditions) * (3 + episodes * length * rate["eval_step"])
+        return total
 
-def eval_stage(args: argparse.Namespace, checkpoint: Path, eval_dir: Path) -> dict:
-    info_path = eval_dir / "eval_info.json"
-    if not info_path.exists():
-        if eval_dir.exists():
-            shutil.rmtree(eval_dir)
-        command = [
-            _cli("lerobot-eval"),
+    # --- stages --------------------------------------------------------------------------------------------
+    def dataset_root(self, dataset: str) -> Path:
+        return self.out / "datasets" / dataset
+
+    def make_dataset(self, dataset: str) -> dict:
+        a, root = self.args, self.dataset_root(dataset)
+        self.announce(f"dataset {dataset} -> {root}")
+        if dataset == "metaworld":
+            from lerobot_vla_ext.data.metaworld import MetaworldMakerConfig, make_metaworld_dataset
+
+            wanted = {"tasks": a.tasks, "episodes_per_task": a.episodes_per_task, "image_height": a.image_size,
+                      "image_width": a.image_size, "seed": a.seed}  # fmt: skip
+
+            def make():
+                make_metaworld_dataset(MetaworldMakerConfig(root=root, **wanted))
+        else:
+            from lerobot_vla_ext.data.memory_cue import MemoryCueMakerConfig, make_memory_cue_dataset
+
+            wanted = {"episodes": a.cue_episodes, "image_size": CUE_IMAGE_SIZE, "seed": a.seed}
+
+            def make():
+                make_memory_cue_dataset(MemoryCueMakerConfig(root=root, **wanted))
+
+        if root.exists():
+            made_with = read_maker_record(root)["options"]
+            if any(made_with[key] != value for key, value in wanted.items()):
+                raise ValueError(
+                    f"{root} was made with {made_with}, not {wanted}. Use another --output-dir or delete {root}."
+                )
+            print(f"    reusing {root}", flush=True)
+        else:
+            started = time.monotonic()
+            make()
+            print(f"    made in {time.monotonic() - started:.0f} s", flush=True)
+        record = read_maker_record(root)
+        for task, stats in record.get("tasks", {}).items():
+            print(f"    {task}: expert success {stats['successes']}/{stats['attempts']}", flush=True)
+        return record
+
+    def run_dir(self, run: Run) -> Path:
+        return self.out / "train" / run.name
+
+    def steps(self, run: Run) -> int:
+        return self.args.steps if run.dataset == "metaworld" else self.args.cue_steps
+
+    def train(self, run: Run) -> Path:
+        """lerobot-train of `run` (resumed when it has a checkpoint); its last checkpoint's pretrained_model."""
+        a, train_dir, steps = self.args, self.run_dir(run) / "output", self.steps(run)
+        log, record = self.run_dir(run) / "train.log", self.run_dir(run) / "train_stage.json"
+        last = train_dir / "checkpoints" / "last"
+        self.announce(f"train {run.name} ({run.label}), {steps} steps")
+        state = last / "training_state" / "training_step.json"
+        done = json.loads(state.read_text())["step"] if state.exists() else 0
+        if done >= steps:
+            print(f"    reusing {last / 'pretrained_model'}", flush=True)
+            return last / "pretrained_model"
+        log_freq = max(1, steps // 50)
+        if done:
+            print(f"    resuming from step {done} (lerobot-train --resume=true)", flush=True)
+            command = [_cli("lerobot-train"), f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
+                       "--resume=true"]  # fmt: skip
+        else:
+            if self.run_dir(run).exists():  # started but never reached its first checkpoint: nothing to resume
+                shutil.rmtree(self.run_dir(run))
+            command = [
+                _cli("lerobot-train"),
+                f"--config_path={CONFIGS / run.config}",
+                *run.flags,
+                f"--dataset.repo_id=local/{run.dataset}",
+                f"--dataset.root={self.dataset_root(run.dataset)}",
+                f"--steps={steps}",
+                f"--save_freq={min(steps, a.save_freq or max(1, steps // 4))}",
+                f"--log_freq={log_freq}",
+                f"--seed={a.seed}",
+                "--wandb.enable=false",
+                f"--output_dir={train_dir}",
+            ]
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a") as handle:
+            handle.write(START_MARKER.format(step=done, log_freq=log_freq) + "\n")
+        started = time.monotonic()
+        _run(command, log, progress=f"train {run.name}")
+        previous = json.loads(record.read_text())["wall_s"] if record.exists() else 0.0
+        write_json_atomic(record, {"steps": steps, "wall_s": previous + time.monotonic() - started})
+        return last / "pretrained_model"
+
+    def eval_args(self, run: Run, checkpoint: Path, condition: Condition) -> list[str]:
+        a = self.args
+        if run.dataset == "metaworld":
+            size = a.image_size
+            env = ["--env.type=vla_ext_metaworld", f"--env.task={a.tasks}", f"--env.observation_height={size}",
+                   f"--env.observation_width={size}", f"--env.episode_length={a.eval_episode_length}"]  # fmt: skip
+        else:
+            env = ["--env.type=vla_ext_memory_cue", f"--env.observation_height={CUE_IMAGE_SIZE}",
+                   f"--env.observation_width={CUE_IMAGE_SIZE}"]  # fmt: skip
+        return [
             f"--policy.path={checkpoint}",
             "--policy.device=cpu",
-            "--env.type=vla_ext_metaworld",
-            f"--env.task={args.tasks}",
-            f"--env.observation_height={args.image_size}",
-            f"--env.observation_width={args.image_size}",
-            f"--env.episode_length={args.eval_episode_length}",
-            f"--eval.n_episodes={args.eval_episodes}",
-            f"--eval.batch_size={min(args.eval_episodes, 5)}",
-            f"--seed={args.seed + 1000}",  # eval scenes differ from the training episodes' seeds
-            f"--output_dir={eval_dir}",
+            *env,
+            *condition.flags,
+            f"--eval.n_episodes={a.eval_episodes}",
+            f"--eval.batch_size={min(a.eval_episodes, 5)}",
+            "--eval.use_async_envs=false",  # subprocess envs cost ~8 s to start; a few small envs step faster inline
+            f"--seed={a.seed + 1000}",  # eval scenes differ from the training episodes' seeds
         ]
-        _run(command, eval_dir.parent / "eval.log")
-    return json.loads(info_path.read_text())
+
+    def evaluate(self, run: Run, checkpoint: Path) -> dict[str, dict]:
+        """Every condition's lerobot-eval of `run` (one process, `lerobot_vla_ext.eval_batch`); results."""
+        self.announce(f"eval {run.name}: {', '.join(c.name for c in self.conditions)}")
+        eval_dir = self.run_dir(run) / "eval"
+        entries = [
+            {"args": self.eval_args(run, checkpoint, c), "output_dir": str(eval_dir / c.name),
+             "log": str(eval_dir / f"{c.name}.log")}
+            for c in self.conditions
+        ]  # fmt: skip
+        pending = [e for e in entries if not (Path(e["output_dir"]) / "result.json").exists()]
+        if pending:
+            spec = write_json_atomic(eval_dir / "spec.json", pending)
+            _run([sys.executable, "-m", "lerobot_vla_ext.eval_batch", str(spec)], eval_dir / "eval_batch.log")
+        results = {}
+        for condition in self.conditions:
+            info = json.loads((eval_dir / condition.name / "result.json").read_text())
+            successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
+            results[condition.name] = {"successes": sum(successes), "episodes": len(successes)}
+            print(f"    {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
+                  f"({sum(successes)}/{len(successes)})", flush=True)  # fmt: skip
+        return results
+
+    def summary(self, results: dict, makers: dict, invocation_s: float) -> dict:
+        a = self.args
+        runs = []
+        for run in self.runs:
+            record = self.run_dir(run) / "train_stage.json"
+            runs.append({
+                "name": run.name, "label": run.label, "dataset": run.dataset, "config": f"configs/{run.config}",
+                "flags": list(run.flags), "steps": self.steps(run),
+                "train_wall_s": json.loads(record.read_text())["wall_s"] if record.exists() else None,
+            })  # fmt: skip
+        settings = {key: getattr(a, key) for key in MODES["full"]} | {"image_size": a.image_size, "seed": a.seed}
+        expert = {d: record.get("tasks", {"all": {"episodes": len(record.get("episodes", []))}})
+                  for d, record in makers.items()}  # fmt: skip
+        return {
+            "title": "Main job: GF-VLA, SWOL and MVP against their bases",
+            "mode": a.mode,
+            "command": shlex.join(["lerobot-vla-main", *a.argv]),
+            "wall_s": invocation_s,
+            "machine": machine_description(),
+            "settings": settings | {"expert": expert},
+            "datasets": {d: DATASETS[d] for d in self.datasets},
+            "runs": runs,
+            "conditions": [{"name": c.name, "label": c.label, "flags": list(c.flags)} for c in self.conditions],
+            "results": results,
+            "curves": {run.name: parse_train_log(self.run_dir(run) / "train.log") for run in self.runs},
+            "notes": NOTES[a.mode],
+        }
+
+    def __call__(self) -> Path:
+        expected = self.expected_seconds()
+        print(f"Main job ({self.args.mode} mode) -> {self.out}\n"
+              f"Expected wall time: about {expected / 60:.0f} min on a 2-core CPU (from rates measured there; "
+              f"stages already finished are skipped).", flush=True)  # fmt: skip
+        self.out.mkdir(parents=True, exist_ok=True)
+        makers = {dataset: self.make_dataset(dataset) for dataset in self.datasets}
+        checkpoints = {run.name: self.train(run) for run in self.runs}
+        results = {run.name: self.evaluate(run, checkpoints[run.name]) for run in self.runs}
+        self.announce("report")
+        summary = self.summary(results, makers, time.monotonic() - self.started)
+        write_json_atomic(self.out / "summary.json", summary)
+        report = write_report(self.out, summary)
+        print(f"Report: {report} (wall time {summary['wall_s'] / 60:.1f} min)", flush=True)
+        return report
 
 
-def main(argv: list[str] | None = None) -> int:
+NOTES = {
+    "quick": [
+        "Quick mode checks that every stage runs: 20 training steps and 2 evaluation episodes per condition "
+        "cannot separate the methods, and its success rates say nothing about them. Use the full mode (or "
+        "larger --steps / --eval-episodes) for a comparison.",
+    ],
+    "full": [
+        "Tiny CPU presets (configs/*_tiny_cpu.json, configs/mvp_memory_cue_cpu.json) trained from scratch: these "
+        "numbers compare the methods at this scale only, not the papers' pretrained-VLA settings (configs/"
+        "gf_vla_libero.json, configs/swol_pi0_paper.json, configs/mvp_finetune_paper.json).",
+    ],
+}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="lerobot-vla-main", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--output-dir", type=Path, default=Path("outputs/main"), help="Where every stage writes.")
-    parser.add_argument("--tasks", default="button-press-v3", help="MetaWorld task(s) or group (default: %(default)s).")
+    parser.add_argument("--quick", action="store_true", help=f"Smoke-size run of every stage: {MODES['quick']}.")
     parser.add_argument(
-        "--episodes-per-task", type=int, default=30, help="Expert episodes per task (default: %(default)s)."
+        "--output-dir", type=Path, default=None, help="Default: outputs/main (quick: outputs/main-quick)."
     )
     parser.add_argument(
-        "--image-size", type=int, default=64, help="Square image size in pixels (default: %(default)s)."
+        "--runs", default=",".join(DEFAULT_RUNS), help=f"Comma list of {sorted(RUNS)} (default: %(default)s)."
     )
-    parser.add_argument("--steps", type=int, default=2500, help="Training steps (default: %(default)s).")
-    parser.add_argument("--eval-episodes", type=int, default=10, help="Eval episodes per task (default: %(default)s).")
-    parser.add_argument("--eval-episode-length", type=int, default=200, help="Eval step limit (default: %(default)s).")
+    parser.add_argument(
+        "--conditions", default=",".join(CONDITIONS), help="Comma list of evaluation conditions (default: %(default)s)."
+    )
+    parser.add_argument("--tasks", help=f"MetaWorld task(s) or group (full: {MODES['full']['tasks']}).")
+    parser.add_argument("--episodes-per-task", type=int, help="MetaWorld expert episodes per task.")
+    parser.add_argument(
+        "--image-size", type=int, default=64, help="MetaWorld square image size (default: %(default)s)."
+    )
+    parser.add_argument("--steps", type=int, help="Training steps of the MetaWorld runs.")
+    parser.add_argument("--cue-episodes", type=int, help="Memory-task expert episodes.")
+    parser.add_argument("--cue-steps", type=int, help="Training steps of the memory-task runs.")
+    parser.add_argument("--eval-episodes", type=int, help="lerobot-eval episodes per task and condition.")
+    parser.add_argument("--eval-episode-length", type=int, help="MetaWorld evaluation step limit.")
+    parser.add_argument("--save-freq", type=int, default=0, help="Checkpoint interval (default: steps / 4).")
     parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
-    parser.add_argument("--train-config", type=Path, default=DEFAULT_TRAIN_CONFIG, help="lerobot-train config file.")
-    parser.add_argument("--quick", action="store_true", help=f"Smoke run of every stage: {QUICK}.")
     args = parser.parse_args(argv)
-    if args.quick:
-        vars(args).update(QUICK)
-        if args.output_dir == Path("outputs/main"):
-            args.output_dir = Path("outputs/main-quick")
-    for name in ("episodes_per_task", "steps", "eval_episodes", "eval_episode_length"):
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args.mode = "quick" if args.quick else "full"
+    for key, value in MODES[args.mode].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.output_dir is None:
+        args.output_dir = Path("outputs/main-quick" if args.quick else "outputs/main")
+    for name, valid in (("runs", RUNS), ("conditions", CONDITIONS)):
+        chosen = [item for item in getattr(args, name).split(",") if item]
+        unknown = [item for item in chosen if item not in valid]
+        if unknown or not chosen:
+            parser.error(f"--{name} got {getattr(args, name)!r}; choose from {sorted(valid)}.")
+        setattr(args, name, chosen)
+    for name in ("episodes_per_task", "steps", "cue_episodes", "cue_steps", "eval_episodes", "eval_episode_length"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.image_size < 16 or args.save_freq < 0:
+        parser.error(f"--image-size must be >= 16 and --save-freq >= 0; got {args.image_size}, {args.save_freq}")
+    return args
 
-    started = time.perf_counter()
-    out = args.output_dir.resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    make_dataset_stage(args, out / "dataset")
-    checkpoint = train_stage(args, out / "dataset", out / "train")
-    info = eval_stage(args, checkpoint, out / "eval")
 
-    task_names = resolve_tasks(args.tasks)
-    per_task = {
-        task_names[entry["task_id"]]: 100.0 * sum(entry["metrics"]["successes"]) / len(entry["metrics"]["successes"])
-        for entry in info["per_task"]
-    }
-    overall = info["overall"]
-    summary = {
-        "tasks": args.tasks,
-        "policy": str(args.train_config),
-        "steps": args.steps,
-        "eval_episodes": overall["n_episodes"],
-        "success_rate_pct": overall["pc_success"],
-        "per_task_success_rate_pct": per_task,
-        "checkpoint": str(checkpoint),
-        "wall_s": round(time.perf_counter() - started, 1),
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    for task, rate in per_task.items():
-        print(f"  {task}: {rate:.1f}%")
-    print(
-        f"\nSuccess rate ({overall['n_episodes']} lerobot-eval episodes on {args.tasks}): {overall['pc_success']:.1f}%"
-    )
-    print(f"Summary: {out / 'summary.json'}")
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    for key, value in ENV_DEFAULTS.items():  # before the dataset makers import MuJoCo; inherited by every stage
+        os.environ.setdefault(key, value)
+    MainJob(args)()
     return 0
 
 

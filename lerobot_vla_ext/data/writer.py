@@ -17,6 +17,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from lerobot_vla_ext.io import write_json_atomic
+
 MAKER_RECORD = Path("meta") / "vla_ext_maker.json"
 
 
@@ -69,12 +71,7 @@ def staged_dataset(root: str | Path, overwrite: bool, record: dict[str, Any], **
 
 def write_maker_record(dataset_root: Path, record: dict[str, Any]) -> Path:
     """Write `record` as JSON to `<dataset_root>/meta/vla_ext_maker.json` (atomically)."""
-    path = Path(dataset_root) / MAKER_RECORD
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2, default=str))
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(Path(dataset_root) / MAKER_RECORD, record)
 
 
 def read_maker_record(dataset_root: str | Path) -> dict[str, Any]:

@@ -1,0 +1,218 @@
+"""The main job's report: training curves read from lerobot-train's log, success rates with confidence
+intervals, Markdown plus PNG plots (`write_report`)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import re
+import time
+from pathlib import Path
+
+from lerobot_vla_ext.io import write_text_atomic
+
+# A line the main job writes into a run's train.log before each lerobot-train launch: where the step count of
+# the lines that follow starts (0, or the checkpoint step a --resume continues from) and the log interval.
+START_MARKER = "[lerobot-vla-main] lerobot-train from step {step}, log_freq {log_freq}"
+_START = re.compile(r"\[lerobot-vla-main\] lerobot-train from step (\d+), log_freq (\d+)")
+_METRIC = re.compile(r"([\w/]+):(-?[\d.]+(?:e[-+]?\d+)?)(?=\s|$)")
+_UNITS = {"K": 1e3, "M": 1e6, "B": 1e9}
+
+
+def machine_description() -> str:
+    """Host, CPU count, GPU (or none) and torch version, for reports and benchmarks."""
+    import torch
+
+    device = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU used"
+    return (
+        f"{platform.node()} ({platform.machine()}, {os.cpu_count()} CPU cores, {device}), "
+        f"torch {torch.__version__}, {time.strftime('%Y-%m-%d')}"
+    )
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % by default); (0, 1) when n = 0."""
+    if not 0 <= successes <= n:
+        raise ValueError(f"Need 0 <= successes <= n. Got successes={successes}, n={n}.")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    center = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, center - half), min(1.0, center + half)
+
+
+def _matches_step(formatted: str, step: int) -> bool:
+    """Whether LeRobot's `format_big_number(step)` (e.g. "750", "2K") can be `step`."""
+    unit = _UNITS.get(formatted[-1:], 1)
+    value = float(formatted[:-1] if unit != 1 else formatted)
+    return abs(step / unit - value) <= 0.5 + 1e-9
+
+
+def parse_train_log(path: str | Path) -> list[dict[str, float]]:
+    """Every logged training step of a run's train.log: {"step": ..., "loss": ..., <policy metrics>}.
+
+    LeRobot logs the averages of the last `log_freq` steps at each multiple of log_freq, with the step rounded
+    ("2K"); the exact step comes from the main job's start markers, and each line's rounded step is checked
+    against it. A resumed run's lines replace those of the interrupted one from the resume step on.
+    """
+    records: list[dict[str, float]] = []
+    step = log_freq = None
+    for line in Path(path).read_text(errors="replace").splitlines():
+        start = _START.search(line)
+        if start:
+            step, log_freq = int(start.group(1)), int(start.group(2))
+            step -= step % log_freq  # the first line comes at the next multiple of log_freq
+            records = [r for r in records if r["step"] <= step]
+            continue
+        if " step:" not in line or " loss:" not in line or step is None:
+            continue
+        step += log_freq
+        formatted = line.split(" step:", 1)[1].split(" ", 1)[0]
+        if not _matches_step(formatted, step):
+            raise ValueError(f"{path}: a line logs step {formatted!r}, expected step {step}: {line.strip()}")
+        values = {key: float(value) for key, value in _METRIC.findall(line.split(" step:", 1)[1])}
+        for key in ("smpl", "ep", "epch"):
+            values.pop(key, None)
+        records.append({"step": float(step), **values})
+    return records
+
+
+def _cell(result: dict | None) -> str:
+    if result is None:
+        return "-"
+    k, n = result["successes"], result["episodes"]
+    lo, hi = wilson_interval(k, n)
+    return f"{100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] ({k}/{n})"
+
+
+def _success_plot(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    groups = list(dict.fromkeys(run["dataset"] for run in summary["runs"]))
+    conditions = summary["conditions"]
+    fig, axes = plt.subplots(1, len(groups), figsize=(6.5 * len(groups), 4), squeeze=False)
+    for ax, group in zip(axes[0], groups, strict=True):
+        runs = [run for run in summary["runs"] if run["dataset"] == group]
+        width = 0.8 / len(runs)
+        for i, run in enumerate(runs):
+            rates, low, high = [], [], []
+            for condition in conditions:
+                result = summary["results"].get(run["name"], {}).get(condition["name"])
+                k, n = (result["successes"], result["episodes"]) if result else (0, 0)
+                lo, hi = wilson_interval(k, n)
+                rate = k / n if n else float("nan")
+                rates.append(100 * rate)
+                low.append(100 * max(0.0, rate - lo) if n else 0)  # max: rounding at k = 0 or k = n
+                high.append(100 * max(0.0, hi - rate) if n else 0)
+            x = np.arange(len(conditions)) + (i - (len(runs) - 1) / 2) * width
+            ax.bar(x, rates, width, yerr=[low, high], capsize=2, label=run["label"])
+        ax.set_xticks(np.arange(len(conditions)), [c["label"] for c in conditions], rotation=15)
+        ax.set_ylim(0, 105)
+        ax.set_ylabel("success rate (%), 95 % Wilson CI")
+        ax.set_title(summary["datasets"][group]["title"])
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _training_plot(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = summary["curves"]
+    labels = {run["name"]: run["label"] for run in summary["runs"]}
+    fig, (loss_ax, gate_ax, swol_ax) = plt.subplots(1, 3, figsize=(17, 4))
+    for name, records in curves.items():
+        if records:
+            loss_ax.plot([r["step"] for r in records], [r["loss"] for r in records], label=labels.get(name, name))
+        gated = [r for r in records if "gateflow/gate_mean" in r]
+        if gated:
+            steps = [r["step"] for r in gated]
+            gate_ax.plot(steps, [r["gateflow/gate_mean"] for r in gated], label=f"{labels[name]}: gate mean")
+            if "gateflow/gate_min" in gated[0]:
+                gate_ax.fill_between(
+                    steps, [r["gateflow/gate_min"] for r in gated], [r["gateflow/gate_max"] for r in gated], alpha=0.2
+                )
+        swol = [r for r in records if "swol_loss" in r]
+        if swol:
+            steps = [r["step"] for r in swol]
+            swol_ax.plot(steps, [r["swol_loss"] for r in swol], label=f"{labels[name]}: SWOL loss (eq. 4)")
+            swol_ax.plot(steps, [r["base_loss"] for r in swol], "--", label=f"{labels[name]}: base (flow) loss")
+    loss_ax.set(title="training loss (mean over each log interval)", xlabel="step", yscale="log")
+    gate_ax.set(title="GateFlow gate g = exp(-W/tau) (band: min-max)", xlabel="step")
+    swol_ax.set(title="SWOL auxiliary loss", xlabel="step", yscale="log")
+    for ax in (loss_ax, gate_ax, swol_ax):
+        if ax.lines:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(out_dir: str | Path, summary: dict) -> Path:
+    """report.md, success.png and training.png in `out_dir` from the main job's summary; the report's path.
+
+    summary: {"title", "mode", "wall_s", "machine", "settings": {..}, "datasets": {name: {"title", ...}},
+    "runs": [{"name", "label", "dataset", "config", "flags", "steps"}], "conditions": [{"name", "label",
+    "flags"}], "results": {run: {condition: {"successes", "episodes"}}}, "curves": {run: [records]}}.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _success_plot(summary, out_dir / "success.png")
+    _training_plot(summary, out_dir / "training.png")
+    conditions = summary["conditions"]
+    lines = [
+        f"# {summary['title']}",
+        "",
+        f"Mode `{summary['mode']}`, wall time {summary['wall_s'] / 60:.1f} min on {summary['machine']}.",
+        f"Command: `{summary['command']}`",
+        "",
+        "## Success rate",
+        "",
+        "lerobot-eval success rate, 95 % Wilson interval and episodes. Every run of a dataset was trained with "
+        "the same data, steps and seed; every evaluation of a condition used the same env seeds.",
+        "",
+    ]
+    for group, info in summary["datasets"].items():
+        runs = [run for run in summary["runs"] if run["dataset"] == group]
+        if not runs:
+            continue
+        lines += [f"### {info['title']}", "", info["description"], ""]
+        lines.append("| run | " + " | ".join(c["label"] for c in conditions) + " |")
+        lines.append("|---|" + "---:|" * len(conditions))
+        for run in runs:
+            results = summary["results"].get(run["name"], {})
+            lines.append(f"| {run['label']} | " + " | ".join(_cell(results.get(c["name"])) for c in conditions) + " |")
+        lines.append("")
+    lines += ["![success rates](success.png)", "", "## Training", ""]
+    lines += ["| run | dataset | steps | first logged loss | last logged loss | train wall time |",
+              "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    for run in summary["runs"]:
+        records = summary["curves"].get(run["name"], [])
+        first, last = (f"{records[0]['loss']:.4f}", f"{records[-1]['loss']:.4f}") if records else ("-", "-")
+        wall = run.get("train_wall_s")
+        wall_text = f"{wall:.0f} s" if wall is not None else "-"
+        lines.append(f"| {run['label']} | {run['dataset']} | {run['steps']} | {first} | {last} | {wall_text} |")
+    lines += ["", "![training curves](training.png)", "", "## Conditions", ""]
+    for condition in conditions:
+        flags = " ".join(condition["flags"]) or "(no perturbation)"
+        lines.append(f"- **{condition['label']}**: `{flags}`")
+    lines += ["", "## Runs", ""]
+    for run in summary["runs"]:
+        command = " ".join([f"--config_path={run['config']}", *run["flags"]])
+        lines.append(f"- **{run['label']}**: `lerobot-train {command}` on the {run['dataset']} data")
+    lines += ["", "## Settings", "", "```json"]
+    lines += [json.dumps(summary["settings"], indent=2), "```", ""]
+    if summary.get("notes"):
+        lines += ["## Notes", "", *summary["notes"], ""]
+    return write_text_atomic(out_dir / "report.md", "\n".join(lines))

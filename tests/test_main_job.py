@@ -1,0 +1,121 @@
+"""The main job: its report helpers, and an interrupted run that continues from the last finished stage."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+from conftest import BIN
+from lerobot.utils.utils import format_big_number
+from scipy.stats import binomtest
+
+from lerobot_vla_ext.main_job import CONDITIONS, RUNS, parse_args
+from lerobot_vla_ext.report import START_MARKER, parse_train_log, wilson_interval, write_report
+
+
+@pytest.mark.parametrize(("k", "n"), [(0, 2), (1, 2), (3, 10), (10, 10), (17, 50)])
+def test_wilson_interval_matches_scipy(k, n):
+    reference = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    assert wilson_interval(k, n) == pytest.approx((reference.low, reference.high), abs=1e-9)
+
+
+def _lerobot_line(step: int, loss: float) -> str:
+    """A training log line as LeRobot 0.6.1's MetricsTracker prints it."""
+    return (f"INFO 2026-12-13 10:00:00 ot_train.py:641 step:{format_big_number(step)} "
+            f"smpl:{format_big_number(8 * step)} ep:0 epch:0.50 loss:{loss:.3f} grdn:1.2 lr:3.0e-04 updt_s:0.2 "
+            "data_s:0.01 gateflow/gate_mean:0.9")  # fmt: skip
+
+
+def test_train_log_steps_follow_the_start_markers(tmp_path):
+    lines = [START_MARKER.format(step=0, log_freq=500)]
+    lines += [_lerobot_line(step, step / 1e4) for step in (500, 1000, 1500, 2000)]  # interrupted after 2000
+    lines += ["Traceback (most recent call last): ...", START_MARKER.format(step=1200, log_freq=500)]
+    lines += [_lerobot_line(step, 1 + step / 1e4) for step in (1500, 2000, 2500)]  # resumed from checkpoint 1200
+    (tmp_path / "train.log").write_text("\n".join(lines) + "\n")
+    records = parse_train_log(tmp_path / "train.log")
+    assert [r["step"] for r in records] == [500, 1000, 1500, 2000, 2500]
+    assert [r["loss"] for r in records] == [0.05, 0.1, 1.15, 1.2, 1.25]  # the resumed run's lines replace the old
+    assert records[0]["gateflow/gate_mean"] == 0.9 and "smpl" not in records[0]
+
+
+def test_train_log_that_does_not_continue_at_the_marker_step_is_an_error(tmp_path):
+    lines = [START_MARKER.format(step=40, log_freq=1), _lerobot_line(1, 0.5)]  # restarted at 0, not resumed at 40
+    (tmp_path / "train.log").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match="logs step '1', expected step 41"):
+        parse_train_log(tmp_path / "train.log")
+
+
+def test_report_tables_and_plots(tmp_path):
+    runs = [dict(name=n, label=RUNS[n].label, dataset=RUNS[n].dataset, config=RUNS[n].config, flags=[], steps=4,
+                 train_wall_s=1.0) for n in ("pi05", "gf_vla", "cue_mvp_k8")]  # fmt: skip
+    conditions = [
+        {"name": c, "label": CONDITIONS[c].label, "flags": list(CONDITIONS[c].flags)} for c in ("clean", "sine")
+    ]
+    summary = {
+        "title": "t", "mode": "quick", "wall_s": 60.0, "machine": "m", "command": "c", "settings": {"steps": 4},
+        "datasets": {"metaworld": {"title": "MetaWorld", "description": "d"},
+                     "memory_cue": {"title": "Memory", "description": "d"}},
+        "runs": runs, "conditions": conditions,
+        "results": {"pi05": {"clean": {"successes": 3, "episodes": 10}, "sine": {"successes": 0, "episodes": 10}},
+                    "gf_vla": {"clean": {"successes": 10, "episodes": 10}}},
+        "curves": {"pi05": [{"step": 1.0, "loss": 2.0}],
+                   "gf_vla": [{"step": 1.0, "loss": 1.0, "gateflow/gate_mean": 0.5}], "cue_mvp_k8": []},
+    }  # fmt: skip
+    report = write_report(tmp_path, summary).read_text()
+    assert "| PI05 (base) | 30 % [11, 60] (3/10) | 0 % [0, 28] (0/10) |" in report
+    assert "| GF-VLA | 100 % [72, 100] (10/10) | - |" in report  # a missing evaluation is shown as missing
+    assert "### Memory" in report and (tmp_path / "success.png").stat().st_size > 0
+    assert (tmp_path / "training.png").stat().st_size > 0
+
+
+def test_arguments_are_checked():
+    args = parse_args(["--quick", "--runs=gf_vla,pi05", "--steps=7"])
+    assert args.runs == ["gf_vla", "pi05"] and args.steps == 7 and args.eval_episodes == 2
+    with pytest.raises(SystemExit):
+        parse_args(["--runs=gf_vla,nope"])
+    with pytest.raises(SystemExit):
+        parse_args(["--quick", "--steps=0"])
+
+
+@pytest.mark.slow
+def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
+    out = tmp_path / "main"
+    command = [str(BIN / "lerobot-vla-main"), "--quick", "--runs=gf_vla", "--conditions=clean,cosine",
+               "--steps=40", "--save-freq=2", f"--output-dir={out}"]  # fmt: skip
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    state = out / "train" / "gf_vla" / "output" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    first = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not state.exists() and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.killpg(first.pid, signal.SIGKILL)  # the job and its lerobot-train, mid-training
+    first.wait()
+    interrupted_at = json.loads(state.read_text())["step"]
+    assert 2 <= interrupted_at < 40
+    maker_record = out / "datasets" / "metaworld" / "meta" / "vla_ext_maker.json"
+    made_at = maker_record.stat().st_mtime_ns
+
+    second = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    assert "reusing" in second.stdout.split("train gf_vla")[0]  # the dataset stage
+    assert f"resuming from step {interrupted_at} (lerobot-train --resume=true)" in second.stdout
+    assert maker_record.stat().st_mtime_ns == made_at
+    assert json.loads(state.read_text())["step"] == 40
+    summary = json.loads((out / "summary.json").read_text())
+    # parse_train_log checks each logged step against the markers: the resumed lerobot-train continued at
+    # interrupted_at + 1 (a fresh start would log step 1 there and raise).
+    assert [r["step"] for r in summary["curves"]["gf_vla"]] == list(range(1, 41))
+    assert set(summary["results"]["gf_vla"]) == {"clean", "cosine"}
+    assert summary["results"]["gf_vla"]["clean"]["episodes"] == 2
+
+    results = [out / "train" / "gf_vla" / "eval" / c / "result.json" for c in ("clean", "cosine")]
+    finished_at = [path.stat().st_mtime_ns for path in results]
+    third = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert third.returncode == 0, third.stdout[-3000:]
+    assert "reusing" in third.stdout.split("eval gf_vla")[0].split("train gf_vla")[1]  # the checkpoint
+    assert "lerobot_vla_ext.eval_batch" not in third.stdout  # nothing left to evaluate
+    assert [path.stat().st_mtime_ns for path in results] == finished_at
