@@ -100,14 +100,15 @@ MODES = {
     "quick": dict(tasks="reach-v3", episodes_per_task=4, steps=20, cue_episodes=20, cue_steps=20,
                   eval_episodes=2, eval_episode_length=30),
     "full": dict(tasks="reach-v3,push-v3,button-press-v3", episodes_per_task=30, steps=3000, cue_episodes=200,
-                 cue_steps=1500, eval_episodes=20, eval_episode_length=150),
+                 cue_steps=1500, eval_episodes=10, eval_episode_length=150),
 }  # fmt: skip
 CUE_IMAGE_SIZE = 32  # the memory-cue env's default resolution, which its evaluation uses
 
 # Rates measured on a 2-core CPU (the quick run of docs/results/main_quick): seconds per training step at the
-# configs' batch size 16, per evaluated env step (inference included), per expert episode, and per process start.
-SECONDS = {"train_step": {"pi05": 0.25, "gf_vla": 0.3, "swol_pi05": 0.35, "pi0": 0.25, "swol_pi0": 0.35,
-                          "mvp": 0.25}, "eval_step": 0.05, "expert_episode": 2.5, "process": 15.0}  # fmt: skip
+# configs' batch size 16, per evaluated episode step (inference, rendering and video included), per expert
+# episode, and per process start.
+SECONDS = {"train_step": {"pi05": 0.2, "gf_vla": 0.25, "swol_pi05": 0.3, "pi0": 0.2, "swol_pi0": 0.25, "mvp": 0.2},
+           "eval_step": {"metaworld": 0.06, "memory_cue": 0.01}, "expert_episode": 2.5, "process": 15.0}  # fmt: skip
 
 
 def _cli(name: str) -> str:
@@ -176,7 +177,8 @@ class MainJob:
             total += rate["process"] + steps * rate["train_step"][family]
             episodes = a.eval_episodes * (n_tasks if run.dataset == "metaworld" else 1)
             length = a.eval_episode_length if run.dataset == "metaworld" else 40
-            total += rate["process"] + len(self.conditions) * (3 + episodes * length * rate["eval_step"])
+            per_condition = 3 + episodes * length * rate["eval_step"][run.dataset]
+            total += rate["process"] + len(self.conditions) * per_condition
         return total
 
     # --- stages --------------------------------------------------------------------------------------------

@@ -123,6 +123,13 @@ def resolve_layout(action_layout: str | dict | ActionLayout, field_name: str = "
     return ACTION_LAYOUTS[action_layout]
 
 
+def data_parallel_rank() -> tuple[int, int]:
+    """(rank, world size) of the initialized torch.distributed process group; (0, 1) without one."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
 @ProcessorStepRegistry.register(SO3_STEP_NAME)
 @dataclass
 class SO3AugmentationStep(ProcessorStep):
@@ -147,6 +154,10 @@ class SO3AugmentationStep(ProcessorStep):
     dataset's (unrotated) statistics, as it would map any other action.
 
     The generator state is part of `state_dict`, so a resumed run continues the same rotation sequence.
+    Under data parallelism (an initialized process group of W ranks) every rank draws the rotations of W
+    batches from the same stream and keeps its own block: the generators stay in step (the main process's
+    saved state is every rank's), and the ranks' samples get different rotations, as one process drawing for
+    the global batch would give them.
     """
 
     enabled: bool = True
@@ -180,8 +191,9 @@ class SO3AugmentationStep(ProcessorStep):
             return transition
         action = transition[TransitionKey.ACTION]
         self.layout.check(action.shape[-1])
-        rotation = so3.sample_rotations(action.shape[0], self.mode, self.max_angle_deg, generator=self.generator)
-        rotation = rotation.to(action.device)
+        batch, (rank, world) = action.shape[0], data_parallel_rank()
+        rotation = so3.sample_rotations(world * batch, self.mode, self.max_angle_deg, generator=self.generator)
+        rotation = rotation[rank * batch : (rank + 1) * batch].to(action.device)
         new = dict(transition)
         new[TransitionKey.ACTION] = rotate_actions(action, rotation, self.layout)
         if self.observation_action_keys:

@@ -119,3 +119,15 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     assert "reusing" in third.stdout.split("eval gf_vla")[0].split("train gf_vla")[1]  # the checkpoint
     assert "lerobot_vla_ext.eval_batch" not in third.stdout  # nothing left to evaluate
     assert [path.stat().st_mtime_ns for path in results] == finished_at
+
+
+@pytest.mark.slow
+def test_a_failing_evaluation_fails_the_batch_and_leaves_no_result(tmp_path):
+    entry = {"args": ["--policy.path=/nonexistent/pretrained_model", "--env.type=vla_ext_memory_cue"],
+             "output_dir": str(tmp_path / "clean"), "log": str(tmp_path / "clean.log")}  # fmt: skip
+    (tmp_path / "spec.json").write_text(json.dumps([entry]))
+    command = [str(BIN / "python"), "-m", "lerobot_vla_ext.eval_batch", str(tmp_path / "spec.json")]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert result.returncode != 0
+    assert not (tmp_path / "clean" / "result.json").exists()
+    assert "Traceback" in (tmp_path / "clean.log").read_text()  # the failure is in the entry's log

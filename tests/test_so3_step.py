@@ -12,7 +12,7 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_vla_ext import so3
+from lerobot_vla_ext import so3, transforms
 from lerobot_vla_ext.transforms import (
     ACTION_LAYOUTS,
     SO3_STEP_NAME,
@@ -57,6 +57,21 @@ def test_training_batch_is_rotated_once_per_sample_including_past_actions():
     assert not torch.allclose(rotation[0], rotation[1])
     torch.testing.assert_close(out[TransitionKey.ACTION][..., -1], transition[TransitionKey.ACTION][..., -1])
     assert out[TransitionKey.OBSERVATION][OBS_STATE] is transition[TransitionKey.OBSERVATION][OBS_STATE]
+
+
+def test_data_parallel_ranks_take_their_block_of_one_shared_stream(monkeypatch):
+    """Rank r of W draws W batches of rotations and keeps block r: generators stay in step across ranks and
+    the ranks' samples get the rotations one process would draw for the global batch."""
+    single = SO3AugmentationStep(mode="uniform", seed=3)
+    single(create_transition(observation={}, action=torch.zeros(2 * B, T, A)))
+    ranks = []
+    for rank in range(2):
+        monkeypatch.setattr(transforms, "data_parallel_rank", lambda rank=rank: (rank, 2))
+        step = SO3AugmentationStep(mode="uniform", seed=3)
+        step(_transition())
+        ranks.append(step)
+    torch.testing.assert_close(torch.cat([r.last_rotation for r in ranks]), single.last_rotation)
+    assert torch.equal(ranks[0].generator.get_state(), ranks[1].generator.get_state())
 
 
 def test_z_mode_rotates_about_z_within_the_range():
