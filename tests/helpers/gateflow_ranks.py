@@ -53,6 +53,7 @@ def worker(rank: int, out_dir: str, gather: bool, init_file: str) -> None:
     tensors = {"wasserstein": w.reshape(1)}
     tensors.update({f"grad.{name}": p.grad for name, p in gateflow.named_parameters() if p.grad is not None})
     save_file(tensors, os.path.join(out_dir, f"rank{rank}.safetensors"))
+    dist.barrier()  # neither rank tears its connections down while the other may still be receiving
     dist.destroy_process_group()
 
 
