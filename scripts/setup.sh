@@ -72,7 +72,7 @@ ensure_venv() {
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     log "installing the project and its dependencies into $VENV (first time: several minutes)"
     local pip_log="$VENV/pip-install.log"
-    if ! { "$VENV/bin/python" -m pip install --upgrade pip && "$VENV/bin/python" -m pip install -e "$REPO_ROOT[test]"; } \
+    if ! { "$VENV/bin/python" -m pip install --upgrade pip && "$VENV/bin/python" -m pip install -e "$REPO_ROOT[test,libero]"; } \
         >"$pip_log" 2>&1; then
       tail -n 40 "$pip_log" >&2
       log "pip install failed; the full log is $pip_log"
@@ -85,6 +85,8 @@ ensure_venv() {
 install_apt_packages
 ensure_venv
 export PATH="$VENV/bin:$PATH"
+# LIBERO offline: assets linked where hf-libero looks, its config written (no prompt); idempotent.
+lerobot-vla-libero check >/dev/null || lerobot-vla-libero setup >&2
 # Off-screen MuJoCo rendering on CPU.
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"

@@ -6,7 +6,7 @@ import argparse
 import logging
 import sys
 
-from lerobot_vla_ext.data import memory_cue, metaworld, synthetic
+from lerobot_vla_ext.data import libero, memory_cue, metaworld, synthetic
 from lerobot_vla_ext.data.options import add_dataclass_arguments, dataclass_from_args
 
 # name -> (module whose docstring is the maker's --help text, its options dataclass, its make function, summary)
@@ -22,6 +22,12 @@ MAKERS = {
         memory_cue.MemoryCueMakerConfig,
         memory_cue.make_memory_cue_dataset,
         "The cue-memory task (MVP): which target to reach was shown only at the start.",
+    ),
+    "libero": (
+        libero,
+        libero.LiberoMakerConfig,
+        libero.make_libero_dataset,
+        "Scripted-expert LIBERO-Object pick-and-place demonstrations (needs `lerobot-vla-libero setup`).",
     ),
     "synthetic": (
         synthetic,
