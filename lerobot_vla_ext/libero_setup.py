@@ -182,7 +182,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--force", action="store_true", help="setup: replace a mismatching link or config.")
     args = parser.parse_args(argv)
     if args.command == "setup":
-        setup(force=args.force)
+        try:
+            setup(force=args.force)
+        except (FileExistsError, RuntimeError, subprocess.CalledProcessError) as error:
+            print(f"lerobot-vla-libero setup: error: {error}", file=sys.stderr)
+            return 2
         return 0
     problems = check()
     for problem in problems:

@@ -1,0 +1,165 @@
+"""LIBERO offline: setup (idempotent, no hub, no prompt), envs of every suite, the LIBERO-Object expert,
+the made dataset against the env, and lerobot-eval with a perturbation on LeRobot's LIBERO env."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+
+import numpy as np
+import pytest
+from conftest import BIN, run_cli
+
+from lerobot_vla_ext import libero_setup
+
+# scripts/test.sh installs the `libero` extra and runs `lerobot-vla-libero setup`; without them these tests
+# cannot run, and there they fail rather than skip (VLA_EXT_REQUIRE_LIBERO=1).
+if libero_setup.hf_libero_package() is None and not os.environ.get("VLA_EXT_REQUIRE_LIBERO"):
+    pytest.skip("hf-libero not installed (pip install -e '.[libero]')", allow_module_level=True)
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+IMAGE = 64
+
+
+def _libero_cli(home, *args):
+    env = {**os.environ, "HOME": str(home), "HF_HUB_OFFLINE": "1"}
+    env.pop("LIBERO_CONFIG_PATH", None)
+    return subprocess.run([str(BIN / "lerobot-vla-libero"), *args], env=env, capture_output=True, text=True)
+
+
+def test_setup_in_a_fresh_home_is_idempotent_and_offline(tmp_path):
+    before = _libero_cli(tmp_path, "check")
+    assert before.returncode == 1
+    assert "assets does not exist" in before.stdout and "config.yaml does not exist" in before.stdout
+
+    first = _libero_cli(tmp_path, "setup")
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert "pip install" not in first.stdout  # the extra is installed: nothing to download
+    link, config = tmp_path / ".cache" / "libero" / "assets", tmp_path / ".libero" / "config.yaml"
+    assert link.is_symlink() and link.resolve() == libero_setup.installed_assets().resolve()
+    assert not libero_setup.missing_subdirs(link)
+    written = config.stat().st_mtime_ns
+
+    second = _libero_cli(tmp_path, "setup")
+    assert second.returncode == 0 and "(already)" in second.stdout and "wrote" not in second.stdout
+    assert config.stat().st_mtime_ns == written
+    assert _libero_cli(tmp_path, "check").returncode == 0
+
+
+def test_setup_leaves_a_foreign_assets_folder_alone(tmp_path):
+    (tmp_path / ".cache" / "libero" / "assets").mkdir(parents=True)
+    result = _libero_cli(tmp_path, "setup")
+    assert result.returncode == 2 and "is not a link" in result.stderr and "Traceback" not in result.stderr
+    forced = _libero_cli(tmp_path, "setup", "--force")
+    assert forced.returncode == 2 and "is a folder; not deleting it" in forced.stderr
+    assert (tmp_path / ".cache" / "libero" / "assets").is_dir()
+
+
+def test_setup_replaces_a_dangling_link(tmp_path):
+    link = tmp_path / ".cache" / "libero" / "assets"
+    link.parent.mkdir(parents=True)
+    link.symlink_to(tmp_path / "gone")
+    result = _libero_cli(tmp_path, "setup")
+    assert result.returncode == 0 and "dangling" in result.stdout
+    assert link.resolve() == libero_setup.installed_assets().resolve()
+
+
+def test_import_creates_no_prompt_after_setup(tmp_path):
+    """With the config written, `import libero.libero` neither asks nor rewrites it (stdin closed)."""
+    assert _libero_cli(tmp_path, "setup").returncode == 0
+    env = {**os.environ, "HOME": str(tmp_path)}
+    env.pop("LIBERO_CONFIG_PATH", None)
+    config = tmp_path / ".libero" / "config.yaml"
+    written = config.stat().st_mtime_ns
+    result = subprocess.run([str(BIN / "python"), "-c", "import libero.libero"], env=env, stdin=subprocess.DEVNULL,
+                            capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert config.stat().st_mtime_ns == written
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("suite", SUITES)
+def test_lerobot_libero_env_builds_and_steps_offline(suite):
+    from lerobot.envs.factory import make_env
+
+    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+
+    config = VlaExtLiberoEnvConfig(task=suite, task_ids=[0], observation_height=IMAGE, observation_width=IMAGE)
+    vector_env = make_env(config, n_envs=1, use_async_envs=False)[suite][0]
+    try:
+        observation, _ = vector_env.reset(seed=0)
+        assert observation["pixels"]["image"].shape == (1, IMAGE, IMAGE, 3)
+        assert observation["pixels"]["image2"].shape == (1, IMAGE, IMAGE, 3)
+        _, _, _, _, info = vector_env.step(np.zeros((1, 7), dtype=np.float32))
+        assert not info["is_success"][0]
+    finally:
+        vector_env.close()
+
+
+@pytest.mark.slow
+def test_expert_succeeds_on_most_libero_object_tasks():
+    from lerobot_vla_ext.data.libero import make_env, rollout
+
+    outcomes = {}
+    for task_id in range(10):
+        env = make_env("libero_object", task_id, IMAGE, 400)
+        outcomes[task_id] = rollout(env, init_state=49, max_steps=400)[0]
+        env.close()
+    assert sum(outcomes.values()) >= 8, outcomes
+
+
+@pytest.fixture(scope="module")
+def libero_dataset(tmp_path_factory):
+    from lerobot_vla_ext.data.libero import LiberoMakerConfig, make_libero_dataset
+
+    root = tmp_path_factory.mktemp("libero") / "object"
+    return make_libero_dataset(LiberoMakerConfig(root=root, task_ids="0", episodes_per_task=1, image_size=IMAGE))
+
+
+@pytest.mark.slow
+def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
+    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+    from lerobot.processor.env_processor import LiberoProcessorStep
+
+    from lerobot_vla_ext.data.libero import INIT_STATES_PER_TASK, make_env
+    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+
+    config = VlaExtLiberoEnvConfig(task="libero_object", observation_height=IMAGE, observation_width=IMAGE)
+    policy_features = env_to_policy_features(config)
+    for key, feature in policy_features.items():
+        shape = libero_dataset.meta.features[key]["shape"]
+        expected = feature.shape if key != "observation.state" else (8,)  # the processor's 8-D state
+        assert tuple(shape) in (tuple(expected), tuple(feature.shape[1:]) + (feature.shape[0],)), (key, shape)
+    assert libero_dataset.meta.features["action"]["shape"] == (7,)
+    frame = libero_dataset[0]
+    assert frame["task"] == "pick up the alphabet soup and place it in the basket"
+
+    env = make_env("libero_object", 0, IMAGE, 400)  # the first frame again, processed as lerobot-eval does
+    env.init_state_id = INIT_STATES_PER_TASK - 1
+    observation, _ = env.reset(seed=INIT_STATES_PER_TASK - 1)
+    env.close()
+    batched = {k: ({kk: np.asarray(vv)[None] for kk, vv in v.items()} if isinstance(v, dict) else np.asarray(v)[None])
+               for k, v in observation.items()}  # fmt: skip
+    processed = LiberoProcessorStep().observation(preprocess_observation(batched))
+    for camera in ("image", "image2"):
+        key = f"observation.images.{camera}"
+        np.testing.assert_allclose(frame[key].numpy(), processed[key][0].numpy(), atol=1 / 255 + 1e-6)
+    np.testing.assert_allclose(frame["observation.state"].numpy(), processed["observation.state"][0].numpy(), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_train_on_made_data_then_lerobot_eval_on_libero_with_a_perturbation(libero_dataset, tmp_path):
+    output_dir = tmp_path / "train"
+    run_cli([str(BIN / "lerobot-train"), "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
+             "--policy.dim_model=32", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
+             "--policy.chunk_size=5", "--policy.n_action_steps=5", "--dataset.repo_id=local/libero_object",
+             f"--dataset.root={libero_dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
+             "--save_freq=2", "--wandb.enable=false", f"--output_dir={output_dir}"], cwd=tmp_path)  # fmt: skip
+    checkpoint = output_dir / "checkpoints" / "last" / "pretrained_model"
+    output = run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=vla_ext_libero",
+                      "--env.task=libero_object", "--env.task_ids=[0]", f"--env.observation_height={IMAGE}",
+                      f"--env.observation_width={IMAGE}", "--env.episode_length=5", "--env.perturbation.kind=cosine",
+                      "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
+                      f"--output_dir={tmp_path / 'eval'}"], cwd=tmp_path)  # fmt: skip
+    assert (tmp_path / "eval" / "eval_info.json").exists(), output[-2000:]
+    assert "'perturbation': {" in output and "'kind': 'cosine'" in output
