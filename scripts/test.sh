@@ -6,4 +6,6 @@ source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
 cd "$REPO_ROOT"
 # Tests must never reach the Hugging Face hub: an accidental access fails loudly.
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 TRANSFORMERS_OFFLINE=1 WANDB_MODE=disabled
+# setup.sh installed the `libero` extra and ran `lerobot-vla-libero setup`: LIBERO tests must run, not skip.
+export VLA_EXT_REQUIRE_LIBERO=1
 exec python -m pytest "$@"
