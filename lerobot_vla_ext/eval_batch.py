@@ -6,8 +6,9 @@ SPEC is a JSON list of {"args": [lerobot-eval flags], "output_dir": ..., "log": 
 lerobot-eval's own entry point (`lerobot.scripts.lerobot_eval.main`, what the console script calls) with
 `args` as its command line and its output sent to `log`; importing LeRobot, torch and the simulators once
 instead of once per command saves ~10 s per evaluation on a 2-core CPU. An entry is finished when
-`<output_dir>/result.json` exists (LeRobot's eval_info.json, copied atomically once the run succeeded); finished
-entries are skipped and a partial output_dir is cleared before its run.
+`<output_dir>/result.json` exists (LeRobot's eval_info.json, copied atomically once the run succeeded, after
+`args.json`, the flags it was run with); finished entries are skipped and a partial output_dir is cleared
+before its run.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 from lerobot_vla_ext.io import write_text_atomic
 
 RESULT = "result.json"
+ARGS = "args.json"  # the lerobot-eval flags of the result beside it
 
 
 def run_entry(entry: dict) -> None:
@@ -46,6 +48,7 @@ def run_entry(entry: dict) -> None:
             sys.argv = saved_argv
     info = (output_dir / "eval_info.json").read_text()
     json.loads(info)  # complete JSON, or this entry is not finished
+    write_text_atomic(output_dir / ARGS, json.dumps(entry["args"]))
     write_text_atomic(output_dir / RESULT, info)
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.envs.metaworld import resolve_tasks
+from lerobot_vla_ext.eval_batch import ARGS, RESULT
 from lerobot_vla_ext.io import write_json_atomic
 from lerobot_vla_ext.report import START_MARKER, machine_description, parse_train_log, write_report
 
@@ -234,6 +235,14 @@ class MainJob:
         self.announce(f"train {run.name} ({run.label}), {steps} steps")
         state = last / "training_state" / "training_step.json"
         done = json.loads(state.read_text())["step"] if state.exists() else 0
+        spec_path = self.run_dir(run) / "run_spec.json"
+        spec = {"config": run.config, "flags": list(run.flags), "dataset": str(self.dataset_root(run.dataset)),
+                "steps": steps, "seed": a.seed, "save_freq": a.save_freq}  # fmt: skip
+        if done and json.loads(spec_path.read_text()) != spec:
+            raise ValueError(
+                f"{self.run_dir(run)} was trained with {spec_path.read_text().strip()}, not {spec}. Use another "
+                f"--output-dir or delete {self.run_dir(run)}."
+            )
         if done >= steps:
             print(f"    reusing {last / 'pretrained_model'}", flush=True)
             return last / "pretrained_model"
@@ -245,6 +254,7 @@ class MainJob:
         else:
             if self.run_dir(run).exists():  # started but never reached its first checkpoint: nothing to resume
                 shutil.rmtree(self.run_dir(run))
+            write_json_atomic(spec_path, spec)
             command = [
                 _cli("lerobot-train"),
                 f"--config_path={CONFIGS / run.config}",
@@ -296,13 +306,20 @@ class MainJob:
              "log": str(eval_dir / f"{c.name}.log")}
             for c in self.conditions
         ]  # fmt: skip
-        pending = [e for e in entries if not (Path(e["output_dir"]) / "result.json").exists()]
+        for entry in entries:  # a kept result must come from the same lerobot-eval flags
+            used = Path(entry["output_dir"]) / ARGS
+            if (Path(entry["output_dir"]) / RESULT).exists() and json.loads(used.read_text()) != entry["args"]:
+                raise ValueError(
+                    f"{entry['output_dir']} was evaluated with {json.loads(used.read_text())}, not "
+                    f"{entry['args']}. Use another --output-dir or delete it."
+                )
+        pending = [e for e in entries if not (Path(e["output_dir"]) / RESULT).exists()]
         if pending:
             spec = write_json_atomic(eval_dir / "spec.json", pending)
             _run([sys.executable, "-m", "lerobot_vla_ext.eval_batch", str(spec)], eval_dir / "eval_batch.log")
         results = {}
         for condition in self.conditions:
-            info = json.loads((eval_dir / condition.name / "result.json").read_text())
+            info = json.loads((eval_dir / condition.name / RESULT).read_text())
             successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
             results[condition.name] = {"successes": sum(successes), "episodes": len(successes)}
             print(f"    {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
@@ -420,7 +437,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     for key, value in ENV_DEFAULTS.items():  # before the dataset makers import MuJoCo; inherited by every stage
         os.environ.setdefault(key, value)
-    MainJob(args)()
+    try:
+        MainJob(args)()
+    except (ValueError, RuntimeError, FileNotFoundError) as error:
+        print(f"lerobot-vla-main: error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

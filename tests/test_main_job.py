@@ -120,6 +120,14 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     assert "lerobot_vla_ext.eval_batch" not in third.stdout  # nothing left to evaluate
     assert [path.stat().st_mtime_ns for path in results] == finished_at
 
+    # Finished stages are reused only for the same settings: other steps or eval flags are an error, not a
+    # silent reuse.
+    more_steps = subprocess.run([*command, "--steps=41"], env=env, capture_output=True, text=True, timeout=600)
+    assert more_steps.returncode != 0 and "was trained with" in more_steps.stderr
+    more_episodes = subprocess.run([*command, "--eval-episodes=3"], env=env, capture_output=True, text=True,
+                                   timeout=600)  # fmt: skip
+    assert more_episodes.returncode != 0 and "was evaluated with" in more_episodes.stderr
+
 
 @pytest.mark.slow
 def test_a_failing_evaluation_fails_the_batch_and_leaves_no_result(tmp_path):
