@@ -118,19 +118,17 @@ def libero_dataset(tmp_path_factory):
 
 @pytest.mark.slow
 def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
-    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+    from lerobot.envs.utils import preprocess_observation
     from lerobot.processor.env_processor import LiberoProcessorStep
 
     from lerobot_vla_ext.data.libero import INIT_STATES_PER_TASK, make_env
-    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
 
-    config = VlaExtLiberoEnvConfig(task="libero_object", observation_height=IMAGE, observation_width=IMAGE)
-    policy_features = env_to_policy_features(config)
-    for key, feature in policy_features.items():
-        shape = libero_dataset.meta.features[key]["shape"]
-        expected = feature.shape if key != "observation.state" else (8,)  # the processor's 8-D state
-        assert tuple(shape) in (tuple(expected), tuple(feature.shape[1:]) + (feature.shape[0],)), (key, shape)
-    assert libero_dataset.meta.features["action"]["shape"] == (7,)
+    # The keys and shapes of HuggingFaceVLA/libero, which LeRobot's LIBERO env + LiberoProcessorStep produce.
+    features = libero_dataset.meta.features
+    image = (IMAGE, IMAGE, 3)
+    for key, shape in [("observation.images.image", image), ("observation.images.image2", image),
+                       ("observation.state", (8,)), ("action", (7,))]:  # fmt: skip
+        assert tuple(features[key]["shape"]) == shape, key
     frame = libero_dataset[0]
     assert frame["task"] == "pick up the alphabet soup and place it in the basket"
 
@@ -138,8 +136,11 @@ def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
     env.init_state_id = INIT_STATES_PER_TASK - 1
     observation, _ = env.reset(seed=INIT_STATES_PER_TASK - 1)
     env.close()
-    batched = {k: ({kk: np.asarray(vv)[None] for kk, vv in v.items()} if isinstance(v, dict) else np.asarray(v)[None])
-               for k, v in observation.items()}  # fmt: skip
+
+    def batch(value):  # what a 1-env vector env returns
+        return {k: batch(v) for k, v in value.items()} if isinstance(value, dict) else np.asarray(value)[None]
+
+    batched = batch(observation)
     processed = LiberoProcessorStep().observation(preprocess_observation(batched))
     for camera in ("image", "image2"):
         key = f"observation.images.{camera}"
@@ -151,6 +152,7 @@ def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
 def test_train_on_made_data_then_lerobot_eval_on_libero_with_a_perturbation(libero_dataset, tmp_path):
     output_dir = tmp_path / "train"
     run_cli([str(BIN / "lerobot-train"), "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
+             "--policy.pretrained_backbone_weights=null",
              "--policy.dim_model=32", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
              "--policy.chunk_size=5", "--policy.n_action_steps=5", "--dataset.repo_id=local/libero_object",
              f"--dataset.root={libero_dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
