@@ -70,11 +70,29 @@ RUNS = {
         Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld"),
         Run("mvp_k8", "MVP K=8", MVP_CPU, "metaworld", ("--policy.history_length=8",)),
         Run("mvp_k0", "MVP K=0 (no memory)", MVP_CPU, "metaworld", ("--policy.history_length=0",)),
+        Run("libero_pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "libero_object"),
+        Run("libero_gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "libero_object"),
+        Run(
+            "libero_gf_vla_fixed",
+            "GF-VLA, fixed gate 0.5",
+            "gf_vla_tiny_cpu.json",
+            "libero_object",
+            ("--policy.gate_mode=fixed",),
+        ),
+        Run(
+            "libero_gf_vla_random",
+            "GF-VLA, random gate",
+            "gf_vla_tiny_cpu.json",
+            "libero_object",
+            ("--policy.gate_mode=random",),
+        ),
         Run("cue_mvp_k8", "MVP K=8 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=8",)),
         Run("cue_mvp_k0", "MVP K=0 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=0",)),
     ]
 }
 DEFAULT_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
+# GateFlow's Tables 1-2 at small scale: --runs=libero_pi05,libero_gf_vla,libero_gf_vla_fixed,libero_gf_vla_random
+LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf_vla_random")
 CONDITIONS = {
     condition.name: condition
     for condition in [
@@ -91,25 +109,39 @@ DATASETS = {
         "description": "Scripted-expert demonstrations made locally (`lerobot-vla-data metaworld`), evaluated with "
         "`lerobot-eval --env.type=vla_ext_metaworld` at the dataset's resolution.",
     },
+    "libero_object": {
+        "title": "LIBERO-Object",
+        "description": "Scripted-expert demonstrations made locally (`lerobot-vla-data libero`, initial states "
+        "49, 48, ...), evaluated with `lerobot-eval --env.type=vla_ext_libero --env.task=libero_object` on "
+        "LIBERO's initial states 0, 1, ... (disjoint from the data's).",
+    },
     "memory_cue": {
         "title": "Memory cue task",
         "description": "MVP's memory-dependent task (`lerobot-vla-data memory_cue`, `--env.type=vla_ext_memory_cue`): "
         "the goal is shown for the first steps only, so a Markovian policy can do no better than guessing.",
     },
 }
+# LIBERO-Object tasks of the LIBERO runs: all but 1 (cream cheese), which the scripted expert cannot lift
+# (docs/results/libero_expert.md). 280 steps is LeRobot's episode limit for libero_object.
+LIBERO_TASKS = "0,2,3,4,5,6,7,8,9"
 MODES = {
     "quick": dict(tasks="reach-v3", episodes_per_task=4, steps=20, cue_episodes=20, cue_steps=20,
-                  eval_episodes=2, eval_episode_length=30),
+                  eval_episodes=2, eval_episode_length=30, libero_tasks="0", libero_episodes_per_task=1,
+                  libero_episode_length=30),
     "full": dict(tasks="reach-v3,push-v3,button-press-v3", episodes_per_task=30, steps=3000, cue_episodes=200,
-                 cue_steps=1500, eval_episodes=10, eval_episode_length=150),
+                 cue_steps=1500, eval_episodes=10, eval_episode_length=150, libero_tasks=LIBERO_TASKS,
+                 libero_episodes_per_task=10, libero_episode_length=280),
 }  # fmt: skip
 CUE_IMAGE_SIZE = 32  # the memory-cue env's default resolution, which its evaluation uses
 
 # Rates measured on a 2-core CPU (the quick run of docs/results/main_quick): seconds per training step at the
 # configs' batch size 16, per evaluated episode step (inference, rendering and video included), per expert
 # episode, and per process start.
-SECONDS = {"train_step": {"pi05": 0.2, "gf_vla": 0.25, "swol_pi05": 0.3, "pi0": 0.2, "swol_pi0": 0.25, "mvp": 0.2},
-           "eval_step": {"metaworld": 0.06, "memory_cue": 0.01}, "expert_episode": 2.5, "process": 15.0}  # fmt: skip
+SECONDS = {"train_step": {"pi05": 0.2, "gf_vla": 0.25, "swol_pi05": 0.3, "pi0": 0.2, "swol_pi0": 0.25, "mvp": 0.2,
+                          "libero": 0.5},
+           "eval_step": {"metaworld": 0.06, "memory_cue": 0.01, "libero_object": 0.1},
+           "eval_reset": {"metaworld": 0.0, "memory_cue": 0.0, "libero_object": 12.0},  # LIBERO rebuilds its model
+           "expert_episode": {"metaworld": 2.5, "libero_object": 20.0}, "process": 15.0}  # fmt: skip
 
 
 def _cli(name: str) -> str:
@@ -168,17 +200,20 @@ class MainJob:
     def expected_seconds(self) -> float:
         """A rough wall time from the rates in SECONDS (measured on a 2-core CPU)."""
         a, rate = self.args, SECONDS
-        n_tasks = len(resolve_tasks(a.tasks))
+        n_tasks = {"metaworld": len(resolve_tasks(a.tasks)), "libero_object": len(a.libero_tasks.split(",")),
+                   "memory_cue": 1}  # fmt: skip
+        length = {"metaworld": a.eval_episode_length, "libero_object": a.libero_episode_length, "memory_cue": 40}
         total = 0.0
-        if "metaworld" in self.datasets:
-            total += n_tasks * a.episodes_per_task * rate["expert_episode"] * 1.3  # ~30 % failed attempts
+        if "metaworld" in self.datasets:  # ~30 % failed attempts
+            total += n_tasks["metaworld"] * a.episodes_per_task * rate["expert_episode"]["metaworld"] * 1.3
+        if "libero_object" in self.datasets:
+            total += n_tasks["libero_object"] * a.libero_episodes_per_task * rate["expert_episode"]["libero_object"]
         for run in self.runs:
-            steps = a.steps if run.dataset == "metaworld" else a.cue_steps
-            family = "mvp" if run.config == MVP_CPU else run.name
-            total += rate["process"] + steps * rate["train_step"][family]
-            episodes = a.eval_episodes * (n_tasks if run.dataset == "metaworld" else 1)
-            length = a.eval_episode_length if run.dataset == "metaworld" else 40
-            per_condition = 3 + episodes * length * rate["eval_step"][run.dataset]
+            family = "mvp" if run.config == MVP_CPU else "libero" if run.dataset == "libero_object" else run.name
+            total += rate["process"] + self.steps(run) * rate["train_step"][family]
+            episodes = a.eval_episodes * n_tasks[run.dataset]
+            episode = length[run.dataset] * rate["eval_step"][run.dataset] + rate["eval_reset"][run.dataset]
+            per_condition = 3 + episodes * episode
             total += rate["process"] + len(self.conditions) * per_condition
         return total
 
@@ -197,6 +232,14 @@ class MainJob:
 
             def make():
                 make_metaworld_dataset(MetaworldMakerConfig(root=root, **wanted))
+        elif dataset == "libero_object":
+            from lerobot_vla_ext.data.libero import LiberoMakerConfig, make_libero_dataset
+
+            wanted = {"task_ids": a.libero_tasks, "episodes_per_task": a.libero_episodes_per_task,
+                      "image_size": a.image_size}  # fmt: skip
+
+            def make():
+                make_libero_dataset(LiberoMakerConfig(root=root, **wanted))
         else:
             from lerobot_vla_ext.data.memory_cue import MemoryCueMakerConfig, make_memory_cue_dataset
 
@@ -225,7 +268,7 @@ class MainJob:
         return self.out / "train" / run.name
 
     def steps(self, run: Run) -> int:
-        return self.args.steps if run.dataset == "metaworld" else self.args.cue_steps
+        return self.args.cue_steps if run.dataset == "memory_cue" else self.args.steps
 
     def train(self, run: Run) -> Path:
         """lerobot-train of `run` (resumed when it has a checkpoint); its last checkpoint's pretrained_model."""
@@ -283,6 +326,11 @@ class MainJob:
             size = a.image_size
             env = ["--env.type=vla_ext_metaworld", f"--env.task={a.tasks}", f"--env.observation_height={size}",
                    f"--env.observation_width={size}", f"--env.episode_length={a.eval_episode_length}"]  # fmt: skip
+        elif run.dataset == "libero_object":
+            size = a.image_size
+            env = ["--env.type=vla_ext_libero", "--env.task=libero_object", f"--env.task_ids=[{a.libero_tasks}]",
+                   f"--env.observation_height={size}", f"--env.observation_width={size}",
+                   f"--env.episode_length={a.libero_episode_length}"]  # fmt: skip
         else:
             env = ["--env.type=vla_ext_memory_cue", f"--env.observation_height={CUE_IMAGE_SIZE}",
                    f"--env.observation_width={CUE_IMAGE_SIZE}"]  # fmt: skip
@@ -394,7 +442,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--output-dir", type=Path, default=None, help="Default: outputs/main (quick: outputs/main-quick)."
     )
     parser.add_argument(
-        "--runs", default=",".join(DEFAULT_RUNS), help=f"Comma list of {sorted(RUNS)} (default: %(default)s)."
+        "--runs",
+        default=",".join(DEFAULT_RUNS),
+        help=f"Comma list of {sorted(RUNS)} (default: %(default)s; GateFlow's LIBERO table: {','.join(LIBERO_RUNS)}).",
     )
     parser.add_argument(
         "--conditions", default=",".join(CONDITIONS), help="Comma list of evaluation conditions (default: %(default)s)."
@@ -402,13 +452,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--tasks", help=f"MetaWorld task(s) or group (full: {MODES['full']['tasks']}).")
     parser.add_argument("--episodes-per-task", type=int, help="MetaWorld expert episodes per task.")
     parser.add_argument(
-        "--image-size", type=int, default=64, help="MetaWorld square image size (default: %(default)s)."
+        "--image-size", type=int, default=64, help="MetaWorld and LIBERO square image size (default: %(default)s)."
     )
     parser.add_argument("--steps", type=int, help="Training steps of the MetaWorld runs.")
     parser.add_argument("--cue-episodes", type=int, help="Memory-task expert episodes.")
     parser.add_argument("--cue-steps", type=int, help="Training steps of the memory-task runs.")
     parser.add_argument("--eval-episodes", type=int, help="lerobot-eval episodes per task and condition.")
     parser.add_argument("--eval-episode-length", type=int, help="MetaWorld evaluation step limit.")
+    parser.add_argument("--libero-tasks", help=f"LIBERO-Object task ids of the libero_* runs (full: {LIBERO_TASKS}).")
+    parser.add_argument("--libero-episodes-per-task", type=int, help="LIBERO-Object expert episodes per task.")
+    parser.add_argument("--libero-episode-length", type=int, help="LIBERO evaluation step limit (full: 280).")
     parser.add_argument("--save-freq", type=int, default=0, help="Checkpoint interval (default: steps / 4).")
     parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
     args = parser.parse_args(argv)
@@ -425,7 +478,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if unknown or not chosen:
             parser.error(f"--{name} got {getattr(args, name)!r}; choose from {sorted(valid)}.")
         setattr(args, name, chosen)
-    for name in ("episodes_per_task", "steps", "cue_episodes", "cue_steps", "eval_episodes", "eval_episode_length"):
+    for name in ("episodes_per_task", "steps", "cue_episodes", "cue_steps", "eval_episodes", "eval_episode_length",
+                 "libero_episodes_per_task", "libero_episode_length"):  # fmt: skip
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.image_size < 16 or args.save_freq < 0:

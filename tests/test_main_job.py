@@ -72,6 +72,17 @@ def test_report_tables_and_plots(tmp_path):
     assert (tmp_path / "training.png").stat().st_size > 0
 
 
+def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_path):
+    from lerobot_vla_ext.main_job import LIBERO_RUNS, MainJob
+
+    job = MainJob(parse_args(["--runs=" + ",".join(LIBERO_RUNS), "--libero-tasks=0,2", f"--output-dir={tmp_path}"]))
+    assert job.datasets == ["libero_object"] and job.expected_seconds() > 0
+    flags = job.eval_args(RUNS["libero_gf_vla_random"], tmp_path / "ckpt", CONDITIONS["sine"])
+    assert {"--env.type=vla_ext_libero", "--env.task=libero_object", "--env.task_ids=[0,2]",
+            "--env.episode_length=280", "--env.perturbation.kind=sine"} <= set(flags)  # fmt: skip
+    assert RUNS["libero_gf_vla_random"].flags == ("--policy.gate_mode=random",)
+
+
 def test_arguments_are_checked():
     args = parse_args(["--quick", "--runs=gf_vla,pi05", "--steps=7"])
     assert args.runs == ["gf_vla", "pi05"] and args.steps == 7 and args.eval_episodes == 2
