@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
+from lerobot_vla_ext.data.writer import finish_attempt, image_feature, staged_dataset, task_summary, vector_feature
 
 STATE_NAMES = ["x", "y", "z", "ax", "ay", "az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
@@ -237,23 +237,12 @@ def make_libero_dataset(cfg: LiberoMakerConfig):
                 attempts += 1
                 success, length = rollout(env, init_state, cfg.max_episode_steps, recorder, dataset)
                 entry = {"task_id": task_id, "init_state": init_state, "success": success, "length": length}
-                if success or cfg.keep_failures:
-                    dataset.save_episode()
-                    record["episodes"].append({"episode_index": len(record["episodes"]), **entry})
+                if finish_attempt(dataset, record, entry, keep=success or cfg.keep_failures):
                     kept += 1
                     progress.update(1)
-                else:
-                    dataset.clear_episode_buffer()
-                    record["failed_attempts"].append(entry)
-            outcomes = [e["success"] for e in record["episodes"] + record["failed_attempts"] if e["task_id"] == task_id]
-            record["tasks"][str(task_id)] = {
-                "description": env.task_description,
-                "attempts": attempts,
-                "successes": sum(outcomes),
-                "success_rate": sum(outcomes) / attempts,
-                "seconds": round(time.perf_counter() - started, 2),
-            }
-            logging.info("libero_object task %d: expert success %d/%d", task_id, sum(outcomes), attempts)
+            summary = task_summary(record, "task_id", task_id, env.task_description, started)
+            record["tasks"][str(task_id)] = summary
+            logging.info("libero_object task %d: expert success %d/%d", task_id, summary["successes"], attempts)
             env.close()
         progress.close()
     return LeRobotDataset(cfg.repo_id, root=cfg.root)

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
+from lerobot_vla_ext.data.writer import finish_attempt, image_feature, staged_dataset, task_summary, vector_feature
 from lerobot_vla_ext.envs.metaworld import resolve_tasks, validate_render_options
 
 STATE_NAMES = ["x", "y", "z", "gripper"]
@@ -117,24 +117,12 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
                 attempts += 1
                 success, length = _rollout(env, expert, seed, cfg.max_episode_steps, dataset)
                 entry = {"task": task, "seed": seed, "success": success, "length": length}
-                if success or cfg.keep_failures:
-                    dataset.save_episode()
-                    record["episodes"].append({"episode_index": len(record["episodes"]), **entry})
+                if finish_attempt(dataset, record, entry, keep=success or cfg.keep_failures):
                     kept += 1
                     progress.update(1)
-                else:
-                    dataset.clear_episode_buffer()
-                    record["failed_attempts"].append(entry)
             env.close()
-            outcomes = [e["success"] for e in record["episodes"] + record["failed_attempts"] if e["task"] == task]
-            record["tasks"][task] = {
-                "description": env.task_description,
-                "attempts": attempts,
-                "successes": sum(outcomes),
-                "success_rate": sum(outcomes) / attempts,
-                "seconds": round(time.perf_counter() - started, 2),
-            }
-            logging.info("%s: expert success %d/%d", task, sum(outcomes), attempts)
+            record["tasks"][task] = summary = task_summary(record, "task", task, env.task_description, started)
+            logging.info("%s: expert success %d/%d", task, summary["successes"], attempts)
         progress.close()
     return LeRobotDataset(cfg.repo_id, root=cfg.root)
 

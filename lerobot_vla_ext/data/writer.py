@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -67,6 +68,30 @@ def staged_dataset(root: str | Path, overwrite: bool, record: dict[str, Any], **
             raise
         dataset.finalize()
         write_maker_record(staged, record)
+
+
+def finish_attempt(dataset, record: dict[str, Any], entry: dict[str, Any], keep: bool) -> bool:
+    """End one expert attempt: save its buffered frames as the next episode and list it in record["episodes"]
+    (keep), or drop them and list it in record["failed_attempts"]. Returns `keep`."""
+    if keep:
+        dataset.save_episode()
+        record["episodes"].append({"episode_index": len(record["episodes"]), **entry})
+    else:
+        dataset.clear_episode_buffer()
+        record["failed_attempts"].append(entry)
+    return keep
+
+
+def task_summary(record: dict[str, Any], key: str, task: Any, description: str, started: float) -> dict[str, Any]:
+    """Expert statistics of one task (every attempt whose `entry[key] == task`) for the maker record."""
+    outcomes = [e["success"] for e in record["episodes"] + record["failed_attempts"] if e[key] == task]
+    return {
+        "description": description,
+        "attempts": len(outcomes),
+        "successes": sum(outcomes),
+        "success_rate": sum(outcomes) / max(len(outcomes), 1),
+        "seconds": round(time.perf_counter() - started, 2),
+    }
 
 
 def write_maker_record(dataset_root: Path, record: dict[str, Any]) -> Path:
