@@ -139,8 +139,8 @@ CUE_IMAGE_SIZE = 32  # the memory-cue env's default resolution, which its evalua
 # episode, and per process start.
 SECONDS = {"train_step": {"pi05": 0.2, "gf_vla": 0.25, "swol_pi05": 0.3, "pi0": 0.2, "swol_pi0": 0.25, "mvp": 0.2,
                           "libero": 0.5},
-           "eval_step": {"metaworld": 0.06, "memory_cue": 0.01, "libero_object": 0.1},
-           "eval_reset": {"metaworld": 0.0, "memory_cue": 0.0, "libero_object": 12.0},  # LIBERO rebuilds its model
+           "eval_step": {"metaworld": 0.06, "memory_cue": 0.01, "libero_object": 0.14},
+           "eval_reset": {"metaworld": 0.0, "memory_cue": 0.0, "libero_object": 3.0},  # LIBERO rebuilds its model
            "expert_episode": {"metaworld": 2.5, "libero_object": 20.0}, "process": 15.0}  # fmt: skip
 
 
