@@ -157,14 +157,13 @@ def _cli(name: str) -> str:
 ENV_DEFAULTS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
 
 
-def _run(command: list[str], log_path: Path, progress: str = "", capture: bool = True) -> None:
-    """Run `command` with its output appended to `log_path` (or shown, capture=False); raise with the log's
-    tail if it fails. While it runs, the last logged training step is printed every 30 s (`progress`)."""
+def _run(command: list[str], log_path: Path, progress: str = "") -> None:
+    """Run `command` with its output appended to `log_path`; raise with the log's tail if it fails.
+    While it runs, the last logged training step is printed every 30 s (`progress`)."""
     print(f"    $ {shlex.join(command)}\n      log: {log_path}", flush=True)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
-        output = {"stdout": log, "stderr": subprocess.STDOUT} if capture else {}
-        process = subprocess.Popen(command, **output)
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
         last_report = time.monotonic()
         while process.poll() is None:
             time.sleep(1)

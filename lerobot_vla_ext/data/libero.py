@@ -86,7 +86,7 @@ class PickPlaceExpert:
     def done(self) -> bool:
         return self.phase >= len(PHASES)
 
-    def _goal(self, phase: Phase, gripper: np.ndarray) -> np.ndarray:
+    def _goal(self, phase: Phase) -> np.ndarray:
         obj, target = self._body(self.obj), self._body(self.target)
         if phase.name == "approach":
             return obj + [0.0, 0.0, APPROACH_HEIGHT]
@@ -105,9 +105,7 @@ class PickPlaceExpert:
         if self.done:
             return np.array([0, 0, 0, 0, 0, 0, -1.0], dtype=np.float32)
         phase, gripper = PHASES[self.phase], self._gripper()
-        if self.hold is None:
-            self.hold = gripper
-        error = self._goal(phase, gripper) - gripper
+        error = self._goal(phase) - gripper
         action = np.zeros(7, dtype=np.float32)
         action[:3] = np.clip(error / MAX_STEP, -1.0, 1.0)
         action[6] = phase.gripper
@@ -115,7 +113,8 @@ class PickPlaceExpert:
         distance = np.linalg.norm(error[:2] if phase.name == "carry" else error)
         if self.steps_in_phase >= phase.budget or (phase.tolerance is not None and distance < phase.tolerance):
             self.phase, self.steps_in_phase = self.phase + 1, 0
-            self.hold = gripper if self.phase < len(PHASES) and PHASES[self.phase].tolerance is None else self.hold
+            if not self.done and PHASES[self.phase].tolerance is None:  # grasp, release: hold this position
+                self.hold = gripper
         return action
 
 
