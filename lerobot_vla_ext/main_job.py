@@ -1,8 +1,9 @@
 """The main job: the three methods trained and evaluated against their bases, side by side, in one command.
 
-    datasets   lerobot-vla-data makers: MetaWorld scripted experts, and MVP's memory-cue task
+    datasets   lerobot-vla-data makers: MetaWorld and LIBERO-Object scripted experts, MVP's memory-cue task
     train      lerobot-train of every run with the same data, steps and seed (CPU presets in configs/):
-               PI05 vs GF-VLA vs SWOL-PI05 and MVP K=8 vs K=0 on MetaWorld; MVP K=8 vs K=0 on the memory task
+               PI05 vs GF-VLA vs SWOL-PI05 and MVP K=8 vs K=0 on MetaWorld; PI05 vs GF-VLA (transport, fixed
+               and random gates) on LIBERO-Object; MVP K=8 vs K=0 on the memory task
     eval       lerobot-eval of every checkpoint without perturbation and with each perturbation kind
                (cosine, sine, cosine+sine observation signals; the per-episode action-frame rotation)
     report     report.md, success.png (95 % Wilson intervals), training.png (loss, GateFlow's gate, SWOL
@@ -12,7 +13,7 @@ Every stage writes under --output-dir and is skipped when finished, so an interr
 the last finished stage: datasets and finished checkpoints are reused, an unfinished training resumes from
 its last checkpoint through `lerobot-train --resume=true`, finished evaluations are kept.
 
-    scripts/main.sh --quick     # every stage at smoke size: under 10 minutes on a 2-core CPU
+    scripts/main.sh --quick     # every stage at smoke size: about 10 minutes on a 2-core CPU
     scripts/main.sh             # the full comparison (prints its expected time first)
 """
 
@@ -46,7 +47,7 @@ class Run:
     name: str
     label: str
     config: str
-    dataset: str  # "metaworld" | "memory_cue"
+    dataset: str  # "metaworld" | "libero_object" | "memory_cue"
     flags: tuple[str, ...] = ()
 
 
@@ -90,9 +91,12 @@ RUNS = {
         Run("cue_mvp_k0", "MVP K=0 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=0",)),
     ]
 }
-DEFAULT_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
+CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
 # GateFlow's Tables 1-2 at small scale: --runs=libero_pi05,libero_gf_vla,libero_gf_vla_fixed,libero_gf_vla_random
 LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf_vla_random")
+# The full mode runs everything; the quick mode checks the LIBERO stages with one run (each LIBERO env build and
+# evaluation costs ~10 s more than MetaWorld's here, and the quick mode must stay a smoke test).
+DEFAULT_RUNS = {"quick": (*CORE_RUNS, "libero_gf_vla"), "full": (*CORE_RUNS, *LIBERO_RUNS)}
 CONDITIONS = {
     condition.name: condition
     for condition in [
@@ -127,10 +131,12 @@ LIBERO_TASKS = "0,2,3,4,5,6,7,8,9"
 MODES = {
     "quick": dict(tasks="reach-v3", episodes_per_task=4, steps=20, cue_episodes=20, cue_steps=20,
                   eval_episodes=2, eval_episode_length=30, libero_tasks="0", libero_episodes_per_task=1,
-                  libero_episode_length=30),
+                  libero_steps=20, libero_eval_episodes=2, libero_episode_length=30),
+    # LIBERO: 1,000 steps and 2 evaluation episodes per task and condition, because one 280-step LIBERO episode
+    # costs ~42 s on a 2-core CPU (9 tasks x 2 episodes x 5 conditions x 4 runs ~ 4 h of evaluation already)
     "full": dict(tasks="reach-v3,push-v3,button-press-v3", episodes_per_task=30, steps=3000, cue_episodes=200,
                  cue_steps=1500, eval_episodes=10, eval_episode_length=150, libero_tasks=LIBERO_TASKS,
-                 libero_episodes_per_task=10, libero_episode_length=280),
+                 libero_episodes_per_task=10, libero_steps=1000, libero_eval_episodes=2, libero_episode_length=280),
 }  # fmt: skip
 CUE_IMAGE_SIZE = 32  # the memory-cue env's default resolution, which its evaluation uses
 
@@ -210,7 +216,7 @@ class MainJob:
         for run in self.runs:
             family = "mvp" if run.config == MVP_CPU else "libero" if run.dataset == "libero_object" else run.name
             total += rate["process"] + self.steps(run) * rate["train_step"][family]
-            episodes = a.eval_episodes * n_tasks[run.dataset]
+            episodes = self.eval_episodes(run) * n_tasks[run.dataset]
             episode = length[run.dataset] * rate["eval_step"][run.dataset] + rate["eval_reset"][run.dataset]
             per_condition = 3 + episodes * episode
             total += rate["process"] + len(self.conditions) * per_condition
@@ -267,7 +273,13 @@ class MainJob:
         return self.out / "train" / run.name
 
     def steps(self, run: Run) -> int:
-        return self.args.cue_steps if run.dataset == "memory_cue" else self.args.steps
+        return {"memory_cue": self.args.cue_steps, "libero_object": self.args.libero_steps}.get(
+            run.dataset, self.args.steps
+        )
+
+    def eval_episodes(self, run: Run) -> int:
+        """lerobot-eval's --eval.n_episodes: episodes per task and condition."""
+        return self.args.libero_eval_episodes if run.dataset == "libero_object" else self.args.eval_episodes
 
     def train(self, run: Run) -> Path:
         """lerobot-train of `run` (resumed when it has a checkpoint); its last checkpoint's pretrained_model."""
@@ -320,7 +332,7 @@ class MainJob:
         return last / "pretrained_model"
 
     def eval_args(self, run: Run, checkpoint: Path, condition: Condition) -> list[str]:
-        a = self.args
+        a, episodes = self.args, self.eval_episodes(run)
         if run.dataset == "metaworld":
             size = a.image_size
             env = ["--env.type=vla_ext_metaworld", f"--env.task={a.tasks}", f"--env.observation_height={size}",
@@ -338,8 +350,8 @@ class MainJob:
             "--policy.device=cpu",
             *env,
             *condition.flags,
-            f"--eval.n_episodes={a.eval_episodes}",
-            f"--eval.batch_size={min(a.eval_episodes, 5)}",
+            f"--eval.n_episodes={episodes}",
+            f"--eval.batch_size={min(episodes, 5)}",
             "--eval.use_async_envs=false",  # subprocess envs cost ~8 s to start; a few small envs step faster inline
             f"--seed={a.seed + 1000}",  # eval scenes differ from the training episodes' seeds
         ]
@@ -401,7 +413,21 @@ class MainJob:
             "notes": NOTES[a.mode],
         }
 
+    def check_simulators(self) -> None:
+        """Fail before the first stage, not hours into the job, when LIBERO is needed and not set up."""
+        if "libero_object" not in self.datasets:
+            return
+        from lerobot_vla_ext.libero_setup import check
+
+        if problems := check():
+            libero = [run.name for run in self.runs if run.dataset == "libero_object"]
+            raise RuntimeError(
+                f"the runs {libero} need LIBERO offline, which is not set up: {'; '.join(problems)}. Run "
+                "`lerobot-vla-libero setup` (docs/libero.md), or choose --runs without them."
+            )
+
     def __call__(self) -> Path:
+        self.check_simulators()
         expected = self.expected_seconds()
         print(f"Main job ({self.args.mode} mode) -> {self.out}\n"
               f"Expected wall time: about {expected / 60:.0f} min on a 2-core CPU (from rates measured there; "
@@ -442,8 +468,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--runs",
-        default=",".join(DEFAULT_RUNS),
-        help=f"Comma list of {sorted(RUNS)} (default: %(default)s; GateFlow's LIBERO table: {','.join(LIBERO_RUNS)}).",
+        help=f"Comma list of {sorted(RUNS)} (full: {','.join(DEFAULT_RUNS['full'])}; quick: the same with "
+        f"libero_gf_vla as the only LIBERO run; GateFlow's LIBERO table: {','.join(LIBERO_RUNS)}).",
     )
     parser.add_argument(
         "--conditions", default=",".join(CONDITIONS), help="Comma list of evaluation conditions (default: %(default)s)."
@@ -453,19 +479,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--image-size", type=int, default=64, help="MetaWorld and LIBERO square image size (default: %(default)s)."
     )
-    parser.add_argument("--steps", type=int, help="Training steps of the MetaWorld runs.")
+    parser.add_argument("--steps", type=int, help="Training steps of the MetaWorld runs (full: 3000).")
     parser.add_argument("--cue-episodes", type=int, help="Memory-task expert episodes.")
     parser.add_argument("--cue-steps", type=int, help="Training steps of the memory-task runs.")
     parser.add_argument("--eval-episodes", type=int, help="lerobot-eval episodes per task and condition.")
     parser.add_argument("--eval-episode-length", type=int, help="MetaWorld evaluation step limit.")
     parser.add_argument("--libero-tasks", help=f"LIBERO-Object task ids of the libero_* runs (full: {LIBERO_TASKS}).")
     parser.add_argument("--libero-episodes-per-task", type=int, help="LIBERO-Object expert episodes per task.")
+    parser.add_argument("--libero-steps", type=int, help="Training steps of the LIBERO runs (full: 1000).")
+    parser.add_argument(
+        "--libero-eval-episodes", type=int, help="lerobot-eval episodes per LIBERO task and condition (full: 2)."
+    )
     parser.add_argument("--libero-episode-length", type=int, help="LIBERO evaluation step limit (full: 280).")
     parser.add_argument("--save-freq", type=int, default=0, help="Checkpoint interval (default: steps / 4).")
     parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     args.mode = "quick" if args.quick else "full"
+    if args.runs is None:
+        args.runs = ",".join(DEFAULT_RUNS[args.mode])
     for key, value in MODES[args.mode].items():
         if getattr(args, key) is None:
             setattr(args, key, value)
@@ -477,8 +509,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if unknown or not chosen:
             parser.error(f"--{name} got {getattr(args, name)!r}; choose from {sorted(valid)}.")
         setattr(args, name, chosen)
-    for name in ("episodes_per_task", "steps", "cue_episodes", "cue_steps", "eval_episodes", "eval_episode_length",
-                 "libero_episodes_per_task", "libero_episode_length"):  # fmt: skip
+    for name in [key for key, value in MODES["full"].items() if isinstance(value, int)]:
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.image_size < 16 or args.save_freq < 0:

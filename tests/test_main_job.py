@@ -78,9 +78,26 @@ def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_pat
     job = MainJob(parse_args(["--runs=" + ",".join(LIBERO_RUNS), "--libero-tasks=0,2", f"--output-dir={tmp_path}"]))
     assert job.datasets == ["libero_object"] and job.expected_seconds() > 0
     flags = job.eval_args(RUNS["libero_gf_vla_random"], tmp_path / "ckpt", CONDITIONS["sine"])
-    assert {"--env.type=vla_ext_libero", "--env.task=libero_object", "--env.task_ids=[0,2]",
-            "--env.episode_length=280", "--env.perturbation.kind=sine"} <= set(flags)  # fmt: skip
+    assert {"--env.type=vla_ext_libero", "--env.task=libero_object", "--env.task_ids=[0,2]", "--env.episode_length=280",
+            "--env.perturbation.kind=sine", "--eval.n_episodes=2"} <= set(flags)  # fmt: skip
     assert RUNS["libero_gf_vla_random"].flags == ("--policy.gate_mode=random",)
+    assert job.steps(RUNS["libero_pi05"]) == 1000 and job.steps(RUNS["pi05"]) == 3000  # their own step counts
+    assert "--eval.n_episodes=10" in job.eval_args(RUNS["pi05"], tmp_path / "ckpt", CONDITIONS["sine"])
+
+
+def test_full_mode_includes_gateflows_libero_table_and_checks_libero_first(tmp_path, monkeypatch):
+    from lerobot_vla_ext import libero_setup
+    from lerobot_vla_ext.main_job import LIBERO_RUNS, MainJob
+
+    full, quick = parse_args([]), parse_args(["--quick"])
+    assert set(LIBERO_RUNS) <= set(full.runs) and {"pi05", "gf_vla", "swol_pi05", "cue_mvp_k8"} <= set(full.runs)
+    assert [r for r in quick.runs if RUNS[r].dataset == "libero_object"] == ["libero_gf_vla"]
+    monkeypatch.setattr(libero_setup, "check", lambda: ["not installed: hf-libero"])
+    job = MainJob(parse_args(["--runs=pi05,libero_gf_vla", f"--output-dir={tmp_path / 'out'}"]))
+    with pytest.raises(RuntimeError, match=r"\['libero_gf_vla'\] need LIBERO.*not installed: hf-libero.*setup"):
+        job()
+    assert not (tmp_path / "out").exists()  # nothing started
+    MainJob(parse_args(["--runs=pi05", f"--output-dir={tmp_path / 'out'}"])).check_simulators()  # not needed
 
 
 def test_arguments_are_checked():
@@ -90,6 +107,8 @@ def test_arguments_are_checked():
         parse_args(["--runs=gf_vla,nope"])
     with pytest.raises(SystemExit):
         parse_args(["--quick", "--steps=0"])
+    with pytest.raises(SystemExit):
+        parse_args(["--libero-eval-episodes=0"])
 
 
 @pytest.mark.slow
