@@ -1,5 +1,5 @@
-"""LIBERO offline: setup (idempotent, no hub, no prompt), envs of every suite, the LIBERO-Object expert,
-the made dataset against the env, and lerobot-eval with a perturbation on LeRobot's LIBERO env."""
+"""LIBERO offline: setup (idempotent, no hub, no prompt), envs of every suite, the LIBERO-Object and -Spatial
+expert, the made dataset against the env, and lerobot-eval with a perturbation on LeRobot's LIBERO env."""
 
 from __future__ import annotations
 
@@ -106,6 +106,41 @@ def test_expert_succeeds_on_most_libero_object_tasks():
         outcomes[task_id] = rollout(env, init_state=49, max_steps=400)[0]
         env.close()
     assert sum(outcomes.values()) >= 8, outcomes
+
+
+@pytest.mark.slow
+def test_expert_grasps_bowls_at_the_rim_and_succeeds_on_libero_spatial_tasks():
+    from lerobot_vla_ext.data.libero import PickPlaceExpert, make_env, pick_and_place, rollout
+
+    outcomes = {}
+    for task_id in (0, 3, 6, 9):
+        env = make_env("libero_spatial", task_id, IMAGE, 400)
+        if task_id == 0:  # the black bowl (~9.4 cm wide) is wider than the open gripper: grasped at its rim
+            env.init_state_id = 49
+            env.reset(seed=49)
+            expert = PickPlaceExpert(env._env.env, *pick_and_place(env._env.env))
+            assert expert.relation == "on" and expert.target == "plate_1"
+            assert abs(expert.offset @ expert._closing_axis()) == pytest.approx(0.047, abs=0.005)
+        outcomes[task_id] = rollout(env, init_state=49, max_steps=400)[0]
+        env.close()
+    assert sum(outcomes.values()) >= 3, outcomes
+
+
+def test_expert_takes_only_one_step_in_or_on_goals():
+    from types import SimpleNamespace
+
+    from lerobot_vla_ext.data.libero import LiberoMakerConfig, pick_and_place
+
+    task = SimpleNamespace(parsed_problem={"goal_state": [["in", "ketchup_1", "basket_1_contain_region"]]},
+                           obj_of_interest=["ketchup_1", "basket_1"])  # fmt: skip
+    assert pick_and_place(task) == ("ketchup_1", "basket_1", "in")
+    drawer = SimpleNamespace(parsed_problem={"goal_state": [["open", "wooden_cabinet_1_middle_region"]]},
+                             obj_of_interest=["wooden_cabinet_1_middle_region"])  # fmt: skip
+    with pytest.raises(ValueError, match=r"one pick-and-place.*\[\['open'"):
+        pick_and_place(drawer)
+    with pytest.raises(ValueError, match="`suite` must be one of.*libero_spatial.*Got 'libero_10'"):
+        LiberoMakerConfig(root="x", suite="libero_10")
+    assert LiberoMakerConfig(root="x", suite="libero_spatial").repo_id == "local/libero_spatial"
 
 
 @pytest.fixture(scope="module")

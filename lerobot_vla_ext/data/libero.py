@@ -1,12 +1,14 @@
-"""Scripted-expert LIBERO pick-and-place demonstrations (LIBERO-Object) as a LeRobotDataset v3 folder.
+"""Scripted-expert LIBERO pick-and-place demonstrations (LIBERO-Object, LIBERO-Spatial) as a LeRobotDataset v3.
 
-The expert reads the simulator's privileged state (the object's and the basket's body positions, the gripper
-site) and drives LIBERO's delta end-effector controller (OSC_POSE, 7-D actions in [-1, 1]: 5 cm / step per
-unit of translation, rotation kept at zero, gripper -1 open / +1 closed) through six phases:
+The expert reads the simulator's privileged state (the object's and the target's body positions, the gripper
+site; which object goes where comes from the task's BDDL goal) and drives LIBERO's delta end-effector
+controller (OSC_POSE, 7-D actions in [-1, 1]: 5 cm / step per unit of translation, rotation kept at zero,
+gripper -1 open / +1 closed) through these phases:
 
-    approach  above the object (10 cm)          descend  to the object's body centre
-    grasp     close the gripper (12 steps)      lift     straight up to 30 cm
-    carry     above the basket at 30 cm         lower    to 18 cm above the basket, then release (open)
+    approach  above the object (10 cm)          descend  to the object's body centre (a bowl: its rim)
+    grasp     close the gripper (12 steps)      lift     straight up to 30 cm above the surface
+    carry     above the target at 30 cm         lower    to 18 cm above a basket (3 cm: an "on" goal's
+                                                         target, e.g. a plate), then release (open)
 
 Each phase ends when the gripper is within 1 cm of its target (2 cm for the lift; horizontal only for the
 carry) or after its step budget. The episode is kept when LIBERO's own success check passes.
@@ -27,6 +29,7 @@ per episode). The maker takes them from the other end (49, 48, ...), so data and
 disjoint as long as attempts + evaluation episodes <= 50 per task. Resets are soft (no model rebuild).
 
     lerobot-vla-data libero --root data/libero_object --episodes-per-task 10 --image-size 128
+    lerobot-vla-data libero --suite libero_spatial --root data/libero_spatial --episodes-per-task 10
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ STATE_NAMES = ["x", "y", "z", "ax", "ay", "az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
 CAMERAS = {"agentview_image": "image", "robot0_eye_in_hand_image": "image2"}  # LeRobot's LIBERO mapping
 INIT_STATES_PER_TASK = 50
+# Suites whose tasks are all one pick-and-place the expert handles (docs/results/libero_expert.md): LIBERO-Object
+# (objects into the basket) and LIBERO-Spatial (a black bowl onto the plate, grasped at its rim).
+EXPERT_SUITES = ("libero_object", "libero_spatial")
 
 
 @dataclass(frozen=True)
@@ -65,16 +71,49 @@ PHASES = (
     Phase("release", -1.0, 20, None),
 )
 APPROACH_HEIGHT, CARRY_HEIGHT, RELEASE_HEIGHT = 0.10, 0.30, 0.18  # metres
+ON_CLEARANCE = 0.03  # "on" goals: the object's body is released this far above the target's body
 MAX_STEP = 0.05  # the OSC controller's translation per step at action 1 (robosuite's output_max)
+GRIPPER_SPAN = 0.07  # the Panda's open finger gap is ~7.7 cm: wider objects are grasped at their rim
 
 
 class PickPlaceExpert:
-    """Picks `obj` and places it above `target` (body names of a LIBERO env) with delta eef actions."""
+    """Picks `obj` and places it in / on `target` (body names of a LIBERO env) with delta eef actions.
 
-    def __init__(self, libero_env, obj: str, target: str):
-        self.env, self.obj, self.target = libero_env, obj, target
+    Objects narrower than the open gripper along the fingers' closing axis are grasped at their body centre;
+    wider ones (bowls) at the collision geom farthest along that axis, the rim, and carried with that offset
+    so the object's centre ends over the target. `relation` is the BDDL goal's predicate: "in" releases
+    RELEASE_HEIGHT above the target (a basket), "on" lowers the object to ON_CLEARANCE above it first.
+    """
+
+    def __init__(self, libero_env, obj: str, target: str, relation: str = "in"):
+        if relation not in ("in", "on"):
+            raise ValueError(f"`relation` must be 'in' or 'on' (a BDDL goal predicate). Got {relation!r}.")
+        self.env, self.obj, self.target, self.relation = libero_env, obj, target, relation
         self.robot = libero_env.robots[0]
         self.phase, self.steps_in_phase, self.hold = 0, 0, None
+        self.offset = self._grasp_point() - self._body(obj)
+        # heights are measured from the supporting surface: LIBERO-Object's floor scenes sit near z = 0, the
+        # table scenes of the other suites near z = 0.9; the lower of the two bodies stands in for it
+        self.surface = min(self._body(obj)[2], self._body(target)[2])
+
+    def _closing_axis(self) -> np.ndarray:
+        model, data = self.env.sim.model, self.env.sim.data
+        left, right = (data.body_xpos[model.body_name2id(f"gripper0_{side}finger")] for side in ("left", "right"))
+        return (left - right) / np.linalg.norm(left - right)
+
+    def _grasp_point(self) -> np.ndarray:
+        """The body centre, or for objects wider than the gripper the rim geom farthest along the closing axis."""
+        model, data = self.env.sim.model, self.env.sim.data
+        body, axis = self.env.obj_body_id[self.obj], self._closing_axis()
+        in_object = [
+            g for g in range(model.ngeom) if model.geom_contype[g] and _root_body(model, model.geom_bodyid[g], body)
+        ]
+        centres = np.array([data.geom_xpos[g] for g in in_object])
+        reach = np.array([abs(data.geom_xmat[g].reshape(3, 3).T @ axis) @ model.geom_aabb[g, 3:] for g in in_object])
+        along = centres @ axis
+        if (along + reach).max() - (along - reach).min() <= GRIPPER_SPAN:
+            return self._body(self.obj)
+        return centres[np.argmax(along)]
 
     def _body(self, name: str) -> np.ndarray:
         return self.env.sim.data.body_xpos[self.env.obj_body_id[name]].copy()
@@ -89,15 +128,17 @@ class PickPlaceExpert:
     def _goal(self, phase: Phase) -> np.ndarray:
         obj, target = self._body(self.obj), self._body(self.target)
         if phase.name == "approach":
-            return obj + [0.0, 0.0, APPROACH_HEIGHT]
+            return obj + self.offset + [0.0, 0.0, APPROACH_HEIGHT]
         if phase.name == "descend":
-            return obj
+            return obj + self.offset
         if phase.name == "lift":
-            return np.array([self.hold[0], self.hold[1], CARRY_HEIGHT])
+            return np.array([self.hold[0], self.hold[1], self.surface + CARRY_HEIGHT])
         if phase.name == "carry":
-            return np.array([target[0], target[1], CARRY_HEIGHT])
+            return np.array([target[0] + self.offset[0], target[1] + self.offset[1], self.surface + CARRY_HEIGHT])
         if phase.name == "lower":
-            return target + [0.0, 0.0, RELEASE_HEIGHT]
+            if self.relation == "on":
+                return target + self.offset + [0.0, 0.0, ON_CLEARANCE]
+            return target + [self.offset[0], self.offset[1], RELEASE_HEIGHT]
         return self.hold  # grasp, release: stay where the gripper was when the phase began
 
     def action(self) -> np.ndarray:
@@ -121,8 +162,8 @@ class PickPlaceExpert:
 @dataclass
 class LiberoMakerConfig:
     root: Path = field(metadata={"help": "Folder the dataset is written to (must not exist unless --overwrite)."})
-    repo_id: str = field(default="local/libero_object", metadata={"help": "repo_id recorded in the dataset."})
-    suite: str = field(default="libero_object", metadata={"help": "LIBERO suite (the expert handles libero_object)."})
+    repo_id: str = field(default="", metadata={"help": "repo_id recorded in the dataset (default: local/<suite>)."})
+    suite: str = field(default="libero_object", metadata={"help": f"LIBERO suite, one of {EXPERT_SUITES}."})
     task_ids: str = field(default="all", metadata={"help": "Comma list of task ids of the suite, or 'all'."})
     episodes_per_task: int = field(default=10, metadata={"help": "Successful episodes kept per task."})
     image_size: int = field(default=128, metadata={"help": "Square camera resolution in pixels (>= 32)."})
@@ -135,8 +176,9 @@ class LiberoMakerConfig:
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
-        if self.suite != "libero_object":
-            raise ValueError(f"`suite` must be 'libero_object' (the expert's tasks). Got {self.suite!r}.")
+        if self.suite not in EXPERT_SUITES:
+            raise ValueError(f"`suite` must be one of {EXPERT_SUITES} (the expert's tasks). Got {self.suite!r}.")
+        self.repo_id = self.repo_id or f"local/{self.suite}"
         for name in ("episodes_per_task", "max_episode_steps", "max_attempts_per_episode"):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
@@ -205,6 +247,13 @@ class FrameRecorder:
         return frame
 
 
+def _root_body(model, body: int, root: int) -> bool:
+    """Whether `body` is `root` or hangs below it in the kinematic tree."""
+    while body not in (root, 0):
+        body = model.body_parentid[body]
+    return body == root
+
+
 def _add_batch_dim(value):
     if isinstance(value, dict):
         return {key: _add_batch_dim(item) for key, item in value.items()}
@@ -241,10 +290,21 @@ def make_libero_dataset(cfg: LiberoMakerConfig):
                     progress.update(1)
             summary = task_summary(record, "task_id", task_id, env.task_description, started)
             record["tasks"][str(task_id)] = summary
-            logging.info("libero_object task %d: expert success %d/%d", task_id, summary["successes"], attempts)
+            logging.info("%s task %d: expert success %d/%d", cfg.suite, task_id, summary["successes"], attempts)
             env.close()
         progress.close()
     return LeRobotDataset(cfg.repo_id, root=cfg.root)
+
+
+def pick_and_place(libero_env) -> tuple[str, str, str]:
+    """(object, target, relation) of a one-step pick-and-place task, from its BDDL problem."""
+    goal, interest = libero_env.parsed_problem["goal_state"], libero_env.obj_of_interest
+    if len(goal) != 1 or goal[0][0] not in ("in", "on") or len(interest) != 2 or goal[0][1] != interest[0]:
+        raise ValueError(
+            f"The scripted expert does one pick-and-place ('in' or 'on' goal over two objects of interest); this "
+            f"task's goal is {goal} with objects of interest {interest}."
+        )
+    return interest[0], interest[1], goal[0][0]
 
 
 def rollout(env, init_state: int, max_steps: int, recorder=None, dataset=None) -> tuple[bool, int]:
@@ -252,8 +312,7 @@ def rollout(env, init_state: int, max_steps: int, recorder=None, dataset=None) -
     env.init_state_id = init_state
     observation, _ = env.reset(seed=init_state)
     libero_env = env._env.env  # noqa: SLF001  (LIBERO's BDDL env: the privileged state the expert reads)
-    obj, target = libero_env.obj_of_interest
-    expert = PickPlaceExpert(libero_env, obj, target)
+    expert = PickPlaceExpert(libero_env, *pick_and_place(libero_env))
     for step in range(max_steps):
         action = expert.action()
         if dataset is not None:
