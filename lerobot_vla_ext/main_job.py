@@ -27,6 +27,7 @@ import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -161,15 +162,20 @@ def _cli(name: str) -> str:
 
 # Off-screen rendering and no hub or wandb, unless the caller's environment says otherwise.
 ENV_DEFAULTS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+# With --eval-jobs > 1, each evaluation process computes on one thread (torch / OpenMP, MKL, Mesa's llvmpipe
+# renderer) unless the caller's environment says otherwise: processes sharing cores with several threads
+# each fight over them (docs/main_job.md).
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
 
 
-def _run(command: list[str], log_path: Path, progress: str = "") -> None:
+def _run(command: list[str], log_path: Path, progress: str = "", env: dict[str, str] | None = None) -> None:
     """Run `command` with its output appended to `log_path`; raise with the log's tail if it fails.
-    While it runs, the last logged training step is printed every 30 s (`progress`)."""
+    While it runs, the last logged training step is printed every 30 s (`progress`). `env` is added to
+    this process's environment."""
     print(f"    $ {shlex.join(command)}\n      log: {log_path}", flush=True)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
         last_report = time.monotonic()
         while process.poll() is None:
             time.sleep(1)
@@ -208,7 +214,7 @@ class MainJob:
         n_tasks = {"metaworld": len(resolve_tasks(a.tasks)), "libero_object": len(a.libero_tasks.split(",")),
                    "memory_cue": 1}  # fmt: skip
         length = {"metaworld": a.eval_episode_length, "libero_object": a.libero_episode_length, "memory_cue": 40}
-        total = 0.0
+        total, evaluation = 0.0, 0.0
         if "metaworld" in self.datasets:  # ~30 % failed attempts
             total += n_tasks["metaworld"] * a.episodes_per_task * rate["expert_episode"]["metaworld"] * 1.3
         if "libero_object" in self.datasets:
@@ -219,8 +225,8 @@ class MainJob:
             episodes = self.eval_episodes(run) * n_tasks[run.dataset]
             episode = length[run.dataset] * rate["eval_step"][run.dataset] + rate["eval_reset"][run.dataset]
             per_condition = 3 + episodes * episode
-            total += rate["process"] + len(self.conditions) * per_condition
-        return total
+            evaluation += rate["process"] + len(self.conditions) * per_condition
+        return total + evaluation / min(a.eval_jobs, len(self.runs))
 
     # --- stages --------------------------------------------------------------------------------------------
     def dataset_root(self, dataset: str) -> Path:
@@ -375,13 +381,15 @@ class MainJob:
         pending = [e for e in entries if not (Path(e["output_dir"]) / RESULT).exists()]
         if pending:
             spec = write_json_atomic(eval_dir / "spec.json", pending)
-            _run([sys.executable, "-m", "lerobot_vla_ext.eval_batch", str(spec)], eval_dir / "eval_batch.log")
+            threads = {k: v for k, v in ONE_THREAD.items() if k not in os.environ} if self.args.eval_jobs > 1 else {}
+            command = [sys.executable, "-m", "lerobot_vla_ext.eval_batch", str(spec)]
+            _run(command, eval_dir / "eval_batch.log", env=threads)
         results = {}
         for condition in self.conditions:
             info = json.loads((eval_dir / condition.name / RESULT).read_text())
             successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
             results[condition.name] = {"successes": sum(successes), "episodes": len(successes)}
-            print(f"    {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
+            print(f"    {run.name}, {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
                   f"({sum(successes)}/{len(successes)})", flush=True)  # fmt: skip
         return results
 
@@ -435,7 +443,9 @@ class MainJob:
         self.out.mkdir(parents=True, exist_ok=True)
         makers = {dataset: self.make_dataset(dataset) for dataset in self.datasets}
         checkpoints = {run.name: self.train(run) for run in self.runs}
-        results = {run.name: self.evaluate(run, checkpoints[run.name]) for run in self.runs}
+        with ThreadPoolExecutor(self.args.eval_jobs) as pool:  # a failed evaluation lets the others finish
+            pending = {run.name: pool.submit(self.evaluate, run, checkpoints[run.name]) for run in self.runs}
+        results = {name: future.result() for name, future in pending.items()}
         self.announce("report")
         summary = self.summary(results, makers, time.monotonic() - self.started)
         write_json_atomic(self.out / "summary.json", summary)
@@ -492,6 +502,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--libero-episode-length", type=int, help="LIBERO evaluation step limit (full: 280).")
     parser.add_argument("--save-freq", type=int, default=0, help="Checkpoint interval (default: steps / 4).")
+    parser.add_argument(
+        "--eval-jobs",
+        type=int,
+        default=1,
+        help="Checkpoints evaluated at once, each process on one thread when > 1 (default: %(default)s). The "
+        "simulators step on one core, so about one job per core.",
+    )
     parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
@@ -512,8 +529,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name in [key for key, value in MODES["full"].items() if isinstance(value, int)]:
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.image_size < 16 or args.save_freq < 0:
-        parser.error(f"--image-size must be >= 16 and --save-freq >= 0; got {args.image_size}, {args.save_freq}")
+    if args.image_size < 16 or args.save_freq < 0 or args.eval_jobs < 1:
+        parser.error(f"--image-size must be >= 16, --save-freq >= 0 and --eval-jobs >= 1; got {args.image_size}, "
+                     f"{args.save_freq}, {args.eval_jobs}")  # fmt: skip
     return args
 
 

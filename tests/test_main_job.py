@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from conftest import BIN
@@ -100,6 +101,45 @@ def test_full_mode_includes_gateflows_libero_table_and_checks_libero_first(tmp_p
     MainJob(parse_args(["--runs=pi05", f"--output-dir={tmp_path / 'out'}"])).check_simulators()  # not needed
 
 
+def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, monkeypatch):
+    from lerobot_vla_ext import main_job
+
+    spans, envs = {}, {}
+
+    def fake_eval_batch(command, log_path, progress="", env=None):  # what lerobot_vla_ext.eval_batch leaves
+        run = log_path.parent.parent.name
+        envs[run], started = env, time.monotonic()
+        time.sleep(0.5)
+        for entry in json.loads(Path(command[-1]).read_text()):
+            Path(entry["output_dir"]).mkdir(parents=True)
+            (Path(entry["output_dir"]) / "args.json").write_text(json.dumps(entry["args"]))
+            result = {"per_task": [{"metrics": {"successes": [run == "gf_vla", False]}}]}
+            (Path(entry["output_dir"]) / "result.json").write_text(json.dumps(result))
+        spans[run] = (started, time.monotonic())
+
+    def fake_train(job, run):
+        (job.run_dir(run) / "train.log").parent.mkdir(parents=True)
+        (job.run_dir(run) / "train.log").write_text("")
+        return tmp_path / run.name / "pretrained_model"
+
+    monkeypatch.setattr(main_job, "_run", fake_eval_batch)
+    monkeypatch.setattr(main_job.MainJob, "make_dataset", lambda job, dataset: {})
+    monkeypatch.setattr(main_job.MainJob, "train", fake_train)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")  # the caller's setting is kept
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("LP_NUM_THREADS", raising=False)
+    args = ["--runs=pi05,gf_vla,mvp_k8", "--conditions=clean,sine", "--eval-jobs=2", f"--output-dir={tmp_path}"]
+    main_job.MainJob(parse_args(args))()
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["results"]["gf_vla"] == {c: {"successes": 1, "episodes": 2} for c in ("clean", "sine")}
+    assert summary["results"]["pi05"]["clean"] == {"successes": 0, "episodes": 2} and set(summary["results"]) == {
+        "pi05", "gf_vla", "mvp_k8"}  # fmt: skip
+    assert all(env == {"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} for env in envs.values()), envs
+    assert spans["gf_vla"][0] < spans["pi05"][1] and spans["pi05"][0] < spans["gf_vla"][1]  # overlapping
+    assert spans["mvp_k8"][0] >= min(spans["pi05"][1], spans["gf_vla"][1])  # at most 2 at once
+
+
 def test_arguments_are_checked():
     args = parse_args(["--quick", "--runs=gf_vla,pi05", "--steps=7"])
     assert args.runs == ["gf_vla", "pi05"] and args.steps == 7 and args.eval_episodes == 2
@@ -109,6 +149,8 @@ def test_arguments_are_checked():
         parse_args(["--quick", "--steps=0"])
     with pytest.raises(SystemExit):
         parse_args(["--libero-eval-episodes=0"])
+    with pytest.raises(SystemExit):
+        parse_args(["--eval-jobs=0"])
 
 
 @pytest.mark.slow
