@@ -145,10 +145,10 @@ CUE_IMAGE_SIZE = 32  # the memory-cue env's default resolution, which its evalua
 # configs' batch size 16, per evaluated episode step (inference, rendering and video included), per expert
 # episode, and per process start.
 SECONDS = {"train_step": {"pi05": 0.2, "gf_vla": 0.25, "swol_pi05": 0.3, "pi0": 0.2, "swol_pi0": 0.25, "mvp": 0.2,
-                          "libero": 0.5},
+                          "libero": 0.45},
            "eval_step": {"metaworld": 0.06, "memory_cue": 0.01, "libero_object": 0.14},
            "eval_reset": {"metaworld": 0.0, "memory_cue": 0.0, "libero_object": 3.0},  # LIBERO rebuilds its model
-           "expert_episode": {"metaworld": 2.5, "libero_object": 20.0}, "process": 15.0}  # fmt: skip
+           "expert_episode": {"metaworld": 2.5, "libero_object": 25.0}, "process": 15.0}  # fmt: skip
 
 
 def _cli(name: str) -> str:

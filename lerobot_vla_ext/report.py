@@ -131,29 +131,37 @@ def _training_plot(summary: dict, path: Path) -> None:
 
     curves = summary["curves"]
     labels = {run["name"]: run["label"] for run in summary["runs"]}
-    fig, (loss_ax, gate_ax, swol_ax) = plt.subplots(1, 3, figsize=(17, 4))
+    colors = {name: f"C{i}" for i, name in enumerate(curves)}  # one colour per run in every panel
+    gated = {name: [r for r in records if "gateflow/gate_mean" in r] for name, records in curves.items()}
+    swol = {name: [r for r in records if "swol_loss" in r] for name, records in curves.items()}
+    panels = ["loss"] + [panel for panel, runs in (("gate", gated), ("swol", swol)) if any(runs.values())]
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    ax = dict(zip(panels, axes[0]))
     for name, records in curves.items():
+        color, label = colors[name], labels.get(name, name)
         if records:
-            loss_ax.plot([r["step"] for r in records], [r["loss"] for r in records], label=labels.get(name, name))
-        gated = [r for r in records if "gateflow/gate_mean" in r]
-        if gated:
-            steps = [r["step"] for r in gated]
-            gate_ax.plot(steps, [r["gateflow/gate_mean"] for r in gated], label=f"{labels[name]}: gate mean")
-            if "gateflow/gate_min" in gated[0]:
-                gate_ax.fill_between(
-                    steps, [r["gateflow/gate_min"] for r in gated], [r["gateflow/gate_max"] for r in gated], alpha=0.2
-                )
-        swol = [r for r in records if "swol_loss" in r]
-        if swol:
-            steps = [r["step"] for r in swol]
-            swol_ax.plot(steps, [r["swol_loss"] for r in swol], label=f"{labels[name]}: SWOL loss (eq. 4)")
-            swol_ax.plot(steps, [r["base_loss"] for r in swol], "--", label=f"{labels[name]}: base (flow) loss")
-    loss_ax.set(title="training loss (mean over each log interval)", xlabel="step", yscale="log")
-    gate_ax.set(title="GateFlow gate g = exp(-W/tau) (band: min-max)", xlabel="step")
-    swol_ax.set(title="SWOL auxiliary loss", xlabel="step", yscale="log")
-    for ax in (loss_ax, gate_ax, swol_ax):
-        if ax.lines:
-            ax.legend(fontsize=7)
+            ax["loss"].plot([r["step"] for r in records], [r["loss"] for r in records], color=color, label=label)
+        if gated[name]:
+            steps = [r["step"] for r in gated[name]]
+            ax["gate"].plot(steps, [r["gateflow/gate_mean"] for r in gated[name]], color=color,
+                            label=f"{label}: gate mean")  # fmt: skip
+            if "gateflow/gate_min" in gated[name][0]:
+                low, high = ([r[f"gateflow/gate_{k}"] for r in gated[name]] for k in ("min", "max"))
+                ax["gate"].fill_between(steps, low, high, color=color, alpha=0.2)
+        if swol[name]:
+            steps = [r["step"] for r in swol[name]]
+            ax["swol"].plot(steps, [r["swol_loss"] for r in swol[name]], color=color,
+                            label=f"{label}: SWOL loss (eq. 4)")  # fmt: skip
+            ax["swol"].plot(steps, [r["base_loss"] for r in swol[name]], "--", color=color,
+                            label=f"{label}: base (flow) loss")  # fmt: skip
+    ax["loss"].set(title="training loss (mean over each log interval)", xlabel="step", yscale="log")
+    if "gate" in ax:
+        ax["gate"].set(title="GateFlow gate g = exp(-W/tau) (band: min-max)", xlabel="step")
+    if "swol" in ax:
+        ax["swol"].set(title="SWOL auxiliary loss", xlabel="step", yscale="log")
+    for panel in ax.values():
+        if panel.lines:
+            panel.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
