@@ -136,7 +136,7 @@ def _training_plot(summary: dict, path: Path) -> None:
     swol = {name: [r for r in records if "swol_loss" in r] for name, records in curves.items()}
     panels = ["loss"] + [panel for panel, runs in (("gate", gated), ("swol", swol)) if any(runs.values())]
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
-    ax = dict(zip(panels, axes[0]))
+    ax = dict(zip(panels, axes[0], strict=True))
     for name, records in curves.items():
         color, label = colors[name], labels.get(name, name)
         if records:

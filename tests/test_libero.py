@@ -126,6 +126,20 @@ def test_expert_grasps_bowls_at_the_rim_and_succeeds_on_libero_spatial_tasks():
     assert sum(outcomes.values()) >= 3, outcomes
 
 
+@pytest.mark.slow
+def test_expert_places_on_a_region_target_on_libero_goal():
+    from lerobot_vla_ext.data.libero import make_env, pick_and_place, rollout
+
+    env = make_env("libero_goal", 1, IMAGE, 400)  # "put the bowl on the stove": the target is a site, no body
+    env.init_state_id = 49
+    env.reset(seed=49)
+    _, target, relation = pick_and_place(env._env.env)
+    assert (target, relation) == ("flat_stove_1_cook_region", "on")
+    assert target not in env._env.env.obj_body_id
+    assert rollout(env, init_state=49, max_steps=400)[0]
+    env.close()
+
+
 def test_expert_takes_only_one_step_in_or_on_goals():
     from types import SimpleNamespace
 
@@ -138,7 +152,7 @@ def test_expert_takes_only_one_step_in_or_on_goals():
                              obj_of_interest=["wooden_cabinet_1_middle_region"])  # fmt: skip
     with pytest.raises(ValueError, match=r"one pick-and-place.*\[\['open'"):
         pick_and_place(drawer)
-    with pytest.raises(ValueError, match="`suite` must be one of.*libero_spatial.*Got 'libero_10'"):
+    with pytest.raises(ValueError, match="`suite` must be one of.*libero_goal.*Got 'libero_10'"):
         LiberoMakerConfig(root="x", suite="libero_10")
     assert LiberoMakerConfig(root="x", suite="libero_spatial").repo_id == "local/libero_spatial"
 

@@ -29,7 +29,8 @@ per episode). The maker takes them from the other end (49, 48, ...), so data and
 disjoint as long as attempts + evaluation episodes <= 50 per task. Resets are soft (no model rebuild).
 
     lerobot-vla-data libero --root data/libero_object --episodes-per-task 10 --image-size 128
-    lerobot-vla-data libero --suite libero_spatial --root data/libero_spatial --episodes-per-task 10
+    lerobot-vla-data libero --suite libero_spatial --root data/libero_spatial --task-ids 0,1,2,3,5,7,8,9
+    lerobot-vla-data libero --suite libero_goal --root data/libero_goal --task-ids 1,4,6,8
 """
 
 from __future__ import annotations
@@ -48,9 +49,11 @@ STATE_NAMES = ["x", "y", "z", "ax", "ay", "az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
 CAMERAS = {"agentview_image": "image", "robot0_eye_in_hand_image": "image2"}  # LeRobot's LIBERO mapping
 INIT_STATES_PER_TASK = 50
-# Suites whose tasks are all one pick-and-place the expert handles (docs/results/libero_expert.md): LIBERO-Object
-# (objects into the basket) and LIBERO-Spatial (a black bowl onto the plate, grasped at its rim).
-EXPERT_SUITES = ("libero_object", "libero_spatial")
+# Suites with pick-and-place tasks the expert handles (docs/results/libero_expert.md): LIBERO-Object (objects
+# into the basket), LIBERO-Spatial (a black bowl onto the plate, grasped at its rim) and LIBERO-Goal's
+# pick-and-place tasks (1, 4, 6, 8: targets that are regions, e.g. the stove's cook region; pass --task-ids,
+# its other tasks are refused with their goal named or, when they need a drawer opened first, fail).
+EXPERT_SUITES = ("libero_object", "libero_spatial", "libero_goal")
 
 
 @dataclass(frozen=True)
@@ -77,7 +80,8 @@ GRIPPER_SPAN = 0.07  # the Panda's open finger gap is ~7.7 cm: wider objects are
 
 
 class PickPlaceExpert:
-    """Picks `obj` and places it in / on `target` (body names of a LIBERO env) with delta eef actions.
+    """Picks `obj` and places it in / on `target` with delta eef actions. `obj` is a body of the LIBERO env,
+    `target` a body or a region (a site such as LIBERO-Goal's "flat_stove_1_cook_region").
 
     Objects narrower than the open gripper along the fingers' closing axis are grasped at their body centre;
     wider ones (bowls) at the collision geom farthest along that axis, the rim, and carried with that offset
@@ -94,7 +98,7 @@ class PickPlaceExpert:
         self.offset = self._grasp_point() - self._body(obj)
         # heights are measured from the supporting surface: LIBERO-Object's floor scenes sit near z = 0, the
         # table scenes of the other suites near z = 0.9; the lower of the two bodies stands in for it
-        self.surface = min(self._body(obj)[2], self._body(target)[2])
+        self.surface = min(self._body(obj)[2], self._target()[2])
 
     def _closing_axis(self) -> np.ndarray:
         model, data = self.env.sim.model, self.env.sim.data
@@ -118,6 +122,10 @@ class PickPlaceExpert:
     def _body(self, name: str) -> np.ndarray:
         return self.env.sim.data.body_xpos[self.env.obj_body_id[name]].copy()
 
+    def _target(self) -> np.ndarray:
+        """The target's position: its body's, or its site's for a region (LIBERO's own object-state API)."""
+        return np.array(self.env.object_states_dict[self.target].get_geom_state()["pos"])
+
     def _gripper(self) -> np.ndarray:
         return self.env.sim.data.site_xpos[self.robot.eef_site_id].copy()
 
@@ -126,7 +134,7 @@ class PickPlaceExpert:
         return self.phase >= len(PHASES)
 
     def _goal(self, phase: Phase) -> np.ndarray:
-        obj, target = self._body(self.obj), self._body(self.target)
+        obj, target = self._body(self.obj), self._target()
         if phase.name == "approach":
             return obj + self.offset + [0.0, 0.0, APPROACH_HEIGHT]
         if phase.name == "descend":
