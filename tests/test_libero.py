@@ -113,7 +113,7 @@ def test_expert_grasps_bowls_at_the_rim_and_succeeds_on_libero_spatial_tasks():
     from lerobot_vla_ext.data.libero import PickPlaceExpert, make_env, pick_and_place, rollout
 
     outcomes = {}
-    for task_id in (0, 1, 3, 5):  # 4 (bowl into the drawer) and 6 fail here (docs/results/libero_expert.md)
+    for task_id in (0, 1, 3, 5):  # 4 (the bowl starts in a drawer) and 6 fail (docs/results/libero_expert.md)
         env = make_env("libero_spatial", task_id, IMAGE, 400)
         if task_id == 0:  # the black bowl (~9.4 cm wide) is wider than the open gripper: grasped at its rim
             env.init_state_id = 49
