@@ -1,9 +1,9 @@
-"""Scripted-expert LIBERO pick-and-place demonstrations (LIBERO-Object, LIBERO-Spatial) as a LeRobotDataset v3.
+"""Scripted-expert LIBERO pick-and-place demonstrations (LIBERO-Object, -Spatial, -Goal) as a LeRobotDataset v3.
 
-The expert reads the simulator's privileged state (the object's and the target's body positions, the gripper
-site; which object goes where comes from the task's BDDL goal) and drives LIBERO's delta end-effector
-controller (OSC_POSE, 7-D actions in [-1, 1]: 5 cm / step per unit of translation, rotation kept at zero,
-gripper -1 open / +1 closed) through these phases:
+The expert reads the simulator's privileged state (the object's body position, the target's body or region
+site position, the gripper site; which object goes where comes from the task's BDDL goal) and drives LIBERO's
+delta end-effector controller (OSC_POSE, 7-D actions in [-1, 1]: 5 cm / step per unit of translation, rotation
+kept at zero, gripper -1 open / +1 closed) through these phases:
 
     approach  above the object (10 cm)          descend  to the object's body centre (a bowl: its rim)
     grasp     close the gripper (12 steps)      lift     straight up to 30 cm above the surface
@@ -95,10 +95,10 @@ class PickPlaceExpert:
         self.env, self.obj, self.target, self.relation = libero_env, obj, target, relation
         self.robot = libero_env.robots[0]
         self.phase, self.steps_in_phase, self.hold = 0, 0, None
-        self.offset = self._grasp_point() - self._body(obj)
+        self.offset = self._grasp_point() - self._position(obj)
         # heights are measured from the supporting surface: LIBERO-Object's floor scenes sit near z = 0, the
-        # table scenes of the other suites near z = 0.9; the lower of the two bodies stands in for it
-        self.surface = min(self._body(obj)[2], self._target()[2])
+        # table scenes of the other suites near z = 0.9; the lower of object and target stands in for it
+        self.surface = min(self._position(obj)[2], self._position(target)[2])
 
     def _closing_axis(self) -> np.ndarray:
         model, data = self.env.sim.model, self.env.sim.data
@@ -116,15 +116,12 @@ class PickPlaceExpert:
         reach = np.array([abs(data.geom_xmat[g].reshape(3, 3).T @ axis) @ model.geom_aabb[g, 3:] for g in in_object])
         along = centres @ axis
         if (along + reach).max() - (along - reach).min() <= GRIPPER_SPAN:
-            return self._body(self.obj)
+            return self._position(self.obj)
         return centres[np.argmax(along)]
 
-    def _body(self, name: str) -> np.ndarray:
-        return self.env.sim.data.body_xpos[self.env.obj_body_id[name]].copy()
-
-    def _target(self) -> np.ndarray:
-        """The target's position: its body's, or its site's for a region (LIBERO's own object-state API)."""
-        return np.array(self.env.object_states_dict[self.target].get_geom_state()["pos"])
+    def _position(self, name: str) -> np.ndarray:
+        """A body's position, or a site's for a region (LIBERO's own object-state API)."""
+        return np.array(self.env.object_states_dict[name].get_geom_state()["pos"])
 
     def _gripper(self) -> np.ndarray:
         return self.env.sim.data.site_xpos[self.robot.eef_site_id].copy()
@@ -134,7 +131,7 @@ class PickPlaceExpert:
         return self.phase >= len(PHASES)
 
     def _goal(self, phase: Phase) -> np.ndarray:
-        obj, target = self._body(self.obj), self._target()
+        obj, target = self._position(self.obj), self._position(self.target)
         if phase.name == "approach":
             return obj + self.offset + [0.0, 0.0, APPROACH_HEIGHT]
         if phase.name == "descend":
