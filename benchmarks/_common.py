@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from lerobot_vla_ext.io import write_text_atomic
-from lerobot_vla_ext.report import machine_description
+from lerobot_vla_ext.tools.main_job.report import machine_description
 
 
 def interleaved(cases: dict, measure: Callable, rounds: int) -> dict[str, float]:

@@ -7,7 +7,7 @@ import time
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_vla_ext.tiny import BYTE_TOKENIZER
+from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
 PRESETS = {
     "tiny": dict(paligemma_variant="gemma_tiny", action_expert_variant="gemma_tiny_expert",

@@ -31,7 +31,7 @@ from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 from torch import nn  # noqa: E402
 
-from lerobot_vla_ext.tiny import gemma_config  # noqa: E402
+from lerobot_vla_ext.backbones.pi_sizes import gemma_config  # noqa: E402
 
 TRANSPORT_DIM = {"gemma_tiny": 32, "gemma_small": 64}  # half the VLM width
 

@@ -15,7 +15,7 @@ import time
 from _common import publish
 
 from lerobot_vla_ext.data.libero import make_env, pick_and_place, rollout
-from lerobot_vla_ext.report import machine_description
+from lerobot_vla_ext.tools.main_job.report import machine_description
 
 
 def sweep(suite: str, task_id: int, init_states: list[int], image_size: int, max_steps: int) -> str:

@@ -26,7 +26,7 @@ from _common import interleaved, machine_line, publish  # noqa: E402
 from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_policy_config  # noqa: E402
 
-from lerobot_vla_ext.tiny import gemma_config  # noqa: E402
+from lerobot_vla_ext.backbones.pi_sizes import gemma_config  # noqa: E402
 
 
 def make_policies(base: str, preset: dict):

@@ -40,7 +40,7 @@ ENV_CASES = {
 
 def env_steps_per_second(case: dict, steps: int, size: int) -> float:
     from lerobot_vla_ext.envs import VlaExtMetaworldEnvConfig
-    from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig
+    from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
     config = VlaExtMetaworldEnvConfig(
         task="reach-v3",
@@ -63,13 +63,9 @@ def env_steps_per_second(case: dict, steps: int, size: int) -> float:
 
 def wrapper_own_seconds(case: dict, calls: int, size: int) -> float:
     """Seconds per step spent in the wrappers themselves, on a recorded observation (no simulation)."""
-    from lerobot_vla_ext.perturbations import (
-        ActionFrameRotation,
-        ActionRotationConfig,
-        NonStationaryObservation,
-        PerturbationConfig,
-    )
-    from lerobot_vla_ext.transforms import ACTION_LAYOUTS, rotate_actions
+    from lerobot_vla_ext.envs.wrappers import ActionFrameRotation, NonStationaryObservation
+    from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS, rotate_actions
+    from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
     obs = {"pixels": np.zeros((size, size, 3), np.uint8), "agent_pos": np.zeros(4)}
     action = np.zeros(4, np.float32)
@@ -125,7 +121,7 @@ def step_own_seconds(batch_size: int, calls: int) -> float:
     """Seconds per batch spent in the SO(3) step alone (action chunk of 16, 7-D)."""
     from lerobot.processor import create_transition
 
-    from lerobot_vla_ext.transforms import SO3AugmentationStep
+    from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep
 
     step = SO3AugmentationStep(mode="z")
     transition = create_transition(observation={}, action=torch.randn(batch_size, 16, 7))
@@ -148,7 +144,7 @@ def main() -> None:
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_vla_ext.transforms import SO3AugmentationStep
+    from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep
 
     env = interleaved(ENV_CASES, lambda case: env_steps_per_second(case, args.env_steps, args.image_size), args.rounds)
     own = {name: wrapper_own_seconds(case, 2000, args.image_size) for name, case in ENV_CASES.items()}

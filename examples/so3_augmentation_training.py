@@ -18,7 +18,7 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_vla_ext.data import SyntheticMakerConfig, make_synthetic_dataset
-from lerobot_vla_ext.transforms import SO3AugmentationStep, insert_so3_augmentation
+from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep, insert_so3_augmentation
 
 parser = argparse.ArgumentParser(description=__doc__)
 parser.add_argument("--root", type=Path, default=Path("data/syn-rotvec"))

@@ -48,7 +48,7 @@ def test_gate_is_per_rank_by_default(tmp_path):
 
 
 def test_gate_across_ranks_needs_batch_scope():
-    from lerobot_vla_ext.gateflow import GateFlow
+    from lerobot_vla_ext.methods.gateflow import GateFlow
 
     with pytest.raises(ValueError, match="gate_scope='sample'"):
         GateFlow(model_dim=8, action_dim=4, gate_scope="sample", gather_ranks=True)

@@ -5,7 +5,7 @@ import ot
 import pytest
 import torch
 
-from lerobot_vla_ext.gateflow import (
+from lerobot_vla_ext.methods.gateflow import (
     GATE_MODES,
     GateFlow,
     sample_directions,

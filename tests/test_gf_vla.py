@@ -13,7 +13,7 @@ from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAEx
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from lerobot_vla_ext.tiny import count_parameters
+from lerobot_vla_ext.backbones.pi_sizes import count_parameters
 
 GATEFLOW_KEYS = {
     "model.train_steps",

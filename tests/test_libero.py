@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import BIN, run_cli
 
-from lerobot_vla_ext import libero_setup
+from lerobot_vla_ext.tools import libero_setup
 
 # scripts/test.sh installs the `libero` extra and runs `lerobot-vla-libero setup`; without them these tests
 # cannot run, and there they fail rather than skip (VLA_EXT_REQUIRE_LIBERO=1).

@@ -14,8 +14,9 @@ from conftest import BIN
 from lerobot.utils.utils import format_big_number
 from scipy.stats import binomtest
 
-from lerobot_vla_ext.main_job import CONDITIONS, RUNS, parse_args
-from lerobot_vla_ext.report import START_MARKER, parse_train_log, wilson_interval, write_report
+from lerobot_vla_ext.tools.main_job.cli import parse_args
+from lerobot_vla_ext.tools.main_job.report import START_MARKER, parse_train_log, wilson_interval, write_report
+from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, LIBERO_RUNS, RUNS
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 2), (1, 2), (3, 10), (10, 10), (17, 50)])
@@ -74,7 +75,7 @@ def test_report_tables_and_plots(tmp_path):
 
 
 def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_path):
-    from lerobot_vla_ext.main_job import LIBERO_RUNS, MainJob
+    from lerobot_vla_ext.tools.main_job.job import MainJob
 
     job = MainJob(parse_args(["--runs=" + ",".join(LIBERO_RUNS), "--libero-tasks=0,2", f"--output-dir={tmp_path}"]))
     assert job.datasets == ["libero_object"] and job.expected_seconds() > 0
@@ -87,8 +88,8 @@ def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_pat
 
 
 def test_full_mode_includes_gateflows_libero_table_and_checks_libero_first(tmp_path, monkeypatch):
-    from lerobot_vla_ext import libero_setup
-    from lerobot_vla_ext.main_job import LIBERO_RUNS, MainJob
+    from lerobot_vla_ext.tools import libero_setup
+    from lerobot_vla_ext.tools.main_job.job import MainJob
 
     full, quick = parse_args([]), parse_args(["--quick"])
     assert set(LIBERO_RUNS) <= set(full.runs) and {"pi05", "gf_vla", "swol_pi05", "cue_mvp_k8"} <= set(full.runs)
@@ -102,11 +103,12 @@ def test_full_mode_includes_gateflows_libero_table_and_checks_libero_first(tmp_p
 
 
 def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, monkeypatch):
-    from lerobot_vla_ext import main_job
+    from lerobot_vla_ext.tools.main_job import job as main_job
+    from lerobot_vla_ext.tools.main_job import runner
 
     spans, envs = {}, {}
 
-    def fake_eval_batch(command, log_path, progress="", env=None):  # what lerobot_vla_ext.eval_batch leaves
+    def fake_eval_batch(command, log_path, progress="", env=None):  # what eval_batch leaves
         run = log_path.parent.parent.name
         envs[run], started = env, time.monotonic()
         time.sleep(0.5)
@@ -122,7 +124,7 @@ def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, mon
         (job.run_dir(run) / "train.log").write_text("")
         return tmp_path / run.name / "pretrained_model"
 
-    monkeypatch.setattr(main_job, "_run", fake_eval_batch)
+    monkeypatch.setattr(runner, "run_logged", fake_eval_batch)
     monkeypatch.setattr(main_job.MainJob, "make_dataset", lambda job, dataset: {})
     monkeypatch.setattr(main_job.MainJob, "train", fake_train)
     monkeypatch.setenv("MKL_NUM_THREADS", "3")  # the caller's setting is kept
@@ -189,7 +191,7 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     third = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert third.returncode == 0, third.stdout[-3000:]
     assert "reusing" in third.stdout.split("eval gf_vla")[0].split("train gf_vla")[1]  # the checkpoint
-    assert "lerobot_vla_ext.eval_batch" not in third.stdout  # nothing left to evaluate
+    assert "lerobot_vla_ext.tools.main_job.eval_batch" not in third.stdout  # nothing left to evaluate
     assert [path.stat().st_mtime_ns for path in results] == finished_at
 
     # Finished stages are reused only for the same settings: other steps or eval flags are an error, not a
@@ -206,7 +208,7 @@ def test_a_failing_evaluation_fails_the_batch_and_leaves_no_result(tmp_path):
     entry = {"args": ["--policy.path=/nonexistent/pretrained_model", "--env.type=vla_ext_memory_cue"],
              "output_dir": str(tmp_path / "clean"), "log": str(tmp_path / "clean.log")}  # fmt: skip
     (tmp_path / "spec.json").write_text(json.dumps([entry]))
-    command = [str(BIN / "python"), "-m", "lerobot_vla_ext.eval_batch", str(tmp_path / "spec.json")]
+    command = [str(BIN / "python"), "-m", "lerobot_vla_ext.tools.main_job.eval_batch", str(tmp_path / "spec.json")]
     result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert result.returncode != 0
     assert not (tmp_path / "clean" / "result.json").exists()

@@ -9,8 +9,8 @@ from lerobot_policy_vla_ext.configuration_mvp import MVPConfig
 from lerobot_policy_vla_ext.modeling_mvp import MVPPolicy
 from lerobot_policy_vla_ext.processor_mvp import make_mvp_pre_post_processors
 
-from lerobot_vla_ext.dit import DiTActionHead
-from lerobot_vla_ext.memory import HistoryBuffer, history_indices, shorter_history
+from lerobot_vla_ext.methods.dit import DiTActionHead
+from lerobot_vla_ext.methods.memory import HistoryBuffer, history_indices, shorter_history
 
 IMAGE, SIZE, ACTION_DIM, CHUNK, TOKENS = "observation.images.front", 32, 4, 4, 12
 TINY_MVP = dict(
@@ -285,7 +285,7 @@ def test_defaults_are_the_papers():
 
 
 def test_attention_shares_sum_and_masked_history_gets_none():
-    from lerobot_vla_ext.attention import cognition_attention_shares
+    from lerobot_vla_ext.tools.attention import cognition_attention_shares
 
     policy = make_policy(3).eval()
     batch = training_batch(3, pad_first=3)  # sample 0: no history at all
@@ -305,8 +305,8 @@ def test_attention_cli(tmp_path, capsys):
     from lerobot.policies.factory import make_policy as build
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_vla_ext.attention import main as attention_main
     from lerobot_vla_ext.data.memory_cue import MemoryCueMakerConfig, make_memory_cue_dataset
+    from lerobot_vla_ext.tools.attention import main as attention_main
 
     dataset = make_memory_cue_dataset(MemoryCueMakerConfig(root=tmp_path / "cue", episodes=3))
     config = make_config(2, input_features={}, output_features={}, vision_backbones=("cnn_tiny",))

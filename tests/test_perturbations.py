@@ -14,17 +14,12 @@ from lerobot.processor import LiberoProcessorStep, ProcessorStepRegistry, create
 from lerobot.processor.pipeline import TransitionKey
 from lerobot.utils.constants import OBS_IMAGE, OBS_STATE
 
-from lerobot_vla_ext import so3
 from lerobot_vla_ext.envs import VlaExtLiberoEnvConfig, VlaExtMetaworldEnvConfig
-from lerobot_vla_ext.perturbations import (
-    ActionFrameRotation,
-    ActionRotationConfig,
-    NonStationaryObservation,
-    PerturbationConfig,
-    draw_coefficients,
-    offset,
-)
-from lerobot_vla_ext.transforms import ACTION_LAYOUTS, PERTURBATION_STEP_NAME, NonStationaryPerturbationStep
+from lerobot_vla_ext.envs.wrappers import ActionFrameRotation, NonStationaryObservation
+from lerobot_vla_ext.methods import so3
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
+from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig, draw_coefficients, offset
+from lerobot_vla_ext.transforms.perturbation import PERTURBATION_STEP_NAME, NonStationaryPerturbationStep
 
 H, W = 6, 8
 KINDS = ["cosine", "sine", "cosine_sine"]

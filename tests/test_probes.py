@@ -9,10 +9,11 @@ from conftest import BIN, make_pi_batch, make_pi_config, make_synthetic_config, 
 from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
 from safetensors import safe_open
 
+from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
 from lerobot_vla_ext.data import make_synthetic_dataset
-from lerobot_vla_ext.probe_cli import main as probe_main
-from lerobot_vla_ext.probe_cli import parse_layers
-from lerobot_vla_ext.probes import (
+from lerobot_vla_ext.tools.probe_cli import main as probe_main
+from lerobot_vla_ext.tools.probe_cli import parse_layers
+from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
     dynamics_probe,
     episode_split,
@@ -20,7 +21,6 @@ from lerobot_vla_ext.probes import (
     prefix_layer_features,
     semantic_probe,
 )
-from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
 
 
 @pytest.mark.parametrize("policy_type", ["vla_ext_pi05", "swol_pi0", "gf_vla"])

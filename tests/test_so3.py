@@ -5,7 +5,7 @@ import torch
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from lerobot_vla_ext import so3
+from lerobot_vla_ext.methods import so3
 
 
 def _random(n=64, seed=0):

@@ -12,13 +12,13 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_vla_ext import so3, transforms
-from lerobot_vla_ext.transforms import (
-    ACTION_LAYOUTS,
+from lerobot_vla_ext.methods import so3
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS, rotate_actions
+from lerobot_vla_ext.transforms import so3_augmentation as transforms
+from lerobot_vla_ext.transforms.so3_augmentation import (
     SO3_STEP_NAME,
     SO3AugmentationStep,
     insert_so3_augmentation,
-    rotate_actions,
     set_so3_training,
 )
 
@@ -218,8 +218,8 @@ def test_bad_config_is_rejected(kwargs, match):
 )
 def test_rotation_covering_stats_bound_every_rotated_action(mode, layout):
     """Per-dim quantiles of unrotated data do not bound rotated data; the covering ranges do."""
-    from lerobot_vla_ext.so3 import sample_rotations
-    from lerobot_vla_ext.transforms import ACTION_LAYOUTS, rotate_actions, rotation_covering_stats
+    from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS, rotate_actions, rotation_covering_stats
+    from lerobot_vla_ext.methods.so3 import sample_rotations
 
     dim = ACTION_LAYOUTS[layout].dim
     generator = torch.Generator().manual_seed(0)

@@ -11,16 +11,10 @@ from lerobot.policies.factory import get_policy_class
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from safetensors.torch import load_file
 
-from lerobot_vla_ext.swol import (
-    FUTURE,
-    Predictor,
-    SWOLFuturePromptStep,
-    SWOLSplitFutureStep,
-    capture_stream,
-    swol_loss,
-)
-from lerobot_vla_ext.tiny import make_byte_tokenizer
-from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.backbones.tokenizers import make_byte_tokenizer
+from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.methods.swol import FUTURE, Predictor, capture_stream, swol_loss
+from lerobot_vla_ext.transforms.swol import SWOLFuturePromptStep, SWOLSplitFutureStep
 
 BASES = ["pi0", "pi05"]
 IMAGE = "observation.images.front"

@@ -9,12 +9,10 @@ from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, get_ge
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot_policy_vla_ext.processor_vla_ext_pi05 import TextPromptProcessorStep
 
-from lerobot_vla_ext.tiny import (
+from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert, check_architecture, gemma_config
+from lerobot_vla_ext.backbones.tokenizers import (
     BYTE_TOKENIZER,
-    ConfigurablePaliGemmaWithExpert,
     OfflineTokenizerProcessorStep,
-    check_architecture,
-    gemma_config,
     make_byte_tokenizer,
     make_tokenizer_step,
 )

@@ -2,8 +2,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from lerobot_vla_ext import so3
-from lerobot_vla_ext.transforms import ACTION_LAYOUTS, ActionLayout, rotate_actions
+from lerobot_vla_ext.methods import so3
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS, ActionLayout, rotate_actions
 
 
 def _actions(layout_name, batch=4, steps=6, seed=0):

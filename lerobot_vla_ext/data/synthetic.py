@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
-from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
 
 # Feature names per layout of `lerobot_vla_ext.transforms.ACTION_LAYOUTS` (which says where each part sits).
 ACTION_FEATURE_NAMES: dict[str, list[str]] = {

@@ -17,8 +17,9 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv, _make_vec_env_cls
 
-from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig, wrap_env_factories
-from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+from lerobot_vla_ext.envs.wrappers import wrap_env_factories
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
+from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
 ENV_TYPE = "vla_ext_libero"
 # Raw LIBERO observation paths whose concatenation LeRobot's LiberoProcessorStep turns into observation.state.

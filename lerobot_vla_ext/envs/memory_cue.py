@@ -28,7 +28,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
 from lerobot_vla_ext.envs.metaworld import pixels_agent_pos_vector_env
-from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig
+from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
 ENV_TYPE = "vla_ext_memory_cue"
 TASK = "reach the target the cue pointed to"

@@ -30,8 +30,9 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-from lerobot_vla_ext.perturbations import ActionRotationConfig, PerturbationConfig, wrap_env_factories
-from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+from lerobot_vla_ext.envs.wrappers import wrap_env_factories
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
+from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
 ENV_TYPE = "vla_ext_metaworld"
 CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")

@@ -5,9 +5,8 @@ installed distribution whose name starts with `lerobot_policy_`; importing this 
 policy types, env types and processor steps into LeRobot's registries.
 """
 
-import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld, vla_ext_libero)
-import lerobot_vla_ext.swol  # noqa: F401  (registers SWOL's processor steps)
-import lerobot_vla_ext.tiny  # noqa: F401  (registers the offline tokenizer step)
+import lerobot_vla_ext.backbones.tokenizers  # noqa: F401  (registers the offline tokenizer step)
+import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld, vla_ext_libero, ...)
 import lerobot_vla_ext.transforms  # noqa: F401  (registers the lerobot_vla_ext_* processor steps)
 
 from .configuration_gf_vla import GFVLAConfig

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
 
-from lerobot_vla_ext.gateflow import ACTION_POOLINGS, ENHANCE_INPUTS, GATE_MODES, GATE_SCOPES
-from lerobot_vla_ext.tiny import gemma_config
+from lerobot_vla_ext.backbones.pi_sizes import gemma_config
+from lerobot_vla_ext.methods.gateflow import ACTION_POOLINGS, ENHANCE_INPUTS, GATE_MODES, GATE_SCOPES
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 

@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-from lerobot_vla_ext.memory import history_indices
-from lerobot_vla_ext.so3 import AXIS_MODES
-from lerobot_vla_ext.transforms import ACTION_LAYOUTS
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
+from lerobot_vla_ext.methods.memory import history_indices
+from lerobot_vla_ext.methods.so3 import AXIS_MODES
 
 
 @PreTrainedConfig.register_subclass("mvp")

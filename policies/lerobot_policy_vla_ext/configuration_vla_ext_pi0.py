@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
-from lerobot_vla_ext.tiny import PALIGEMMA_TOKENIZER, check_pi_config
+from lerobot_vla_ext.backbones.pi_sizes import check_pi_config
+from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER
 
 
 @PreTrainedConfig.register_subclass("vla_ext_pi0")

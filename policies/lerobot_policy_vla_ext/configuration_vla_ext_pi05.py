@@ -11,7 +11,8 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from lerobot_vla_ext.tiny import PALIGEMMA_TOKENIZER, check_pi_config
+from lerobot_vla_ext.backbones.pi_sizes import check_pi_config
+from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER
 
 
 @PreTrainedConfig.register_subclass("vla_ext_pi05")

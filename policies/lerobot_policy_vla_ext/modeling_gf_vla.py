@@ -28,9 +28,9 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor
 from transformers import DynamicCache
 
-from lerobot_vla_ext.gateflow import GateFlow, warmup_gamma
-from lerobot_vla_ext.tiny import ConfigurablePaliGemmaWithExpert, gemma_config
-from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert, gemma_config
+from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.methods.gateflow import GateFlow, warmup_gamma
 
 from .configuration_gf_vla import GFVLAConfig
 from .modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch

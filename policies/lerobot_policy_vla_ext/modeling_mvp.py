@@ -20,9 +20,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
 
-from lerobot_vla_ext.dit import DiTActionHead
-from lerobot_vla_ext.memory import HistoryBuffer, interleave, shorter_history
-from lerobot_vla_ext.mvp_backbones import VisualFeatures, adaptive_pool_grid, build_language_model
+from lerobot_vla_ext.backbones.mvp_encoders import VisualFeatures, adaptive_pool_grid, build_language_model
+from lerobot_vla_ext.methods.dit import DiTActionHead
+from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
 
 from .configuration_mvp import MVPConfig
 

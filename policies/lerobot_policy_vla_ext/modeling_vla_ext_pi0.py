@@ -7,7 +7,7 @@ from typing import ClassVar
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy, PI0Pytorch
 from torch import nn
 
-from lerobot_vla_ext.tiny import ConfigurablePI0PaliGemmaWithExpert
+from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePI0PaliGemmaWithExpert
 
 from .configuration_vla_ext_pi0 import VLAExtPI0Config
 from .pi_common import ConfigurableSizesPolicy, build_pi_backbone, finish_pi_model

@@ -15,7 +15,7 @@ from typing import ClassVar
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
 from torch import nn
 
-from lerobot_vla_ext.tiny import ConfigurablePaliGemmaWithExpert
+from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 from .pi_common import ConfigurableSizesPolicy, build_pi_backbone, finish_pi_model

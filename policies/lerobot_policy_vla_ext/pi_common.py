@@ -24,7 +24,8 @@ def build_pi_backbone(model: nn.Module, config, rtc_processor, use_adarms: tuple
     """The first half of PI0Pytorch / PI05Pytorch.__init__ with configurable sizes: config, RTC processor,
     `paligemma_with_expert` (from `model.paligemma_with_expert_class`) and the action in/out projections.
     Returns the action expert's GemmaConfig (its width sizes the base's remaining layers)."""
-    from lerobot_vla_ext.tiny import gemma_config, tokenizer_vocab_size
+    from lerobot_vla_ext.backbones.pi_sizes import gemma_config
+    from lerobot_vla_ext.backbones.tokenizers import tokenizer_vocab_size
 
     nn.Module.__init__(model)
     model.config, model.rtc_processor = config, rtc_processor

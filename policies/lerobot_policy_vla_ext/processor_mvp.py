@@ -12,8 +12,9 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
-from lerobot_vla_ext.tiny import make_tokenizer_step
-from lerobot_vla_ext.transforms import SO3AugmentationStep, rotation_covering_stats
+from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
+from lerobot_vla_ext.methods.action_layout import rotation_covering_stats
+from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep
 
 from .configuration_mvp import MVPConfig
 

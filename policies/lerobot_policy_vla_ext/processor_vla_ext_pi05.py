@@ -23,7 +23,7 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
-from lerobot_vla_ext.tiny import make_tokenizer_step
+from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 

@@ -16,21 +16,20 @@ from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor
 
-from lerobot_vla_ext.swol import (
+from lerobot_vla_ext.backbones.pi_sizes import gemma_config
+from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.methods.swol import (
     MODES,
     PREDICTORS,
     TOKEN_SETS,
     Predictor,
-    SWOLFuturePromptStep,
-    SWOLSplitFutureStep,
     capture_stream,
     future_is_pad,
     resolve_layers,
     split_future,
     swol_loss,
 )
-from lerobot_vla_ext.tiny import gemma_config
-from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.transforms.swol import SWOLFuturePromptStep, SWOLSplitFutureStep
 
 
 @dataclass

@@ -16,7 +16,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from safetensors.torch import save_file
 
-from lerobot_vla_ext.gateflow import GateFlow
+from lerobot_vla_ext.methods.gateflow import GateFlow
 
 SPLIT = (3, 1)  # rows of the batch on rank 0 and rank 1 (uneven: the gather pads)
 

@@ -22,7 +22,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from lerobot_vla_ext.probes import (
+from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
     dynamics_probe,
     episode_split,

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from lerobot_vla_ext.io import write_text_atomic
-from lerobot_vla_ext.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
+from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 
 REPORTED = (CURRENT, PAST_FRAME, PAST_ACTION, LANGUAGE)
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from lerobot_vla_ext.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
 
 PROBES = ("semantic", "dynamics")
 

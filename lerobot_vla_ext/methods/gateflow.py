@@ -22,9 +22,9 @@ every rank uses rank 0's random draws, and all ranks compute the same W and g, t
 from __future__ import annotations
 
 import torch
-import torch.distributed as dist
-import torch.distributed.nn.functional as dist_fn
 from torch import nn
+
+from lerobot_vla_ext.methods.distributed import broadcast_from_rank0, gather_point_sets, is_distributed
 
 GATE_MODES = ("transport", "fixed", "random", "off")  # Table 2's ablations: fixed g = 0.5, random g ~ U(0, 1)
 ACTION_POOLINGS = ("mean", "tokens")
@@ -101,65 +101,6 @@ def sliced_wasserstein(
     x_w = _uniform_weights(x_mask).expand_as(x_proj)
     y_w = _uniform_weights(y_mask).expand_as(y_proj)
     return wasserstein_1d(x_proj, y_proj, x_w, y_w).mean(0)  # average over K -> () or (B,)
-
-
-def _distributed() -> bool:
-    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
-
-
-_GATHER_GROUPS: dict = {}
-
-
-def _gather_group():
-    """A process group of its own for GateFlow's collectives, so that its all_gather (and the all_to_all of its
-    backward) are never matched against DDP's gradient all-reduces on the default group. Created at the first
-    gathering call, which every rank reaches in the same training step."""
-    world = dist.group.WORLD
-    if world not in _GATHER_GROUPS:
-        _GATHER_GROUPS[world] = dist.new_group(backend=dist.get_backend())
-    return _GATHER_GROUPS[world]
-
-
-def broadcast_from_rank0(tensor: torch.Tensor) -> torch.Tensor:
-    """Rank 0's value of `tensor` on every rank (unchanged without an initialized multi-rank process group)."""
-    if _distributed():
-        tensor = tensor.contiguous()
-        dist.broadcast(tensor, src=0, group=_gather_group())
-    return tensor
-
-
-def gather_point_sets(
-    x: torch.Tensor, x_mask: torch.Tensor, y: torch.Tensor, y_mask: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every rank's point sets x (B_r, T_r, d), y (B_r, L_r, d) and masks concatenated along the batch.
-
-    Ranks may hold different B_r (an epoch's last batch), T_r and L_r; all are padded to the largest with
-    masked points. x and y travel in one differentiable all_gather (`torch.distributed.nn.functional`), so
-    backward runs one collective per call, in the same order on every rank, and each rank's points receive
-    the gradients that every rank's loss sends them. Unchanged without a multi-rank process group.
-    """
-    if not _distributed():
-        return x, x_mask, y, y_mask
-    group = _gather_group()
-    sizes = torch.tensor([x.shape[0], x.shape[1], y.shape[1]], device=x.device)
-    all_sizes = [torch.empty_like(sizes) for _ in range(dist.get_world_size())]
-    dist.all_gather(all_sizes, sizes, group=group)
-    batch, x_len, y_len = (int(v) for v in torch.stack(all_sizes).amax(0))
-    pad_b = batch - x.shape[0]
-    x = nn.functional.pad(x, (0, 0, 0, x_len - x.shape[1], 0, pad_b))
-    y = nn.functional.pad(y, (0, 0, 0, y_len - y.shape[1], 0, pad_b))
-    mask = torch.cat(
-        [
-            nn.functional.pad(x_mask, (0, x_len - x_mask.shape[1], 0, pad_b), value=False),
-            nn.functional.pad(y_mask, (0, y_len - y_mask.shape[1], 0, pad_b), value=False),
-        ],
-        dim=1,
-    ).contiguous()
-    masks = [torch.empty_like(mask) for _ in all_sizes]
-    dist.all_gather(masks, mask, group=group)
-    points = torch.cat(dist_fn.all_gather(torch.cat([x, y], dim=1), group=group), dim=0)
-    mask = torch.cat(masks, dim=0)
-    return points[:, :x_len], mask[:, :x_len], points[:, x_len:], mask[:, x_len:]
 
 
 def _same_support_w2(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -247,7 +188,7 @@ class GateFlow(nn.Module):
 
     @property
     def _gathering(self) -> bool:
-        return self.gather_ranks and self.training and _distributed()
+        return self.gather_ranks and self.training and is_distributed()
 
     def draw_random_gate(self, batch: int, device=None) -> torch.Tensor:
         """g ~ U(0, 1) for gate_mode="random": () per batch or (B,) per sample."""

@@ -1,6 +1,6 @@
 """Several `lerobot-eval` commands in one Python process (the main job evaluates each checkpoint this way).
 
-    python -m lerobot_vla_ext.eval_batch SPEC.json
+    python -m lerobot_vla_ext.tools.main_job.eval_batch SPEC.json
 
 SPEC is a JSON list of {"args": [lerobot-eval flags], "output_dir": ..., "log": ...}. Each entry runs
 lerobot-eval's own entry point (`lerobot.scripts.lerobot_eval.main`, what the console script calls) with

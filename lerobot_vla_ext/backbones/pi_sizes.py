@@ -1,4 +1,4 @@
-"""Backbone sizes for pi0-family models beyond LeRobot's two Gemma variants, and an offline tokenizer.
+"""Backbone sizes for pi0-family models beyond LeRobot's two Gemma variants.
 
 LeRobot's `PaliGemmaWithExpertModel.__init__` builds PaliGemma from two named Gemma variants and hard-codes
 the rest: SigLIP so400m (27 layers, width 1152, 14 px patches), a 2048-wide projection and the 257,152-token
@@ -11,28 +11,21 @@ this module owns only that config building:
   tests/test_tiny.py checks that on the meta device);
 - `ConfigurablePaliGemmaWithExpert` (pi0.5) / `ConfigurablePI0PaliGemmaWithExpert` (pi0): LeRobot's modules,
   constructed from those configs. Every method (forward, embedding, precision, freezing) is LeRobot's.
-
-The offline tokenizer ("lerobot_vla_ext/byte-tokenizer") maps each UTF-8 byte to one token, plus <pad>,
-<eos>, <bos>, <unk>: 260 tokens, built in code, so a saved processor re-creates it anywhere without files or
-the hub. `OfflineTokenizerProcessorStep` is LeRobot's TokenizerProcessorStep with that tokenizer.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cache
 
 from lerobot.policies.pi0.modeling_pi0 import PaliGemmaWithExpertModel as PI0PaliGemmaWithExpertModel
 from lerobot.policies.pi05.modeling_pi05 import GemmaConfig, PaliGemmaWithExpertModel, get_gemma_config
 from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM
-from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
 from torch import nn
-from transformers import PreTrainedTokenizerFast
 from transformers.models.auto import CONFIG_MAPPING
 
-PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
-PALIGEMMA_VOCAB_SIZE = 257_152
-BYTE_TOKENIZER = "lerobot_vla_ext/byte-tokenizer"
+from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_VOCAB_SIZE, check_tokenizer_name
+from lerobot_vla_ext.checks import check_choice
+
 LEROBOT_GEMMA_VARIANTS = ("gemma_2b", "gemma_300m")
 
 # All variants keep LeRobot's 8 query heads and 1 key-value head (`compute_layer_complete` reshapes the joint
@@ -64,24 +57,19 @@ VISION_VARIANTS: dict[str, VisionVariant] = {
 }
 
 
-def _check_choice(field: str, value: str, valid) -> None:
-    if value not in valid:
-        raise ValueError(f"`{field}` must be one of {sorted(valid)}. Got {value!r}.")
-
-
 def gemma_config(variant: str) -> GemmaConfig:
     """LeRobot's Gemma variants by LeRobot's own table, the project's from `GEMMA_VARIANTS`."""
     if variant in LEROBOT_GEMMA_VARIANTS:
         return get_gemma_config(variant)
-    _check_choice("variant", variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    check_choice("variant", variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
     return GEMMA_VARIANTS[variant]
 
 
 def check_architecture(paligemma_variant: str, action_expert_variant: str, vision_variant: str) -> None:
     """Raise on unknown names and on VLM / expert pairs joint attention cannot run."""
-    _check_choice("paligemma_variant", paligemma_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
-    _check_choice("action_expert_variant", action_expert_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
-    _check_choice("vision_variant", vision_variant, VISION_VARIANTS)
+    check_choice("paligemma_variant", paligemma_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    check_choice("action_expert_variant", action_expert_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    check_choice("vision_variant", vision_variant, VISION_VARIANTS)
     vlm, expert = gemma_config(paligemma_variant), gemma_config(action_expert_variant)
     for name in ("depth", "head_dim", "num_heads", "num_kv_heads"):
         if getattr(vlm, name) != getattr(expert, name):
@@ -91,12 +79,6 @@ def check_architecture(paligemma_variant: str, action_expert_variant: str, visio
             )
     if vlm.num_heads != 8:
         raise ValueError(f"LeRobot's joint attention needs 8 query heads; {paligemma_variant!r} has {vlm.num_heads}.")
-
-
-def check_tokenizer_name(tokenizer_name: str) -> None:
-    """Names under "lerobot_vla_ext/" are the project's offline tokenizers; any other name is a hub tokenizer."""
-    if tokenizer_name.startswith("lerobot_vla_ext/"):
-        _check_choice("tokenizer_name", tokenizer_name, OFFLINE_TOKENIZERS)
 
 
 def paligemma_hf_config(
@@ -190,87 +172,5 @@ def check_pi_config(config) -> None:
         raise ValueError(f"`image_resolution` must be square (PaliGemma). Got {config.image_resolution}.")
 
 
-# --- offline tokenizer -------------------------------------------------------------------------------------
-
-
-@cache
-def _byte_tokenizer_object():
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
-
-    specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
-    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())  # the 256 byte symbols
-    vocab = {token: index for index, token in enumerate(specials + alphabet)}
-    tokenizer = Tokenizer(models.BPE(vocab=vocab, merges=[], unk_token="<unk>"))  # no merges: one token per byte
-    tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
-    tokenizer.decoder = decoders.ByteLevel()
-    tokenizer.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
-    return tokenizer.to_str()
-
-
-def make_byte_tokenizer() -> PreTrainedTokenizerFast:
-    """The 260-token byte tokenizer (<pad>=0, <eos>=1, <bos>=2 prepended like PaliGemma's, <unk>=3)."""
-    from tokenizers import Tokenizer
-
-    return PreTrainedTokenizerFast(
-        tokenizer_object=Tokenizer.from_str(_byte_tokenizer_object()),
-        pad_token="<pad>",
-        eos_token="<eos>",
-        bos_token="<bos>",
-        unk_token="<unk>",
-    )
-
-
-OFFLINE_TOKENIZERS = {BYTE_TOKENIZER: make_byte_tokenizer}
-
-
-def tokenizer_vocab_size(tokenizer_name: str) -> int:
-    """Embedding rows a model needs for `tokenizer_name` (PaliGemma's 257,152 for hub tokenizers)."""
-    return len(OFFLINE_TOKENIZERS[tokenizer_name]()) if tokenizer_name in OFFLINE_TOKENIZERS else PALIGEMMA_VOCAB_SIZE
-
-
-@ProcessorStepRegistry.register(name="lerobot_vla_ext_tokenizer")
-@dataclass
-class OfflineTokenizerProcessorStep(TokenizerProcessorStep):
-    """LeRobot's TokenizerProcessorStep with a tokenizer the project builds in code (`OFFLINE_TOKENIZERS`).
-
-    The saved config keeps `tokenizer_name`, so a saved pipeline rebuilds the same tokenizer offline.
-    """
-
-    tokenizer_name: str | None = BYTE_TOKENIZER
-
-    def __post_init__(self):
-        _check_choice("tokenizer_name", self.tokenizer_name, OFFLINE_TOKENIZERS)
-        self.tokenizer = OFFLINE_TOKENIZERS[self.tokenizer_name]()
-        super().__post_init__()
-
-    def get_config(self) -> dict:
-        return {**super().get_config(), "tokenizer_name": self.tokenizer_name}
-
-
-def make_tokenizer_step(tokenizer_name: str, **kwargs) -> TokenizerProcessorStep:
-    """Our offline step for our tokenizer names, LeRobot's own step (hub) for any other name."""
-    if tokenizer_name in OFFLINE_TOKENIZERS:
-        return OfflineTokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
-    return TokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
-
-
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
-
-
-__all__ = [
-    "BYTE_TOKENIZER",
-    "GEMMA_VARIANTS",
-    "VISION_VARIANTS",
-    "ConfigurablePI0PaliGemmaWithExpert",
-    "ConfigurablePaliGemmaWithExpert",
-    "check_pi_config",
-    "OfflineTokenizerProcessorStep",
-    "check_architecture",
-    "check_tokenizer_name",
-    "count_parameters",
-    "gemma_config",
-    "make_byte_tokenizer",
-    "make_tokenizer_step",
-    "tokenizer_vocab_size",
-]

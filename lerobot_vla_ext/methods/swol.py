@@ -15,29 +15,19 @@ P_pred is "a single-layer MLP" (appendix C.3: input and output width d): read as
 Linear(d, h) - GELU - Linear(h, d) with h = d; "linear" (one Linear) and "transformer" (one pre-norm
 Transformer encoder layer over the tokens, Table 9) are the alternatives.
 
-Processor steps (training only; no-ops on single-frame inference batches):
-- `SWOLSplitFutureStep`: LeRobot delivers every observation key as (B, 2, ...) when the policy asks for
-  `observation_delta_indices = [0, c]`; the step keeps frame 0 under the key and moves frame 1 to
-  "swol_future.<key>".
-- `SWOLFuturePromptStep`: where the base puts state into the prompt (pi0.5's discretized state), builds and
-  tokenizes the future observation's prompt into "swol_future.observation.language.{tokens,attention_mask}".
+The processor steps that deliver the observation at t + c are in `lerobot_vla_ext.transforms.swol`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from lerobot.configs import PipelineFeatureType, PolicyFeature
-from lerobot.lerobot_types import EnvTransition, TransitionKey
-from lerobot.processor import ProcessorStep, ProcessorStepRegistry
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_vla_ext.vlm_layers import stream_input_module
+from lerobot_vla_ext.backbones.vlm_layers import stream_input_module
 
 FUTURE = "swol_future."  # key prefix of the observation at t + c
 MODES = ("swol", "dwm", "dwmd")
@@ -121,90 +111,3 @@ def future_is_pad(batch: dict[str, Any], keys: list[str]) -> Tensor | None:
     """(B,) True where the frame at t + c is past the episode end, from LeRobot's `<key>_is_pad` (B, 2)."""
     flags = [batch[f"{key}_is_pad"][:, -1].bool() for key in keys if f"{key}_is_pad" in batch]
     return torch.stack(flags).any(0) if flags else None
-
-
-@ProcessorStepRegistry.register(name="lerobot_vla_ext_swol_split_future")
-@dataclass
-class SWOLSplitFutureStep(ProcessorStep):
-    """Frame 0 of each two-frame observation stays under its key, frame 1 moves to "swol_future.<key>".
-
-    `feature_ndims` maps observation keys to the number of dims of one frame (3 for images, 1 for state); a
-    value with two more dims (batch, time) is split, anything else (inference) passes unchanged.
-    """
-
-    feature_ndims: dict[str, int] = field(default_factory=dict)
-
-    def __call__(self, transition: EnvTransition) -> EnvTransition:
-        observation = transition.get(TransitionKey.OBSERVATION)
-        if not observation:
-            return transition
-        new = dict(observation)
-        for key, ndim in self.feature_ndims.items():
-            value = observation.get(key)
-            if isinstance(value, Tensor) and value.ndim == ndim + 2:
-                if value.shape[1] != 2:
-                    raise ValueError(f"`{key}` must hold 2 frames (t, t + c) along dim 1. Got {tuple(value.shape)}.")
-                new[key], new[FUTURE + key] = value[:, 0], value[:, 1]
-        transition = transition.copy()
-        transition[TransitionKey.OBSERVATION] = new
-        return transition
-
-    def get_config(self) -> dict[str, Any]:
-        return {"feature_ndims": dict(self.feature_ndims)}
-
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        return features  # the future keys exist in training batches only
-
-
-@ProcessorStepRegistry.register(name="lerobot_vla_ext_swol_future_prompt")
-@dataclass
-class SWOLFuturePromptStep(ProcessorStep):
-    """Tokenize the prompt of the observation at t + c when it carries state (pi0.5's discrete state).
-
-    Runs LeRobot's pi0.5 prompt step and the base's tokenizer on a copy of the transition whose state is the
-    future (normalized) state; placed before the base's own prompt step, so the task is still the raw task.
-    """
-
-    tokenizer_name: str = "google/paligemma-3b-pt-224"
-    max_length: int = 200
-    max_state_dim: int = 32
-
-    def __post_init__(self):
-        from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
-
-        from lerobot_vla_ext.tiny import make_tokenizer_step
-
-        self._prompt = Pi05PrepareStateTokenizerProcessorStep(max_state_dim=self.max_state_dim)
-        self._tokenize = make_tokenizer_step(
-            self.tokenizer_name, max_length=self.max_length, padding_side="right", padding="max_length"
-        )
-
-    def __call__(self, transition: EnvTransition) -> EnvTransition:
-        observation = transition.get(TransitionKey.OBSERVATION) or {}
-        if FUTURE + OBS_STATE not in observation:
-            return transition
-        future = transition.copy()
-        future[TransitionKey.OBSERVATION] = {OBS_STATE: observation[FUTURE + OBS_STATE]}
-        future[TransitionKey.COMPLEMENTARY_DATA] = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
-        tokens = self._tokenize(self._prompt(future))[TransitionKey.OBSERVATION]
-        transition = transition.copy()
-        transition[TransitionKey.OBSERVATION] = {
-            **observation,
-            FUTURE + OBS_LANGUAGE_TOKENS: tokens[OBS_LANGUAGE_TOKENS],
-            FUTURE + OBS_LANGUAGE_ATTENTION_MASK: tokens[OBS_LANGUAGE_ATTENTION_MASK],
-        }
-        return transition
-
-    def get_config(self) -> dict[str, Any]:
-        return {
-            "tokenizer_name": self.tokenizer_name,
-            "max_length": self.max_length,
-            "max_state_dim": self.max_state_dim,
-        }
-
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        return features

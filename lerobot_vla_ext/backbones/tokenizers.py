@@ -1,0 +1,92 @@
+"""Tokenizers for the pi family without the hub: the offline byte tokenizer and the tokenizer step by name.
+
+"lerobot_vla_ext/byte-tokenizer" maps each UTF-8 byte to one token, plus <pad>, <eos>, <bos>, <unk>: 260
+tokens, built in code, so a saved processor re-creates it anywhere without files or the hub.
+`OfflineTokenizerProcessorStep` is LeRobot's TokenizerProcessorStep with that tokenizer; any other name is a
+hub tokenizer loaded by LeRobot's own step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+
+from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
+from transformers import PreTrainedTokenizerFast
+
+from lerobot_vla_ext.checks import check_choice
+
+PALIGEMMA_VOCAB_SIZE = 257_152
+
+
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
+
+
+BYTE_TOKENIZER = "lerobot_vla_ext/byte-tokenizer"
+
+
+def check_tokenizer_name(tokenizer_name: str) -> None:
+    """Names under "lerobot_vla_ext/" are the project's offline tokenizers; any other name is a hub tokenizer."""
+    if tokenizer_name.startswith("lerobot_vla_ext/"):
+        check_choice("tokenizer_name", tokenizer_name, OFFLINE_TOKENIZERS)
+
+
+@cache
+def _byte_tokenizer_object():
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
+
+    specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
+    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())  # the 256 byte symbols
+    vocab = {token: index for index, token in enumerate(specials + alphabet)}
+    tokenizer = Tokenizer(models.BPE(vocab=vocab, merges=[], unk_token="<unk>"))  # no merges: one token per byte
+    tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    tokenizer.decoder = decoders.ByteLevel()
+    tokenizer.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
+    return tokenizer.to_str()
+
+
+def make_byte_tokenizer() -> PreTrainedTokenizerFast:
+    """The 260-token byte tokenizer (<pad>=0, <eos>=1, <bos>=2 prepended like PaliGemma's, <unk>=3)."""
+    from tokenizers import Tokenizer
+
+    return PreTrainedTokenizerFast(
+        tokenizer_object=Tokenizer.from_str(_byte_tokenizer_object()),
+        pad_token="<pad>",
+        eos_token="<eos>",
+        bos_token="<bos>",
+        unk_token="<unk>",
+    )
+
+
+OFFLINE_TOKENIZERS = {BYTE_TOKENIZER: make_byte_tokenizer}
+
+
+def tokenizer_vocab_size(tokenizer_name: str) -> int:
+    """Embedding rows a model needs for `tokenizer_name` (PaliGemma's 257,152 for hub tokenizers)."""
+    return len(OFFLINE_TOKENIZERS[tokenizer_name]()) if tokenizer_name in OFFLINE_TOKENIZERS else PALIGEMMA_VOCAB_SIZE
+
+
+@ProcessorStepRegistry.register(name="lerobot_vla_ext_tokenizer")
+@dataclass
+class OfflineTokenizerProcessorStep(TokenizerProcessorStep):
+    """LeRobot's TokenizerProcessorStep with a tokenizer the project builds in code (`OFFLINE_TOKENIZERS`).
+
+    The saved config keeps `tokenizer_name`, so a saved pipeline rebuilds the same tokenizer offline.
+    """
+
+    tokenizer_name: str | None = BYTE_TOKENIZER
+
+    def __post_init__(self):
+        check_choice("tokenizer_name", self.tokenizer_name, OFFLINE_TOKENIZERS)
+        self.tokenizer = OFFLINE_TOKENIZERS[self.tokenizer_name]()
+        super().__post_init__()
+
+    def get_config(self) -> dict:
+        return {**super().get_config(), "tokenizer_name": self.tokenizer_name}
+
+
+def make_tokenizer_step(tokenizer_name: str, **kwargs) -> TokenizerProcessorStep:
+    """Our offline step for our tokenizer names, LeRobot's own step (hub) for any other name."""
+    if tokenizer_name in OFFLINE_TOKENIZERS:
+        return OfflineTokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
+    return TokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)

@@ -1,0 +1,133 @@
+"""Action-vector geometry: which dims are translation / rotation, and rotating an action frame by R.
+
+Rotating the action frame by R maps each action's translation d to R d and its rotation to R dR R^T
+(for a rotation vector w: w -> R w); gripper and any other dims are untouched (MVP eq. 5).
+
+    xyz_gripper         [dx, dy, dz, gripper]                       MetaWorld
+    xyz_rotvec_gripper  [dx, dy, dz, rx, ry, rz, gripper]           LIBERO (axis-angle)
+    xyz_rpy_gripper     [dx, dy, dz, droll, dpitch, dyaw, gripper]  CogACT / MVP (extrinsic xyz, see so3)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from lerobot_vla_ext.methods import so3
+
+ROTATION_REPRS = ("rotvec", "rpy")
+
+
+@dataclass(frozen=True)
+class ActionLayout:
+    """Where the 3-D translation and rotation parts sit in an action vector of `dim` entries.
+
+    `translation_start` / `rotation_start` index the first of three consecutive dims (None: absent);
+    `rotation_repr` is "rotvec" (axis-angle, radians) or "rpy" (extrinsic roll-pitch-yaw, radians).
+    """
+
+    dim: int
+    translation_start: int | None = 0
+    rotation_start: int | None = None
+    rotation_repr: str = "rotvec"
+
+    def __post_init__(self) -> None:
+        if self.rotation_repr not in ROTATION_REPRS:
+            raise ValueError(f"`rotation_repr` must be one of {ROTATION_REPRS}. Got {self.rotation_repr!r}.")
+        parts = {"translation_start": self.translation_start, "rotation_start": self.rotation_start}
+        for name, start in parts.items():
+            if start is not None and not 0 <= start <= self.dim - 3:
+                raise ValueError(f"`{name}`={start} needs 3 dims inside an action of dim {self.dim}.")
+        starts = [s for s in parts.values() if s is not None]
+        if len(starts) == 2 and abs(starts[0] - starts[1]) < 3:
+            raise ValueError(f"Translation and rotation dims overlap: {parts}.")
+
+    def check(self, action_dim: int, key: str = "action") -> None:
+        if action_dim != self.dim:
+            raise ValueError(
+                f"Action layout {self} expects `{key}` of dim {self.dim}, got dim {action_dim}. "
+                f"Choose a layout matching the dataset's actions (presets: {sorted(ACTION_LAYOUTS)})."
+            )
+
+
+ACTION_LAYOUTS: dict[str, ActionLayout] = {
+    "xyz_gripper": ActionLayout(dim=4, translation_start=0),
+    "xyz_rotvec_gripper": ActionLayout(dim=7, translation_start=0, rotation_start=3, rotation_repr="rotvec"),
+    "xyz_rpy_gripper": ActionLayout(dim=7, translation_start=0, rotation_start=3, rotation_repr="rpy"),
+}
+
+
+def rotate_actions(actions: torch.Tensor, rotation: torch.Tensor, layout: ActionLayout) -> torch.Tensor:
+    """Express actions in a frame rotated by R (eq. 5).
+
+    Args:
+        actions: (B, T, A) or (B, A) actions laid out by `layout` (A == layout.dim).
+        rotation: (B, 3, 3) one rotation per sample, applied to all T steps of that sample.
+    Returns:
+        A new tensor shaped like `actions`: d -> R d; rotvec w -> R w; rpy: dR -> R dR R^T.
+    """
+    layout.check(actions.shape[-1])
+    squeeze = actions.ndim == 2
+    x = actions.unsqueeze(1) if squeeze else actions  # (B, T, A)
+    if x.ndim != 3 or rotation.shape != (x.shape[0], 3, 3):
+        raise ValueError(
+            f"`actions` must be (B, T, A) or (B, A) and `rotation` (B, 3, 3). Got {tuple(actions.shape)} and "
+            f"{tuple(rotation.shape)}."
+        )
+    rotation = rotation.to(x.dtype)
+    out = x.clone()
+    if layout.translation_start is not None:
+        t = slice(layout.translation_start, layout.translation_start + 3)
+        out[..., t] = torch.einsum("bij,btj->bti", rotation, x[..., t])  # d -> R d
+    if layout.rotation_start is not None:
+        r = slice(layout.rotation_start, layout.rotation_start + 3)
+        if layout.rotation_repr == "rotvec":
+            out[..., r] = torch.einsum("bij,btj->bti", rotation, x[..., r])  # w -> R w
+        else:
+            delta = so3.rpy_to_matrix(x[..., r])  # (B, T, 3, 3)
+            conjugated = rotation[:, None] @ delta @ rotation[:, None].transpose(-1, -2)  # R dR R^T
+            out[..., r] = so3.matrix_to_rpy(conjugated)
+    return out.squeeze(1) if squeeze else out
+
+
+def resolve_layout(action_layout: str | dict | ActionLayout, field_name: str = "action_layout") -> ActionLayout:
+    """An `ActionLayout` from a preset name (`ACTION_LAYOUTS`), a dict of its fields, or a layout."""
+    if isinstance(action_layout, ActionLayout):
+        return action_layout
+    if isinstance(action_layout, dict):
+        return ActionLayout(**action_layout)
+    if action_layout not in ACTION_LAYOUTS:
+        raise ValueError(
+            f"`{field_name}` must be a preset in {sorted(ACTION_LAYOUTS)} or a dict of ActionLayout fields. "
+            f"Got {action_layout!r}."
+        )
+    return ACTION_LAYOUTS[action_layout]
+
+
+def rotation_covering_stats(stats: dict, layout: ActionLayout | str, mode: str) -> dict:
+    """Action stats whose per-dim ranges survive the rotations of `mode` (for normalizing after SO(3) aug.).
+
+    Per-dim quantiles of unrotated data do not bound rotated data: a dim that is nearly constant (q01 = q99)
+    becomes a mix of dims after R and normalizes to huge values. Each rotated block (translation; rotation
+    vector) therefore gets one symmetric range +-r on all the dims R mixes (x, y for "z"; x, y, z otherwise),
+    r = the norm of the block's per-dim bounds max(|low|, |high|), for q01/q99 and min/max. R preserves the
+    norm, so every rotation of a training action inside the per-dim bounds stays inside +-r. Other dims
+    (gripper, z under "z") keep their stats. rpy blocks are treated like rotation vectors (exact for small
+    angles). Returns a new dict; `stats` is not modified.
+    """
+    if mode == "off":
+        return stats
+    layout = ACTION_LAYOUTS[layout] if isinstance(layout, str) else layout
+    action = {key: torch.as_tensor(value, dtype=torch.float32).clone() for key, value in stats.items()}
+    mixed = 2 if mode == "z" else 3
+    for start in (layout.translation_start, layout.rotation_start):
+        if start is None:
+            continue
+        dims = slice(start, start + mixed)
+        for low_key, high_key in (("q01", "q99"), ("min", "max")):
+            if low_key in action and high_key in action:
+                bound = torch.maximum(action[low_key][dims].abs(), action[high_key][dims].abs())
+                radius = bound.norm()
+                action[low_key][dims], action[high_key][dims] = -radius, radius
+    return action

@@ -1,0 +1,1 @@
+"""`lerobot-vla-main`: GF-VLA, SWOL and MVP trained and evaluated against their bases (docs/main_job.md)."""

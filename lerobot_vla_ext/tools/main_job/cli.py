@@ -1,0 +1,112 @@
+"""`lerobot-vla-main`: the three methods trained and evaluated against their bases, side by side, in one command.
+
+    datasets   lerobot-vla-data makers: MetaWorld and LIBERO-Object scripted experts, MVP's memory-cue task
+    train      lerobot-train of every run with the same data, steps and seed (CPU presets in configs/):
+               PI05 vs GF-VLA vs SWOL-PI05 and MVP K=8 vs K=0 on MetaWorld; PI05 vs GF-VLA (transport, fixed
+               and random gates) on LIBERO-Object; MVP K=8 vs K=0 on the memory task
+    eval       lerobot-eval of every checkpoint without perturbation and with each perturbation kind
+               (cosine, sine, cosine+sine observation signals; the per-episode action-frame rotation)
+    report     report.md, success.png (95 % Wilson intervals), training.png (loss, GateFlow's gate, SWOL
+               loss), summary.json
+
+Every stage writes under --output-dir and is skipped when finished, so an interrupted run continues from
+the last finished stage: datasets and finished checkpoints are reused, an unfinished training resumes from
+its last checkpoint through `lerobot-train --resume=true`, finished evaluations are kept.
+
+    scripts/main.sh --quick     # every stage at smoke size: about 10 minutes on a 2-core CPU
+    scripts/main.sh             # the full comparison (prints its expected time first)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from lerobot_vla_ext.tools.main_job.job import MainJob
+from lerobot_vla_ext.tools.main_job.runner import ENV_DEFAULTS
+from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, DEFAULT_RUNS, LIBERO_RUNS, LIBERO_TASKS, MODES, RUNS
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="lerobot-vla-main", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help=f"Smoke-size run of every stage: {MODES['quick']}.")
+    parser.add_argument(
+        "--output-dir", type=Path, default=None, help="Default: outputs/main (quick: outputs/main-quick)."
+    )
+    parser.add_argument(
+        "--runs",
+        help=f"Comma list of {sorted(RUNS)} (full: {','.join(DEFAULT_RUNS['full'])}; quick: the same with "
+        f"libero_gf_vla as the only LIBERO run; GateFlow's LIBERO table: {','.join(LIBERO_RUNS)}).",
+    )
+    parser.add_argument(
+        "--conditions", default=",".join(CONDITIONS), help="Comma list of evaluation conditions (default: %(default)s)."
+    )
+    parser.add_argument("--tasks", help=f"MetaWorld task(s) or group (full: {MODES['full']['tasks']}).")
+    parser.add_argument("--episodes-per-task", type=int, help="MetaWorld expert episodes per task.")
+    parser.add_argument(
+        "--image-size", type=int, default=64, help="MetaWorld and LIBERO square image size (default: %(default)s)."
+    )
+    parser.add_argument("--steps", type=int, help="Training steps of the MetaWorld runs (full: 3000).")
+    parser.add_argument("--cue-episodes", type=int, help="Memory-task expert episodes.")
+    parser.add_argument("--cue-steps", type=int, help="Training steps of the memory-task runs.")
+    parser.add_argument("--eval-episodes", type=int, help="lerobot-eval episodes per task and condition.")
+    parser.add_argument("--eval-episode-length", type=int, help="MetaWorld evaluation step limit.")
+    parser.add_argument("--libero-tasks", help=f"LIBERO-Object task ids of the libero_* runs (full: {LIBERO_TASKS}).")
+    parser.add_argument("--libero-episodes-per-task", type=int, help="LIBERO-Object expert episodes per task.")
+    parser.add_argument("--libero-steps", type=int, help="Training steps of the LIBERO runs (full: 1000).")
+    parser.add_argument(
+        "--libero-eval-episodes", type=int, help="lerobot-eval episodes per LIBERO task and condition (full: 2)."
+    )
+    parser.add_argument("--libero-episode-length", type=int, help="LIBERO evaluation step limit (full: 280).")
+    parser.add_argument("--save-freq", type=int, default=0, help="Checkpoint interval (default: steps / 4).")
+    parser.add_argument(
+        "--eval-jobs",
+        type=int,
+        default=1,
+        help="Checkpoints evaluated at once, each process on one thread when > 1 (default: %(default)s). The "
+        "simulators step on one core, so about one job per core.",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
+    args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args.mode = "quick" if args.quick else "full"
+    if args.runs is None:
+        args.runs = ",".join(DEFAULT_RUNS[args.mode])
+    for key, value in MODES[args.mode].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.output_dir is None:
+        args.output_dir = Path("outputs/main-quick" if args.quick else "outputs/main")
+    for name, valid in (("runs", RUNS), ("conditions", CONDITIONS)):
+        chosen = [item for item in getattr(args, name).split(",") if item]
+        unknown = [item for item in chosen if item not in valid]
+        if unknown or not chosen:
+            parser.error(f"--{name} got {getattr(args, name)!r}; choose from {sorted(valid)}.")
+        setattr(args, name, chosen)
+    for name in [key for key, value in MODES["full"].items() if isinstance(value, int)]:
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.image_size < 16 or args.save_freq < 0 or args.eval_jobs < 1:
+        parser.error(f"--image-size must be >= 16, --save-freq >= 0 and --eval-jobs >= 1; got {args.image_size}, "
+                     f"{args.save_freq}, {args.eval_jobs}")  # fmt: skip
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    for key, value in ENV_DEFAULTS.items():  # before the dataset makers import MuJoCo; inherited by every stage
+        os.environ.setdefault(key, value)
+    try:
+        MainJob(args)()
+    except (ValueError, RuntimeError, FileNotFoundError) as error:
+        print(f"lerobot-vla-main: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

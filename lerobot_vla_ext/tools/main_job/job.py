@@ -1,0 +1,217 @@
+"""The main job's stages for one output directory (docs/main_job.md):
+
+    datasets   each suite's maker (MetaWorld and LIBERO-Object scripted experts, MVP's memory-cue task)
+    train      lerobot-train of every run with the same data, steps and seed (CPU presets in configs/)
+    eval       lerobot-eval of every checkpoint under every condition (one process per checkpoint)
+    report     report.md, success.png, training.png, summary.json
+
+Every stage writes under the output directory and is skipped when finished, so an interrupted job continues
+from the last finished stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from lerobot_vla_ext.data.writer import read_maker_record
+from lerobot_vla_ext.io import write_json_atomic
+from lerobot_vla_ext.tools.main_job import runner
+from lerobot_vla_ext.tools.main_job.eval_batch import ARGS, RESULT
+from lerobot_vla_ext.tools.main_job.report import machine_description, parse_train_log, write_report
+from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, MODES, NOTES, PROCESS_START_S, RUNS, Condition, Run
+from lerobot_vla_ext.tools.main_job.suites import SUITES
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+CONFIGS = REPO_ROOT / "configs"
+
+
+class MainJob:
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.out = args.output_dir.resolve()
+        self.runs = [RUNS[name] for name in args.runs]
+        self.conditions = [CONDITIONS[name] for name in args.conditions]
+        self.datasets = list(dict.fromkeys(run.dataset for run in self.runs))
+        self.started = time.monotonic()
+        self.stage, self.total = 0, len(self.datasets) + 2 * len(self.runs) + 1
+
+    def announce(self, what: str) -> None:
+        self.stage += 1
+        elapsed = time.monotonic() - self.started
+        print(f"[{self.stage}/{self.total}] {what}  (elapsed {elapsed / 60:.1f} min)", flush=True)
+
+    def expected_seconds(self) -> float:
+        """A rough wall time from the suites' and runs' rates (measured on a 2-core CPU)."""
+        a = self.args
+        total = sum(SUITES[d].data_seconds(a) for d in self.datasets)
+        evaluation = 0.0
+        for run in self.runs:
+            suite = SUITES[run.dataset]
+            total += PROCESS_START_S + self.steps(run) * (suite.train_step_s or run.train_step_s)
+            episodes = self.eval_episodes(run) * suite.num_tasks(a)
+            per_condition = 3 + episodes * (suite.episode_length(a) * suite.eval_step_s + suite.eval_reset_s)
+            evaluation += PROCESS_START_S + len(self.conditions) * per_condition
+        return total + evaluation / min(a.eval_jobs, len(self.runs))
+
+    # --- stages --------------------------------------------------------------------------------------------
+    def dataset_root(self, dataset: str) -> Path:
+        return self.out / "datasets" / dataset
+
+    def make_dataset(self, dataset: str) -> dict:
+        suite, root = SUITES[dataset], self.dataset_root(dataset)
+        self.announce(f"dataset {dataset} -> {root}")
+        wanted = suite.maker_options(self.args)
+        if root.exists():
+            made_with = read_maker_record(root)["options"]
+            if any(made_with[key] != value for key, value in wanted.items()):
+                raise ValueError(
+                    f"{root} was made with {made_with}, not {wanted}. Use another --output-dir or delete {root}."
+                )
+            print(f"    reusing {root}", flush=True)
+        else:
+            started = time.monotonic()
+            suite.make(root, self.args)
+            print(f"    made in {time.monotonic() - started:.0f} s", flush=True)
+        record = read_maker_record(root)
+        for task, stats in record.get("tasks", {}).items():
+            print(f"    {task}: expert success {stats['successes']}/{stats['attempts']}", flush=True)
+        return record
+
+    def run_dir(self, run: Run) -> Path:
+        return self.out / "train" / run.name
+
+    def steps(self, run: Run) -> int:
+        return SUITES[run.dataset].steps(self.args)
+
+    def eval_episodes(self, run: Run) -> int:
+        """lerobot-eval's --eval.n_episodes: episodes per task and condition."""
+        return SUITES[run.dataset].eval_episodes(self.args)
+
+    def train(self, run: Run) -> Path:
+        """lerobot-train of `run` (resumed when it has a checkpoint); its last checkpoint's pretrained_model."""
+        a, steps = self.args, self.steps(run)
+        self.announce(f"train {run.name} ({run.label}), {steps} steps")
+        spec = {"config": run.config, "flags": list(run.flags), "dataset": str(self.dataset_root(run.dataset)),
+                "steps": steps, "seed": a.seed, "save_freq": a.save_freq}  # fmt: skip
+        flags = [
+            f"--config_path={CONFIGS / run.config}",
+            *run.flags,
+            f"--dataset.repo_id=local/{run.dataset}",
+            f"--dataset.root={self.dataset_root(run.dataset)}",
+            f"--steps={steps}",
+            f"--save_freq={min(steps, a.save_freq or max(1, steps // 4))}",
+            f"--seed={a.seed}",
+            "--wandb.enable=false",
+        ]
+        return runner.train(self.run_dir(run), spec, flags, run.name)
+
+    def eval_args(self, run: Run, checkpoint: Path, condition: Condition) -> list[str]:
+        episodes = self.eval_episodes(run)
+        return [
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            *SUITES[run.dataset].env_flags(self.args),
+            *condition.flags,
+            f"--eval.n_episodes={episodes}",
+            f"--eval.batch_size={min(episodes, 5)}",
+            "--eval.use_async_envs=false",  # subprocess envs cost ~8 s to start; a few small envs step faster inline
+            f"--seed={self.args.seed + 1000}",  # eval scenes differ from the training episodes' seeds
+        ]
+
+    def evaluate(self, run: Run, checkpoint: Path) -> dict[str, dict]:
+        """Every condition's lerobot-eval of `run` (one process, `eval_batch`); results."""
+        self.announce(f"eval {run.name}: {', '.join(c.name for c in self.conditions)}")
+        eval_dir = self.run_dir(run) / "eval"
+        entries = [
+            {"args": self.eval_args(run, checkpoint, c), "output_dir": str(eval_dir / c.name),
+             "log": str(eval_dir / f"{c.name}.log")}
+            for c in self.conditions
+        ]  # fmt: skip
+        for entry in entries:  # a kept result must come from the same lerobot-eval flags
+            used = Path(entry["output_dir"]) / ARGS
+            if (Path(entry["output_dir"]) / RESULT).exists() and json.loads(used.read_text()) != entry["args"]:
+                raise ValueError(
+                    f"{entry['output_dir']} was evaluated with {json.loads(used.read_text())}, not "
+                    f"{entry['args']}. Use another --output-dir or delete it."
+                )
+        pending = [e for e in entries if not (Path(e["output_dir"]) / RESULT).exists()]
+        if pending:
+            spec = write_json_atomic(eval_dir / "spec.json", pending)
+            one_thread = {k: v for k, v in runner.ONE_THREAD.items() if k not in os.environ}
+            command = [sys.executable, "-m", "lerobot_vla_ext.tools.main_job.eval_batch", str(spec)]
+            runner.run_logged(command, eval_dir / "eval_batch.log", env=one_thread if self.args.eval_jobs > 1 else {})
+        results = {}
+        for condition in self.conditions:
+            info = json.loads((eval_dir / condition.name / RESULT).read_text())
+            successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
+            results[condition.name] = {"successes": sum(successes), "episodes": len(successes)}
+            print(f"    {run.name}, {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
+                  f"({sum(successes)}/{len(successes)})", flush=True)  # fmt: skip
+        return results
+
+    def summary(self, results: dict, makers: dict, invocation_s: float) -> dict:
+        a = self.args
+        runs = []
+        for run in self.runs:
+            record = self.run_dir(run) / "train_stage.json"
+            runs.append({
+                "name": run.name, "label": run.label, "dataset": run.dataset, "config": f"configs/{run.config}",
+                "flags": list(run.flags), "steps": self.steps(run),
+                "train_wall_s": json.loads(record.read_text())["wall_s"] if record.exists() else None,
+            })  # fmt: skip
+        settings = {key: getattr(a, key) for key in MODES["full"]} | {"image_size": a.image_size, "seed": a.seed}
+        expert = {d: record.get("tasks", {"all": {"episodes": len(record.get("episodes", []))}})
+                  for d, record in makers.items()}  # fmt: skip
+        return {
+            "title": "Main job: GF-VLA, SWOL and MVP against their bases",
+            "mode": a.mode,
+            "command": shlex.join(["lerobot-vla-main", *a.argv]),
+            "wall_s": invocation_s,
+            "machine": machine_description(),
+            "settings": settings | {"expert": expert},
+            "datasets": {d: {"title": SUITES[d].title, "description": SUITES[d].description} for d in self.datasets},
+            "runs": runs,
+            "conditions": [{"name": c.name, "label": c.label, "flags": list(c.flags)} for c in self.conditions],
+            "results": results,
+            "curves": {run.name: parse_train_log(self.run_dir(run) / "train.log") for run in self.runs},
+            "notes": NOTES[a.mode],
+        }
+
+    def check_simulators(self) -> None:
+        """Fail before the first stage, not hours into the job, when LIBERO is needed and not set up."""
+        if "libero_object" not in self.datasets:
+            return
+        from lerobot_vla_ext.tools.libero_setup import check
+
+        if problems := check():
+            libero = [run.name for run in self.runs if run.dataset == "libero_object"]
+            raise RuntimeError(
+                f"the runs {libero} need LIBERO offline, which is not set up: {'; '.join(problems)}. Run "
+                "`lerobot-vla-libero setup` (docs/libero.md), or choose --runs without them."
+            )
+
+    def __call__(self) -> Path:
+        self.check_simulators()
+        expected = self.expected_seconds()
+        print(f"Main job ({self.args.mode} mode) -> {self.out}\n"
+              f"Expected wall time: about {expected / 60:.0f} min on a 2-core CPU (from rates measured there; "
+              f"stages already finished are skipped).", flush=True)  # fmt: skip
+        self.out.mkdir(parents=True, exist_ok=True)
+        makers = {dataset: self.make_dataset(dataset) for dataset in self.datasets}
+        checkpoints = {run.name: self.train(run) for run in self.runs}
+        with ThreadPoolExecutor(self.args.eval_jobs) as pool:  # a failed evaluation lets the others finish
+            pending = {run.name: pool.submit(self.evaluate, run, checkpoints[run.name]) for run in self.runs}
+        results = {name: future.result() for name, future in pending.items()}
+        self.announce("report")
+        summary = self.summary(results, makers, time.monotonic() - self.started)
+        write_json_atomic(self.out / "summary.json", summary)
+        report = write_report(self.out, summary)
+        print(f"Report: {report} (wall time {summary['wall_s'] / 60:.1f} min)", flush=True)
+        return report

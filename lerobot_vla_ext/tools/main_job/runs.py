@@ -1,0 +1,91 @@
+"""What the main job trains and how it evaluates: runs, evaluation conditions, mode defaults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Run:
+    """One lerobot-train run: a config of configs/ plus flags, on one suite's dataset."""
+
+    name: str
+    label: str
+    config: str
+    dataset: str  # a key of SUITES
+    flags: tuple[str, ...] = ()
+    train_step_s: float = 0.2  # seconds per training step at the configs' batch size 16 (2-core CPU)
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One evaluation setting: lerobot-eval flags added to every run's evaluation."""
+
+    name: str
+    label: str
+    flags: tuple[str, ...] = ()
+
+
+MVP_CPU = "mvp_memory_cue_cpu.json"  # MVP's CPU preset (cnn_tiny + llama_mini, DiT 64 x 2)
+RUNS = {
+    run.name: run
+    for run in [
+        Run("pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "metaworld"),
+        Run("gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "metaworld", train_step_s=0.25),
+        Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.3),
+        Run("pi0", "PI0 (base)", "vla_ext_pi0_tiny_cpu.json", "metaworld"),
+        Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.25),
+        Run("mvp_k8", "MVP K=8", MVP_CPU, "metaworld", ("--policy.history_length=8",)),
+        Run("mvp_k0", "MVP K=0 (no memory)", MVP_CPU, "metaworld", ("--policy.history_length=0",)),
+        Run("libero_pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "libero_object"),
+        Run("libero_gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "libero_object"),
+        Run("libero_gf_vla_fixed", "GF-VLA, fixed gate 0.5", "gf_vla_tiny_cpu.json", "libero_object",
+            ("--policy.gate_mode=fixed",)),
+        Run("libero_gf_vla_random", "GF-VLA, random gate", "gf_vla_tiny_cpu.json", "libero_object",
+            ("--policy.gate_mode=random",)),
+        Run("cue_mvp_k8", "MVP K=8 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=8",)),
+        Run("cue_mvp_k0", "MVP K=0 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=0",)),
+    ]
+}  # fmt: skip
+CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
+# GateFlow's Tables 1-2 at small scale: --runs=libero_pi05,libero_gf_vla,libero_gf_vla_fixed,libero_gf_vla_random
+LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf_vla_random")
+# The full mode runs everything; the quick mode checks the LIBERO stages with one run (each LIBERO env build and
+# evaluation costs ~10 s more than MetaWorld's here, and the quick mode must stay a smoke test).
+DEFAULT_RUNS = {"quick": (*CORE_RUNS, "libero_gf_vla"), "full": (*CORE_RUNS, *LIBERO_RUNS)}
+CONDITIONS = {
+    condition.name: condition
+    for condition in [
+        Condition("clean", "no perturbation"),
+        Condition("cosine", "cosine", ("--env.perturbation.kind=cosine",)),
+        Condition("sine", "sine", ("--env.perturbation.kind=sine",)),
+        Condition("cosine_sine", "cosine+sine", ("--env.perturbation.kind=cosine_sine",)),
+        Condition("rotation", "action rotation z +-45", ("--env.action_rotation.mode=z",)),
+    ]
+}
+# LIBERO-Object tasks of the LIBERO runs: all but 1 (cream cheese), which the scripted expert cannot lift
+# (docs/results/libero_expert.md). 280 steps is LeRobot's episode limit for libero_object.
+LIBERO_TASKS = "0,2,3,4,5,6,7,8,9"
+MODES = {
+    "quick": dict(tasks="reach-v3", episodes_per_task=4, steps=20, cue_episodes=20, cue_steps=20,
+                  eval_episodes=2, eval_episode_length=30, libero_tasks="0", libero_episodes_per_task=1,
+                  libero_steps=20, libero_eval_episodes=2, libero_episode_length=30),
+    # LIBERO: 1,000 steps and 2 evaluation episodes per task and condition, because one 280-step LIBERO episode
+    # costs ~42 s on a 2-core CPU (9 tasks x 2 episodes x 5 conditions x 4 runs ~ 4 h of evaluation already)
+    "full": dict(tasks="reach-v3,push-v3,button-press-v3", episodes_per_task=30, steps=3000, cue_episodes=200,
+                 cue_steps=1500, eval_episodes=10, eval_episode_length=150, libero_tasks=LIBERO_TASKS,
+                 libero_episodes_per_task=10, libero_steps=1000, libero_eval_episodes=2, libero_episode_length=280),
+}  # fmt: skip
+PROCESS_START_S = 15.0  # seconds per Python process started (imports of LeRobot, torch, the simulators)
+NOTES = {
+    "quick": [
+        "Quick mode checks that every stage runs: 20 training steps and 2 evaluation episodes per condition "
+        "cannot separate the methods, and its success rates say nothing about them. Use the full mode (or "
+        "larger --steps / --eval-episodes) for a comparison.",
+    ],
+    "full": [
+        "Tiny CPU presets (configs/*_tiny_cpu.json, configs/mvp_memory_cue_cpu.json) trained from scratch: these "
+        "numbers compare the methods at this scale only, not the papers' pretrained-VLA settings (configs/"
+        "gf_vla_libero.json, configs/swol_pi0_paper.json, configs/mvp_finetune_paper.json).",
+    ],
+}
