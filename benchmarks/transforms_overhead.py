@@ -199,10 +199,9 @@ def main() -> None:
     report = "\n".join(lines) + "\n"
     print(report)
     if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp_file = args.output.with_suffix(".tmp")
-        tmp_file.write_text(report)
-        tmp_file.replace(args.output)
+        from lerobot_vla_ext.io import write_text_atomic
+
+        write_text_atomic(args.output, report)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_vla_ext.data.writer import finish_attempt, image_feature, staged_dataset, task_summary, vector_feature
+from lerobot_vla_ext.data.writer import (
+    collect_task_episodes,
+    image_feature,
+    staged_dataset,
+    task_summary,
+    vector_feature,
+)
 
 STATE_NAMES = ["x", "y", "z", "ax", "ay", "az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
@@ -277,22 +283,24 @@ def make_libero_dataset(cfg: LiberoMakerConfig):
         progress = tqdm(total=len(cfg.ids) * cfg.episodes_per_task, desc="libero episodes", unit="ep")
         for task_id in cfg.ids:
             env = make_env(cfg.suite, task_id, cfg.image_size, cfg.max_episode_steps)
-            kept, attempts, started = 0, 0, time.perf_counter()
-            while kept < cfg.episodes_per_task:
-                if attempts >= cfg.episodes_per_task * cfg.max_attempts_per_episode:
-                    env.close()
-                    raise RuntimeError(
-                        f"The LIBERO expert succeeded in {kept} of {attempts} attempts on {cfg.suite} task "
-                        f"{task_id} ({env.task_description!r}); {cfg.episodes_per_task} episodes were asked. "
-                        "Raise --max-attempts-per-episode, or pass --keep-failures."
-                    )
-                init_state = INIT_STATES_PER_TASK - 1 - attempts  # disjoint from lerobot-eval's 0, 1, 2, ...
-                attempts += 1
+
+            def attempt(n: int, env=env, task_id=task_id) -> tuple[dict, bool]:
+                init_state = INIT_STATES_PER_TASK - 1 - n  # disjoint from lerobot-eval's 0, 1, 2, ...
                 success, length = rollout(env, init_state, cfg.max_episode_steps, recorder, dataset)
-                entry = {"task_id": task_id, "init_state": init_state, "success": success, "length": length}
-                if finish_attempt(dataset, record, entry, keep=success or cfg.keep_failures):
-                    kept += 1
-                    progress.update(1)
+                return {"task_id": task_id, "init_state": init_state, "success": success, "length": length}, success
+
+            started = time.perf_counter()
+            try:
+                attempts = collect_task_episodes(
+                    dataset, record, attempt, cfg.episodes_per_task,
+                    cfg.episodes_per_task * cfg.max_attempts_per_episode, cfg.keep_failures, progress,
+                )  # fmt: skip
+            except RuntimeError as error:
+                env.close()
+                raise RuntimeError(
+                    f"The LIBERO expert on {cfg.suite} task {task_id} ({env.task_description!r}) {error}. Raise "
+                    "--max-attempts-per-episode, or pass --keep-failures."
+                ) from None
             summary = task_summary(record, "task_id", task_id, env.task_description, started)
             record["tasks"][str(task_id)] = summary
             logging.info("%s task %d: expert success %d/%d", cfg.suite, task_id, summary["successes"], attempts)

@@ -25,7 +25,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_vla_ext.data.writer import finish_attempt, image_feature, staged_dataset, task_summary, vector_feature
+from lerobot_vla_ext.data.writer import (
+    collect_task_episodes,
+    image_feature,
+    staged_dataset,
+    task_summary,
+    vector_feature,
+)
 from lerobot_vla_ext.envs.metaworld import resolve_tasks, validate_render_options
 
 STATE_NAMES = ["x", "y", "z", "gripper"]
@@ -104,23 +110,25 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
                 fast_render=cfg.fast_render,
             )
             expert = TASK_POLICY_MAPPING[task]()
-            kept, attempts, started = 0, 0, time.perf_counter()
-            while kept < cfg.episodes_per_task:
-                if attempts >= cfg.episodes_per_task * cfg.max_attempts_per_episode:
-                    env.close()
-                    raise RuntimeError(
-                        f"The {task} expert succeeded in {kept} of {attempts} attempts; {cfg.episodes_per_task} "
-                        f"episodes were asked. Raise --max-attempts-per-episode or --max-episode-steps, or pass "
-                        f"--keep-failures."
-                    )
+
+            def attempt(_: int, env=env, expert=expert, task=task) -> tuple[dict, bool]:
                 seed = int(rng.integers(0, 2**31 - 1))
-                attempts += 1
                 success, length = _rollout(env, expert, seed, cfg.max_episode_steps, dataset)
-                entry = {"task": task, "seed": seed, "success": success, "length": length}
-                if finish_attempt(dataset, record, entry, keep=success or cfg.keep_failures):
-                    kept += 1
-                    progress.update(1)
-            env.close()
+                return {"task": task, "seed": seed, "success": success, "length": length}, success
+
+            started = time.perf_counter()
+            try:
+                attempts = collect_task_episodes(
+                    dataset, record, attempt, cfg.episodes_per_task,
+                    cfg.episodes_per_task * cfg.max_attempts_per_episode, cfg.keep_failures, progress,
+                )  # fmt: skip
+            except RuntimeError as error:
+                raise RuntimeError(
+                    f"The {task} expert {error}. Raise --max-attempts-per-episode or --max-episode-steps, or pass "
+                    "--keep-failures."
+                ) from None
+            finally:
+                env.close()
             record["tasks"][task] = summary = task_summary(record, "task", task, env.task_description, started)
             logging.info("%s: expert success %d/%d", task, summary["successes"], attempts)
         progress.close()

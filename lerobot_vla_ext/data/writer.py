@@ -13,7 +13,7 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -80,6 +80,34 @@ def finish_attempt(dataset, record: dict[str, Any], entry: dict[str, Any], keep:
         dataset.clear_episode_buffer()
         record["failed_attempts"].append(entry)
     return keep
+
+
+def collect_task_episodes(
+    dataset,
+    record: dict[str, Any],
+    attempt: Callable[[int], tuple[dict[str, Any], bool]],
+    wanted: int,
+    max_attempts: int,
+    keep_failures: bool,
+    progress=None,
+) -> int:
+    """The expert loop of one task: attempt until `wanted` episodes are kept; returns the number of attempts.
+
+    `attempt(n)` rolls out attempt n (0, 1, ...) into the dataset's episode buffer and returns its record entry
+    and whether it succeeded; successes (and failures when `keep_failures`) are saved by `finish_attempt`.
+    Raises RuntimeError once `max_attempts` attempts kept fewer than `wanted` (the caller names the task).
+    """
+    kept, attempts = 0, 0
+    while kept < wanted:
+        if attempts >= max_attempts:
+            raise RuntimeError(f"succeeded in {kept} of {attempts} attempts; {wanted} episodes were asked")
+        entry, success = attempt(attempts)
+        attempts += 1
+        if finish_attempt(dataset, record, entry, keep=success or keep_failures):
+            kept += 1
+            if progress is not None:
+                progress.update(1)
+    return attempts
 
 
 def task_summary(record: dict[str, Any], key: str, task: Any, description: str, started: float) -> dict[str, Any]:

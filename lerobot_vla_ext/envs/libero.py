@@ -12,14 +12,14 @@ LIBERO itself (hf-libero and its assets) is needed only when envs are created.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv, _make_vec_env_cls
 
+from lerobot_vla_ext.envs.common import RobustnessFields
 from lerobot_vla_ext.envs.wrappers import wrap_env_factories
 from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
-from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
 ENV_TYPE = "vla_ext_libero"
 # Raw LIBERO observation paths whose concatenation LeRobot's LiberoProcessorStep turns into observation.state.
@@ -28,11 +28,8 @@ STATE_KEYS = ("robot_state/eef/pos", "robot_state/eef/quat", "robot_state/grippe
 
 @EnvConfig.register_subclass(ENV_TYPE)
 @dataclass
-class VlaExtLiberoEnvConfig(LiberoEnv):
+class VlaExtLiberoEnvConfig(RobustnessFields, LiberoEnv):
     """LeRobot's `LiberoEnv` plus `perturbation` and `action_rotation` (both off by default)."""
-
-    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
-    action_rotation: ActionRotationConfig = field(default_factory=ActionRotationConfig)
 
     def wrapped_env_cls(self, use_async_envs: bool, n_envs: int):
         """LeRobot's vector-env class for these options, wrapping each sub-env with the active wrappers."""

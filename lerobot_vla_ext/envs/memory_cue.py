@@ -25,10 +25,9 @@ import gymnasium as gym
 import numpy as np
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+from lerobot.utils.constants import ACTION
 
-from lerobot_vla_ext.envs.metaworld import pixels_agent_pos_vector_env
-from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
+from lerobot_vla_ext.envs.common import RobustnessFields, pixels_agent_pos_features_map, pixels_agent_pos_vector_env
 
 ENV_TYPE = "vla_ext_memory_cue"
 TASK = "reach the target the cue pointed to"
@@ -125,7 +124,7 @@ class MemoryCueExpert:
 
 @EnvConfig.register_subclass(ENV_TYPE)
 @dataclass
-class VlaExtMemoryCueEnvConfig(EnvConfig):
+class VlaExtMemoryCueEnvConfig(RobustnessFields, EnvConfig):
     """The cue-memory task (module docstring); `task` is fixed."""
 
     task: str = "memory_cue"
@@ -136,12 +135,8 @@ class VlaExtMemoryCueEnvConfig(EnvConfig):
     observation_height: int = 32
     observation_width: int = 32
     cue_steps: int = 3
-    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
-    action_rotation: ActionRotationConfig = field(default_factory=ActionRotationConfig)
     features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
-    )
+    features_map: dict[str, str] = field(default_factory=pixels_agent_pos_features_map)
 
     def __post_init__(self) -> None:
         if self.observation_height != self.observation_width:

@@ -14,7 +14,7 @@ Usage:
     lerobot-eval --policy.path=outputs/train/.../pretrained_model \
         --env.type=vla_ext_metaworld --env.task=push-v3 --env.observation_height=64 --env.observation_width=64
 
-Robustness tests (`lerobot_vla_ext.perturbations`): ``--env.perturbation.kind=cosine|sine|cosine_sine`` adds
+Robustness tests (`lerobot_vla_ext.envs.wrappers`): ``--env.perturbation.kind=cosine|sine|cosine_sine`` adds
 the non-stationary signal to the image and state (``--env.perturbation.modalities='[image]'``, ``.std``,
 ``.per_dim``, ``.seed`` ...); ``--env.action_rotation.mode=z|xyz|uniform`` executes R_test^T a.
 """
@@ -27,12 +27,10 @@ from typing import Any
 
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION
 
-from lerobot_vla_ext.envs.wrappers import wrap_env_factories
-from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
-from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
+from lerobot_vla_ext.envs.common import RobustnessFields, pixels_agent_pos_features_map, pixels_agent_pos_vector_env
 
 ENV_TYPE = "vla_ext_metaworld"
 CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
@@ -85,22 +83,6 @@ def validate_render_options(camera_name: str, height: int, width: int) -> None:
             raise ValueError(f"`{name}` must be >= {MIN_IMAGE_SIZE} pixels. Got {value}.")
 
 
-def pixels_agent_pos_vector_env(config, n_envs: int, use_async_envs: bool) -> Callable[[list], gym.vector.VectorEnv]:
-    """factories -> LeRobot's vector env of our "pixels" + "agent_pos" envs (4-D xyz + gripper actions),
-    wrapped with the config's perturbation and action rotation (`config.perturbation`, `.action_rotation`)."""
-    env_cls = wrap_env_factories(
-        _make_vec_env_cls(use_async_envs, n_envs),
-        config.perturbation,
-        config.action_rotation,
-        layout=ACTION_LAYOUTS["xyz_gripper"],
-        image_keys=("pixels",),
-        state_keys=("agent_pos",) if config.obs_type == "pixels_agent_pos" else (),
-        fps=config.fps,
-    )
-    extra = {"context": "forkserver"} if use_async_envs and n_envs > 1 else {}
-    return lambda factories: env_cls(factories, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, **extra)
-
-
 def make_gym_env(task: str, **kwargs: Any) -> gym.Env:
     """One MetaWorld gym env at the requested resolution (LeRobot's env class, rendered at that size)."""
     from lerobot_vla_ext.envs.metaworld_gym import ResizedMetaworldEnv
@@ -110,7 +92,7 @@ def make_gym_env(task: str, **kwargs: Any) -> gym.Env:
 
 @EnvConfig.register_subclass(ENV_TYPE)
 @dataclass
-class VlaExtMetaworldEnvConfig(EnvConfig):
+class VlaExtMetaworldEnvConfig(RobustnessFields, EnvConfig):
     """MetaWorld rendered at `observation_height` x `observation_width` from `camera_name`.
 
     `task` is a task, a comma list or a group (see `resolve_tasks`); each task is evaluated as its own
@@ -128,13 +110,8 @@ class VlaExtMetaworldEnvConfig(EnvConfig):
     observation_width: int = 64
     # Render without shadows and reflections (4x faster with OSMesa). Must match the dataset's setting.
     fast_render: bool = True
-    # Non-stationary observation perturbation and action-frame rotation; both off by default.
-    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
-    action_rotation: ActionRotationConfig = field(default_factory=ActionRotationConfig)
     features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
-    )
+    features_map: dict[str, str] = field(default_factory=pixels_agent_pos_features_map)
 
     def __post_init__(self) -> None:
         validate_render_options(self.camera_name, self.observation_height, self.observation_width)

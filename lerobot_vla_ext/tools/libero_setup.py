@@ -154,9 +154,8 @@ def setup(force: bool = False) -> None:
             raise FileExistsError(f"{link} is a folder; not deleting it even with --force. Move it away first.")
     if not link.exists():
         link.parent.mkdir(parents=True, exist_ok=True)
-        tmp = link.with_name(link.name + ".tmp")
-        if tmp.is_symlink():
-            tmp.unlink()
+        tmp = link.with_name(f".{link.name}.{os.getpid()}.tmp")  # unique per process: two setups never collide
+        tmp.unlink(missing_ok=True)
         tmp.symlink_to(assets, target_is_directory=True)
         os.replace(tmp, link)  # atomic: the link appears complete or not at all
         print(f"[libero] linked {link} -> {assets}")

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 from pathlib import Path
 
 import torch
@@ -22,6 +21,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
+from lerobot_vla_ext.io import atomic_path
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
     dynamics_probe,
@@ -89,9 +89,8 @@ def cached_features(args, policy_path: str, name: str, dataset) -> dict[str, tor
             if handle.metadata() == key:
                 return {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118
     features = extract_features(policy_path, dataset, args.layers, args.batch_size, args.max_frames, args.device)
-    tmp = path.with_suffix(".tmp")
-    save_file({k: v.contiguous() for k, v in features.items()}, str(tmp), metadata=key)
-    os.replace(tmp, path)  # atomic: a crash never leaves a half-written cache
+    with atomic_path(path) as tmp:  # a crash never leaves a half-written cache
+        save_file({k: v.contiguous() for k, v in features.items()}, str(tmp), metadata=key)
     return features
 
 
