@@ -71,7 +71,7 @@ def test_gate_decreases_with_the_transport_distance():
     gates, distances = [], []
     for seed, shift in [(10, 0.0), (11, 1.0), (12, 3.0), (13, -2.0)]:
         actions = _points(2, 4, 3, seed=seed).float() + shift
-        _, telemetry = block(hidden, actions)
+        _, telemetry = block(hidden, actions, gamma=0.4)
         gates.append(telemetry["gateflow/gate_mean"].item())
         distances.append(telemetry["gateflow/wasserstein"].item())
         # W is eq. 6 between X = P_obs(H) and the broadcast mean of P_act(A), with the block's directions.
@@ -90,7 +90,7 @@ def test_zero_initialized_block_is_the_identity_and_gradients_reach_every_part(m
     block = GateFlow(model_dim=8, action_dim=3, transport_dim=4, gate_mode=mode, action_pooling=pooling)
     hidden = _points(2, 5, 8, seed=11).float().requires_grad_()
     actions = _points(2, 4, 3, seed=12).float()
-    out, telemetry = block(hidden, actions)
+    out, telemetry = block(hidden, actions, gamma=0.4)
     torch.testing.assert_close(out, hidden, atol=0, rtol=0)  # E's last layer is zero
     assert 0.0 <= telemetry["gateflow/gate_min"] <= telemetry["gateflow/gate_max"] <= 1.0
     if mode == "fixed":
@@ -102,7 +102,7 @@ def test_zero_initialized_block_is_the_identity_and_gradients_reach_every_part(m
     # Once E is non-zero, the gradient reaches P_obs and (through the gate) P_act.
     torch.nn.init.normal_(block.enhance[-1].weight, std=0.1)
     block.zero_grad()
-    out, _ = block(hidden, actions)
+    out, _ = block(hidden, actions, gamma=0.4)
     out.square().sum().backward()
     assert block.p_obs.weight.grad.abs().sum() > 0
     if mode == "transport":
@@ -112,7 +112,7 @@ def test_zero_initialized_block_is_the_identity_and_gradients_reach_every_part(m
 
 def test_per_sample_gate_and_bad_options():
     block = GateFlow(model_dim=8, action_dim=3, transport_dim=4, gate_scope="sample")
-    _, telemetry = block(_points(3, 5, 8, seed=13).float(), _points(3, 4, 3, seed=14).float())
+    _, telemetry = block(_points(3, 5, 8, seed=13).float(), _points(3, 4, 3, seed=14).float(), gamma=0.4)
     assert telemetry["gateflow/gate_min"] < telemetry["gateflow/gate_max"]
     for kwargs, match in [
         ({"gate_mode": "soft"}, "`gate_mode` must be one of"),

@@ -124,7 +124,8 @@ class GateFlow(nn.Module):
         model_dim: width D of the hidden states H.
         action_dim: width of the (normalized, padded) actions A.
         transport_dim: width of the transport space (not given by the paper; 256 by default in the config).
-        num_projections: K. temperature: tau. gamma: enhancement strength.
+        num_projections: K. temperature: tau. (gamma, the enhancement strength, is an argument of each call:
+            its schedule belongs to the caller, e.g. GF-VLA's warmup.)
         gate_mode, action_pooling, gate_scope, enhance_input: see the module constants and the config docs.
         resample_directions: sample u_k at every call (Algorithm 1) or once at construction (appendix B.1's
             "pre-sampled and reused"; stored as a buffer, so saved with the weights).
@@ -139,7 +140,6 @@ class GateFlow(nn.Module):
         transport_dim: int = 256,
         num_projections: int = 32,
         temperature: float = 1.0,
-        gamma: float = 0.4,
         gate_mode: str = "transport",
         action_pooling: str = "mean",
         gate_scope: str = "batch",
@@ -167,7 +167,7 @@ class GateFlow(nn.Module):
                 "sample has its own gate and nothing would be gathered. Use gate_scope='batch' or gather_ranks=False."
             )
         self.gather_ranks = gather_ranks
-        self.num_projections, self.temperature, self.gamma = num_projections, temperature, gamma
+        self.num_projections, self.temperature = num_projections, temperature
         self.gate_mode, self.action_pooling, self.gate_scope = gate_mode, action_pooling, gate_scope
         self.enhance_input, self.resample_directions = enhance_input, resample_directions
         self.p_obs = nn.Linear(model_dim, transport_dim)  # P_obs
@@ -224,18 +224,18 @@ class GateFlow(nn.Module):
         actions: torch.Tensor,
         hidden_mask: torch.Tensor | None = None,
         action_mask: torch.Tensor | None = None,
-        gamma: float | None = None,
+        *,
+        gamma: float,
         directions: torch.Tensor | None = None,
         random_gate: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """H^ and telemetry from H (B, T, D) and the (pseudo-)target actions (B, L, A).
 
-        `gamma` overrides the configured strength (the policy's warmup schedule passes it). `directions` /
+        `gamma` is the enhancement strength of this call (the policy's warmup schedule gives it). `directions` /
         `random_gate` fix the call's random draws (see `draw_directions` / `draw_random_gate`; drawn here when
         None), so a recomputation (gradient checkpointing) repeats the same call. Telemetry: W, g
         mean/min/max and the mean norm of the enhancement gamma * E(.) per token (detached).
         """
-        gamma = self.gamma if gamma is None else gamma
         batch = hidden.shape[0]
         x = None if self.gate_mode == "off" else self.p_obs(hidden)  # X = P_obs(H), (B, T, d); unused when off
         if self.gate_mode == "transport":

@@ -17,7 +17,7 @@ the other direction); nothing here depends on it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import torch
@@ -41,18 +41,24 @@ PrefixTransform = Callable[[Tensor, Tensor], Tensor]  # (H (B, T, D), real-token
 class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
     """PaliGemma + expert whose joint pass transforms the prefix stream before layer `gate_layer`.
 
-    `prefix_transform` is set by `GFVLAPytorch.forward` for each training batch and left in place until the
-    next one: under gradient checkpointing the joint pass is recomputed during backward and must apply the
-    same transform (its random draws are fixed in the closure).
+    `prefix_transform` is installed only inside `installed_transform` (GF-VLA's `gate_context`); outside it,
+    and in prefix-only or suffix-only passes, this is LeRobot's forward unchanged.
     """
 
     gate_layer: int = 0
     prefix_transform: PrefixTransform | None = None
 
     def forward(self, attention_mask=None, position_ids=None, past_key_values=None, inputs_embeds=None,
-                use_cache=None, adarms_cond=None):  # fmt: skip
-        if self.prefix_transform is None or inputs_embeds[0] is None or inputs_embeds[1] is None:
-            return super().forward(attention_mask, position_ids, past_key_values, inputs_embeds, use_cache, adarms_cond)
+                use_cache=None, adarms_cond=None, **kwargs):  # fmt: skip
+        joint = inputs_embeds is not None and inputs_embeds[0] is not None and inputs_embeds[1] is not None
+        if self.prefix_transform is None or not joint:
+            return super().forward(attention_mask, position_ids, past_key_values, inputs_embeds, use_cache, adarms_cond,
+                                   **kwargs)  # fmt: skip
+        if kwargs:
+            raise NotImplementedError(
+                f"GF-VLA's gated joint pass re-states LeRobot's layer loop and does not handle {sorted(kwargs)}; "
+                "this LeRobot version passes arguments GF-VLA does not know (see tests/test_lerobot_surface.py)."
+            )
         adarms_cond = [None, None] if adarms_cond is None else adarms_cond
         language_model, expert = self.paligemma.model.language_model, self.gemma_expert.model
         checkpointing = self.training and (getattr(expert, "gradient_checkpointing", False) or
@@ -77,6 +83,16 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
         return outputs, None
 
 
+@contextmanager
+def installed_transform(pwe: GateFlowPaliGemmaWithExpert, transform: PrefixTransform | None) -> Iterator[None]:
+    """`transform` as the joint pass's prefix transform inside the block; the previous one is restored on exit."""
+    previous, pwe.prefix_transform = pwe.prefix_transform, transform
+    try:
+        yield
+    finally:
+        pwe.prefix_transform = previous
+
+
 def _merge_caches(lower: DynamicCache, upper: DynamicCache, split: int) -> DynamicCache:
     """Layers [0, split) from `lower`, [split, depth) from `upper` (references, no copies)."""
     entries = [(layer.keys, layer.values) for layer in lower.layers[:split]]
@@ -89,8 +105,8 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
 
     paligemma_with_expert_class = GateFlowPaliGemmaWithExpert
 
-    def __init__(self, config: GFVLAConfig, rtc_processor=None):
-        super().__init__(config, rtc_processor=rtc_processor)
+    def __init__(self, config: GFVLAConfig, rtc_processor=None, **kwargs):
+        super().__init__(config, rtc_processor=rtc_processor, **kwargs)
         self.paligemma_with_expert.gate_layer = config.resolved_gate_layer
         self.gateflow = GateFlow(
             model_dim=gemma_config(config.paligemma_variant).width,
@@ -98,7 +114,6 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             transport_dim=config.transport_dim,
             num_projections=config.num_projections,
             temperature=config.temperature,
-            gamma=config.gamma,
             gate_mode=config.gate_mode,
             action_pooling=config.action_pooling,
             gate_scope=config.gate_scope,
@@ -107,13 +122,12 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             gather_ranks=config.gate_across_ranks,
         )
         self.register_buffer("train_steps", torch.zeros((), dtype=torch.long))  # optimizer steps, for the warmup
-        self.action_mask: Tensor | None = None  # (B, L) real chunk steps of the current training batch
-        self.telemetry: dict[str, Tensor] = {}  # of the last training forward
         self.refinement_telemetry: list[dict[str, Tensor]] = []  # of the last sample_actions, one per refinement
 
     @property
     def gamma(self) -> float:
-        """Enhancement strength: warmed up in training (config docs), the full gamma otherwise."""
+        """Enhancement strength, the one source of gamma: warmed up in training (config docs), the full
+        `config.gamma` otherwise."""
         if not self.training:
             return self.config.gamma
         steps = int(self.train_steps)
@@ -137,20 +151,39 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             "random_gate": self.gateflow.draw_random_gate(batch, device) if mode == "random" else None,
         }
 
-    def forward(self, images, img_masks, tokens, masks, actions, noise, time) -> Tensor:
-        """PI05's training loss with the prefix stream gated by the ground-truth chunk A* (Algorithm 1)."""
-        gamma, action_mask, telemetry = self.gamma, self.action_mask, {}
-        draws = self._draws(actions.shape[0], actions.device)  # fixed here: a checkpointed recompute repeats them
+    @contextmanager
+    def gate_context(self, actions: Tensor, action_mask: Tensor | None) -> Iterator[dict[str, Tensor]]:
+        """Gate the prefix stream of every joint training pass inside the block by A* (Algorithm 1).
+
+        actions: (B, L, max_action_dim) the normalized, padded ground-truth chunk A*; action_mask: (B, L) True
+        for real chunk steps (None: all). Yields the telemetry dict, filled by the pass (W, g, enhancement norm,
+        gamma). gamma is fixed at entry and the random draws at the first gated pass (after LeRobot has drawn
+        the flow noise and time), so a checkpointed recompute repeats the same call.
+        """
+        gamma = self.gamma
+        draws: dict = {}
+        telemetry: dict[str, Tensor] = {"gateflow/gamma": torch.tensor(gamma)}
 
         def transform(hidden: Tensor, hidden_mask: Tensor) -> Tensor:
+            if not draws:
+                draws.update(self._draws(actions.shape[0], actions.device))
             enhanced, values = self._gate(hidden, actions, hidden_mask, action_mask, gamma, draws)
             telemetry.update(values)
             return enhanced
 
-        self.paligemma_with_expert.prefix_transform = transform
-        losses = super().forward(images, img_masks, tokens, masks, actions, noise, time)
-        self.telemetry = {**telemetry, "gateflow/gamma": torch.tensor(gamma)}
-        return losses
+        with installed_transform(self.paligemma_with_expert, transform):
+            yield telemetry
+
+    def _apply_checkpoint(self, func, *args, **kwargs):
+        """LeRobot's checkpointing, with the prefix transform of this call re-installed when backward recomputes
+        `func` (the gate context has exited by then)."""
+        transform = self.paligemma_with_expert.prefix_transform
+
+        def scoped(*inner_args, **inner_kwargs):
+            with installed_transform(self.paligemma_with_expert, transform):
+                return func(*inner_args, **inner_kwargs)
+
+        return super()._apply_checkpoint(scoped, *args, **kwargs)
 
     def _pseudo_target(self, actions: Tensor) -> Tensor:
         """a_{n-1} as the training targets look: padded action dims are zero in A*, so zero them here."""
@@ -221,20 +254,14 @@ class GFVLAPolicy(VLAExtPI05Policy):
     model_class = GFVLAPytorch
     new_parameter_prefixes = ("model.gateflow.", "model.train_steps")
 
-    @contextmanager
-    def _action_mask(self, batch: dict[str, Tensor]):
-        pad = batch.get(f"{ACTION}_is_pad")
-        self.model.action_mask = None if pad is None else ~pad.bool()
-        try:
-            yield
-        finally:
-            self.model.action_mask = None
-
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """PI05's loss; the output dict adds W, g mean/min/max, the enhancement norm and gamma."""
-        with self._action_mask(batch):
+        """PI05's loss with the prefix gated by A*; the output dict adds W, g mean/min/max, the enhancement
+        norm and gamma."""
+        pad = batch.get(f"{ACTION}_is_pad")  # (B, L) padded chunk steps leave the action side
+        actions = self.prepare_action(batch)  # A*, padded to max_action_dim as PI05Policy.forward pads it
+        with self.model.gate_context(actions, None if pad is None else ~pad.bool()) as telemetry:
             loss, loss_dict = super().forward(batch, reduction=reduction)
-        loss_dict.update({name: float(value) for name, value in self.model.telemetry.items()})
+        loss_dict.update({name: float(value) for name, value in telemetry.items()})
         return loss, loss_dict
 
     def update(self) -> None:

@@ -39,7 +39,7 @@ def run(gateflow: GateFlow, inputs, readout, rows: slice, draw_seed: int):
     """One training forward on `rows`; returns W and the loss (draws seeded with `draw_seed`)."""
     torch.manual_seed(draw_seed)
     hidden, actions, hidden_mask, action_mask = (tensor[rows] for tensor in inputs)
-    enhanced, telemetry = gateflow(hidden, actions, hidden_mask, action_mask)
+    enhanced, telemetry = gateflow(hidden, actions, hidden_mask, action_mask, gamma=0.4)
     return telemetry["gateflow/wasserstein"], (enhanced * readout[rows]).sum()
 
 
