@@ -8,3 +8,6 @@ from .swol_common import SWOLPolicy
 class SWOLPI0Policy(SWOLPolicy, VLAExtPI0Policy):
     config_class = SWOLPI0Config
     name = "swol_pi0"
+
+    def __init__(self, config: SWOLPI0Config, **kwargs):
+        super().__init__(config, **kwargs)

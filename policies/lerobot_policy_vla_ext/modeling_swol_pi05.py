@@ -8,3 +8,6 @@ from .swol_common import SWOLPolicy
 class SWOLPI05Policy(SWOLPolicy, VLAExtPI05Policy):
     config_class = SWOLPI05Config
     name = "swol_pi05"
+
+    def __init__(self, config: SWOLPI05Config, **kwargs):
+        super().__init__(config, **kwargs)

@@ -33,3 +33,6 @@ class VLAExtPI0Policy(ConfigurableSizesPolicy, PI0Policy):
     config_class = VLAExtPI0Config
     name = "vla_ext_pi0"
     model_class: ClassVar[type[PI0Pytorch]] = VLAExtPI0Pytorch
+
+    def __init__(self, config: VLAExtPI0Config, **kwargs):
+        super().__init__(config, **kwargs)

@@ -40,3 +40,6 @@ class VLAExtPI05Policy(ConfigurableSizesPolicy, PI05Policy):
     config_class = VLAExtPI05Config
     name = "vla_ext_pi05"
     model_class: ClassVar[type[PI05Pytorch]] = VLAExtPI05Pytorch
+
+    def __init__(self, config: VLAExtPI05Config, **kwargs):
+        super().__init__(config, **kwargs)

@@ -96,18 +96,26 @@ class SWOLPolicy:
         self.model.swol_predictor = predictor.to(config.device)  # under `model.` like every PI0/PI05 weight
 
     @property
+    def _tokens_per_image(self) -> int:
+        """Prefix tokens of one camera image: SigLIP's (image_size / patch_size)^2 patches."""
+        vision = self.model.paligemma_with_expert.paligemma.config.vision_config
+        return (vision.image_size // vision.patch_size) ** 2
+
+    @property
     def _language_model(self):
         return self.model.paligemma_with_expert.paligemma.model.language_model
 
     @torch.no_grad()
-    def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor]:
-        """Z^l_P' of the observation at t + c (stops after block l) and its prefix pad mask (B, T)."""
+    def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor, int]:
+        """Z^l_P' of the observation at t + c (stops after block l), its prefix pad mask (B, T) and the number
+        of image tokens at the start of the prefix (every camera the model embeds, empty cameras included)."""
         images, img_masks = self._preprocess_images(future)
         tokens = future.get(OBS_LANGUAGE_TOKENS, batch[OBS_LANGUAGE_TOKENS])  # the same prompt unless state is in it
         masks = future.get(OBS_LANGUAGE_ATTENTION_MASK, batch[OBS_LANGUAGE_ATTENTION_MASK])
         embeddings, pad_masks, att_masks = self.model.embed_prefix(images, img_masks, tokens, masks)
         mask_4d, position_ids = prefix_attention(pad_masks, att_masks)
-        return run_vlm_layers(self._language_model, embeddings, 0, target_layer, mask_4d, position_ids), pad_masks
+        target = run_vlm_layers(self._language_model, embeddings, 0, target_layer, mask_4d, position_ids)
+        return target, pad_masks, len(images) * self._tokens_per_image
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """L_base + w * L_SWOL; the output dict has both terms ("base_loss", "swol_loss") and "loss"."""
@@ -120,10 +128,12 @@ class SWOLPolicy:
         input_layer, target_layer = self.config.swol_layers
         with capture_stream(self._language_model, input_layer) as captured:  # Z^L_P of the base's own pass
             base_per_sample, loss_dict = super().forward(batch, reduction="none")
-        target, future_pad = self._auxiliary_pass(batch, future, target_layer)
-        language = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
-        images = future_pad.shape[1] - language.shape[1]  # image tokens come first, identical masks at t, t + c
-        current_pad = torch.cat([future_pad[:, :images], language], dim=1)
+        target, future_pad, images = self._auxiliary_pass(batch, future, target_layer)
+        language = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()  # (B, L)
+        # The prefix is [image tokens of every camera, language tokens, (anything LeRobot appends)]; the image
+        # tokens' masks are the same at t and t + c, the language's may differ (pi0.5's prompt carries state).
+        current_pad = future_pad.clone()  # (B, T_prefix)
+        current_pad[:, images : images + language.shape[1]] = language
         token_mask = current_pad & future_pad
         if self.config.swol_tokens == "image":
             token_mask[:, images:] = False

@@ -1,0 +1,122 @@
+"""Upgrade guard: every LeRobot internal we re-state, subclass around or call by name is pinned by the hash of
+its source. A LeRobot release that changes one fails here with a message naming what moved and which of our
+files mirrors it, instead of training a silently different model. After checking (and adapting) our code,
+update the pin with the hash this test prints."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import inspect
+
+import pytest
+from lerobot import __version__ as lerobot_version
+
+# LeRobot object (module:qualname) -> (sha256[:16] of its source at lerobot 0.6.1, what of ours depends on it)
+PINNED = {
+    "lerobot.policies.pi05.modeling_pi05:compute_layer_complete": (
+        "8dfa969645afc85a", "GateFlowPaliGemmaWithExpert.forward calls it per layer (modeling_gf_vla.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PaliGemmaWithExpertModel.__init__": (
+        "852199ac93efe614", "ConfigurableSizesMixin.__init__ re-states it (lerobot_vla_ext/backbones/pi_sizes.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PaliGemmaWithExpertModel.forward": (
+        "239a2df423546e53", "GateFlowPaliGemmaWithExpert.forward re-states its joint layer loop (modeling_gf_vla.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.__init__": (
+        "ef5b1f04b072e2ab", "VLAExtPI05Pytorch.__init__ re-states it (pi_common.build_pi_backbone)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.forward": (
+        "6793c1e46287a735", "GF-VLA's gate context runs inside it; SWOL reads its prefix stream (swol_common.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.sample_actions": (
+        "cbb7a06cf7de5ad3", "GFVLAPytorch.sample_actions re-states its prefix / KV building (modeling_gf_vla.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.embed_prefix": (
+        "ec4c4d9178d10618", "GF-VLA's refinements and SWOL's auxiliary pass call it (modeling_gf_vla.py, swol_common.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.denoise_step": (
+        "122061ccab74e3a5", "GFVLAPytorch.sample_actions integrates with it (modeling_gf_vla.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Pytorch._apply_checkpoint": (
+        "92729f6322021e80", "GFVLAPytorch._apply_checkpoint wraps it (modeling_gf_vla.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Policy.__init__": (
+        "9d986351e39572dd", "ConfigurableSizesPolicy.__init__ re-states it (policies/.../pi_common.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Policy.forward": (
+        "56b579ebf7ff66dd", "GFVLAPolicy.forward pads A* as it does; SWOLPolicy wraps it (swol_common.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Policy.prepare_action": (
+        "6489f0022263ccd6", "GFVLAPolicy.forward builds A* with it (modeling_gf_vla.py)"),
+    "lerobot.policies.pi05.modeling_pi05:get_gemma_config": (
+        "878c40a8c3b55ed1", "gemma_config() takes LeRobot's variants from it (backbones/pi_sizes.py)"),
+    "lerobot.policies.pi0.modeling_pi0:PaliGemmaWithExpertModel.__init__": (
+        "852199ac93efe614", "ConfigurableSizesMixin.__init__ re-states it for pi0 (backbones/pi_sizes.py)"),
+    "lerobot.policies.pi0.modeling_pi0:PI0Pytorch.__init__": (
+        "0b84e6d2572a14c7", "VLAExtPI0Pytorch.__init__ re-states it (modeling_vla_ext_pi0.py)"),
+    "lerobot.policies.pi0.modeling_pi0:PI0Pytorch.forward": (
+        "3a1411578c9dd527", "SWOL captures its prefix stream (swol_common.py)"),
+    "lerobot.policies.pi0.modeling_pi0:PI0Pytorch.embed_prefix": (
+        "655342275b5c770c", "SWOL's auxiliary pass calls it (swol_common.py)"),
+    "lerobot.policies.pi0.modeling_pi0:PI0Policy.__init__": (
+        "cf70f5278e633128", "ConfigurableSizesPolicy.__init__ re-states it (pi_common.py)"),
+    "lerobot.policies.pi05.processor_pi05:make_pi05_pre_post_processors": (
+        "206e646a3dc3bf2c", "make_vla_ext_pi05_pre_post_processors re-states its steps (processor_vla_ext_pi05.py)"),
+    "lerobot.policies.pi0.processor_pi0:make_pi0_pre_post_processors": (
+        "e1159361ce10c717", "make_vla_ext_pi0_pre_post_processors re-states its steps (processor_vla_ext_pi0.py)"),
+    "lerobot.policies.pi05.configuration_pi05:PI05Config.__post_init__": (
+        "bb5984231d7fc27d", "check_pi_config re-states its checks (backbones/pi_sizes.py)"),
+    "lerobot.policies.pi0.configuration_pi0:PI0Config.__post_init__": (
+        "bb5984231d7fc27d", "check_pi_config re-states its checks (backbones/pi_sizes.py)"),
+    "lerobot.policies.pretrained:PreTrainedPolicy.from_pretrained": (
+        "5bb028a47ae371f7", "ConfigurableSizesPolicy.from_pretrained calls it with a strict loader (pi_common.py)"),
+    "lerobot.policies.pi_gemma:layernorm_forward": (
+        "22289f03e05599a5", "GateFlowPaliGemmaWithExpert.forward applies the final norms with it (modeling_gf_vla.py)"),
+    "lerobot.envs.configs:_make_vec_env_cls": (
+        "5d87646d59aaaede", "our env configs build LeRobot's vector envs with it (lerobot_vla_ext/envs/)"),
+}  # fmt: skip
+
+
+def _resolve(spec: str):
+    module, qualname = spec.split(":")
+    target = importlib.import_module(module)
+    for part in qualname.split("."):
+        target = getattr(target, part)
+    return target
+
+
+def source_hash(spec: str) -> str:
+    return hashlib.sha256(inspect.getsource(_resolve(spec)).encode()).hexdigest()[:16]
+
+
+def check_pins(pins: dict[str, tuple[str, str]]) -> list[str]:
+    """One message per pinned LeRobot object whose source is gone or differs from its pin."""
+    problems = []
+    for spec, (pinned, ours) in pins.items():
+        try:
+            current = source_hash(spec)
+        except (ImportError, AttributeError) as error:
+            problems.append(f"{spec} is gone in lerobot {lerobot_version} ({error}); {ours}.")
+            continue
+        if current != pinned:
+            problems.append(
+                f"{spec} changed in lerobot {lerobot_version} (pinned {pinned}, now {current}); {ours}: re-check "
+                "it against LeRobot's new source, then update the pin."
+            )
+    return problems
+
+
+def test_every_restated_lerobot_internal_is_unchanged():
+    problems = check_pins(PINNED)
+    assert not problems, "LeRobot moved under us:\n" + "\n".join(problems)
+
+
+def test_the_guard_names_what_moved():
+    spec = "lerobot.policies.pi05.modeling_pi05:compute_layer_complete"
+    problems = check_pins({spec: ("0" * 16, "GateFlow's layer loop"), "lerobot.nowhere:thing": ("", "ours")})
+    assert len(problems) == 2
+    assert problems[0].startswith(f"{spec} changed in lerobot") and "GateFlow's layer loop" in problems[0]
+    assert "lerobot.nowhere:thing is gone" in problems[1]
+
+
+@pytest.mark.parametrize("policy_type", ["vla_ext_pi0", "vla_ext_pi05", "gf_vla", "swol_pi0", "swol_pi05", "mvp"])
+def test_policy_init_annotates_its_config_class(policy_type):
+    """LeRobot's factory tests read the `config` annotation of a policy's __init__ (issubclass checks)."""
+    import typing
+
+    import lerobot_policy_vla_ext  # noqa: F401  (registers the types)
+    from lerobot.policies.factory import get_policy_class
+
+    policy_cls = get_policy_class(policy_type)
+    hint = typing.get_type_hints(policy_cls.__init__)["config"]
+    assert hint is policy_cls.config_class and policy_cls.config_class.get_choice_name(hint) == policy_type
