@@ -27,7 +27,7 @@ PINNED = {
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.sample_actions": (
         "cbb7a06cf7de5ad3", "GFVLAPytorch.sample_actions re-states its prefix / KV building (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.embed_prefix": (
-        "ec4c4d9178d10618", "GF-VLA's refinements and SWOL's auxiliary pass call it (modeling_gf_vla.py, swol_common.py)"),
+        "ec4c4d9178d10618", "GF-VLA's refinements and SWOL's auxiliary pass call it"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.denoise_step": (
         "122061ccab74e3a5", "GFVLAPytorch.sample_actions integrates with it (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch._apply_checkpoint": (
