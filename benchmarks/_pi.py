@@ -10,9 +10,9 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
 PRESETS = {
-    "tiny": dict(paligemma_variant="gemma_tiny", action_expert_variant="gemma_tiny_expert",
+    "tiny": dict(paligemma_size="gemma_tiny", action_expert_size="gemma_tiny_expert",
                  vision_variant="siglip_tiny", image_resolution=(32, 32)),
-    "small": dict(paligemma_variant="gemma_small", action_expert_variant="gemma_small_expert",
+    "small": dict(paligemma_size="gemma_small", action_expert_size="gemma_small_expert",
                   vision_variant="siglip_small", image_resolution=(64, 64)),
 }  # fmt: skip
 COMMON = dict(tokenizer_name=BYTE_TOKENIZER, tokenizer_max_length=48, dtype="float32", device="cpu",

@@ -31,8 +31,6 @@ from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 from torch import nn  # noqa: E402
 
-from lerobot_vla_ext.backbones.pi_sizes import gemma_config  # noqa: E402
-
 TRANSPORT_DIM = {"gemma_tiny": 32, "gemma_small": 64}  # half the VLM width
 
 
@@ -43,7 +41,7 @@ def make_policies(preset: dict):
     size = preset["image_resolution"][0]
     torch.manual_seed(0)
     base = VLAExtPI05Policy(make_policy_config("vla_ext_pi05", **preset, **COMMON, **features(size)))
-    transport = TRANSPORT_DIM[preset["paligemma_variant"]]
+    transport = TRANSPORT_DIM[preset["paligemma_size"]]
     gf = GFVLAPolicy(make_policy_config("gf_vla", **preset, **COMMON, **features(size), transport_dim=transport))
     gf.load_state_dict(base.state_dict(), strict=False)
     gf.model.train_steps.fill_(10_000)
@@ -65,7 +63,7 @@ def paper_scale_estimate(refinements: int = 2) -> dict[str, float]:
     expert_layers = count(pwe.gemma_expert.model.layers)
     image_tokens, text_tokens, chunk, steps = 2 * 256, config.tokenizer_max_length, config.chunk_size, 10
     prefix_tokens = image_tokens + text_tokens
-    depth = gemma_config(config.paligemma_variant).depth
+    depth = config.vlm_gemma.depth
     upper = (depth - config.resolved_gate_layer) / depth  # share of the VLM layers from the gate up
     vision_flops = 2 * vision * 256 * 2
     prefix_flops = 2 * vlm_layers * prefix_tokens
@@ -125,7 +123,7 @@ def main() -> None:
         preset = PRESETS[preset_name]
         train, chunk, params = measure_preset(preset, args)
         lines += [
-            f"## Preset `{preset_name}` ({preset['paligemma_variant']} + {preset['action_expert_variant']}, "
+            f"## Preset `{preset_name}` ({preset['paligemma_size']} + {preset['action_expert_size']}, "
             f"{preset['vision_variant']}, {preset['image_resolution'][0]} px, {params / 1e6:.2f} M parameters; "
             f"batch {args.batch_size}, chunk 10, 10 Euler steps)",
             "",

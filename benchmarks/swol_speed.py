@@ -32,7 +32,7 @@ from lerobot_vla_ext.backbones.pi_sizes import gemma_config  # noqa: E402
 def make_policies(base: str, preset: dict):
     size = preset["image_resolution"][0]
     options = dict(**preset, **COMMON, **features(size))
-    target = gemma_config(preset["paligemma_variant"]).depth // 2
+    target = gemma_config(preset["paligemma_size"]).depth // 2
     torch.manual_seed(0)
     plain = get_policy_class(f"vla_ext_{base}")(make_policy_config(f"vla_ext_{base}", **options))
     swol = get_policy_class(f"swol_{base}")(make_policy_config(f"swol_{base}", **options, swol_target_layer=target))
@@ -74,7 +74,7 @@ def paper_scale_estimate() -> float:
     vision = 2 * (count(pwe.paligemma.model.vision_tower) + count(pwe.paligemma.model.multi_modal_projector)) * 256 * 2
     vlm = 2 * count(pwe.paligemma.model.language_model.layers) * (image_tokens + text_tokens)
     expert = 2 * count(pwe.gemma_expert.model.layers) * config.chunk_size
-    width = gemma_config(config.paligemma_variant).width
+    width = config.vlm_gemma.width
     predictor = 2 * (2 * width * width) * (image_tokens + text_tokens)
     input_layer, target_layer = config.swol_layers
     base = 3 * (vision + vlm + expert)
@@ -106,7 +106,7 @@ def main() -> None:
         for name in args.presets:
             preset = PRESETS[name]
             train, chunk, target = measure(base, preset, args)
-            depth = gemma_config(preset["paligemma_variant"]).depth
+            depth = gemma_config(preset["paligemma_size"]).depth
             lines.append(
                 f"| {base} | {name} | {target} / {depth} | {1e3 * train['base']:.1f} ms | {1e3 * train['SWOL']:.1f} ms"
                 f" | {train['SWOL'] / train['base']:.3f} | {1e3 * chunk['base']:.1f} ms | {1e3 * chunk['SWOL']:.1f} ms"

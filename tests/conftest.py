@@ -67,8 +67,8 @@ def metaworld_dataset(tmp_path_factory):
 
 
 PI_TINY_FLAGS = [
-    "--policy.paligemma_variant=gemma_tiny",
-    "--policy.action_expert_variant=gemma_tiny_expert",
+    "--policy.paligemma_size=gemma_tiny",
+    "--policy.action_expert_size=gemma_tiny_expert",
     "--policy.vision_variant=siglip_tiny",
     "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer",
     "--policy.image_resolution=[32,32]",
@@ -146,8 +146,8 @@ PI_TOKENS = 48  # tokenizer_max_length
 PI_CHUNK = 5
 PI_STATE, PI_ACTION = 4, 4
 TINY_PI05 = dict(
-    paligemma_variant="gemma_tiny",
-    action_expert_variant="gemma_tiny_expert",
+    paligemma_size="gemma_tiny",
+    action_expert_size="gemma_tiny_expert",
     vision_variant="siglip_tiny",
     tokenizer_name="lerobot_vla_ext/byte-tokenizer",
     image_resolution=(PI_IMAGE, PI_IMAGE),

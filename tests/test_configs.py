@@ -28,7 +28,7 @@ def parse(path: Path) -> TrainPipelineConfig:
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
 def test_config_parses_and_builds_its_policy(path):
     policy_config = parse(path).policy
-    if policy_config.type in TINY and policy_config.paligemma_variant.startswith("gemma_2"):  # a GPU config
+    if policy_config.type in TINY and policy_config.paligemma_size is None:  # a GPU config
         policy_config = dataclasses.replace(policy_config, **{**TINY[policy_config.type], "chunk_size": 10,
                                                               "n_action_steps": 10})  # fmt: skip
     if policy_config.type == "mvp" and "/" in policy_config.language_model:  # hub backbones: tiny presets instead

@@ -87,6 +87,8 @@ def _lerobot_sizes() -> dict:
     return dict(
         paligemma_variant="gemma_2b",
         action_expert_variant="gemma_300m",
+        paligemma_size=None,  # LeRobot's sizes of those variants
+        action_expert_size=None,
         vision_variant="siglip_so400m",
         tokenizer_name="google/paligemma-3b-pt-224",
         image_resolution=(224, 224),
@@ -253,7 +255,7 @@ def test_checkpoints_that_do_not_match_raise(tmp_path):
         (dict(temperature=0.0), r"`temperature` must be > 0. Got 0.0"),
         (dict(refinement_iterations=-1), r"must be >= 0"),
         (dict(paligemma_variant="gemma_7b"), r"`paligemma_variant` must be one of .*Got 'gemma_7b'"),
-        (dict(action_expert_variant="gemma_small_expert"), r"must share depth"),
+        (dict(action_expert_size="gemma_small_expert"), r"must share depth"),
         (dict(vision_variant="siglip_huge"), r"`vision_variant` must be one of"),
         (dict(image_resolution=(32, 48)), r"`image_resolution` must be square"),
         (dict(n_action_steps=PI_CHUNK + 1), r"`n_action_steps` \(6\) cannot be greater than `chunk_size` \(5\)"),

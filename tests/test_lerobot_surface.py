@@ -120,3 +120,28 @@ def test_policy_init_annotates_its_config_class(policy_type):
     policy_cls = get_policy_class(policy_type)
     hint = typing.get_type_hints(policy_cls.__init__)["config"]
     assert hint is policy_cls.config_class and policy_cls.config_class.get_choice_name(hint) == policy_type
+
+
+@pytest.mark.parametrize("policy_type", ["vla_ext_pi0", "vla_ext_pi05", "gf_vla", "swol_pi0", "swol_pi05"])
+def test_lerobots_own_post_init_runs_for_our_pi_configs(policy_type, monkeypatch):
+    """Our pi configs add to LeRobot's PI0Config / PI05Config.__post_init__ instead of skipping it."""
+    import lerobot_policy_vla_ext  # noqa: F401
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.pi0.configuration_pi0 import PI0Config
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+
+    config_cls = PreTrainedConfig.get_choice_class(policy_type)
+    base = PI05Config if issubclass(config_cls, PI05Config) else PI0Config
+    calls = []
+    original = base.__post_init__
+
+    def recording(self):
+        calls.append(type(self).__name__)
+        original(self)
+
+    monkeypatch.setattr(base, "__post_init__", recording)
+    tiny = dict(paligemma_size="gemma_tiny", action_expert_size="gemma_tiny_expert", vision_variant="siglip_tiny")
+    config_cls(**tiny, **({"swol_target_layer": 1} if policy_type.startswith("swol") else {}))
+    assert calls == [config_cls.__name__]
+    with pytest.raises(ValueError, match=r"`paligemma_variant` must be one of \['gemma_2b', 'gemma_300m'\]"):
+        config_cls(paligemma_variant="gemma_tiny")  # our sizes have their own field; LeRobot's names stay valid

@@ -1,7 +1,8 @@
 """MVP's backbones: vision encoders giving patch-token grids, and the causal LM, by hub name or local preset.
 
 A name containing "/" is a hub model (`from_pretrained`, never with remote code); any other name is one of the
-presets below, built from a transformers config without weights (tests, CPU runs, offline) or the small CNN.
+presets below ("dinov2_tiny", "siglip_vision_tiny": a SiglipVisionModel, not the pi family's "siglip_tiny"
+tower size; "cnn", "cnn_tiny"), built from a transformers config without weights (tests, CPU runs, offline).
 DINOv2 drops its CLS and register tokens; SigLIP has none; the CNN's last feature map is the grid.
 """
 
@@ -17,7 +18,7 @@ from transformers import AutoConfig, AutoModel
 VISION_PRESETS: dict[str, dict] = {
     "dinov2_tiny": dict(model_type="dinov2", hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
                         intermediate_size=64, patch_size=8, image_size=32),
-    "siglip_tiny": dict(model_type="siglip_vision_model", hidden_size=32, num_hidden_layers=1,
+    "siglip_vision_tiny": dict(model_type="siglip_vision_model", hidden_size=32, num_hidden_layers=1,
                         num_attention_heads=2, intermediate_size=64, patch_size=8, image_size=32),
     "cnn": dict(model_type="cnn", channels=(16, 32, 64), image_size=64),
     "cnn_tiny": dict(model_type="cnn", channels=(8, 16), image_size=32),

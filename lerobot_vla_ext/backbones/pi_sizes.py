@@ -5,7 +5,9 @@ the rest: SigLIP so400m (27 layers, width 1152, 14 px patches), a 2048-wide proj
 PaliGemma vocabulary. Tests and CPU runs need the same architecture at a few hundred thousand parameters, so
 this module owns only that config building:
 
-- `gemma_config(variant)`: LeRobot's "gemma_2b" / "gemma_300m", or one of `GEMMA_VARIANTS` below;
+- `PiSizeFields`: the config fields that carry our sizes beside LeRobot's own (`paligemma_variant` and
+  `action_expert_variant` stay LeRobot's names, so LeRobot's `__post_init__` runs unchanged);
+- `gemma_config(name)`: LeRobot's "gemma_2b" / "gemma_300m", or one of `GEMMA_VARIANTS` below;
 - `paligemma_hf_config(...)` / `expert_hf_config(...)`: the transformers configs LeRobot builds, with the
   vision tower and vocabulary as parameters (for LeRobot's own sizes they equal LeRobot's, field by field:
   tests/test_tiny.py checks that on the meta device);
@@ -23,7 +25,7 @@ from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGem
 from torch import nn
 from transformers.models.auto import CONFIG_MAPPING
 
-from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_VOCAB_SIZE, check_tokenizer_name
+from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, PALIGEMMA_VOCAB_SIZE, check_tokenizer_name
 from lerobot_vla_ext.checks import check_choice
 
 LEROBOT_GEMMA_VARIANTS = ("gemma_2b", "gemma_300m")
@@ -65,20 +67,20 @@ def gemma_config(variant: str) -> GemmaConfig:
     return GEMMA_VARIANTS[variant]
 
 
-def check_architecture(paligemma_variant: str, action_expert_variant: str, vision_variant: str) -> None:
+def check_architecture(vlm_name: str, expert_name: str, vision_variant: str) -> None:
     """Raise on unknown names and on VLM / expert pairs joint attention cannot run."""
-    check_choice("paligemma_variant", paligemma_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
-    check_choice("action_expert_variant", action_expert_variant, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    check_choice("paligemma_size", vlm_name, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    check_choice("action_expert_size", expert_name, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
     check_choice("vision_variant", vision_variant, VISION_VARIANTS)
-    vlm, expert = gemma_config(paligemma_variant), gemma_config(action_expert_variant)
+    vlm, expert = gemma_config(vlm_name), gemma_config(expert_name)
     for name in ("depth", "head_dim", "num_heads", "num_kv_heads"):
         if getattr(vlm, name) != getattr(expert, name):
             raise ValueError(
-                f"`paligemma_variant` {paligemma_variant!r} and `action_expert_variant` {action_expert_variant!r} "
-                f"must share {name} (joint attention): {getattr(vlm, name)} != {getattr(expert, name)}."
+                f"The VLM {vlm_name!r} and the action expert {expert_name!r} must share {name} (joint attention): "
+                f"{getattr(vlm, name)} != {getattr(expert, name)}."
             )
     if vlm.num_heads != 8:
-        raise ValueError(f"LeRobot's joint attention needs 8 query heads; {paligemma_variant!r} has {vlm.num_heads}.")
+        raise ValueError(f"LeRobot's joint attention needs 8 query heads; {vlm_name!r} has {vlm.num_heads}.")
 
 
 def paligemma_hf_config(
@@ -158,15 +160,54 @@ class ConfigurablePI0PaliGemmaWithExpert(ConfigurableSizesMixin, PI0PaliGemmaWit
     """pi0's PaliGemma + action expert with configurable sizes (pass `use_adarms=(False, False)`)."""
 
 
+@dataclass
+class PiSizeFields:
+    """Sizes of a pi0 / pi0.5 config beyond LeRobot's (mixed in before PI0Config / PI05Config in the bases)."""
+
+    # The VLM / action expert size: None = that of LeRobot's `paligemma_variant` / `action_expert_variant`
+    # (gemma_2b / gemma_300m); or one of GEMMA_VARIANTS ("gemma_tiny" + "gemma_tiny_expert", "gemma_small" +
+    # "gemma_small_expert"). The pair must share depth and head_dim (joint attention).
+    paligemma_size: str | None = None
+    action_expert_size: str | None = None
+    # SigLIP tower: "siglip_so400m" (LeRobot's) or "siglip_tiny" / "siglip_small" (8 px patches).
+    vision_variant: str = "siglip_so400m"
+    # Hub tokenizer name (LeRobot's PaliGemma tokenizer) or "lerobot_vla_ext/byte-tokenizer" (offline, 260
+    # tokens; the language embedding then has 260 rows instead of PaliGemma's 257,152).
+    tokenizer_name: str = PALIGEMMA_TOKENIZER
+
+    @property
+    def vlm_size(self) -> str:
+        return self.paligemma_size or self.paligemma_variant
+
+    @property
+    def expert_size(self) -> str:
+        return self.action_expert_size or self.action_expert_variant
+
+    @property
+    def vlm_gemma(self) -> GemmaConfig:
+        """The VLM's Gemma sizes (width, depth, heads, ...)."""
+        return gemma_config(self.vlm_size)
+
+    @property
+    def expert_gemma(self) -> GemmaConfig:
+        return gemma_config(self.expert_size)
+
+
 def check_pi_config(config) -> None:
-    """The checks of LeRobot's PI0Config / PI05Config.__post_init__, with the project's sizes allowed."""
+    """Our fields of a `PiSizeFields` config, and LeRobot's checks of the same fields first with messages that
+    name the flag (LeRobot's own `__post_init__` runs after this, so a check a LeRobot release adds still runs)."""
+    for name in ("paligemma_variant", "action_expert_variant"):
+        check_choice(name, getattr(config, name), LEROBOT_GEMMA_VARIANTS)
+    for name in ("paligemma_size", "action_expert_size"):
+        if getattr(config, name) is not None:
+            check_choice(name, getattr(config, name), GEMMA_VARIANTS)
     if config.n_action_steps > config.chunk_size:
         raise ValueError(
             f"`n_action_steps` ({config.n_action_steps}) cannot be greater than `chunk_size` ({config.chunk_size})."
         )
     if config.dtype not in ("bfloat16", "float32"):
         raise ValueError(f"`dtype` must be 'bfloat16' or 'float32'. Got {config.dtype!r}.")
-    check_architecture(config.paligemma_variant, config.action_expert_variant, config.vision_variant)
+    check_architecture(config.vlm_size, config.expert_size, config.vision_variant)
     check_tokenizer_name(config.tokenizer_name)
     if config.image_resolution[0] != config.image_resolution[1]:
         raise ValueError(f"`image_resolution` must be square (PaliGemma). Got {config.image_resolution}.")

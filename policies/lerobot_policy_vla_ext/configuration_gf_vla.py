@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
 
-from lerobot_vla_ext.backbones.pi_sizes import gemma_config
 from lerobot_vla_ext.methods.gateflow import ACTION_POOLINGS, ENHANCE_INPUTS, GATE_MODES, GATE_SCOPES
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
@@ -103,14 +102,14 @@ class GFVLAConfig(VLAExtPI05Config):
                 "`refinement_iterations` and `refinement_warmup_steps` must be >= 0. "
                 f"Got {self.refinement_iterations} and {self.refinement_warmup_steps}."
             )
-        depth = gemma_config(self.paligemma_variant).depth
+        depth = self.vlm_gemma.depth
         if not -depth <= self.gate_layer < depth:
             raise ValueError(
-                f"`gate_layer` must be in [{-depth}, {depth - 1}] for {self.paligemma_variant!r} ({depth} layers). "
+                f"`gate_layer` must be in [{-depth}, {depth - 1}] for {self.vlm_size!r} ({depth} layers). "
                 f"Got {self.gate_layer}."
             )
 
     @property
     def resolved_gate_layer(self) -> int:
         """`gate_layer` as a non-negative index of the VLM decoder layer whose input is gated."""
-        return self.gate_layer % gemma_config(self.paligemma_variant).depth
+        return self.gate_layer % self.vlm_gemma.depth

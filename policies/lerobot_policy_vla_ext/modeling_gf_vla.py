@@ -28,7 +28,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor
 from transformers import DynamicCache
 
-from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert, gemma_config
+from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
 from lerobot_vla_ext.methods.gateflow import GateFlow, warmup_gamma
 
@@ -109,7 +109,7 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         super().__init__(config, rtc_processor=rtc_processor, **kwargs)
         self.paligemma_with_expert.gate_layer = config.resolved_gate_layer
         self.gateflow = GateFlow(
-            model_dim=gemma_config(config.paligemma_variant).width,
+            model_dim=config.vlm_gemma.width,
             action_dim=config.max_action_dim,
             transport_dim=config.transport_dim,
             num_projections=config.num_projections,

@@ -24,14 +24,13 @@ def build_pi_backbone(model: nn.Module, config, rtc_processor, use_adarms: tuple
     """The first half of PI0Pytorch / PI05Pytorch.__init__ with configurable sizes: config, RTC processor,
     `paligemma_with_expert` (from `model.paligemma_with_expert_class`) and the action in/out projections.
     Returns the action expert's GemmaConfig (its width sizes the base's remaining layers)."""
-    from lerobot_vla_ext.backbones.pi_sizes import gemma_config
     from lerobot_vla_ext.backbones.tokenizers import tokenizer_vocab_size
 
     nn.Module.__init__(model)
     model.config, model.rtc_processor = config, rtc_processor
-    expert = gemma_config(config.action_expert_variant)
+    expert = config.expert_gemma
     model.paligemma_with_expert = model.paligemma_with_expert_class(
-        gemma_config(config.paligemma_variant),
+        config.vlm_gemma,
         expert,
         vision_variant=config.vision_variant,
         vocab_size=tokenizer_vocab_size(config.tokenizer_name),
@@ -99,7 +98,7 @@ class ConfigurableSizesPolicy:
         if absent or unexpected:
             raise ValueError(
                 f"Checkpoint {model_file} does not match `{cls.name}` "
-                f"({model.config.paligemma_variant} + {model.config.action_expert_variant}, "
+                f"({model.config.vlm_size} + {model.config.expert_size}, "
                 f"{model.config.vision_variant}, tokenizer {model.config.tokenizer_name}): "
                 f"{len(absent)} missing keys {absent[:5]}, {len(unexpected)} unexpected keys {sorted(unexpected)[:5]}."
             )

@@ -16,7 +16,6 @@ from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor
 
-from lerobot_vla_ext.backbones.pi_sizes import gemma_config
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
 from lerobot_vla_ext.methods.swol import (
     MODES,
@@ -58,11 +57,11 @@ class SWOLConfigFields:
                 raise ValueError(f"`{name}` must be one of {valid}. Got {getattr(self, name)!r}.")
         if self.swol_weight < 0:
             raise ValueError(f"`swol_weight` must be >= 0. Got {self.swol_weight}.")
-        depth = gemma_config(self.paligemma_variant).depth
+        depth = self.vlm_gemma.depth
         for name in ("swol_input_layer", "swol_target_layer"):
             if not -(depth + 1) <= getattr(self, name) <= depth:
                 raise ValueError(
-                    f"`{name}` must be in [{-(depth + 1)}, {depth}] for {self.paligemma_variant!r} ({depth} layers). "
+                    f"`{name}` must be in [{-(depth + 1)}, {depth}] for {self.vlm_size!r} ({depth} layers). "
                     f"Got {getattr(self, name)}."
                 )
         if self.swol_future_offset is not None and self.swol_future_offset < 1:
@@ -73,7 +72,7 @@ class SWOLConfigFields:
     @property
     def swol_layers(self) -> tuple[int, int]:
         """(input layer, target layer) as indices in 0..L."""
-        depth = gemma_config(self.paligemma_variant).depth
+        depth = self.vlm_gemma.depth
         return resolve_layers(self.swol_mode, self.swol_input_layer, self.swol_target_layer, depth)
 
     @property
@@ -89,7 +88,7 @@ class SWOLPolicy:
 
     def __init__(self, config, **kwargs):
         super().__init__(config, **kwargs)
-        width = gemma_config(config.paligemma_variant).width
+        width = config.vlm_gemma.width
         predictor = Predictor(
             width, config.swol_predictor, config.swol_predictor_hidden_dim, config.swol_predictor_heads
         )
