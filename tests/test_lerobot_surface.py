@@ -145,3 +145,16 @@ def test_lerobots_own_post_init_runs_for_our_pi_configs(policy_type, monkeypatch
     assert calls == [config_cls.__name__]
     with pytest.raises(ValueError, match=r"`paligemma_variant` must be one of \['gemma_2b', 'gemma_300m'\]"):
         config_cls(paligemma_variant="gemma_tiny")  # our sizes have their own field; LeRobot's names stay valid
+
+
+def test_gf_vla_refuses_sampler_inputs_it_does_not_know():
+    """A LeRobot that passes new inputs to sample_actions gets an error naming them, not a silent drop."""
+    import torch
+    from conftest import make_pi_config
+    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
+
+    model = GFVLAPolicy(make_pi_config("gf_vla")).model
+    images, image_masks = [torch.zeros(1, 3, 32, 32)], [torch.ones(1, dtype=torch.bool)]
+    tokens, token_masks = torch.zeros(1, 4, dtype=torch.long), torch.ones(1, 4, dtype=torch.bool)
+    with pytest.raises(NotImplementedError, match=r"does not handle \['state_masks', 'states'\]"):
+        model.sample_actions(images, image_masks, tokens, token_masks, states=None, state_masks=None)

@@ -22,7 +22,7 @@ from contextlib import contextmanager
 
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.pi05.modeling_pi05 import compute_layer_complete
+from lerobot.policies.pi05.modeling_pi05 import ActionSelectKwargs, compute_layer_complete
 from lerobot.policies.pi_gemma import layernorm_forward
 from lerobot.utils.constants import ACTION
 from torch import Tensor
@@ -195,6 +195,12 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
     @torch.no_grad()
     def sample_actions(self, images, img_masks, tokens, masks, noise=None, num_steps=None, **kwargs) -> Tensor:
         """Algorithm 2: a_0 without enhancement, then `refinement_iterations` gated re-predictions."""
+        unknown = set(kwargs) - set(ActionSelectKwargs.__annotations__)
+        if unknown:  # a newer LeRobot passing inputs this re-stated sampler would silently drop
+            raise NotImplementedError(
+                f"GF-VLA's sampler does not handle {sorted(unknown)}; it knows LeRobot 0.6.1's "
+                f"{sorted(ActionSelectKwargs.__annotations__)} (see tests/test_lerobot_surface.py)."
+            )
         config, pwe = self.config, self.paligemma_with_expert
         num_steps = config.num_inference_steps if num_steps is None else num_steps
         batch, device = tokens.shape[0], tokens.device
