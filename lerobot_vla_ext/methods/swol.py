@@ -6,7 +6,7 @@
     L_SWOL  = 1/n sum_i || P_pred(Z^L_P,i) - sg(Z^l_P',i) ||^2        eq. 4, i over non-pad perception tokens
     loss    = L_base + w * L_SWOL                                       w = 1e-4 (Table 10), l = 9 (Table 8)
 
-Layers follow `lerobot_vla_ext.vlm_layers`: layer l is the residual stream after block l (1-indexed), 0 the
+Layers follow `lerobot_vla_ext.backbones.vlm_layers`: layer l is the residual stream after block l (1-indexed), 0 the
 embeddings, L the last block's output before the final norm; "layer 9 of 18" is the output of the 9th block.
 Modes (Table 11): "swol" (input L, target l), "dwm" (input and target the first layer: world modeling that
 never touches the degraded deep layers) and "dwmd" (input and target both the last layer).

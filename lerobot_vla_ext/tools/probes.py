@@ -9,7 +9,7 @@ How well do a VLA's perception-token features generalize at each layer?
   features concatenated along the tokens, a linear head regressing the action; MSE on held-out episodes.
 
 Features come from `extract_features` (every layer's prefix stream of a pi0 / pi0.5 / GF-VLA / SWOL
-checkpoint on a LeRobotDataset's frames, layer convention of `lerobot_vla_ext.vlm_layers`) and are cached as
+checkpoint on a LeRobotDataset's frames, layer convention of `lerobot_vla_ext.backbones.vlm_layers`) and are cached as
 safetensors so probes re-run without the model. The train / test split is by episode, stratified by task:
 no episode is in both parts, and every task is in both when it has two episodes or more.
 """

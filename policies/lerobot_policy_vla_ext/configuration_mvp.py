@@ -3,7 +3,7 @@
 Defaults are the paper's (Sec. 3.3, Table 7 pretraining column) and CogACT's (DiT-B head, DDIM 10 steps,
 CFG 1.5, 8 repeated diffusion steps, chunk 16, q01/q99 action normalization): DINOv2 + SigLIP vision, a
 Llama-2-7B LM, memory 8 with (4, 4) pooling. Tiny presets for tests and a small CPU preset are in
-configs/ and `lerobot_vla_ext.mvp_backbones`.
+configs/ and `lerobot_vla_ext.backbones.mvp_encoders`.
 """
 
 from dataclasses import dataclass, field
@@ -23,7 +23,7 @@ class MVPConfig(PreTrainedConfig):
     chunk_size: int = 16  # N, CogACT's action chunk
     n_action_steps: int = 16
 
-    # --- backbones (hub names, or presets of lerobot_vla_ext.mvp_backbones: "cnn", "dinov2_tiny", ...) ------
+    # --- backbones (hub names, or presets of lerobot_vla_ext.backbones.mvp_encoders: "cnn", "dinov2_tiny", ...) ------
     # Eq. 6: the encoders' patch tokens are concatenated per patch and projected by an MLP to the LM width.
     # CogACT's are DINOv2 ViT-L/14 (with registers) + SigLIP so400m/14 at 224 px.
     vision_backbones: tuple[str, ...] = ("facebook/dinov2-with-registers-large", "google/siglip-so400m-patch14-224")

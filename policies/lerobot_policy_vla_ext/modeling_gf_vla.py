@@ -1,7 +1,7 @@
 """`gf_vla`: GateFlow inside LeRobot's pi0.5 (paper 000_433f20573090148b, Algorithms 1 and 2).
 
 H is the prefix (image + language) residual stream entering VLM layer `gate_layer` (config docs);
-GateFlow (lerobot_vla_ext/gateflow.py) replaces it by H^ = H + gamma * E(X * g).
+GateFlow (lerobot_vla_ext/methods/gateflow.py) replaces it by H^ = H + gamma * E(X * g).
 
 Training (Algorithm 1): the joint prefix + suffix layer loop of `PaliGemmaWithExpertModel.forward` is
 re-stated in `GateFlowPaliGemmaWithExpert.forward` with one addition, the transform of the prefix stream

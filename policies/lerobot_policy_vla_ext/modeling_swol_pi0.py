@@ -1,4 +1,4 @@
-"""`swol_pi0`: the base policy with SWOL's training loss (lerobot_vla_ext/swol.py); inference is the base's."""
+"""`swol_pi0`: the base policy with SWOL's training loss (lerobot_vla_ext/methods/swol.py); inference is the base's."""
 
 from .configuration_swol_pi0 import SWOLPI0Config
 from .modeling_vla_ext_pi0 import VLAExtPI0Policy

@@ -1,4 +1,4 @@
-"""`swol_pi05`: the base policy with SWOL's training loss (lerobot_vla_ext/swol.py); inference is the base's."""
+"""`swol_pi05`: the base policy with SWOL's training loss (lerobot_vla_ext/methods/swol.py); inference is the base's."""
 
 from .configuration_swol_pi05 import SWOLPI05Config
 from .modeling_vla_ext_pi05 import VLAExtPI05Policy

@@ -33,12 +33,12 @@ from lerobot_vla_ext.transforms.swol import SWOLFuturePromptStep, SWOLSplitFutur
 
 @dataclass
 class SWOLConfigFields:
-    """SWOL's hyperparameters (paper defaults: Tables 3, 8-11; module docstring of lerobot_vla_ext.swol)."""
+    """SWOL's hyperparameters (paper defaults: Tables 3, 8-11; module docstring of lerobot_vla_ext.methods.swol)."""
 
     # "swol" | "dwm" (input and target: layer 1) | "dwmd" (input and target: layer L), Table 11.
     swol_mode: str = "swol"
     swol_weight: float = 1e-4  # w of L_base + w * L_SWOL (Table 10)
-    # Layers (lerobot_vla_ext.vlm_layers convention: l = output of block l, 0 = embeddings, negative counts
+    # Layers (lerobot_vla_ext.backbones.vlm_layers convention: l = output of block l, 0 = embeddings, negative counts
     # from L + 1, so -1 = L, the last block's output). Used by mode "swol"; "dwm" / "dwmd" fix both.
     swol_input_layer: int = -1  # Z^L_P, current observation
     swol_target_layer: int = 9  # Z^l_P', observation at t + c ("layer 9" of pi0's 18, Table 8)
