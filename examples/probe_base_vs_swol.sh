@@ -14,10 +14,20 @@ TINY=(--policy.paligemma_size=gemma_tiny --policy.action_expert_size=gemma_tiny_
       --policy.optimizer_lr=3e-4 --policy.scheduler_warmup_steps=100 --policy.scheduler_decay_steps="$STEPS")
 [ -d "$OUT/data" ] || lerobot-vla-data metaworld --root "$OUT/data" --tasks reach-v3,push-v3,button-press-v3,drawer-open-v3 \
     --episodes-per-task 8 --image-height 32 --image-width 32
+# A finished run is reused only when it reached this STEPS; a run of another length is an error, not a reuse.
+trained_steps() {  # the step of a run's last checkpoint, 0 when it has none
+  local state="$1/checkpoints/last/training_state/training_step.json"
+  [ -f "$state" ] && python -c 'import json, sys; print(json.load(open(sys.argv[1]))["step"])' "$state" || echo 0
+}
 for TYPE in vla_ext_pi0 swol_pi0; do
   EXTRA=()
   [ "$TYPE" = swol_pi0 ] && EXTRA=(--policy.swol_target_layer=1)
-  [ -d "$OUT/$TYPE/checkpoints/last" ] || lerobot-train --policy.type=$TYPE "${TINY[@]}" "${EXTRA[@]}" \
+  DONE=$(trained_steps "$OUT/$TYPE")
+  if [ "$DONE" != 0 ] && [ "$DONE" != "$STEPS" ]; then
+    echo "$OUT/$TYPE was trained for $DONE steps, not $STEPS: use another output dir or delete it." >&2
+    exit 2
+  fi
+  [ "$DONE" = "$STEPS" ] || lerobot-train --policy.type=$TYPE "${TINY[@]}" "${EXTRA[@]}" \
       --dataset.repo_id=local/probe_demo --dataset.root="$OUT/data" --steps="$STEPS" --batch_size=16 \
       --num_workers=1 --seed=1000 --log_freq=200 --save_freq="$STEPS" --wandb.enable=false --output_dir="$OUT/$TYPE"
 done

@@ -1,12 +1,55 @@
-"""Validation helpers shared by configs and makers: each error names the field, the value and what is valid."""
+"""Validation shared by every config of ours: each error names the flag as a user types it, the value and
+what is valid, and reaches the user under `lerobot-train` / `lerobot-eval`.
+
+`ConfigError` is deliberately not a ValueError: draccus (LeRobot's CLI parser) catches ValueError and TypeError
+raised while it builds a config and reports only "Couldn't instantiate class X using the given arguments",
+dropping the message; the text of any other exception is what `lerobot-train` prints.
+"""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
+from numbers import Integral, Real
 
 
-def check_choice(field: str, value, valid: Iterable) -> None:
+class ConfigError(Exception):
+    """A bad value of a config field (flag, value and what is valid in the message)."""
+
+
+def check_choice(flag: str, value, valid: Iterable) -> None:
     """Raise unless `value` is one of `valid`."""
     valid = list(valid)
     if value not in valid:
-        raise ValueError(f"`{field}` must be one of {sorted(valid)}. Got {value!r}.")
+        raise ConfigError(f"`{flag}` must be one of {sorted(valid, key=str)}. Got {value!r}.")
+
+
+def check_number(
+    flag: str,
+    value,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    integer: bool = False,
+) -> None:
+    """Raise unless `value` is a finite number (an int when `integer`) in the range [low, high] (an open end
+    where `low_open` / `high_open`; None: unbounded). NaN and infinities are refused: NaN passes every `<` test."""
+    kind = "an integer" if integer else "a finite number"
+    if isinstance(value, bool) or not isinstance(value, Integral if integer else Real) or not math.isfinite(value):
+        raise ConfigError(f"`{flag}` must be {kind}{_range(low, high, low_open, high_open)}. Got {value!r}.")
+    if (low is not None and (value < low or (low_open and value == low))) or (
+        high is not None and (value > high or (high_open and value == high))
+    ):
+        raise ConfigError(f"`{flag}` must be {kind}{_range(low, high, low_open, high_open)}. Got {value!r}.")
+
+
+def _range(low, high, low_open: bool, high_open: bool) -> str:
+    if low is not None and high is not None:
+        return f" in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+    if low is not None:
+        return f" {'>' if low_open else '>='} {low}"
+    if high is not None:
+        return f" {'<' if high_open else '<='} {high}"
+    return ""

@@ -58,3 +58,30 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def write_json_atomic(path: str | Path, data: Any) -> Path:
     """`data` as indented JSON (non-JSON values through `str`), written atomically."""
     return write_text_atomic(path, json.dumps(data, indent=2, default=str) + "\n")
+
+
+FULL_HASH_BYTES = 64 * 2**20  # files up to 64 MiB are hashed whole; larger ones by size, both ends and mtime
+
+
+def fingerprint(path: str | Path) -> str:
+    """A content key of a file or folder (every file below it): remaking a dataset or retraining a checkpoint
+    in place changes it, so caches keyed by it never serve stale results. Files up to `FULL_HASH_BYTES` are
+    hashed whole; a larger file by its size, its first and last MiB and its modification time."""
+    import hashlib
+
+    path = Path(path)
+    digest = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file in files:
+        size = file.stat().st_size
+        digest.update(f"{file.relative_to(path) if file != path else file.name}\0{size}\0".encode())
+        with open(file, "rb") as handle:
+            if size <= FULL_HASH_BYTES:
+                for block in iter(lambda: handle.read(2**20), b""):
+                    digest.update(block)
+            else:
+                digest.update(handle.read(2**20))
+                handle.seek(-(2**20), os.SEEK_END)
+                digest.update(handle.read())
+                digest.update(str(file.stat().st_mtime_ns).encode())
+    return digest.hexdigest()[:32]

@@ -26,7 +26,7 @@ from torch import nn
 from transformers.models.auto import CONFIG_MAPPING
 
 from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, PALIGEMMA_VOCAB_SIZE, check_tokenizer_name
-from lerobot_vla_ext.checks import check_choice
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 
 LEROBOT_GEMMA_VARIANTS = ("gemma_2b", "gemma_300m")
 
@@ -69,18 +69,18 @@ def gemma_config(variant: str) -> GemmaConfig:
 
 def check_architecture(vlm_name: str, expert_name: str, vision_variant: str) -> None:
     """Raise on unknown names and on VLM / expert pairs joint attention cannot run."""
-    check_choice("paligemma_size", vlm_name, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
-    check_choice("action_expert_size", expert_name, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
-    check_choice("vision_variant", vision_variant, VISION_VARIANTS)
+    check_choice("--policy.paligemma_size", vlm_name, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    check_choice("--policy.action_expert_size", expert_name, (*LEROBOT_GEMMA_VARIANTS, *GEMMA_VARIANTS))
+    check_choice("--policy.vision_variant", vision_variant, VISION_VARIANTS)
     vlm, expert = gemma_config(vlm_name), gemma_config(expert_name)
     for name in ("depth", "head_dim", "num_heads", "num_kv_heads"):
         if getattr(vlm, name) != getattr(expert, name):
-            raise ValueError(
+            raise ConfigError(
                 f"The VLM {vlm_name!r} and the action expert {expert_name!r} must share {name} (joint attention): "
                 f"{getattr(vlm, name)} != {getattr(expert, name)}."
             )
     if vlm.num_heads != 8:
-        raise ValueError(f"LeRobot's joint attention needs 8 query heads; {vlm_name!r} has {vlm.num_heads}.")
+        raise ConfigError(f"LeRobot's joint attention needs 8 query heads; {vlm_name!r} has {vlm.num_heads}.")
 
 
 def paligemma_hf_config(
@@ -197,20 +197,30 @@ def check_pi_config(config) -> None:
     """Our fields of a `PiSizeFields` config, and LeRobot's checks of the same fields first with messages that
     name the flag (LeRobot's own `__post_init__` runs after this, so a check a LeRobot release adds still runs)."""
     for name in ("paligemma_variant", "action_expert_variant"):
-        check_choice(name, getattr(config, name), LEROBOT_GEMMA_VARIANTS)
+        check_choice(f"--policy.{name}", getattr(config, name), LEROBOT_GEMMA_VARIANTS)
     for name in ("paligemma_size", "action_expert_size"):
         if getattr(config, name) is not None:
-            check_choice(name, getattr(config, name), GEMMA_VARIANTS)
+            check_choice(f"--policy.{name}", getattr(config, name), GEMMA_VARIANTS)
+    for name in ("chunk_size", "n_action_steps", "num_inference_steps", "tokenizer_max_length", "max_state_dim",
+                 "max_action_dim"):  # fmt: skip
+        check_number(f"--policy.{name}", getattr(config, name), 1, integer=True)
     if config.n_action_steps > config.chunk_size:
-        raise ValueError(
-            f"`n_action_steps` ({config.n_action_steps}) cannot be greater than `chunk_size` ({config.chunk_size})."
+        raise ConfigError(
+            f"`--policy.n_action_steps` ({config.n_action_steps}) cannot be greater than `--policy.chunk_size` "
+            f"({config.chunk_size})."
         )
-    if config.dtype not in ("bfloat16", "float32"):
-        raise ValueError(f"`dtype` must be 'bfloat16' or 'float32'. Got {config.dtype!r}.")
+    check_choice("--policy.dtype", config.dtype, ("bfloat16", "float32"))
+    for name in ("optimizer_lr", "scheduler_decay_lr"):
+        check_number(f"--policy.{name}", getattr(config, name), 0, low_open=name == "optimizer_lr")
+    for name in ("scheduler_warmup_steps", "scheduler_decay_steps"):
+        check_number(f"--policy.{name}", getattr(config, name), 0, integer=True)
     check_architecture(config.vlm_size, config.expert_size, config.vision_variant)
     check_tokenizer_name(config.tokenizer_name)
-    if config.image_resolution[0] != config.image_resolution[1]:
-        raise ValueError(f"`image_resolution` must be square (PaliGemma). Got {config.image_resolution}.")
+    if len(config.image_resolution) != 2 or config.image_resolution[0] != config.image_resolution[1]:
+        raise ConfigError(
+            f"`--policy.image_resolution` must be square [n, n] (PaliGemma). Got {config.image_resolution}."
+        )
+    check_number("--policy.image_resolution", config.image_resolution[0], 8, integer=True)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -28,7 +28,7 @@ BYTE_TOKENIZER = "lerobot_vla_ext/byte-tokenizer"
 def check_tokenizer_name(tokenizer_name: str) -> None:
     """Names under "lerobot_vla_ext/" are the project's offline tokenizers; any other name is a hub tokenizer."""
     if tokenizer_name.startswith("lerobot_vla_ext/"):
-        check_choice("tokenizer_name", tokenizer_name, OFFLINE_TOKENIZERS)
+        check_choice("--policy.tokenizer_name", tokenizer_name, OFFLINE_TOKENIZERS)
 
 
 @cache

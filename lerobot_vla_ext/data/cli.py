@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 
+from lerobot_vla_ext.cli import run_cli
 from lerobot_vla_ext.data import libero, memory_cue, metaworld, synthetic
 from lerobot_vla_ext.data.options import add_dataclass_arguments, dataclass_from_args
 
@@ -49,16 +50,16 @@ def main(argv: list[str] | None = None) -> int:
         sub.set_defaults(config_cls=config_cls, make=make)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    try:
+
+    def make() -> int:
         dataset = args.make(dataclass_from_args(args.config_cls, args))
-    except (ValueError, FileExistsError, RuntimeError) as error:
-        print(f"lerobot-vla-data {args.maker}: error: {error}", file=sys.stderr)
-        return 2
-    print(
-        f"Wrote {dataset.root}: {dataset.num_episodes} episodes, {dataset.num_frames} frames, "
-        f"{len(dataset.meta.tasks)} tasks, fps {dataset.fps}"
-    )
-    return 0
+        print(
+            f"Wrote {dataset.root}: {dataset.num_episodes} episodes, {dataset.num_frames} frames, "
+            f"{len(dataset.meta.tasks)} tasks, fps {dataset.fps}"
+        )
+        return 0
+
+    return run_cli(f"lerobot-vla-data {args.maker}", make)
 
 
 if __name__ == "__main__":

@@ -69,7 +69,9 @@ class MetaworldMakerConfig:
     def __post_init__(self) -> None:
         self.root = Path(self.root)
         self.task_names = resolve_tasks(self.tasks)
-        validate_render_options(self.camera_name, self.image_height, self.image_width)
+        validate_render_options(
+            self.camera_name, self.image_height, self.image_width, ("--camera-name", "--image-height", "--image-width")
+        )
         for name in ("episodes_per_task", "max_episode_steps", "max_attempts_per_episode", "fps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")

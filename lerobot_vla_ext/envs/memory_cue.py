@@ -27,6 +27,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION
 
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.envs.common import RobustnessFields, pixels_agent_pos_features_map, pixels_agent_pos_vector_env
 
 ENV_TYPE = "vla_ext_memory_cue"
@@ -140,16 +141,14 @@ class VlaExtMemoryCueEnvConfig(RobustnessFields, EnvConfig):
 
     def __post_init__(self) -> None:
         if self.observation_height != self.observation_width:
-            raise ValueError(
-                f"`observation_height` and `observation_width` must be equal. Got {self.observation_height}, "
-                f"{self.observation_width}."
+            raise ConfigError(
+                f"`--env.observation_height` and `--env.observation_width` must be equal. Got "
+                f"{self.observation_height}, {self.observation_width}."
             )
-        if self.obs_type not in ("pixels", "pixels_agent_pos"):
-            raise ValueError(f"`obs_type` must be 'pixels' or 'pixels_agent_pos'. Got {self.obs_type!r}.")
-        if self.cue_steps < 1 or self.episode_length < 1:
-            raise ValueError(
-                f"`cue_steps` and `episode_length` must be >= 1. Got {self.cue_steps}, {self.episode_length}."
-            )
+        check_number("--env.observation_height (pixels)", self.observation_height, 16, integer=True)
+        check_choice("--env.obs_type", self.obs_type, ("pixels", "pixels_agent_pos"))
+        for name in ("cue_steps", "episode_length", "fps"):
+            check_number(f"--env.{name}", getattr(self, name), 1, integer=True)
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
             "pixels": PolicyFeature(

@@ -30,6 +30,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION
 
+from lerobot_vla_ext.checks import check_choice, check_number
 from lerobot_vla_ext.envs.common import RobustnessFields, pixels_agent_pos_features_map, pixels_agent_pos_vector_env
 
 ENV_TYPE = "vla_ext_metaworld"
@@ -75,12 +76,14 @@ def resolve_tasks(spec: str) -> list[str]:
     return list(dict.fromkeys(tasks))
 
 
-def validate_render_options(camera_name: str, height: int, width: int) -> None:
-    if camera_name not in CAMERAS:
-        raise ValueError(f"`camera_name` must be one of {CAMERAS}. Got {camera_name!r}.")
-    for name, value in (("observation_height", height), ("observation_width", width)):
-        if value < MIN_IMAGE_SIZE:
-            raise ValueError(f"`{name}` must be >= {MIN_IMAGE_SIZE} pixels. Got {value}.")
+ENV_FLAGS = ("--env.camera_name", "--env.observation_height", "--env.observation_width")
+
+
+def validate_render_options(camera_name: str, height: int, width: int, flags: tuple[str, str, str] = ENV_FLAGS) -> None:
+    """Camera and image size, errors named by `flags` (the env's flags, or a maker's)."""
+    check_choice(flags[0], camera_name, CAMERAS)
+    for flag, value in zip(flags[1:], (height, width), strict=True):
+        check_number(f"{flag} (pixels)", value, MIN_IMAGE_SIZE, integer=True)
 
 
 def make_gym_env(task: str, **kwargs: Any) -> gym.Env:
@@ -115,10 +118,8 @@ class VlaExtMetaworldEnvConfig(RobustnessFields, EnvConfig):
 
     def __post_init__(self) -> None:
         validate_render_options(self.camera_name, self.observation_height, self.observation_width)
-        if self.obs_type not in ("pixels", "pixels_agent_pos"):
-            raise ValueError(f"`obs_type` must be 'pixels' or 'pixels_agent_pos'. Got {self.obs_type!r}.")
-        if not 1 <= self.episode_length <= 500:
-            raise ValueError(f"`episode_length` must be in [1, 500]. Got {self.episode_length}.")
+        check_choice("--env.obs_type", self.obs_type, ("pixels", "pixels_agent_pos"))
+        check_number("--env.episode_length", self.episode_length, 1, 500, integer=True)
         image_shape = (self.observation_height, self.observation_width, 3)
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),

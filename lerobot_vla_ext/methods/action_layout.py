@@ -131,3 +131,35 @@ def rotation_covering_stats(stats: dict, layout: ActionLayout | str, mode: str) 
                 radius = bound.norm()
                 action[low_key][dims], action[high_key][dims] = -radius, radius
     return action
+
+
+def layout_of_names(names: list[str]) -> str | None:
+    """The rotation representation that action dim names spell (rpy: roll / pitch / yaw; rotvec: rx or drx,
+    ...), None where the names say neither (a layout cannot be checked against them)."""
+    lowered = [str(name).lower() for name in names]
+    if any(word in name for name in lowered for word in ("roll", "pitch", "yaw")):
+        return "rpy"
+    if any(name.lstrip("d") in ("rx", "ry", "rz", "ax", "ay", "az") for name in lowered):
+        return "rotvec"
+    return None
+
+
+def check_layout_names(layout: ActionLayout, names, flag: str = "action_layout") -> None:
+    """Raise when a dataset's action names contradict `layout`: another size, a rotation representation other
+    than the layout's, or a gripper inside a rotated block. Names that say nothing are accepted."""
+    from lerobot_vla_ext.checks import ConfigError
+
+    names = list(names.values())[0] if isinstance(names, dict) else list(names)
+    if len(names) != layout.dim:
+        raise ConfigError(f"`{flag}` is {layout.dim}-D but the dataset's actions are {len(names)}-D ({names}).")
+    spelled = layout_of_names(names)
+    if layout.rotation_start is None and spelled is not None:
+        raise ConfigError(f"`{flag}` has no rotation part but the dataset's actions {names} hold one ({spelled}).")
+    if layout.rotation_start is not None and spelled not in (None, layout.rotation_repr):
+        raise ConfigError(
+            f"`{flag}` reads dims {layout.rotation_start}..{layout.rotation_start + 2} as {layout.rotation_repr}, but "
+            f"the dataset's action names {names} are {spelled}: choose the layout of that representation."
+        )
+    for start in (layout.translation_start, layout.rotation_start):
+        if start is not None and any("grip" in str(n).lower() for n in names[start : start + 3]):
+            raise ConfigError(f"`{flag}` rotates dims {start}..{start + 2}, which hold the gripper in {names}.")

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from lerobot_vla_ext.checks import check_choice, check_number
 from lerobot_vla_ext.methods import so3
 
 KINDS = ("none", "cosine", "sine", "cosine_sine")
@@ -57,17 +58,13 @@ class PerturbationConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise ValueError(f"`perturbation.kind` must be one of {KINDS}. Got {self.kind!r}.")
-        if self.std < 0:
-            raise ValueError(f"`perturbation.std` must be >= 0. Got {self.std}.")
-        unknown = sorted(set(self.modalities) - set(MODALITIES))
-        if unknown:
-            raise ValueError(f"`perturbation.modalities` items must be in {MODALITIES}. Got {self.modalities}.")
-        if self.time_unit not in TIME_UNITS:
-            raise ValueError(f"`perturbation.time_unit` must be one of {TIME_UNITS}. Got {self.time_unit!r}.")
-        if self.seed < 0:
-            raise ValueError(f"`perturbation.seed` must be >= 0. Got {self.seed}.")
+        check_choice("--env.perturbation.kind", self.kind, KINDS)
+        check_number("--env.perturbation.mean", self.mean)
+        check_number("--env.perturbation.std", self.std, 0)
+        for modality in self.modalities:
+            check_choice("--env.perturbation.modalities items", modality, MODALITIES)
+        check_choice("--env.perturbation.time_unit", self.time_unit, TIME_UNITS)
+        check_number("--env.perturbation.seed", self.seed, 0, integer=True)
 
     @property
     def active(self) -> bool:
@@ -87,12 +84,9 @@ class ActionRotationConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.mode not in so3.AXIS_MODES:
-            raise ValueError(f"`action_rotation.mode` must be one of {so3.AXIS_MODES}. Got {self.mode!r}.")
-        if not 0.0 <= self.max_angle_deg <= 180.0:
-            raise ValueError(f"`action_rotation.max_angle_deg` must be in [0, 180]. Got {self.max_angle_deg}.")
-        if self.seed < 0:
-            raise ValueError(f"`action_rotation.seed` must be >= 0. Got {self.seed}.")
+        check_choice("--env.action_rotation.mode", self.mode, so3.AXIS_MODES)
+        check_number("--env.action_rotation.max_angle_deg", self.max_angle_deg, 0, 180)
+        check_number("--env.action_rotation.seed", self.seed, 0, integer=True)
 
     @property
     def active(self) -> bool:

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from lerobot_vla_ext.cli import checkpoint_path, local_dataset_root, run_cli
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 
@@ -79,7 +80,13 @@ def sample_batches(policy_path: str, dataset_root: str, repo_id: str, num_sample
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    return run_cli("lerobot-vla-attention", lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="lerobot-vla-attention", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--policy.path", dest="policy_path", required=True)
     parser.add_argument("--compare.path", dest="compare_path", default=None)
     parser.add_argument("--dataset.root", dest="dataset_root", required=True)
@@ -88,6 +95,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layers", choices=("all", "last"), default="all")
     parser.add_argument("--output", type=Path, default=None, help="write the shares as JSON here")
     args = parser.parse_args(argv)
+    if args.num_samples < 1:
+        parser.error(f"--num-samples must be >= 1, got {args.num_samples}")
+    if args.output is not None and args.output.is_dir():
+        raise IsADirectoryError(f"`--output` {args.output} is a folder; give a file path for the JSON.")
+    local_dataset_root(args.dataset_root)
+    checkpoint_path(args.policy_path)
+    if args.compare_path:
+        checkpoint_path(args.compare_path, "--compare.path")
     results = {}
     for path in filter(None, (args.policy_path, args.compare_path)):
         policy, batches = sample_batches(path, args.dataset_root, args.repo_id, args.num_samples)

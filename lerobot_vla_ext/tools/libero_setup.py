@@ -28,6 +28,7 @@ from pathlib import Path
 
 from packaging.requirements import Requirement
 
+from lerobot_vla_ext.cli import run_cli
 from lerobot_vla_ext.io import write_text_atomic
 
 DISTRIBUTION = "lerobot_policy_vla_ext"
@@ -122,7 +123,23 @@ def check() -> list[str]:
         missing = [key for key in ("bddl_files", "init_states") if key in config and not Path(config[key]).is_dir()]
         if absent or missing:
             problems.append(f"{path}: keys {absent} absent, paths of {missing} missing (`setup --force` rewrites it)")
+        wanted = wanted_config(package, assets)
+        places = {key: [wanted[key]] for key in ("benchmark_root", "bddl_files", "init_states")}
+        places["assets"] = [wanted["assets"], str(link), str(package / "assets")]
+        foreign = {key: config[key] for key, allowed in places.items()
+                   if key in config and not _same_place(config[key], allowed)}  # fmt: skip
+        if foreign:
+            problems.append(
+                f"{path} points at another installation ({foreign}), not this environment's hf-libero {package}: "
+                "`lerobot-vla-libero setup --force` rewrites it (or set LIBERO_CONFIG_PATH per environment)"
+            )
     return problems
+
+
+def _same_place(path: str, allowed: list[str]) -> bool:
+    """Whether a configured path leads where one of `allowed` leads (links resolved)."""
+    resolved = Path(path).expanduser().resolve()
+    return any(resolved == Path(place).expanduser().resolve() for place in allowed)
 
 
 def setup(force: bool = False) -> None:
@@ -181,12 +198,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--force", action="store_true", help="setup: replace a mismatching link or config.")
     args = parser.parse_args(argv)
     if args.command == "setup":
-        try:
-            setup(force=args.force)
-        except (FileExistsError, RuntimeError, subprocess.CalledProcessError) as error:
-            print(f"lerobot-vla-libero setup: error: {error}", file=sys.stderr)
-            return 2
-        return 0
+
+        def run() -> int:
+            try:
+                setup(force=args.force)
+            except subprocess.CalledProcessError as error:
+                raise RuntimeError(f"pip failed ({error})") from None
+            return 0
+
+        return run_cli("lerobot-vla-libero setup", run)
     problems = check()
     for problem in problems:
         print(f"missing: {problem}")

@@ -21,7 +21,8 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from lerobot_vla_ext.io import atomic_path
+from lerobot_vla_ext.cli import checkpoint_path, local_dataset_root, run_cli
+from lerobot_vla_ext.io import atomic_path, fingerprint
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
     dynamics_probe,
@@ -80,9 +81,12 @@ def extract_features(policy_path: str, dataset, layer_text: str, batch_size: int
 
 
 def cached_features(args, policy_path: str, name: str, dataset) -> dict[str, torch.Tensor]:
-    """Features from `features_<name>.safetensors` when it was made from the same inputs, else extracted."""
+    """Features from `features_<name>.safetensors` when it was made from the same inputs, else extracted. The
+    key holds the checkpoint's and the dataset's content fingerprints, so remaking either in place (same
+    paths, new contents) extracts again."""
     path = args.output_dir / f"features_{name}.safetensors"
     key = {"policy": str(Path(policy_path).resolve()), "dataset": str(Path(args.dataset_root).resolve()),
+           "policy_fingerprint": fingerprint(policy_path), "dataset_fingerprint": fingerprint(args.dataset_root),
            "layers": args.layers, "max_frames": str(args.max_frames)}  # fmt: skip
     if path.exists() and not args.recompute:
         with safe_open(str(path), "pt") as handle:
@@ -146,7 +150,13 @@ def write_report(results: dict[str, list[dict]], output_dir: Path, header: str) 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    return run_cli("lerobot-vla-probe", lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="lerobot-vla-probe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--policy.path", dest="policy_path", required=True)
     parser.add_argument("--compare.path", dest="compare_path", default=None, help="a second checkpoint to overlay")
     parser.add_argument("--dataset.root", dest="dataset_root", required=True)
@@ -161,10 +171,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--recompute", action="store_true", help="ignore cached features")
     args = parser.parse_args(argv)
+    for name in ("batch_size", "semantic_epochs", "dynamics_epochs") + (("max_frames",) if args.max_frames else ()):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    checkpoint_path(args.policy_path)
+    if args.compare_path:
+        checkpoint_path(args.compare_path, "--compare.path")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    if args.output_dir.exists() and not args.output_dir.is_dir():
+        raise FileExistsError(f"`--output-dir` {args.output_dir} is a file, not a folder.")
     args.output_dir.mkdir(parents=True, exist_ok=True)
-    dataset = LeRobotDataset(args.repo_id, root=args.dataset_root)
+    dataset = LeRobotDataset(args.repo_id, root=local_dataset_root(args.dataset_root))
     config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed)
     checkpoints = {"policy": args.policy_path} | ({"compare": args.compare_path} if args.compare_path else {})
     results = {}

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
 
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.methods.gateflow import ACTION_POOLINGS, ENHANCE_INPUTS, GATE_MODES, GATE_SCOPES
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
@@ -85,29 +86,21 @@ class GFVLAConfig(VLAExtPI05Config):
             ("refinement_noise", REFINEMENT_NOISE),
             ("refinement_warmup_schedule", WARMUP_SCHEDULES),
         ]:
-            if getattr(self, name) not in valid:
-                raise ValueError(f"`{name}` must be one of {valid}. Got {getattr(self, name)!r}.")
+            check_choice(f"--policy.{name}", getattr(self, name), valid)
         if self.gate_across_ranks and self.gate_scope != "batch":
-            raise ValueError(
-                f"`gate_across_ranks=True` needs `gate_scope='batch'` (one gate over the global batch); got "
-                f"gate_scope={self.gate_scope!r}, where every sample has its own gate and nothing is gathered."
+            raise ConfigError(
+                f"`--policy.gate_across_ranks=true` needs `--policy.gate_scope=batch` (one gate over the global "
+                f"batch); got {self.gate_scope!r}, where every sample has its own gate and nothing is gathered."
             )
         for name in ("transport_dim", "num_projections"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
-        if self.temperature <= 0:
-            raise ValueError(f"`temperature` must be > 0. Got {self.temperature}.")
-        if self.refinement_iterations < 0 or self.refinement_warmup_steps < 0:
-            raise ValueError(
-                "`refinement_iterations` and `refinement_warmup_steps` must be >= 0. "
-                f"Got {self.refinement_iterations} and {self.refinement_warmup_steps}."
-            )
+            check_number(f"--policy.{name}", getattr(self, name), 1, integer=True)
+        check_number("--policy.temperature", self.temperature, 0, low_open=True)  # tau
+        check_number("--policy.gamma", self.gamma, 0)  # the enhancement strength; 0 = no enhancement
+        for name in ("refinement_iterations", "refinement_warmup_steps"):
+            check_number(f"--policy.{name}", getattr(self, name), 0, integer=True)
         depth = self.vlm_gemma.depth
-        if not -depth <= self.gate_layer < depth:
-            raise ValueError(
-                f"`gate_layer` must be in [{-depth}, {depth - 1}] for {self.vlm_size!r} ({depth} layers). "
-                f"Got {self.gate_layer}."
-            )
+        check_number(f"--policy.gate_layer (for {self.vlm_size!r}, {depth} layers)", self.gate_layer, -depth,
+                     depth - 1, integer=True)  # fmt: skip
 
     @property
     def resolved_gate_layer(self) -> int:

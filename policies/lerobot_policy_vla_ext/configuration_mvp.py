@@ -11,9 +11,12 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
+from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS, check_layout_names
 from lerobot_vla_ext.methods.memory import history_indices
 from lerobot_vla_ext.methods.so3 import AXIS_MODES
+
+MAX_HISTORY = 1024  # --policy.history_length bound (a 100,000-step history once grew to 20 GB)
 
 
 @PreTrainedConfig.register_subclass("mvp")
@@ -75,37 +78,70 @@ class MVPConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        for name, low in [("chunk_size", 1), ("n_action_steps", 1), ("history_stride", 1), ("tokenizer_max_length", 1),
+                          ("dit_width", 1), ("dit_depth", 1), ("dit_heads", 1), ("num_train_timesteps", 1),
+                          ("num_inference_steps", 1), ("repeated_diffusion_steps", 1)]:  # fmt: skip
+            check_number(f"--policy.{name}", getattr(self, name), low, integer=True)
         if self.n_action_steps > self.chunk_size:
-            raise ValueError(
-                f"`n_action_steps` ({self.n_action_steps}) cannot be greater than `chunk_size` ({self.chunk_size})."
+            raise ConfigError(
+                f"`--policy.n_action_steps` ({self.n_action_steps}) cannot be greater than `--policy.chunk_size` "
+                f"({self.chunk_size})."
             )
-        for name in ("history_length", "history_stride"):
-            if getattr(self, name) < (0 if name == "history_length" else 1):
-                raise ValueError(
-                    f"`{name}` must be >= {0 if name == 'history_length' else 1}. Got {getattr(self, name)}."
-                )
-        if len(self.pool_size) != 2 or min(self.pool_size) < 1:
-            raise ValueError(f"`pool_size` must be two positive ints. Got {self.pool_size}.")
-        if not 0 <= self.shorter_history_prob <= 1:
-            raise ValueError(f"`shorter_history_prob` must be in [0, 1]. Got {self.shorter_history_prob}.")
-        if self.so3_mode not in AXIS_MODES:
-            raise ValueError(f"`so3_mode` must be one of {AXIS_MODES}. Got {self.so3_mode!r}.")
-        if self.action_layout not in ACTION_LAYOUTS:
-            raise ValueError(f"`action_layout` must be one of {sorted(ACTION_LAYOUTS)}. Got {self.action_layout!r}.")
-        if self.cfg_scale < 1:
-            raise ValueError(f"`cfg_scale` must be >= 1 (1 = no guidance). Got {self.cfg_scale}.")
+        if self.num_inference_steps > self.num_train_timesteps:
+            raise ConfigError(
+                f"`--policy.num_inference_steps` ({self.num_inference_steps}) cannot exceed "
+                f"`--policy.num_train_timesteps` ({self.num_train_timesteps}): DDIM picks its steps among them."
+            )
+        # K: the paper's largest is 128 (its latency study); each extra step adds pooled tokens to every sample.
+        check_number("--policy.history_length", self.history_length, 0, MAX_HISTORY, integer=True)
+        if len(self.pool_size) != 2:
+            raise ConfigError(f"`--policy.pool_size` must be two positive ints [h, w]. Got {self.pool_size}.")
+        for size in self.pool_size:
+            check_number("--policy.pool_size", size, 1, integer=True)
+        check_number("--policy.shorter_history_prob", self.shorter_history_prob, 0, 1)
+        check_number("--policy.cond_dropout", self.cond_dropout, 0, 1, high_open=True)
+        check_number("--policy.cfg_scale (1 = no guidance)", self.cfg_scale, 1)
+        check_choice("--policy.so3_mode", self.so3_mode, AXIS_MODES)
+        check_number("--policy.so3_max_angle_deg", self.so3_max_angle_deg, 0, 180)
+        check_choice("--policy.action_layout", self.action_layout, ACTION_LAYOUTS)
+        check_number("--policy.optimizer_lr", self.optimizer_lr, 0, low_open=True)
+        check_number("--policy.optimizer_weight_decay", self.optimizer_weight_decay, 0)
+        check_number("--policy.optimizer_grad_clip_norm", self.optimizer_grad_clip_norm, 0, low_open=True)
+        if not self.vision_backbones:
+            raise ConfigError("`--policy.vision_backbones` needs at least one name, e.g. '[cnn_tiny]'.")
+        if len(self.vision_backbones) > 1 and all(len(name) == 1 for name in self.vision_backbones):
+            raise ConfigError(
+                f"`--policy.vision_backbones` got the letters {list(self.vision_backbones)} of one name: give a "
+                f"list, e.g. --policy.vision_backbones='[{''.join(self.vision_backbones)}]'."
+            )
+        from lerobot_vla_ext.backbones.mvp_encoders import LM_PRESETS, VISION_PRESETS
+
+        for flag, names, presets in [("--policy.vision_backbones", self.vision_backbones, VISION_PRESETS),
+                                     ("--policy.language_model", [self.language_model], LM_PRESETS)]:  # fmt: skip
+            for name in names:
+                if "/" not in name and name not in presets:
+                    raise ConfigError(
+                        f"`{flag}` {name!r} is neither a hub name (owner/model) nor a preset {sorted(presets)}."
+                    )
 
     def validate_features(self) -> None:
         if not self.image_features:
-            raise ValueError("MVP needs at least one image feature (observation.images.*).")
+            raise ConfigError("MVP needs at least one image feature (observation.images.*).")
         if self.action_feature is None:
-            raise ValueError("MVP needs an `action` output feature.")
+            raise ConfigError("MVP needs an `action` output feature.")
         dim = self.action_feature.shape[0]
         if self.so3_mode != "off" and ACTION_LAYOUTS[self.action_layout].dim != dim:
-            raise ValueError(
-                f"`action_layout` {self.action_layout!r} is {ACTION_LAYOUTS[self.action_layout].dim}-D but the "
-                f"action feature is {dim}-D: choose the matching layout or `so3_mode=off`."
+            raise ConfigError(
+                f"`--policy.action_layout` {self.action_layout!r} is {ACTION_LAYOUTS[self.action_layout].dim}-D but "
+                f"the action feature is {dim}-D: choose the matching layout or `--policy.so3_mode=off`."
             )
+
+    def set_dataset_feature_metadata(self, features: dict) -> None:
+        """Called by LeRobot's make_policy with the training dataset's features: the SO(3) layout must mean what
+        the dataset's action names say (right size, wrong meaning is refused too)."""
+        names = features.get("action", {}).get("names")
+        if self.so3_mode != "off" and names:
+            check_layout_names(ACTION_LAYOUTS[self.action_layout], names, "--policy.action_layout")
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

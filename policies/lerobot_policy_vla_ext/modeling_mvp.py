@@ -12,6 +12,7 @@ policy's `HistoryBuffer`, so each step encodes one new frame.
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from typing import ClassVar
 
@@ -25,6 +26,8 @@ from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
 
 from .configuration_mvp import MVPConfig
+
+logger = logging.getLogger(__name__)
 
 
 class MVPModel(nn.Module):
@@ -85,9 +88,18 @@ class MVPPolicy(PreTrainedPolicy):
         "Dinov2Layer", "SiglipEncoderLayer", "LlamaDecoderLayer", "TransformerEncoderLayer",
     ]  # fmt: skip
 
-    def __init__(self, config: MVPConfig, **kwargs):
+    def __init__(self, config: MVPConfig, dataset_meta=None, **kwargs):
         super().__init__(config)
         config.validate_features()
+        if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
+            longest = max(int(n) for n in dataset_meta.episodes["length"])
+            reach = config.history_length * config.history_stride
+            if reach >= longest:
+                logger.warning(
+                    "MVP: --policy.history_length x --policy.history_stride = %d reaches past the longest episode "
+                    "(%d frames): no training sample has a full history; the padded steps are masked out.",
+                    reach, longest,
+                )  # fmt: skip
         self.config = config
         self.model = MVPModel(config)
         self.to(config.device)

@@ -8,6 +8,7 @@ called there.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -17,6 +18,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import Tensor
 
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.methods.swol import (
     MODES,
     PREDICTORS,
@@ -29,6 +31,8 @@ from lerobot_vla_ext.methods.swol import (
     swol_loss,
 )
 from lerobot_vla_ext.transforms.swol import SWOLFuturePromptStep, SWOLSplitFutureStep
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -53,21 +57,20 @@ class SWOLConfigFields:
 
     def validate_swol(self) -> None:
         for name, valid in [("swol_mode", MODES), ("swol_predictor", PREDICTORS), ("swol_tokens", TOKEN_SETS)]:
-            if getattr(self, name) not in valid:
-                raise ValueError(f"`{name}` must be one of {valid}. Got {getattr(self, name)!r}.")
-        if self.swol_weight < 0:
-            raise ValueError(f"`swol_weight` must be >= 0. Got {self.swol_weight}.")
+            check_choice(f"--policy.{name}", getattr(self, name), valid)
+        check_number("--policy.swol_weight", self.swol_weight, 0)
         depth = self.vlm_gemma.depth
         for name in ("swol_input_layer", "swol_target_layer"):
-            if not -(depth + 1) <= getattr(self, name) <= depth:
-                raise ValueError(
-                    f"`{name}` must be in [{-(depth + 1)}, {depth}] for {self.vlm_size!r} ({depth} layers). "
-                    f"Got {getattr(self, name)}."
-                )
-        if self.swol_future_offset is not None and self.swol_future_offset < 1:
-            raise ValueError(f"`swol_future_offset` must be >= 1 or None. Got {self.swol_future_offset}.")
+            check_number(f"--policy.{name} (for {self.vlm_size!r}, {depth} layers)", getattr(self, name),
+                         -(depth + 1), depth, integer=True)  # fmt: skip
+        for name in ("swol_future_offset", "swol_predictor_hidden_dim"):
+            if getattr(self, name) is not None:
+                check_number(f"--policy.{name} (or null)", getattr(self, name), 1, integer=True)
+        check_number("--policy.swol_predictor_heads", self.swol_predictor_heads, 1, integer=True)
         if self.use_relative_actions:
-            raise ValueError("`use_relative_actions` is not supported with SWOL (two-frame observations).")
+            raise ConfigError(
+                "`--policy.use_relative_actions=true` is not supported with SWOL (two-frame observations)."
+            )
 
     @property
     def swol_layers(self) -> tuple[int, int]:
@@ -86,8 +89,10 @@ class SWOLPolicy:
 
     new_parameter_prefixes: ClassVar[tuple[str, ...]] = ("model.swol_predictor.",)
 
-    def __init__(self, config, **kwargs):
+    def __init__(self, config, dataset_meta=None, **kwargs):
         super().__init__(config, **kwargs)
+        if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
+            check_future_frames(config, episode_lengths(dataset_meta))
         width = config.vlm_gemma.width
         predictor = Predictor(
             width, config.swol_predictor, config.swol_predictor_hidden_dim, config.swol_predictor_heads
@@ -151,6 +156,28 @@ class SWOLPolicy:
         loss = base_per_sample.mean() + weight * swol
         loss_dict["loss"] = loss.item()
         return loss, loss_dict
+
+
+def episode_lengths(dataset_meta) -> list[int]:
+    """Frames per episode of a LeRobotDatasetMetadata."""
+    return [int(length) for length in dataset_meta.episodes["length"]]
+
+
+def check_future_frames(config, lengths: list[int]) -> None:
+    """Refuse a future offset c that no sample reaches (SWOL would silently train as its base: every target
+    frame t + c padded); warn when fewer than half of the frames have one."""
+    offset = config.observation_delta_indices[-1]
+    flag = "--policy.swol_future_offset" + (" (null: --policy.chunk_size)" if config.swol_future_offset is None else "")
+    with_future = sum(max(0, length - offset) for length in lengths)
+    if lengths and with_future == 0:
+        raise ConfigError(
+            f"`{flag}` gives c = {offset}, but the longest of the dataset's {len(lengths)} episodes has "
+            f"{max(lengths)} frames: no sample has a frame at t + c, so SWOL's loss would never act. Choose c < "
+            f"{max(lengths)}."
+        )
+    if lengths and with_future < sum(lengths) / 2:
+        logger.warning("SWOL: only %d of %d frames have a frame at t + %d (`%s`); the rest train on the base "
+                       "loss alone.", with_future, sum(lengths), offset, flag)  # fmt: skip
 
 
 def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt: bool) -> PolicyProcessorPipeline:

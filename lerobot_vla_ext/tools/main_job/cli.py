@@ -24,6 +24,7 @@ import os
 import sys
 from pathlib import Path
 
+from lerobot_vla_ext.cli import run_cli
 from lerobot_vla_ext.tools.main_job.job import MainJob
 from lerobot_vla_ext.tools.main_job.runner import ENV_DEFAULTS
 from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, DEFAULT_RUNS, LIBERO_RUNS, LIBERO_TASKS, MODES, RUNS
@@ -100,12 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     for key, value in ENV_DEFAULTS.items():  # before the dataset makers import MuJoCo; inherited by every stage
         os.environ.setdefault(key, value)
-    try:
+
+    def run() -> int:
         MainJob(args)()
-    except (ValueError, RuntimeError, FileNotFoundError) as error:
-        print(f"lerobot-vla-main: error: {error}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+
+    return run_cli("lerobot-vla-main", run)
 
 
 if __name__ == "__main__":

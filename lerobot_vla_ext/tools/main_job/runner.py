@@ -54,31 +54,70 @@ def run_logged(command: list[str], log_path: Path, progress: str = "", env: dict
         raise RuntimeError(f"{command[0]} failed with exit code {process.returncode}; end of {log_path}:\n{tail}")
 
 
+CHECKPOINT_FILES = ("pretrained_model/config.json", "pretrained_model/model.safetensors",
+                    "pretrained_model/train_config.json", "training_state/training_step.json",
+                    "training_state/optimizer_state.safetensors", "training_state/optimizer_param_groups.json",
+                    "training_state/rng_state.safetensors")  # fmt: skip
+
+
+def checkpoint_step(folder: Path) -> int | None:
+    """The step of a complete LeRobot checkpoint folder (every file a resume reads is there and its JSON
+    parses), None for anything else (a folder LeRobot was killed while writing, a stray file)."""
+    if folder.name == "last" or not folder.is_dir() or any(not (folder / f).is_file() for f in CHECKPOINT_FILES):
+        return None
+    try:
+        for extra in ("training_state/scheduler_state.json", "pretrained_model/train_config.json"):
+            if (folder / extra).is_file():
+                json.loads((folder / extra).read_text())
+        return int(json.loads((folder / "training_state/training_step.json").read_text())["step"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def newest_checkpoint(checkpoints: Path) -> tuple[int, Path] | None:
+    """(step, folder) of the newest complete checkpoint, read from the folders themselves: LeRobot's `last`
+    link is only a pointer, and a kill between its unlink and symlink (or a copy that drops links) loses it.
+    A missing, broken or stale `last` is repaired to point at that checkpoint."""
+    found = [
+        (step, folder) for folder in sorted(checkpoints.glob("*")) if (step := checkpoint_step(folder)) is not None
+    ]
+    if not found:
+        return None
+    step, folder = max(found)
+    last = checkpoints / "last"
+    if not last.is_symlink() or last.resolve() != folder.resolve():
+        tmp = checkpoints / f".last.{os.getpid()}.tmp"
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(folder.name)  # relative, as LeRobot's update_last_checkpoint writes it
+        os.replace(tmp, last)
+        print(f"    repaired {last} -> {folder.name}", flush=True)
+    return step, folder
+
+
 def train(run_dir: Path, spec: dict, flags: list[str], name: str) -> Path:
     """lerobot-train in `run_dir` with `flags` (fresh) or resumed from its last checkpoint; returns the last
     checkpoint's pretrained_model. `spec` records the settings: a run is continued or reused only for the
     same spec (steps included), and a folder that never reached a checkpoint is started again."""
     train_dir, steps = run_dir / "output", spec["steps"]
     log, record, spec_path = run_dir / "train.log", run_dir / "train_stage.json", run_dir / "run_spec.json"
-    last = train_dir / "checkpoints" / "last"
-    state = last / "training_state" / "training_step.json"
-    done = json.loads(state.read_text())["step"] if state.exists() else 0
+    newest = newest_checkpoint(train_dir / "checkpoints")
+    done, checkpoint = newest if newest else (0, None)
     if done and json.loads(spec_path.read_text()) != spec:
         raise ValueError(
             f"{run_dir} was trained with {spec_path.read_text().strip()}, not {spec}. Use another "
             f"--output-dir or delete {run_dir}."
         )
     if done >= steps:
-        print(f"    reusing {last / 'pretrained_model'}", flush=True)
-        return last / "pretrained_model"
+        print(f"    reusing {checkpoint / 'pretrained_model'}", flush=True)
+        return checkpoint / "pretrained_model"
     log_freq = max(1, steps // 50)
     if done:
         print(f"    resuming from step {done} (lerobot-train --resume=true)", flush=True)
-        command = [console_script("lerobot-train"), f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
-                   "--resume=true"]  # fmt: skip
+        config = checkpoint / "pretrained_model" / "train_config.json"
+        command = [console_script("lerobot-train"), f"--config_path={config}", "--resume=true"]
     else:
-        if run_dir.exists():  # started but never reached its first checkpoint: nothing to resume
-            shutil.rmtree(run_dir)
+        if train_dir.exists():  # started but no complete checkpoint: nothing to resume (train.log is kept)
+            shutil.rmtree(train_dir)
         write_json_atomic(spec_path, spec)
         command = [console_script("lerobot-train"), *flags, f"--log_freq={log_freq}", f"--output_dir={train_dir}"]
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -88,4 +127,7 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str) -> Path:
     run_logged(command, log, progress=f"train {name}")
     previous = json.loads(record.read_text())["wall_s"] if record.exists() else 0.0
     write_json_atomic(record, {"steps": steps, "wall_s": previous + time.monotonic() - started})
-    return last / "pretrained_model"
+    newest = newest_checkpoint(train_dir / "checkpoints")
+    if newest is None or newest[0] < steps:
+        raise RuntimeError(f"lerobot-train ended without a complete checkpoint at step {steps} in {train_dir}.")
+    return newest[1] / "pretrained_model"

@@ -1,0 +1,67 @@
+"""What every `lerobot-vla-*` command shares: expected errors end in one line on stderr and exit code 2.
+
+A traceback is printed only with VLA_EXT_DEBUG=1. Expected errors are bad values (`ConfigError`,
+`ValueError`), missing or clashing files, and what the operating system refuses (a full disk, a read-only
+folder): `OSError`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from lerobot_vla_ext.checks import ConfigError
+
+EXPECTED = (ConfigError, ValueError, RuntimeError, OSError)  # FileExistsError, PermissionError, ... are OSErrors
+
+
+def run_cli(prog: str, body: Callable[[], int]) -> int:
+    """`body()`'s exit code; an expected error becomes `<prog>: error: <message>` and exit code 2."""
+    try:
+        return body()
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except EXPECTED as error:
+        if os.environ.get("VLA_EXT_DEBUG"):
+            raise
+        message = " ".join(str(error).split()) or type(error).__name__
+        print(f"{prog}: error: {message}  (VLA_EXT_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 2
+
+
+def local_dataset_root(root: str | Path, flag: str = "--dataset.root") -> Path:
+    """`root` when it holds a LeRobot dataset whose metadata reads; otherwise an error naming what is wrong.
+    LeRobot falls back to the hub for a local folder it cannot read (and reports OfflineModeIsEnabled);
+    ours never does."""
+    import json
+
+    path = Path(root).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(f"`{flag}` {path} is not a folder (no dataset there; nothing is fetched from the hub).")
+    for name, required in (("info.json", True), ("stats.json", False)):
+        file = path / "meta" / name
+        if not file.is_file():
+            if required:
+                raise FileNotFoundError(f"`{flag}` {path} is not a LeRobot dataset: meta/info.json is missing.")
+            continue
+        try:
+            json.loads(file.read_text())
+        except (ValueError, UnicodeDecodeError) as error:
+            raise ValueError(f"`{flag}` {path}: meta/{name} is not valid JSON ({error}).") from None
+    return path
+
+
+def checkpoint_path(path: str, flag: str = "--policy.path") -> str:
+    """`path` when it is a local checkpoint folder (with config.json) or reads as a hub repo id (owner/name,
+    which LeRobot downloads); an error for a local path that does not hold a checkpoint."""
+    local = Path(path).expanduser()
+    if (local / "config.json").is_file():
+        return str(local)
+    looks_like_repo = path.count("/") == 1 and not path.startswith((".", "/", "~")) and not local.exists()
+    if looks_like_repo:
+        return path
+    raise FileNotFoundError(f"`{flag}` {path} holds no config.json: give a checkpoint's pretrained_model folder "
+                            "or a hub repo id (owner/name).")  # fmt: skip

@@ -1,0 +1,313 @@
+"""A battery of bad inputs and faults, each asserting its outcome: a clear message naming the flag, nothing
+lost, nothing half-written. Kills are real signals. The CLI runs are marked slow where they train."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import lerobot_policy_vla_ext  # noqa: F401  (registers the types)
+import pytest
+from conftest import BIN, MVP_TINY, PI_TINY_FLAGS, make_synthetic_config
+from lerobot.configs import PreTrainedConfig
+
+from lerobot_vla_ext.checks import ConfigError
+from lerobot_vla_ext.data import make_synthetic_dataset
+from lerobot_vla_ext.data.writer import MAKER_RECORD
+from lerobot_vla_ext.io import atomic_path, fingerprint, write_text_atomic
+from lerobot_vla_ext.methods.perturbation import PerturbationConfig
+from lerobot_vla_ext.tools.main_job import runner
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+
+
+def _cli(command: list[str], cwd: Path | None = None, timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(command, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+# --- bad values: refused by their own message, the flag spelled as typed --------------------------------------
+
+
+@dataclass
+class _PolicyOnly:
+    policy: PreTrainedConfig
+
+
+BAD_POLICY_VALUES = [
+    ("gf_vla", "--policy.temperature=nan", r"`--policy.temperature` must be a finite number > 0. Got nan"),
+    ("gf_vla", "--policy.temperature=0", r"`--policy.temperature` must be a finite number > 0. Got 0"),
+    ("gf_vla", "--policy.gamma=-0.4", r"`--policy.gamma` must be a finite number >= 0. Got -0.4"),
+    ("gf_vla", "--policy.gamma=inf", r"`--policy.gamma` must be a finite number >= 0. Got inf"),
+    ("gf_vla", "--policy.gate_mode=always", r"`--policy.gate_mode` must be one of .* Got 'always'"),
+    ("gf_vla", "--policy.gate_layer=7", r"`--policy.gate_layer \(for 'gemma_tiny', 2 layers\)` must be an integer"),
+    ("gf_vla", "--policy.num_inference_steps=0", r"`--policy.num_inference_steps` must be an integer >= 1"),
+    ("gf_vla", "--policy.paligemma_size=gemma_7b", r"`--policy.paligemma_size` must be one of"),
+    ("gf_vla", "--policy.optimizer_lr=nan", r"`--policy.optimizer_lr` must be a finite number > 0. Got nan"),
+    ("swol_pi0", "--policy.swol_weight=nan", r"`--policy.swol_weight` must be a finite number >= 0. Got nan"),
+    ("swol_pi0", "--policy.swol_target_layer=9", r"`--policy.swol_target_layer \(for 'gemma_tiny', 2 layers\)`"),
+    ("swol_pi0", "--policy.swol_future_offset=0", r"`--policy.swol_future_offset \(or null\)` must be an integer >= 1"),
+    ("mvp", "--policy.chunk_size=0", r"`--policy.chunk_size` must be an integer >= 1. Got 0"),
+    ("mvp", "--policy.num_inference_steps=0", r"`--policy.num_inference_steps` must be an integer >= 1"),
+    ("mvp", "--policy.history_length=100000", r"`--policy.history_length` must be an integer in \[0, 1024\]"),
+    ("mvp", "--policy.cfg_scale=nan", r"`--policy.cfg_scale \(1 = no guidance\)` must be a finite number >= 1"),
+    ("mvp", "--policy.so3_max_angle_deg=270", r"`--policy.so3_max_angle_deg` must be a finite number in \[0, 180\]"),
+    ("mvp", "--policy.vision_backbones=cnn_tiny", r"got the letters .* give a list, e.g. --policy.vision_backbones="),
+    ("mvp", "--policy.language_model=llama_huge", r"`--policy.language_model` 'llama_huge' is neither a hub name"),
+]
+
+
+@pytest.mark.parametrize(
+    ("policy_type", "flag", "message"), BAD_POLICY_VALUES, ids=[f for _, f, _ in BAD_POLICY_VALUES]
+)
+def test_bad_policy_values_are_refused_by_their_own_message(policy_type, flag, message):
+    tiny = PI_TINY_FLAGS if policy_type != "mvp" else [f for f in MVP_TINY if not f.startswith("--policy.type")]
+    if policy_type == "swol_pi0" and "target_layer" not in flag:
+        tiny = [*tiny, "--policy.swol_target_layer=1"]
+    with pytest.raises(Exception) as caught:  # draccus wraps it; our message must survive the wrapping
+        draccus.parse(_PolicyOnly, args=[f"--policy.type={policy_type}", *tiny, flag])
+    assert re.search(message, str(caught.value)), str(caught.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"std": math.nan}, r"`--env.perturbation.std` must be a finite number >= 0. Got nan"),
+        ({"std": -1.0}, r"`--env.perturbation.std` must be a finite number >= 0"),
+        ({"mean": math.inf}, r"`--env.perturbation.mean` must be a finite number. Got inf"),
+        ({"kind": "square"}, r"`--env.perturbation.kind` must be one of"),
+    ],
+)
+def test_bad_perturbation_values_name_the_env_flag(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        PerturbationConfig(**kwargs)
+
+
+def test_a_layout_of_the_right_size_but_the_wrong_meaning_is_refused():
+    config = PreTrainedConfig.get_choice_class("mvp")(action_layout="xyz_rpy_gripper")
+    rotvec = {"action": {"names": ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]}}
+    with pytest.raises(ConfigError, match=r"reads dims 3..5 as rpy, but the dataset's action names .* are rotvec"):
+        config.set_dataset_feature_metadata(rotvec)
+    config.set_dataset_feature_metadata({"action": {"names": ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "g"]}})
+    config.set_dataset_feature_metadata({"action": {"names": [f"a{i}" for i in range(7)]}})  # says nothing: kept
+
+
+def test_swol_refuses_a_future_offset_no_sample_reaches():
+    from lerobot_policy_vla_ext.swol_common import check_future_frames
+
+    config = PreTrainedConfig.get_choice_class("swol_pi0")(
+        paligemma_size="gemma_tiny", action_expert_size="gemma_tiny_expert", vision_variant="siglip_tiny",
+        swol_target_layer=1, chunk_size=200, n_action_steps=50,
+    )  # fmt: skip
+    with pytest.raises(ConfigError, match=r"gives c = 200, but the longest of the dataset's 3 episodes has 60 frames"):
+        check_future_frames(config, [40, 60, 50])
+    check_future_frames(config, [40, 260, 50])  # some samples reach t + c: trains (with a warning)
+
+
+@pytest.mark.slow
+def test_our_messages_reach_the_user_under_lerobot_train(tmp_path):
+    """LeRobot's parser used to print only "Couldn't instantiate class GFVLAConfig"; ours names the flag."""
+    result = _cli([str(BIN / "lerobot-train"), "--policy.type=gf_vla", *PI_TINY_FLAGS, "--policy.temperature=nan",
+                   "--dataset.repo_id=local/x", f"--dataset.root={tmp_path}"])  # fmt: skip
+    assert result.returncode != 0
+    assert "`--policy.temperature` must be a finite number > 0. Got nan" in result.stdout + result.stderr
+
+
+@pytest.mark.slow
+def test_swol_with_no_reachable_future_frame_fails_under_lerobot_train(tmp_path):
+    dataset = make_synthetic_dataset(make_synthetic_config(tmp_path / "data"))  # episodes of 5-8 frames
+    result = _cli([str(BIN / "lerobot-train"), "--policy.type=swol_pi0", *PI_TINY_FLAGS, "--policy.swol_target_layer=1",
+                   "--policy.chunk_size=20", "--policy.n_action_steps=5", "--dataset.repo_id=local/synthetic",
+                   f"--dataset.root={dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
+                   "--wandb.enable=false", f"--output_dir={tmp_path / 'out'}"])  # fmt: skip
+    assert result.returncode != 0
+    assert "no sample has a frame at t + c" in result.stdout + result.stderr
+
+
+# --- nothing a user made is lost -------------------------------------------------------------------------------
+
+
+def _fake_checkpoint(checkpoints: Path, step: int, complete: bool = True) -> Path:
+    folder = checkpoints / f"{step:06d}"
+    for name in runner.CHECKPOINT_FILES:
+        if complete or "training_state" not in name:
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            (folder / name).write_text(json.dumps({"step": step}) if name.endswith(".json") else "weights")
+    return folder
+
+
+def _finished_run(tmp_path: Path, steps: int = 4) -> tuple[Path, dict]:
+    run_dir, spec = tmp_path / "run", {"steps": steps, "config": "x.json"}
+    checkpoints = run_dir / "output" / "checkpoints"
+    _fake_checkpoint(checkpoints, 2)
+    newest = _fake_checkpoint(checkpoints, steps)
+    (checkpoints / "last").symlink_to(newest.name)
+    (run_dir / "run_spec.json").write_text(json.dumps(spec))
+    (run_dir / "train.log").write_text("the log\n")
+    return run_dir, spec
+
+
+def test_a_finished_run_without_its_last_link_is_reused_and_the_link_repaired(tmp_path, monkeypatch):
+    run_dir, spec = _finished_run(tmp_path)
+    (run_dir / "output" / "checkpoints" / "last").unlink()  # a kill between LeRobot's unlink and symlink
+    monkeypatch.setattr(runner, "run_logged", lambda *a, **k: pytest.fail("retrained a finished run"))
+    model = runner.train(run_dir, spec, [], "run")
+    assert model == run_dir / "output" / "checkpoints" / "000004" / "pretrained_model"
+    assert os.readlink(run_dir / "output" / "checkpoints" / "last") == "000004"
+    assert (run_dir / "train.log").read_text() == "the log\n" and (model / "model.safetensors").is_file()
+
+
+def test_an_incomplete_newest_checkpoint_resumes_from_the_complete_one(tmp_path, monkeypatch):
+    run_dir, spec = _finished_run(tmp_path, steps=4)
+    checkpoints = run_dir / "output" / "checkpoints"
+    _fake_checkpoint(checkpoints, 6, complete=False)  # killed while LeRobot wrote its training state
+    commands = []
+    monkeypatch.setattr(runner, "run_logged", lambda command, *a, **k: commands.append(command))
+    with pytest.raises(RuntimeError, match="ended without a complete checkpoint at step 8"):
+        _resume(run_dir, spec, 8)  # the fake lerobot-train writes no checkpoint
+    assert (
+        commands and f"--config_path={checkpoints / '000004' / 'pretrained_model' / 'train_config.json'}" in commands[0]
+    )
+    assert (checkpoints / "000002").is_dir() and (checkpoints / "000006").is_dir()  # nothing deleted
+
+
+def _resume(run_dir: Path, spec: dict, steps: int) -> Path:
+    (run_dir / "run_spec.json").write_text(json.dumps({**spec, "steps": steps}))
+    return runner.train(run_dir, {**spec, "steps": steps}, [], "run")
+
+
+def test_a_run_of_other_settings_is_refused_not_deleted(tmp_path):
+    run_dir, spec = _finished_run(tmp_path)
+    with pytest.raises(ValueError, match="was trained with"):
+        runner.train(run_dir, {**spec, "steps": 5}, [], "run")
+    assert (run_dir / "output" / "checkpoints" / "000004" / "pretrained_model").is_dir()
+
+
+@pytest.mark.parametrize("what", ["folder_with_files", "plain_file", "working_folder", "foreign_dataset"])
+def test_overwrite_replaces_only_a_dataset_of_ours(tmp_path, monkeypatch, what):
+    target = tmp_path / "target"
+    if what == "folder_with_files":
+        target.mkdir()
+        (target / "thesis.tex").write_text("years of work")
+    elif what == "plain_file":
+        target.write_text("a file")
+    elif what == "working_folder":
+        target.mkdir()
+        (target / "notes.txt").write_text("keep")
+        monkeypatch.chdir(target)
+        target = Path(".")
+    else:
+        (target / "meta").mkdir(parents=True)
+        (target / "meta" / "info.json").write_text("{}")  # a LeRobot dataset, but not made by our makers
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    with pytest.raises(FileExistsError, match="Refusing to replace"):
+        make_synthetic_dataset(make_synthetic_config(target, overwrite=True))
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing deleted, nothing left behind
+
+
+def test_overwrite_replaces_our_own_dataset(tmp_path):
+    root = tmp_path / "data"
+    make_synthetic_dataset(make_synthetic_config(root, num_episodes=2))
+    make_synthetic_dataset(make_synthetic_config(root, num_episodes=3, overwrite=True))
+    assert json.loads((root / MAKER_RECORD).read_text())["options"]["num_episodes"] == 3
+
+
+def test_a_second_maker_on_the_same_root_fails_clearly(tmp_path):
+    root = tmp_path / "data"
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / ".data.lock").write_text(str(holder.pid))  # a live maker holds the root
+        with pytest.raises(FileExistsError, match=rf"Another maker \(pid {holder.pid}\) is writing"):
+            make_synthetic_dataset(make_synthetic_config(root))
+        assert not root.exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    make_synthetic_dataset(make_synthetic_config(root))  # the dead holder's lock is taken over
+    assert not (tmp_path / ".data.lock").exists()
+
+
+@pytest.mark.slow
+def test_a_killed_maker_leaves_nothing_that_loads_and_the_next_run_cleans_up(tmp_path):
+    root = tmp_path / "data"
+    command = [str(BIN / "lerobot-vla-data"), "synthetic", "--root", str(root), "--num-episodes", "400",
+               "--image-height", "16", "--image-width", "16"]  # fmt: skip
+    maker = subprocess.Popen(command, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".data.*.partial/data/meta")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)  # well inside writing episodes
+    maker.send_signal(signal.SIGKILL)
+    maker.wait()
+    assert not root.exists() and list(tmp_path.glob(".data.*.partial"))  # nothing at root, its staging left
+    result = _cli([*command[:4], "--num-episodes", "2", *command[6:]])
+    assert result.returncode == 0, result.stderr
+    assert root.is_dir() and not list(tmp_path.glob(".data.*"))  # the killed run's staging and lock are gone
+
+
+def test_atomic_writes_leave_nothing_half_written(tmp_path):
+    target = tmp_path / "report.md"
+    write_text_atomic(target, "old")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("crash mid-write")
+    assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["report.md"]
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    with pytest.raises(IsADirectoryError):
+        write_text_atomic(folder, "x")  # the destination is a folder: refused, no temporary file left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_folder", "report.md"]
+
+
+def test_fingerprints_follow_content_not_paths(tmp_path):
+    root = tmp_path / "data"
+    make_synthetic_dataset(make_synthetic_config(root, num_episodes=2, seed=0))
+    first = fingerprint(root)
+    assert fingerprint(root) == first
+    make_synthetic_dataset(make_synthetic_config(root, num_episodes=2, seed=1, overwrite=True))  # remade in place
+    assert fingerprint(root) != first
+
+
+# --- expected errors of our CLIs: one line, exit code 2, no traceback ----------------------------------------
+
+CLI_ERRORS = [
+    (
+        ["lerobot-vla-probe", "--policy.path=/nonexistent/ckpt", "--dataset.root=/nonexistent/data"],
+        "`--dataset.root` /nonexistent/data is not a folder",
+    ),
+    (
+        ["lerobot-vla-attention", "--policy.path=/nonexistent/ckpt", "--dataset.root={corrupt}"],
+        "meta/info.json is not valid JSON",
+    ),
+    (
+        ["lerobot-vla-attention", "--policy.path=./not_here", "--dataset.root={data}"],
+        "`--policy.path` ./not_here holds no config.json",
+    ),
+    (
+        ["lerobot-vla-attention", "--policy.path=x/y", "--dataset.root={data}", "--output={data}"],
+        "`--output` {data} is a folder",
+    ),
+    (["lerobot-vla-data", "synthetic", "--root", ".", "--overwrite"], "Refusing to replace"),
+    (["lerobot-vla-data", "synthetic", "--root", "{data}"], "already exists. Pass overwrite=True"),
+]
+
+
+@pytest.mark.parametrize(("command", "message"), CLI_ERRORS, ids=[" ".join(c[:2]) for c, _ in CLI_ERRORS])
+def test_cli_errors_are_one_line_without_a_traceback(command, message, tmp_path, synthetic_dataset):
+    corrupt = tmp_path / "corrupt"
+    (corrupt / "meta").mkdir(parents=True)
+    (corrupt / "meta" / "info.json").write_text("{ not json")
+    paths = {"corrupt": str(corrupt), "data": str(synthetic_dataset.root)}
+    command = [part.format(**paths) for part in command]
+    result = _cli([str(BIN / command[0]), *command[1:]], cwd=tmp_path)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr and message.format(**paths) in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
