@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from lerobot_vla_ext.backbones.tokenizers import make_byte_tokenizer
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
-from lerobot_vla_ext.methods.swol import FUTURE, Predictor, capture_stream, swol_loss
+from lerobot_vla_ext.methods.swol import FUTURE, Predictor, capture_stream, resolve_layers, swol_loss
 from lerobot_vla_ext.transforms.swol import SWOLFuturePromptStep, SWOLSplitFutureStep
 
 BASES = ["pi0", "pi05"]
@@ -268,3 +268,10 @@ def test_bfloat16_base_trains_with_swol(base):
     loss.backward()
     assert torch.isfinite(loss) and output["swol_loss"] > 0
     assert policy.model.swol_predictor.net[0].weight.grad is not None
+
+
+def test_dwm_fixes_only_its_input_layer_unless_asked():
+    """The paper fixes DWM's input (layer 1) only; its target is SWOL's unless `swol_dwm_target=input`."""
+    assert resolve_layers("dwm", -1, 9, 18) == (1, 9)
+    assert resolve_layers("dwm", -1, 9, 18, dwm_target="input") == (1, 1)
+    assert resolve_layers("dwmd", -1, 9, 18) == (18, 18) and resolve_layers("swol", -1, 9, 18) == (18, 9)

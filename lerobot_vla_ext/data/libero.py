@@ -202,9 +202,9 @@ class LiberoMakerConfig:
                 f"{INIT_STATES_PER_TASK} initial states per task."
             )
         if self.task_ids != "all":
-            ids = [int(i) for i in self.task_ids.split(",") if i.strip()]
-            if not ids or any(not 0 <= i < 10 for i in ids):
-                raise ValueError(f"`task_ids` must be 'all' or ids in 0..9. Got {self.task_ids!r}.")
+            parts = [i.strip() for i in self.task_ids.split(",") if i.strip()]
+            if not parts or any(not i.isdigit() or not 0 <= int(i) < 10 for i in parts):
+                raise ValueError(f"`--task-ids` must be 'all' or a comma list of ids in 0..9. Got {self.task_ids!r}.")
 
     @property
     def ids(self) -> list[int]:

@@ -8,8 +8,9 @@
 
 Layers follow `lerobot_vla_ext.backbones.vlm_layers`: layer l is the residual stream after block l (1-indexed), 0 the
 embeddings, L the last block's output before the final norm; "layer 9 of 18" is the output of the 9th block.
-Modes (Table 11): "swol" (input L, target l), "dwm" (input and target the first layer: world modeling that
-never touches the degraded deep layers) and "dwmd" (input and target both the last layer).
+Modes (Table 11): "swol" (input L, target l), "dwm" (input the first layer, so the loss never reaches the
+degraded deep layers; the paper fixes only that input: the target is SWOL's l by default, or layer 1 with
+`dwm_target="input"`) and "dwmd" (input and target both the last layer).
 
 P_pred is "a single-layer MLP" (appendix C.3: input and output width d): read as one hidden layer,
 Linear(d, h) - GELU - Linear(h, d) with h = d; "linear" (one Linear) and "transformer" (one pre-norm
@@ -31,14 +32,17 @@ from lerobot_vla_ext.backbones.vlm_layers import stream_input_module
 
 FUTURE = "swol_future."  # key prefix of the observation at t + c
 MODES = ("swol", "dwm", "dwmd")
+DWM_TARGETS = ("swol", "input")
 PREDICTORS = ("mlp", "linear", "transformer")
 TOKEN_SETS = ("all", "image")
 
 
-def resolve_layers(mode: str, input_layer: int, target_layer: int, depth: int) -> tuple[int, int]:
+def resolve_layers(
+    mode: str, input_layer: int, target_layer: int, depth: int, dwm_target: str = "swol"
+) -> tuple[int, int]:
     """(input layer, target layer) of a mode; negative layers count from depth + 1 (-1 = L)."""
     if mode == "dwm":
-        return 1, 1
+        return 1, (1 if dwm_target == "input" else target_layer % (depth + 1))
     if mode == "dwmd":
         return depth, depth
     return input_layer % (depth + 1), target_layer % (depth + 1)

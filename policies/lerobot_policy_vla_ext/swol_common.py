@@ -20,6 +20,7 @@ from torch import Tensor
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.methods.swol import (
+    DWM_TARGETS,
     MODES,
     PREDICTORS,
     TOKEN_SETS,
@@ -39,11 +40,15 @@ logger = logging.getLogger(__name__)
 class SWOLConfigFields:
     """SWOL's hyperparameters (paper defaults: Tables 3, 8-11; module docstring of lerobot_vla_ext.methods.swol)."""
 
-    # "swol" | "dwm" (input and target: layer 1) | "dwmd" (input and target: layer L), Table 11.
+    # "swol" | "dwm" (input: layer 1) | "dwmd" (input and target: layer L), Table 11.
     swol_mode: str = "swol"
+    # DWM's target layer. The paper fixes only DWM's input ("the first-layer representation as input"), so
+    # "swol" (default, the literal reading) keeps SWOL's `swol_target_layer`; "input" also puts the target at
+    # layer 1 (world modeling entirely in the first layer).
+    swol_dwm_target: str = "swol"
     swol_weight: float = 1e-4  # w of L_base + w * L_SWOL (Table 10)
     # Layers (lerobot_vla_ext.backbones.vlm_layers convention: l = output of block l, 0 = embeddings, negative counts
-    # from L + 1, so -1 = L, the last block's output). Used by mode "swol"; "dwm" / "dwmd" fix both.
+    # from L + 1, so -1 = L, the last block's output). Used by mode "swol"; "dwm" fixes the input, "dwmd" both.
     swol_input_layer: int = -1  # Z^L_P, current observation
     swol_target_layer: int = 9  # Z^l_P', observation at t + c ("layer 9" of pi0's 18, Table 8)
     swol_predictor: str = "mlp"  # mlp (one hidden layer, width d) | linear | transformer (Table 9)
@@ -56,7 +61,8 @@ class SWOLConfigFields:
     swol_tokens: str = "all"
 
     def validate_swol(self) -> None:
-        for name, valid in [("swol_mode", MODES), ("swol_predictor", PREDICTORS), ("swol_tokens", TOKEN_SETS)]:
+        for name, valid in [("swol_mode", MODES), ("swol_predictor", PREDICTORS), ("swol_tokens", TOKEN_SETS),
+                            ("swol_dwm_target", DWM_TARGETS)]:  # fmt: skip
             check_choice(f"--policy.{name}", getattr(self, name), valid)
         check_number("--policy.swol_weight", self.swol_weight, 0)
         depth = self.vlm_gemma.depth
@@ -76,7 +82,8 @@ class SWOLConfigFields:
     def swol_layers(self) -> tuple[int, int]:
         """(input layer, target layer) as indices in 0..L."""
         depth = self.vlm_gemma.depth
-        return resolve_layers(self.swol_mode, self.swol_input_layer, self.swol_target_layer, depth)
+        layers = (self.swol_input_layer, self.swol_target_layer)
+        return resolve_layers(self.swol_mode, *layers, depth, self.swol_dwm_target)
 
     @property
     def observation_delta_indices(self) -> list[int]:
