@@ -59,11 +59,19 @@ class SmallCNN(nn.Module):
         return self.net(images)
 
 
-class VisionEncoder(nn.Module):
-    """One backbone: images (B, 3, H, W) in [0, 1] -> patch-token grid (B, h, w, C)."""
+FEATURE_LAYER_LAST = -1  # the model's `last_hidden_state` (after its final norm)
 
-    def __init__(self, name: str):
+
+class VisionEncoder(nn.Module):
+    """One backbone: images (B, 3, H, W) in [0, 1] -> patch-token grid (B, h, w, C).
+
+    `feature_layer`: -1 = the model's last_hidden_state; k >= 0 or another negative k = transformers'
+    `hidden_states[k]` (0 = the embeddings; -2 = the input of the last block, i.e. the penultimate block's
+    output, which CogACT / Prismatic read). Ignored by the CNN."""
+
+    def __init__(self, name: str, feature_layer: int = FEATURE_LAYER_LAST):
         super().__init__()
+        self.feature_layer = feature_layer
         _check_name("vision_backbones", name, VISION_PRESETS)
         preset = VISION_PRESETS.get(name)
         self.kind = preset["model_type"] if preset else None
@@ -93,21 +101,38 @@ class VisionEncoder(nn.Module):
         pixels = (images - self.mean) / self.std
         if self.kind == "cnn":
             return self.model(pixels).permute(0, 2, 3, 1)  # (B, h, w, C)
-        tokens = self.model(pixel_values=pixels).last_hidden_state[:, self.skip :]  # (B, h * w, C)
+        if self.feature_layer == FEATURE_LAYER_LAST:
+            tokens = self.model(pixel_values=pixels).last_hidden_state
+        else:
+            tokens = self.model(pixel_values=pixels, output_hidden_states=True).hidden_states[self.feature_layer]
+        tokens = tokens[:, self.skip :]  # (B, h * w, C)
         side = math.isqrt(tokens.shape[1])
         return tokens.reshape(tokens.shape[0], side, side, tokens.shape[-1])
 
 
-class VisualFeatures(nn.Module):
-    """Eq. 6: f_o = MLP(Concat(encoder_1(o), encoder_2(o), ...)) per patch; grids are pooled to the first's."""
+PROJECTORS = ("fused_mlp", "mlp")
 
-    def __init__(self, names: tuple[str, ...], out_dim: int):
+
+class VisualFeatures(nn.Module):
+    """Eq. 6: f_o = MLP(Concat(encoder_1(o), encoder_2(o), ...)) per patch; grids are pooled to the first's.
+
+    `projector`: "fused_mlp" = CogACT's (Prismatic's fused DINO-SigLIP projector) Linear(C, 4C) - GELU -
+    Linear(4C, D) - GELU - Linear(D, D); "mlp" = Linear(C, D) - GELU - Linear(D, D)."""
+
+    def __init__(self, names: tuple[str, ...], out_dim: int, projector: str = "fused_mlp",
+                 feature_layer: int = FEATURE_LAYER_LAST):  # fmt: skip
         super().__init__()
         if not names:
             raise ValueError("`vision_backbones` needs at least one name.")
-        self.encoders = nn.ModuleList(VisionEncoder(name) for name in names)
+        if projector not in PROJECTORS:
+            raise ValueError(f"`projector` must be one of {PROJECTORS}. Got {projector!r}.")
+        self.encoders = nn.ModuleList(VisionEncoder(name, feature_layer) for name in names)
         width = sum(encoder.out_dim for encoder in self.encoders)
-        self.mlp = nn.Sequential(nn.Linear(width, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
+        if projector == "fused_mlp":
+            self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, out_dim), nn.GELU(),
+                                     nn.Linear(out_dim, out_dim))  # fmt: skip
+        else:
+            self.mlp = nn.Sequential(nn.Linear(width, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
 
     def forward(self, images: Tensor) -> Tensor:
         """(B, 3, H, W) -> (B, h, w, D)."""

@@ -7,8 +7,9 @@
 CogACT's defaults: 100 training timesteps, squaredcos_cap_v2 betas, epsilon prediction, DDIM 10 steps,
 classifier-free guidance 1.5 with a learned unconditional condition (the condition f_t is replaced by it with
 probability 0.1 in training), each sample's loss repeated over 8 diffusion timesteps. The transformer is
-in-context conditioned: tokens [timestep embedding, f_t, action_1..N] through pre-norm encoder blocks
-(DiT-B: depth 12, width 768, 12 heads), the action tokens read out as the predicted noise.
+in-context conditioned through pre-norm encoder blocks (DiT-B: depth 12, width 768, 12 heads), the action
+tokens read out as the predicted noise. The condition is one token, the timestep embedding plus f_t
+(`condition="sum"`, CogACT's), or two tokens [timestep embedding, f_t] (`"tokens"`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import Tensor, nn
+
+CONDITIONS = ("sum", "tokens")
 
 
 class DiTActionHead(nn.Module):
@@ -37,8 +40,12 @@ class DiTActionHead(nn.Module):
         cfg_scale: float = 1.5,
         cond_dropout: float = 0.1,
         repeated_diffusion_steps: int = 8,
+        condition: str = "sum",
     ):
         super().__init__()
+        if condition not in CONDITIONS:
+            raise ValueError(f"`condition` must be one of {CONDITIONS}. Got {condition!r}.")
+        self.condition = condition
         if not 0 <= cond_dropout < 1:
             raise ValueError(f"`cond_dropout` must be in [0, 1). Got {cond_dropout}.")
         if repeated_diffusion_steps < 1 or num_inference_steps < 1:
@@ -53,7 +60,7 @@ class DiTActionHead(nn.Module):
         self.cond_in = nn.Linear(cond_dim, width)
         self.time_proj = Timesteps(width, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.time_embed = TimestepEmbedding(width, width)
-        self.position = nn.Parameter(torch.zeros(1, chunk_size + 2, width))
+        self.position = nn.Parameter(torch.zeros(1, chunk_size + (1 if condition == "sum" else 2), width))
         nn.init.normal_(self.position, std=0.02)
         block = nn.TransformerEncoderLayer(
             width, num_heads, int(mlp_ratio * width), dropout=0.0, activation="gelu", batch_first=True, norm_first=True
@@ -70,8 +77,10 @@ class DiTActionHead(nn.Module):
     def predict_noise(self, noisy: Tensor, timesteps: Tensor, cond: Tensor) -> Tensor:
         """eps_theta: noisy (B, N, A), timesteps (B,), cond (B, C) -> (B, N, A)."""
         time = self.time_embed(self.time_proj(timesteps).to(noisy.dtype))[:, None]  # (B, 1, W)
-        tokens = torch.cat([time, self.cond_in(cond)[:, None], self.action_in(noisy)], dim=1) + self.position
-        return self.out(self.norm(self.blocks(tokens)[:, 2:]))
+        condition = self.cond_in(cond)[:, None]  # (B, 1, W)
+        prefix = [time + condition] if self.condition == "sum" else [time, condition]
+        tokens = torch.cat([*prefix, self.action_in(noisy)], dim=1) + self.position  # (B, len(prefix) + N, W)
+        return self.out(self.norm(self.blocks(tokens)[:, len(prefix) :]))
 
     def loss(self, actions: Tensor, cond: Tensor, action_mask: Tensor | None = None) -> Tensor:
         """Eq. 11 per sample (B,), averaged over `repeated_diffusion_steps` draws of (tau, eps) and the real

@@ -33,13 +33,21 @@ class MVPConfig(PreTrainedConfig):
     language_model: str = "meta-llama/Llama-2-7b-hf"  # CogACT's LLM; presets "llama_tiny", "llama_small"
     tokenizer_name: str = "meta-llama/Llama-2-7b-hf"  # or "lerobot_vla_ext/byte-tokenizer" (offline)
     tokenizer_max_length: int = 32
+    # The patch features fed to the projector: -2 = the penultimate block's output (CogACT / Prismatic read
+    # the second-to-last layer), -1 = the model's last_hidden_state (after its final norm).
+    vision_feature_layer: int = -2
+    # f_o's projector: "fused_mlp" = CogACT's 3-layer MLP over the fused patch features (4x hidden), "mlp" = a
+    # 2-layer MLP (this project's earlier reading of eq. 6's "MLP").
+    projector: str = "fused_mlp"
 
     # --- memory (eqs. 7-9, appendix A.3, Table 7) ----------------------------------------------------------
     history_length: int = 8  # K past frames and actions (0 = Markovian)
     # s: the past frames / actions are those at t - sK, ..., t - s (1 = every step, the paper).
     history_stride: int = 1
     pool_size: tuple[int, int] = (4, 4)  # adaptive pooling of past frames: (4, 4) pretraining, (2, 2) fine-tuning
-    shorter_history_prob: float = 0.2  # train on a history of length U{1..K-1} with this probability
+    # Appendix A.3, pretraining: "a shorter history length, randomly selected between 1 and 7, is employed with
+    # probability 0.2" (history U{1..K-1}). A pretraining device: configs/mvp_finetune_paper.json sets 0.
+    shorter_history_prob: float = 0.2
 
     # --- DiT head and diffusion (CogACT) -------------------------------------------------------------------
     dit_width: int = 768
@@ -51,6 +59,9 @@ class MVPConfig(PreTrainedConfig):
     cfg_scale: float = 1.5  # classifier-free guidance (1.0 = off)
     cond_dropout: float = 0.1  # f_t replaced by the learned unconditional token in training
     repeated_diffusion_steps: int = 8
+    # The DiT's condition: "sum" = one token, the timestep embedding plus f_t (CogACT's), "tokens" = two tokens
+    # [timestep embedding, f_t] (this project's earlier reading).
+    dit_condition: str = "sum"
 
     # --- feedback learning (Sec. 3.2, eq. 5; Table 5) ------------------------------------------------------
     # One rotation R per training sample applied to all its past and future actions (before normalization),
@@ -102,6 +113,9 @@ class MVPConfig(PreTrainedConfig):
         check_number("--policy.cond_dropout", self.cond_dropout, 0, 1, high_open=True)
         check_number("--policy.cfg_scale (1 = no guidance)", self.cfg_scale, 1)
         check_choice("--policy.so3_mode", self.so3_mode, AXIS_MODES)
+        check_choice("--policy.projector", self.projector, ("fused_mlp", "mlp"))
+        check_choice("--policy.dit_condition", self.dit_condition, ("sum", "tokens"))
+        check_number("--policy.vision_feature_layer", self.vision_feature_layer, integer=True)
         check_number("--policy.so3_max_angle_deg", self.so3_max_angle_deg, 0, 180)
         check_choice("--policy.action_layout", self.action_layout, ACTION_LAYOUTS)
         check_number("--policy.optimizer_lr", self.optimizer_lr, 0, low_open=True)

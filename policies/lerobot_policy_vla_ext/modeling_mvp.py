@@ -37,7 +37,8 @@ class MVPModel(nn.Module):
         self.language_model = build_language_model(config.language_model)
         width = self.language_model.config.hidden_size
         action_dim = config.action_feature.shape[0]
-        self.visual = VisualFeatures(tuple(config.vision_backbones), width)  # eq. 6
+        self.visual = VisualFeatures(tuple(config.vision_backbones), width, config.projector,
+                                     config.vision_feature_layer)  # eq. 6  # fmt: skip
         self.action_embed = nn.Sequential(nn.Linear(action_dim, width), nn.GELU(), nn.Linear(width, width))  # eq. 7
         self.cognition = nn.Parameter(torch.randn(width) * 0.02)
         self.head = DiTActionHead(
@@ -53,6 +54,7 @@ class MVPModel(nn.Module):
             cfg_scale=config.cfg_scale,
             cond_dropout=config.cond_dropout,
             repeated_diffusion_steps=config.repeated_diffusion_steps,
+            condition=config.dit_condition,
         )
 
     def encode_frames(self, images: list[Tensor]) -> tuple[Tensor, Tensor]:
