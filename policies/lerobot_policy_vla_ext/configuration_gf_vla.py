@@ -31,7 +31,9 @@ class GFVLAConfig(VLAExtPI05Config):
     scheduler_warmup_steps: int = 10_000
     scheduler_decay_steps: int = 30_000
     optimizer_grad_clip_norm: float = 1.0
-    # "EMA decay 0.999": LeRobot 0.6.1's trainer has no weight EMA, so it is not applied (see docs/gf_vla.md).
+    # "EMA decay 0.999": LeRobot 0.6.1's trainer has no weight EMA, so the policy keeps one (float32, updated in
+    # `update()` after each optimizer step, saved under `model.ema.`) and evaluates with it. null = no EMA.
+    ema_decay: float | None = 0.999
 
     # --- GateFlow ------------------------------------------------------------------------------------------
     # Where H is taken: the prefix residual stream entering VLM decoder layer `gate_layer` (0 = the token
@@ -95,7 +97,9 @@ class GFVLAConfig(VLAExtPI05Config):
         for name in ("transport_dim", "num_projections"):
             check_number(f"--policy.{name}", getattr(self, name), 1, integer=True)
         check_number("--policy.temperature", self.temperature, 0, low_open=True)  # tau
-        check_number("--policy.gamma", self.gamma, 0)  # the enhancement strength; 0 = no enhancement
+        check_number("--policy.gamma", self.gamma, 0)
+        if self.ema_decay is not None:
+            check_number("--policy.ema_decay (or null)", self.ema_decay, 0, 1, low_open=True, high_open=True)  # the enhancement strength; 0 = no enhancement
         for name in ("refinement_iterations", "refinement_warmup_steps"):
             check_number(f"--policy.{name}", getattr(self, name), 0, integer=True)
         depth = self.vlm_gemma.depth

@@ -30,6 +30,7 @@ from transformers import DynamicCache
 
 from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.methods.ema import WeightEMA
 from lerobot_vla_ext.methods.gateflow import GateFlow, warmup_gamma
 
 from .configuration_gf_vla import GFVLAConfig
@@ -253,15 +254,20 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
 
 
 class GFVLAPolicy(VLAExtPI05Policy):
-    """LeRobot policy `gf_vla`: PI05Policy with `GFVLAPytorch`, warmup counting and GateFlow telemetry."""
+    """LeRobot policy `gf_vla`: PI05Policy with `GFVLAPytorch`, warmup counting, GateFlow telemetry and the
+    weight EMA of Table 4 (`ema_decay`): updated after every optimizer step, saved in the checkpoint, and the
+    weights the policy evaluates with (swapped in by `eval()`, out by `train()`)."""
 
     config_class = GFVLAConfig
     name = "gf_vla"
     model_class = GFVLAPytorch
-    new_parameter_prefixes = ("model.gateflow.", "model.train_steps")
+    new_parameter_prefixes = ("model.gateflow.", "model.train_steps", "model.ema.")
 
     def __init__(self, config: GFVLAConfig, **kwargs):
         super().__init__(config, **kwargs)
+        self._ema_in_use = False
+        if config.ema_decay is not None:
+            self.model.ema = WeightEMA(self.model, config.ema_decay)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """PI05's loss with the prefix gated by A*; the output dict adds W, g mean/min/max, the enhancement
@@ -274,5 +280,30 @@ class GFVLAPolicy(VLAExtPI05Policy):
         return loss, loss_dict
 
     def update(self) -> None:
-        """Called by lerobot-train after each optimizer step: advances the refinement warmup."""
+        """Called by lerobot-train after each optimizer step: advances the refinement warmup and the EMA."""
         self.model.train_steps += 1
+        ema = getattr(self.model, "ema", None)
+        if ema is not None:
+            if self._ema_in_use:
+                raise RuntimeError("GF-VLA's EMA weights are swapped in (eval mode): call train() before update().")
+            ema.update(self.model)
+
+    def train(self, mode: bool = True):
+        """Training mode uses the trained weights, evaluation mode the EMA (once it holds an update)."""
+        super().train(mode)
+        ema = getattr(getattr(self, "model", None), "ema", None)
+        if ema is not None and ema.ready and self._ema_in_use == mode:  # eval without EMA, or train with it
+            ema.swap(self.model)
+            self._ema_in_use = not mode
+        return self
+
+    def _save_pretrained(self, save_directory, state_dict=None) -> None:
+        """The checkpoint always holds the trained weights under their names and the EMA under `model.ema.`."""
+        swapped = self._ema_in_use and state_dict is None
+        if swapped:
+            self.model.ema.swap(self.model)
+        try:
+            super()._save_pretrained(save_directory, state_dict)
+        finally:
+            if swapped:
+                self.model.ema.swap(self.model)
