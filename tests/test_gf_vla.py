@@ -28,7 +28,7 @@ def make_pair(seed: int = 0, **gf_overrides) -> tuple[VLAExtPI05Policy, GFVLAPol
     base = VLAExtPI05Policy(make_pi_config("vla_ext_pi05"))
     gf = GFVLAPolicy(make_pi_config("gf_vla", **gf_overrides))
     missing, unexpected = gf.load_state_dict(base.state_dict(), strict=False)
-    assert set(missing) == GATEFLOW_KEYS and not unexpected
+    assert {key for key in missing if not key.startswith("model.ema.")} == GATEFLOW_KEYS and not unexpected
     gf.model.train_steps.fill_(10_000)  # past the warmup: full gamma
     return base, gf
 
@@ -297,3 +297,39 @@ def test_bfloat16_model_trains_and_samples():
     value.backward()
     assert torch.isfinite(value) and gf.model.gateflow.p_obs.weight.grad is not None
     assert torch.isfinite(chunk(gf, batch)).all()
+
+
+def test_ema_averages_after_each_update_evaluates_with_them_and_round_trips(tmp_path):
+    """Table 4's EMA 0.999: theta_ema <- d theta_ema + (1 - d) theta after each optimizer step (`update()`);
+    eval() swaps the averages in, train() restores the trained weights; the checkpoint holds both."""
+    _, gf = make_pair(ema_decay=0.5)
+    weight = gf.model.action_out_proj.weight
+    gf.train()
+    start = weight.detach().clone()
+    gf.update()  # the first update starts the average at the weights
+    with torch.no_grad():
+        weight.add_(1.0)
+    gf.update()  # 0.5 * start + 0.5 * (start + 1)
+    trained = weight.detach().clone()
+    gf.eval()
+    torch.testing.assert_close(weight.detach(), start + 0.5)
+    gf.train()
+    torch.testing.assert_close(weight.detach(), trained)
+    gf.eval()
+    gf.save_pretrained(tmp_path)  # in eval mode: still the trained weights under their own names
+    loaded = GFVLAPolicy.from_pretrained(tmp_path, config=make_pi_config("gf_vla", ema_decay=0.5))
+    torch.testing.assert_close(loaded.model.action_out_proj.weight.detach(), start + 0.5)  # eval: the EMA
+    loaded.train()
+    torch.testing.assert_close(loaded.model.action_out_proj.weight.detach(), trained)
+    with pytest.raises(RuntimeError, match="call train\\(\\) before update"):
+        loaded.eval().update()
+
+
+def test_without_an_update_the_ema_changes_nothing():
+    """A fresh policy, or one loaded from a pi0.5 checkpoint, evaluates with its own weights until the first
+    update (the EMA of a checkpoint without one starts from that checkpoint's weights)."""
+    _, gf = make_pair()
+    before = gf.model.action_out_proj.weight.detach().clone()
+    gf.eval()
+    torch.testing.assert_close(gf.model.action_out_proj.weight.detach(), before)
+    assert make_pi_config("gf_vla").ema_decay == 0.999  # Table 4

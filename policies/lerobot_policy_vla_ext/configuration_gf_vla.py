@@ -97,9 +97,9 @@ class GFVLAConfig(VLAExtPI05Config):
         for name in ("transport_dim", "num_projections"):
             check_number(f"--policy.{name}", getattr(self, name), 1, integer=True)
         check_number("--policy.temperature", self.temperature, 0, low_open=True)  # tau
-        check_number("--policy.gamma", self.gamma, 0)
+        check_number("--policy.gamma", self.gamma, 0)  # the enhancement strength; 0 = no enhancement
         if self.ema_decay is not None:
-            check_number("--policy.ema_decay (or null)", self.ema_decay, 0, 1, low_open=True, high_open=True)  # the enhancement strength; 0 = no enhancement
+            check_number("--policy.ema_decay (or null)", self.ema_decay, 0, 1, low_open=True, high_open=True)
         for name in ("refinement_iterations", "refinement_warmup_steps"):
             check_number(f"--policy.{name}", getattr(self, name), 0, integer=True)
         depth = self.vlm_gemma.depth
