@@ -333,3 +333,46 @@ def test_without_an_update_the_ema_changes_nothing():
     gf.eval()
     torch.testing.assert_close(gf.model.action_out_proj.weight.detach(), before)
     assert make_pi_config("gf_vla").ema_decay == 0.999  # Table 4
+
+
+def test_each_refinement_gates_with_the_previous_prediction(monkeypatch):
+    """Algorithm 2: refinement n's pseudo-target is a_{n-1} (padded dims zeroed), not a_0 and not noise."""
+    import lerobot_policy_vla_ext.modeling_gf_vla as modeling
+
+    _, gf = make_pair()
+    activate_enhancement(gf)
+    predictions, targets = [], []
+    real_integrate, real_gate = modeling.euler_integrate, gf.model._gate
+
+    def integrate(*args, **kwargs):
+        predictions.append(real_integrate(*args, **kwargs))
+        return predictions[-1]
+
+    def gate(hidden, actions, *args):
+        targets.append(actions)
+        return real_gate(hidden, actions, *args)
+
+    monkeypatch.setattr(modeling, "euler_integrate", integrate)
+    monkeypatch.setattr(gf.model, "_gate", gate)
+    chunk(gf, make_pi_batch())
+    assert len(predictions) == 3 and len(targets) == 2  # a_0, a_1, a_2 and two gated passes
+    for n, target in enumerate(targets):
+        torch.testing.assert_close(target, gf.model._pseudo_target(predictions[n]))
+    assert not torch.allclose(targets[1], targets[0])  # a_1 differs from a_0 once E is non-zero
+
+
+def test_the_random_gate_is_uniform_on_0_1_and_is_the_gate_applied(monkeypatch):
+    from scipy.stats import kstest
+
+    _, gf = make_pair(gate_mode="random")
+    activate_enhancement(gf)
+    gates = torch.stack([gf.model.gateflow.draw_random_gate(1) for _ in range(2000)]).flatten()
+    assert kstest(gates.numpy(), "uniform").pvalue > 0.01 and 0 <= gates.min() and gates.max() <= 1
+    batch, outputs = make_pi_batch(), {}
+    for value in (0.25, 0.75):  # the drawn g is the one applied and logged
+        monkeypatch.setattr(gf.model.gateflow, "draw_random_gate", lambda *a, value=value, **k: torch.tensor(value))
+        torch.manual_seed(5)
+        gf.train()
+        outputs[value] = gf.forward(batch)
+    assert outputs[0.25][1]["gateflow/gate_mean"] == 0.25 and outputs[0.75][1]["gateflow/gate_mean"] == 0.75
+    assert outputs[0.25][0].item() != outputs[0.75][0].item()

@@ -320,3 +320,39 @@ def test_attention_cli(tmp_path, capsys):
     shares = next(iter(json.loads(out.read_text()).values()))
     assert set(shares) == {"current frame", "past frames", "past actions", "language"}
     assert "| current frame |" in capsys.readouterr().out
+
+
+def test_interleave_follows_eq_9_token_by_token():
+    """Eq. 9: [l, AP(f_o,t-K), f_a,t-K, ..., AP(f_o,t-1), f_a,t-1, f_o,t, c], checked against a hand-built
+    sequence of labelled tokens (a wrong order or a misplaced action token fails)."""
+    from lerobot_vla_ext.methods.memory import COGNITION, CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, interleave
+
+    batch, steps, pooled, dim = 1, 2, 3, 1
+
+    def tokens(*values):
+        return torch.tensor(values, dtype=torch.float32).reshape(batch, -1, dim)
+
+    language = tokens(100, 101)
+    past_frames = torch.tensor([[[[10], [11], [12]], [[20], [21], [22]]]], dtype=torch.float32)  # (B, K, P, D)
+    past_actions = torch.tensor([[[19], [29]]], dtype=torch.float32)  # (B, K, D): a_{t-2}, a_{t-1}
+    current = tokens(30, 31)
+    cognition = torch.tensor([99.0])
+    mask = torch.tensor([[False, True]])  # the older step is padded
+    embeddings, attention, segments = interleave(language, torch.ones(1, 2), past_frames, past_actions, mask,
+                                                 current, cognition)  # fmt: skip
+    assert embeddings[0, :, 0].tolist() == [100, 101, 10, 11, 12, 19, 20, 21, 22, 29, 30, 31, 99]
+    assert segments.tolist() == [LANGUAGE] * 2 + ([PAST_FRAME] * pooled + [PAST_ACTION]) * steps + [CURRENT] * 2 + [
+        COGNITION
+    ]
+    assert attention[0].tolist() == [True, True] + [False] * 4 + [True] * 4 + [True] * 3
+
+
+def test_the_current_frame_is_unpooled_and_past_frames_are_pooled_to_the_grid():
+    """f_o,t keeps every patch token; AP(f_o,t-k) has pool_size[0] x pool_size[1] tokens per camera."""
+    policy = make_policy(history=2, pool_size=(2, 1))
+    full, pooled = policy.model.encode_frames([torch.rand(3, 3, SIZE, SIZE)])
+    grid = policy.model.visual(torch.rand(1, 3, SIZE, SIZE)).shape[1:3]  # (h, w) of the first encoder
+    assert full.shape[1] == grid[0] * grid[1] > pooled.shape[1] == 2 * 1
+    batch = training_batch(2)
+    current, past_frames, *_ = policy._training_inputs(batch)
+    assert current.shape[1] == grid[0] * grid[1] and past_frames.shape[1:3] == (2, 2)  # K = 2 steps of 2 tokens

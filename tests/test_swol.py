@@ -275,3 +275,54 @@ def test_dwm_fixes_only_its_input_layer_unless_asked():
     assert resolve_layers("dwm", -1, 9, 18) == (1, 9)
     assert resolve_layers("dwm", -1, 9, 18, dwm_target="input") == (1, 1)
     assert resolve_layers("dwmd", -1, 9, 18) == (18, 18) and resolve_layers("swol", -1, 9, 18) == (18, 9)
+
+
+def _swol_gradients(policy, batch, weight: float) -> dict[str, torch.Tensor]:
+    """Gradients of the training loss with `swol_weight` = weight, per VLM block (summed |grad|)."""
+    policy.config.swol_weight = weight
+    policy.train()
+    policy.zero_grad()
+    torch.manual_seed(0)
+    policy.forward(batch)[0].backward()
+    blocks = language_model(policy).layers
+    grads = {f"block {i + 1}": sum(p.grad.abs().sum() for p in b.parameters() if p.grad is not None)
+             for i, b in enumerate(blocks)}  # fmt: skip
+    grads["embeddings"] = policy.model.paligemma_with_expert.paligemma.model.multi_modal_projector.linear.weight.grad
+    return grads
+
+
+@pytest.mark.parametrize("base", BASES)
+@pytest.mark.parametrize(("mode", "reached", "untouched"), [("swol", [1, 2], []), ("dwm", [1], [2])])
+def test_the_swol_gradient_reaches_the_layers_below_its_input_and_no_others(base, mode, reached, untouched):
+    """L_SWOL's gradient flows into every block up to its input layer (SWOL: L = 2, all of them; DWM: layer 1,
+    so block 2 gets none of it) and into the image projection: the loss shapes the representations."""
+    _, policy = make_pair(base, swol_mode=mode)
+    batch = training_batch()
+    base_only, with_swol = _swol_gradients(policy, batch, 0.0), _swol_gradients(policy, batch, 1.0)
+    for block in reached:
+        assert not torch.allclose(with_swol[f"block {block}"], base_only[f"block {block}"]), (mode, block)
+    for block in untouched:
+        torch.testing.assert_close(with_swol[f"block {block}"], base_only[f"block {block}"])
+    assert not torch.allclose(with_swol["embeddings"], base_only["embeddings"])
+
+
+@pytest.mark.parametrize("base", BASES)
+def test_the_target_comes_from_the_frame_at_t_plus_c(base):
+    """Changing only the future frame changes L_SWOL; changing only a padded sample's future frame (t + c
+    past its episode end) does not."""
+    _, policy = make_pair(base)
+    policy.train()
+
+    def swol_loss_of(batch):
+        torch.manual_seed(0)
+        return policy.forward(batch)[1]["swol_loss"]
+
+    batch = training_batch(future_pad=(False, True, False))
+    reference = swol_loss_of(batch)
+    other_future = dict(batch)
+    other_future[FUTURE + IMAGE] = batch[FUTURE + IMAGE].flip(-1)  # same current frame, another future
+    assert swol_loss_of(other_future) != pytest.approx(reference)
+    padded_only = dict(batch)
+    padded_only[FUTURE + IMAGE] = batch[FUTURE + IMAGE].clone()
+    padded_only[FUTURE + IMAGE][1] = 1.0 - padded_only[FUTURE + IMAGE][1]  # sample 1's t + c is padding
+    assert swol_loss_of(padded_only) == pytest.approx(reference, rel=1e-6)
