@@ -228,8 +228,12 @@ class GateFlow(nn.Module):
         gamma: float,
         directions: torch.Tensor | None = None,
         random_gate: torch.Tensor | None = None,
+        observed: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """H^ and telemetry from H (B, T, D) and the (pseudo-)target actions (B, L, A).
+
+        `observed` (B, T, D) is what P_obs (and E, for enhance_input="hidden") read in place of H, e.g. H
+        normalized (the config's `gate_input_norm`); the enhancement is still added to H itself.
 
         `gamma` is the enhancement strength of this call (the policy's warmup schedule gives it). `directions` /
         `random_gate` fix the call's random draws (see `draw_directions` / `draw_random_gate`; drawn here when
@@ -237,7 +241,8 @@ class GateFlow(nn.Module):
         mean/min/max and the mean norm of the enhancement gamma * E(.) per token (detached).
         """
         batch = hidden.shape[0]
-        x = None if self.gate_mode == "off" else self.p_obs(hidden)  # X = P_obs(H), (B, T, d); unused when off
+        observed = hidden if observed is None else observed
+        x = None if self.gate_mode == "off" else self.p_obs(observed)  # X = P_obs(H), (B, T, d); unused when off
         if self.gate_mode == "transport":
             w = self.transport_distance(x.float(), actions.float(), hidden_mask, action_mask, directions)
             gate = torch.exp(-w / self.temperature)  # g = exp(-W / tau), eq. 7
@@ -251,7 +256,7 @@ class GateFlow(nn.Module):
             enhancement = torch.zeros_like(hidden)
         else:
             gate_b = gate.reshape(-1, 1, 1) if gate.ndim else gate  # (B, 1, 1) or ()
-            source = x if self.enhance_input == "projected" else hidden
+            source = x if self.enhance_input == "projected" else observed
             enhancement = gamma * self.enhance(source * gate_b.to(source.dtype))  # gamma * E(X * g)
         if hidden_mask is not None:
             enhancement = enhancement * hidden_mask[..., None].to(enhancement.dtype)  # padding stays as it was

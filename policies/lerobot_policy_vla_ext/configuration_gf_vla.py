@@ -16,6 +16,7 @@ from lerobot_vla_ext.methods.gateflow import ACTION_POOLINGS, ENHANCE_INPUTS, GA
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 
 REFINEMENT_NOISE = ("same", "fresh")
+GATE_INPUT_NORMS = ("none", "input_norm", "rms")
 WARMUP_SCHEDULES = ("linear", "step")
 
 
@@ -43,6 +44,11 @@ class GFVLAConfig(VLAExtPI05Config):
     # in pi0.5 the expert reads every layer's prefix keys/values and never the VLM's final output, so the
     # last layer's input is the latest point that still reaches the expert.
     gate_layer: int = -1
+    # What P_obs reads of H: "none" = the raw residual stream (Algorithm 1 read literally), "input_norm" = H
+    # through the gated layer's own input RMSNorm (what that layer's attention reads), "rms" = H / rms(H). The
+    # paper's bound on W holds "for normalized representations"; the default follows the measurement in
+    # docs/results/gate_scale.md. The enhancement is always added to the raw stream.
+    gate_input_norm: str = "input_norm"
     transport_dim: int = 256  # width of the transport space of P_obs / P_act (not given by the paper)
     num_projections: int = 32  # K
     gamma: float = 0.4  # enhancement strength
@@ -87,6 +93,7 @@ class GFVLAConfig(VLAExtPI05Config):
             ("enhance_input", ENHANCE_INPUTS),
             ("refinement_noise", REFINEMENT_NOISE),
             ("refinement_warmup_schedule", WARMUP_SCHEDULES),
+            ("gate_input_norm", GATE_INPUT_NORMS),
         ]:
             check_choice(f"--policy.{name}", getattr(self, name), valid)
         if self.gate_across_ranks and self.gate_scope != "batch":

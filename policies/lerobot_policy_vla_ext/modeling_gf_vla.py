@@ -139,10 +139,22 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
     def _gate(self, hidden: Tensor, actions: Tensor, hidden_mask: Tensor, action_mask: Tensor | None,
               gamma: float, draws: dict) -> tuple[Tensor, dict]:  # fmt: skip
         """GateFlow in float32 on H of any dtype; H^ in H's dtype (bfloat16 models keep bfloat16 streams)."""
+        observed = self._gate_input(hidden).float()
         enhanced, telemetry = self.gateflow(
-            hidden.float(), actions.float(), hidden_mask, action_mask, gamma=gamma, **draws
+            hidden.float(), actions.float(), hidden_mask, action_mask, gamma=gamma, observed=observed, **draws
         )
+        telemetry["gateflow/hidden_norm"] = observed.detach().norm(dim=-1).mean()  # what W sees, in norm
         return enhanced.to(hidden.dtype), telemetry
+
+    def _gate_input(self, hidden: Tensor) -> Tensor:
+        """H as GateFlow observes it (`gate_input_norm`): raw, the gated layer's own input RMSNorm, or RMS-scaled."""
+        mode = self.config.gate_input_norm
+        if mode == "input_norm":
+            layer = self.paligemma_with_expert.paligemma.model.language_model.layers[self.config.resolved_gate_layer]
+            return layernorm_forward(layer.input_layernorm, hidden)[0]  # (normed, gate): the VLM's has no adaRMS
+        if mode == "rms":
+            return hidden * torch.rsqrt(hidden.float().square().mean(-1, keepdim=True) + 1e-6).to(hidden.dtype)
+        return hidden
 
     def _draws(self, batch: int, device) -> dict:
         """The random draws of one GateFlow call (only those its gate mode uses)."""
