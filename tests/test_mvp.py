@@ -356,3 +356,30 @@ def test_the_current_frame_is_unpooled_and_past_frames_are_pooled_to_the_grid():
     batch = training_batch(2)
     current, past_frames, *_ = policy._training_inputs(batch)
     assert current.shape[1] == grid[0] * grid[1] and past_frames.shape[1:3] == (2, 2)  # K = 2 steps of 2 tokens
+
+
+def test_the_attention_analysis_never_augments_its_inputs(tmp_path, monkeypatch):
+    """The saved preprocessor of an SO(3)-trained checkpoint records `training=True`; the analysis must still
+    see the unrotated history (it used to rotate the past actions of SO(3) checkpoints only)."""
+    from lerobot.policies.factory import make_policy as build
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_vla_ext.data.memory_cue import MemoryCueMakerConfig, make_memory_cue_dataset
+    from lerobot_vla_ext.tools import attention
+    from lerobot_vla_ext.transforms import SO3AugmentationStep
+
+    dataset = make_memory_cue_dataset(MemoryCueMakerConfig(root=tmp_path / "cue", episodes=3))
+    config = make_config(2, input_features={}, output_features={}, vision_backbones=("cnn_tiny",), so3_mode="z")
+    policy = build(config, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(tmp_path / "ckpt")
+    calls, real = [], SO3AugmentationStep.__call__
+
+    def recording(self, transition):
+        calls.append(self.is_active(transition))
+        return real(self, transition)
+
+    monkeypatch.setattr(SO3AugmentationStep, "__call__", recording)
+    attention.sample_batches(str(tmp_path / "ckpt"), str(dataset.root), "local/cue", num_samples=4)
+    assert calls and not any(calls)  # the step ran and never acted

@@ -5,6 +5,11 @@ the past frames, the past actions and the language, averaged over heads, over th
 default) or the last one, and over frames. Padded history gets no attention (it is masked), so frames are
 taken where the whole history exists (frame index >= sK).
 
+The inputs are evaluation inputs for every checkpoint alike: the saved preprocessor runs with its SO(3)
+augmentation switched off and without autograd (`evaluation_inputs`), so an SO(3)-trained checkpoint is
+analysed on the same unrotated history as one trained without it. Pass a dataset the checkpoints were not
+trained on (the paper: 20 evaluation examples), e.g. one made with another `--seed`.
+
     lerobot-vla-attention --policy.path=outputs/mvp_so3/.../pretrained_model \\
         --compare.path=outputs/mvp_noso3/.../pretrained_model --dataset.root=data/cue --num-samples 20
 """
@@ -74,9 +79,17 @@ def sample_batches(policy_path: str, dataset_root: str, repo_id: str, num_sample
     batches = []
     for start in range(0, len(chosen), batch_size):
         items = [dataset[i] for i in chosen[start : start + batch_size]]
-        raw = torch.utils.data.default_collate(items)
-        batches.append(preprocessor(dict(raw)))
+        batches.append(evaluation_inputs(preprocessor, torch.utils.data.default_collate(items)))
     return policy, batches
+
+
+def evaluation_inputs(preprocessor, raw: dict) -> dict:
+    """`raw` through the saved preprocessor as evaluation sees it: no SO(3) augmentation, no autograd."""
+    from lerobot_vla_ext.transforms import set_so3_training
+
+    set_so3_training(preprocessor, False)
+    with torch.no_grad():
+        return preprocessor(dict(raw))
 
 
 def main(argv: list[str] | None = None) -> int:
