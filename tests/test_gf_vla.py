@@ -4,7 +4,7 @@ import logging
 
 import pytest
 import torch
-from conftest import PI_CHUNK, make_pi_batch, make_pi_config
+from conftest import PI_ACTION, PI_CHUNK, make_pi_batch, make_pi_config
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 from lerobot_policy_vla_ext.configuration_gf_vla import GFVLAConfig
@@ -376,3 +376,24 @@ def test_the_random_gate_is_uniform_on_0_1_and_is_the_gate_applied(monkeypatch):
         outputs[value] = gf.forward(batch)
     assert outputs[0.25][1]["gateflow/gate_mean"] == 0.25 and outputs[0.75][1]["gateflow/gate_mean"] == 0.75
     assert outputs[0.25][0].item() != outputs[0.75][0].item()
+
+
+def test_the_literal_refinement_warmup_gates_with_the_models_own_prediction_after_the_warmup(monkeypatch):
+    """`refinement_warmup_mode=refinement`: full gamma, A* before `refinement_warmup_steps`, the model's own
+    a_0 (no gradient) after them."""
+    _, gf = make_pair(refinement_warmup_mode="refinement", refinement_warmup_steps=3)
+    targets = []
+    real_context = gf.model.gate_context
+
+    def context(actions, mask):
+        targets.append(actions)
+        return real_context(actions, mask)
+
+    monkeypatch.setattr(gf.model, "gate_context", context)
+    batch = make_pi_batch()
+    for steps in (0, 3):
+        gf.model.train_steps.fill_(steps)
+        assert loss_dict(gf, batch)["gateflow/gamma"] == 0.4  # no gamma ramp in this reading
+    torch.testing.assert_close(targets[0], gf.prepare_action(batch))  # A* during the warmup
+    assert not torch.allclose(targets[1], gf.prepare_action(batch)) and not targets[1].requires_grad
+    assert (targets[1][..., PI_ACTION:] == 0).all()  # a pseudo-target: padded action dims zeroed like A*'s

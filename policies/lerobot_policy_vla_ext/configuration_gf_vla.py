@@ -83,6 +83,12 @@ class GFVLAConfig(VLAExtPI05Config):
     # by lerobot-train after each optimizer step) in a saved buffer, so `--resume` continues the schedule.
     refinement_warmup_steps: int = 1_000
     refinement_warmup_schedule: str = "linear"
+    # Which reading of "refinement warmup" (Table 4): "gamma" (default: the ramp of gamma above; training gates
+    # with A* throughout, as Algorithm 1 does) or "refinement", the literal one: gamma is full from the start,
+    # the first `refinement_warmup_steps` steps gate with A* (Algorithm 1), and after them every training step
+    # gates with the model's own a_0 (sampled without gradient, as Algorithm 2's first refinement sees it), so
+    # training refines as inference does. The paper defines neither; "gamma" keeps Algorithm 1 exact.
+    refinement_warmup_mode: str = "gamma"
 
     def __post_init__(self):
         super().__post_init__()
@@ -94,6 +100,7 @@ class GFVLAConfig(VLAExtPI05Config):
             ("refinement_noise", REFINEMENT_NOISE),
             ("refinement_warmup_schedule", WARMUP_SCHEDULES),
             ("gate_input_norm", GATE_INPUT_NORMS),
+            ("refinement_warmup_mode", ("gamma", "refinement")),
         ]:
             check_choice(f"--policy.{name}", getattr(self, name), valid)
         if self.gate_across_ranks and self.gate_scope != "batch":

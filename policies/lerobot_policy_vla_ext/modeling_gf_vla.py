@@ -22,9 +22,9 @@ from contextlib import contextmanager
 
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.pi05.modeling_pi05 import ActionSelectKwargs, compute_layer_complete
+from lerobot.policies.pi05.modeling_pi05 import ActionSelectKwargs, PI05Pytorch, compute_layer_complete
 from lerobot.policies.pi_gemma import layernorm_forward
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor
 from transformers import DynamicCache
 
@@ -129,7 +129,7 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
     def gamma(self) -> float:
         """Enhancement strength, the one source of gamma: warmed up in training (config docs), the full
         `config.gamma` otherwise."""
-        if not self.training:
+        if not self.training or self.config.refinement_warmup_mode == "refinement":
             return self.config.gamma
         steps = int(self.train_steps)
         return warmup_gamma(
@@ -286,10 +286,20 @@ class GFVLAPolicy(VLAExtPI05Policy):
         norm and gamma."""
         pad = batch.get(f"{ACTION}_is_pad")  # (B, L) padded chunk steps leave the action side
         actions = self.prepare_action(batch)  # A*, padded to max_action_dim as PI05Policy.forward pads it
+        refining = self.config.refinement_warmup_mode == "refinement"
+        if refining and int(self.model.train_steps) >= self.config.refinement_warmup_steps:
+            actions = self._own_prediction(batch)  # the training-time refinement pass (config docs)
         with self.model.gate_context(actions, None if pad is None else ~pad.bool()) as telemetry:
             loss, loss_dict = super().forward(batch, reduction=reduction)
         loss_dict.update({name: float(value) for name, value in telemetry.items()})
         return loss, loss_dict
+
+    @torch.no_grad()
+    def _own_prediction(self, batch: dict[str, Tensor]) -> Tensor:
+        """a_0 of this batch (PI05's sampling, no enhancement) as a pseudo-target, (B, L, max_action_dim)."""
+        images, img_masks = self._preprocess_images(batch)
+        tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        return self.model._pseudo_target(PI05Pytorch.sample_actions(self.model, images, img_masks, tokens, masks))
 
     def update(self) -> None:
         """Called by lerobot-train after each optimizer step: advances the refinement warmup and the EMA."""
