@@ -397,3 +397,8 @@ def test_the_literal_refinement_warmup_gates_with_the_models_own_prediction_afte
     torch.testing.assert_close(targets[0], gf.prepare_action(batch))  # A* during the warmup
     assert not torch.allclose(targets[1], gf.prepare_action(batch)) and not targets[1].requires_grad
     assert (targets[1][..., PI_ACTION:] == 0).all()  # a pseudo-target: padded action dims zeroed like A*'s
+
+
+def loss_dict(policy, batch) -> dict:
+    policy.train()
+    return policy.forward(batch)[1]
