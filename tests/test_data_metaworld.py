@@ -3,6 +3,7 @@ import pytest
 from conftest import MW_EPISODES, MW_HEIGHT, MW_TASK, MW_WIDTH, make_metaworld_config
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data import make_metaworld_dataset
 from lerobot_vla_ext.data.cli import main as data_cli
 from lerobot_vla_ext.data.metaworld import MetaworldMakerConfig
@@ -72,12 +73,12 @@ def test_task_groups_resolve():
         ({"tasks": "push-v9"}, r"Unknown MetaWorld task or group 'push-v9'.*Valid groups: \['MT10'"),
         ({"tasks": " , "}, r"names no MetaWorld task"),
         ({"episodes_per_task": 0}, r"`episodes_per_task` must be >= 1. Got 0"),
-        ({"image_height": 4}, r"`observation_height` must be >= 8 pixels. Got 4"),
-        ({"camera_name": "front"}, r"`camera_name` must be one of \('corner', .*Got 'front'"),
+        ({"image_height": 4}, r"`--image-height \(pixels\)` must be an integer >= 8. Got 4"),
+        ({"camera_name": "front"}, r"`--camera-name` must be one of \['behindGripper', .*Got 'front'"),
     ],
 )
 def test_bad_options_are_rejected(tmp_path, overrides, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ConfigError, ValueError), match=match):
         make_metaworld_config(tmp_path / "ds", **overrides)
 
 

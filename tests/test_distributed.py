@@ -48,11 +48,12 @@ def test_gate_is_per_rank_by_default(tmp_path):
 
 
 def test_gate_across_ranks_needs_batch_scope():
+    from lerobot_vla_ext.checks import ConfigError
     from lerobot_vla_ext.methods.gateflow import GateFlow
 
     with pytest.raises(ValueError, match="gate_scope='sample'"):
         GateFlow(model_dim=8, action_dim=4, gate_scope="sample", gather_ranks=True)
-    with pytest.raises(ValueError, match="gate_across_ranks=True` needs `gate_scope='batch'"):
+    with pytest.raises(ConfigError, match="`--policy.gate_across_ranks=true` needs `--policy.gate_scope=batch`"):
         make_pi_config("gf_vla", gate_scope="sample", gate_across_ranks=True)
 
 

@@ -5,6 +5,7 @@ from conftest import MW_HEIGHT, MW_TASK, MW_WIDTH
 from lerobot.envs.factory import make_env, make_env_config
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.envs import METAWORLD_ENV_TYPE
 
@@ -74,14 +75,14 @@ def test_task_group_gives_one_vector_env_per_task():
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        ({"camera_name": "front"}, r"`camera_name` must be one of .*Got 'front'"),
-        ({"observation_width": 2}, r"`observation_width` must be >= 8 pixels. Got 2"),
-        ({"episode_length": 0}, r"`episode_length` must be in \[1, 500\]. Got 0"),
-        ({"obs_type": "state"}, r"`obs_type` must be 'pixels' or 'pixels_agent_pos'. Got 'state'"),
+        ({"camera_name": "front"}, r"`--env.camera_name` must be one of .*Got 'front'"),
+        ({"observation_width": 2}, r"`--env.observation_width \(pixels\)` must be an integer >= 8. Got 2"),
+        ({"episode_length": 0}, r"`--env.episode_length` must be an integer in \[1, 500\]. Got 0"),
+        ({"obs_type": "state"}, r"`--env.obs_type` must be one of \['pixels', 'pixels_agent_pos'\]. Got 'state'"),
     ],
 )
 def test_bad_config_is_rejected(overrides, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ConfigError, match=match):
         _config(**overrides)
 
 

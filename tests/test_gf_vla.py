@@ -14,6 +14,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from lerobot_vla_ext.backbones.pi_sizes import count_parameters
+from lerobot_vla_ext.checks import ConfigError
 
 GATEFLOW_KEYS = {
     "model.train_steps",
@@ -190,7 +191,8 @@ def test_gate_layer_selects_where_h_is_taken():
         values[layer] = loss(gf, batch)
     assert torch.equal(values[1], values[-1])  # -1 = the last of the 2 tiny layers
     assert not torch.equal(values[0], values[1])
-    with pytest.raises(ValueError, match=r"`gate_layer` must be in \[-2, 1\].*Got 2"):
+    message = r"`--policy.gate_layer \(for 'gemma_tiny', 2 layers\)` must be an integer in \[-2, 1\]. Got 2"
+    with pytest.raises(ConfigError, match=message):
         make_pi_config("gf_vla", gate_layer=2)
 
 
@@ -228,7 +230,9 @@ def test_pi05_checkpoint_loads_into_gf_vla_and_logs_the_new_keys(tmp_path, caplo
     with caplog.at_level(logging.INFO):
         gf = GFVLAPolicy.from_pretrained(tmp_path, config=make_pi_config("gf_vla"))
     message = next(r.getMessage() for r in caplog.records if "new to the checkpoint" in r.getMessage())
-    assert message.startswith("Initialized 10 tensors") and all(key in message for key in GATEFLOW_KEYS)
+    ema = [key for key in gf.state_dict() if key.startswith("model.ema.")]  # Table 4's EMA, new as well
+    assert message.startswith(f"Initialized {len(GATEFLOW_KEYS) + len(ema)} tensors")
+    assert all(key in message for key in [*GATEFLOW_KEYS, "model.ema.updates"])
     batch = make_pi_batch()
     assert torch.equal(chunk(gf, batch), chunk(base, batch))  # it acts exactly like the pi0.5 it came from
 
@@ -249,21 +253,21 @@ def test_checkpoints_that_do_not_match_raise(tmp_path):
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (dict(gate_mode="soft"), r"`gate_mode` must be one of \('transport', 'fixed', 'random', 'off'\). Got 'soft'"),
-        (dict(action_pooling="max"), r"`action_pooling` must be one of"),
-        (dict(refinement_noise="new"), r"`refinement_noise` must be one of \('same', 'fresh'\)"),
-        (dict(temperature=0.0), r"`temperature` must be > 0. Got 0.0"),
-        (dict(refinement_iterations=-1), r"must be >= 0"),
-        (dict(paligemma_variant="gemma_7b"), r"`paligemma_variant` must be one of .*Got 'gemma_7b'"),
+        (dict(gate_mode="soft"), r"`--policy.gate_mode` must be one of \['fixed', 'off', 'random', 'tr.*Got 'soft'"),
+        (dict(action_pooling="max"), r"`--policy.action_pooling` must be one of"),
+        (dict(refinement_noise="new"), r"`--policy.refinement_noise` must be one of \['fresh', 'same'\]"),
+        (dict(temperature=0.0), r"`--policy.temperature` must be a finite number > 0. Got 0.0"),
+        (dict(refinement_iterations=-1), r"`--policy.refinement_iterations` must be an integer >= 0"),
+        (dict(paligemma_variant="gemma_7b"), r"`--policy.paligemma_variant` must be one of .*Got 'gemma_7b'"),
         (dict(action_expert_size="gemma_small_expert"), r"must share depth"),
-        (dict(vision_variant="siglip_huge"), r"`vision_variant` must be one of"),
-        (dict(image_resolution=(32, 48)), r"`image_resolution` must be square"),
-        (dict(n_action_steps=PI_CHUNK + 1), r"`n_action_steps` \(6\) cannot be greater than `chunk_size` \(5\)"),
-        (dict(tokenizer_name="lerobot_vla_ext/words"), r"`tokenizer_name` must be one of \['lerobot_vla_ext/byte"),
+        (dict(vision_variant="siglip_huge"), r"`--policy.vision_variant` must be one of"),
+        (dict(image_resolution=(32, 48)), r"`--policy.image_resolution` must be square"),
+        (dict(n_action_steps=PI_CHUNK + 1), r"`--policy.n_action_steps` \(6\) cannot be greater than `--policy.ch"),
+        (dict(tokenizer_name="lerobot_vla_ext/words"), r"`--policy.tokenizer_name` must be one of \['lerobot_vla"),
     ],
 )
 def test_bad_config_values_name_the_field(overrides, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         make_pi_config("gf_vla", **overrides)
 
 
@@ -393,7 +397,7 @@ def test_the_literal_refinement_warmup_gates_with_the_models_own_prediction_afte
     batch = make_pi_batch()
     for steps in (0, 3):
         gf.model.train_steps.fill_(steps)
-        assert loss_dict(gf, batch)["gateflow/gamma"] == 0.4  # no gamma ramp in this reading
+        assert loss_dict(gf, batch)["gateflow/gamma"] == pytest.approx(0.4)  # no gamma ramp in this reading
     torch.testing.assert_close(targets[0], gf.prepare_action(batch))  # A* during the warmup
     assert not torch.allclose(targets[1], gf.prepare_action(batch)) and not targets[1].requires_grad
     assert (targets[1][..., PI_ACTION:] == 0).all()  # a pseudo-target: padded action dims zeroed like A*'s

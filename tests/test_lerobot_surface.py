@@ -130,6 +130,8 @@ def test_lerobots_own_post_init_runs_for_our_pi_configs(policy_type, monkeypatch
     from lerobot.policies.pi0.configuration_pi0 import PI0Config
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
+    from lerobot_vla_ext.checks import ConfigError
+
     config_cls = PreTrainedConfig.get_choice_class(policy_type)
     base = PI05Config if issubclass(config_cls, PI05Config) else PI0Config
     calls = []
@@ -143,7 +145,7 @@ def test_lerobots_own_post_init_runs_for_our_pi_configs(policy_type, monkeypatch
     tiny = dict(paligemma_size="gemma_tiny", action_expert_size="gemma_tiny_expert", vision_variant="siglip_tiny")
     config_cls(**tiny, **({"swol_target_layer": 1} if policy_type.startswith("swol") else {}))
     assert calls == [config_cls.__name__]
-    with pytest.raises(ValueError, match=r"`paligemma_variant` must be one of \['gemma_2b', 'gemma_300m'\]"):
+    with pytest.raises(ConfigError, match=r"`--policy.paligemma_variant` must be one of \['gemma_2b', 'gemma_3"):
         config_cls(paligemma_variant="gemma_tiny")  # our sizes have their own field; LeRobot's names stay valid
 
 

@@ -9,6 +9,7 @@ from lerobot_policy_vla_ext.configuration_mvp import MVPConfig
 from lerobot_policy_vla_ext.modeling_mvp import MVPPolicy
 from lerobot_policy_vla_ext.processor_mvp import make_mvp_pre_post_processors
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, history_indices, shorter_history
 
@@ -245,21 +246,21 @@ def test_save_load_round_trip_and_feedback_learning_step(tmp_path):
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (dict(history_length=-1), r"`history_length` must be >= 0. Got -1"),
-        (dict(history_stride=0), r"`history_stride` must be >= 1. Got 0"),
-        (dict(pool_size=(0, 2)), r"`pool_size` must be two positive ints"),
-        (dict(so3_mode="yaw"), r"`so3_mode` must be one of"),
-        (dict(action_layout="xyz_quat"), r"`action_layout` must be one of"),
-        (dict(cfg_scale=0.5), r"`cfg_scale` must be >= 1"),
-        (dict(vision_backbones=("resnet",)), r"`vision_backbones` 'resnet' is neither a hub name"),
+        (dict(history_length=-1), r"`--policy.history_length` must be an integer in \[0, 1024\]. Got -1"),
+        (dict(history_stride=0), r"`--policy.history_stride` must be an integer >= 1. Got 0"),
+        (dict(pool_size=(0, 2)), r"`--policy.pool_size` must be an integer >= 1. Got 0"),
+        (dict(so3_mode="yaw"), r"`--policy.so3_mode` must be one of"),
+        (dict(action_layout="xyz_quat"), r"`--policy.action_layout` must be one of"),
+        (dict(cfg_scale=0.5), r"`--policy.cfg_scale \(1 = no guidance\)` must be a finite number >= 1"),
+        (dict(vision_backbones=("resnet",)), r"`--policy.vision_backbones` 'resnet' is neither a hub name"),
         (
             dict(action_layout="xyz_rpy_gripper"),
-            r"`action_layout` 'xyz_rpy_gripper' is 7-D but the action feature is 4-D",
+            r"`--policy.action_layout` 'xyz_rpy_gripper' is 7-D but the action feature is 4-D",
         ),
     ],
 )
 def test_bad_config_values_name_the_field(overrides, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         make_policy(2, **overrides)
 
 

@@ -14,6 +14,7 @@ from lerobot.processor import LiberoProcessorStep, ProcessorStepRegistry, create
 from lerobot.processor.pipeline import TransitionKey
 from lerobot.utils.constants import OBS_IMAGE, OBS_STATE
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.envs import VlaExtLiberoEnvConfig, VlaExtMetaworldEnvConfig
 from lerobot_vla_ext.envs.wrappers import ActionFrameRotation, NonStationaryObservation
 from lerobot_vla_ext.methods import so3
@@ -186,18 +187,18 @@ def test_action_rotation_checks_the_layout():
 @pytest.mark.parametrize(
     "config, match",
     [
-        (lambda: PerturbationConfig(kind="square"), "`perturbation.kind` must be one of"),
-        (lambda: PerturbationConfig(modalities=["audio"]), "`perturbation.modalities` items must be in"),
-        (lambda: PerturbationConfig(time_unit="hour"), "`perturbation.time_unit` must be one of"),
-        (lambda: PerturbationConfig(std=-1.0), "`perturbation.std` must be >= 0"),
-        (lambda: ActionRotationConfig(mode="yaw"), "`action_rotation.mode` must be one of"),
-        (lambda: ActionRotationConfig(max_angle_deg=270), r"`action_rotation.max_angle_deg` must be in \[0, 180\]"),
+        (lambda: PerturbationConfig(kind="square"), "`--env.perturbation.kind` must be one of"),
+        (lambda: PerturbationConfig(modalities=["audio"]), "`--env.perturbation.modalities items` must be one of"),
+        (lambda: PerturbationConfig(time_unit="hour"), "`--env.perturbation.time_unit` must be one of"),
+        (lambda: PerturbationConfig(std=-1.0), "`--env.perturbation.std` must be a finite number >= 0"),
+        (lambda: ActionRotationConfig(mode="yaw"), "`--env.action_rotation.mode` must be one of"),
+        (lambda: ActionRotationConfig(max_angle_deg=270), r"`--env.action_rotation.max_angle_deg` .* \[0, 180\]"),
         (lambda: NonStationaryObservation(FakeEnv(), PerturbationConfig(time_unit="second")), "needs the env's"),
         (lambda: NonStationaryPerturbationStep(time_unit="second"), "needs `fps`"),
     ],
 )
 def test_bad_options_are_rejected(config, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ConfigError, ValueError), match=match):
         config()
 
 
@@ -269,7 +270,7 @@ def test_flags_parse_for_both_env_types():
     while exception is not None:
         causes.append(str(exception))
         exception = exception.__cause__ or exception.__context__
-    assert any("`perturbation.kind` must be one of" in message for message in causes), causes
+    assert any("`--env.perturbation.kind` must be one of" in message for message in causes), causes
 
 
 def test_metaworld_vector_env_is_perturbed_per_sub_env():

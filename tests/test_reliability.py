@@ -281,6 +281,10 @@ def test_fingerprints_follow_content_not_paths(tmp_path):
 CLI_ERRORS = [
     (
         ["lerobot-vla-probe", "--policy.path=/nonexistent/ckpt", "--dataset.root=/nonexistent/data"],
+        "`--policy.path` /nonexistent/ckpt holds no config.json",
+    ),
+    (
+        ["lerobot-vla-probe", "--policy.path=owner/model", "--dataset.root=/nonexistent/data"],
         "`--dataset.root` /nonexistent/data is not a folder",
     ),
     (
@@ -311,3 +315,27 @@ def test_cli_errors_are_one_line_without_a_traceback(command, message, tmp_path,
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr and message.format(**paths) in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+def test_libero_check_is_not_ready_when_its_config_points_at_another_installation(tmp_path, monkeypatch):
+    """A LIBERO config written by another environment (its own hf-libero and assets) is not this one's."""
+    import yaml
+
+    from lerobot_vla_ext.tools import libero_setup
+
+    if libero_setup.hf_libero_package() is None or libero_setup.installed_assets() is None:
+        if os.environ.get("VLA_EXT_REQUIRE_LIBERO"):  # scripts/test.sh installs the extra: it must run there
+            pytest.fail("the `libero` extra is not installed")
+        pytest.skip("needs the `libero` extra")
+    package, assets = libero_setup.hf_libero_package(), libero_setup.installed_assets()
+    config = tmp_path / "config.yaml"
+    monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path))
+    ours = libero_setup.wanted_config(package, assets)
+    config.write_text(yaml.safe_dump(ours))
+    assert not [p for p in libero_setup.check() if "another installation" in p]
+    other = tmp_path / "other_env" / "libero"
+    for sub in ("bddl_files", "init_files"):
+        (other / sub).mkdir(parents=True)
+    config.write_text(yaml.safe_dump(libero_setup.wanted_config(other, tmp_path / "other_assets")))
+    problems = libero_setup.check()
+    assert any("points at another installation" in p and str(other) in p for p in problems), problems

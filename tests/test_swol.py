@@ -13,6 +13,7 @@ from safetensors.torch import load_file
 
 from lerobot_vla_ext.backbones.tokenizers import make_byte_tokenizer
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.methods.swol import FUTURE, Predictor, capture_stream, resolve_layers, swol_loss
 from lerobot_vla_ext.transforms.swol import SWOLFuturePromptStep, SWOLSplitFutureStep
 
@@ -216,16 +217,16 @@ def test_split_step_and_future_prompt():
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (dict(swol_mode="jepa"), r"`swol_mode` must be one of \('swol', 'dwm', 'dwmd'\). Got 'jepa'"),
-        (dict(swol_target_layer=9), r"`swol_target_layer` must be in \[-3, 2\] .*Got 9"),
-        (dict(swol_predictor="rnn"), r"`swol_predictor` must be one of"),
-        (dict(swol_weight=-1.0), r"`swol_weight` must be >= 0"),
-        (dict(swol_future_offset=0), r"`swol_future_offset` must be >= 1"),
-        (dict(swol_tokens="text"), r"`swol_tokens` must be one of"),
+        (dict(swol_mode="jepa"), r"`--policy.swol_mode` must be one of \['dwm', 'dwmd', 'swol'\]. Got 'jepa'"),
+        (dict(swol_target_layer=9), r"`--policy.swol_target_layer .*` must be an integer in \[-3, 2\]. Got 9"),
+        (dict(swol_predictor="rnn"), r"`--policy.swol_predictor` must be one of"),
+        (dict(swol_weight=-1.0), r"`--policy.swol_weight` must be a finite number >= 0"),
+        (dict(swol_future_offset=0), r"`--policy.swol_future_offset \(or null\)` must be an integer >= 1"),
+        (dict(swol_tokens="text"), r"`--policy.swol_tokens` must be one of"),
     ],
 )
 def test_bad_swol_values_name_the_field(overrides, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         make_pi_config("swol_pi0", **overrides)
 
 

@@ -16,6 +16,7 @@ from lerobot_vla_ext.backbones.tokenizers import (
     make_byte_tokenizer,
     make_tokenizer_step,
 )
+from lerobot_vla_ext.checks import ConfigError
 
 
 def test_lerobot_sizes_give_lerobot_configs_field_by_field():
@@ -42,7 +43,7 @@ def test_tiny_vision_tower_sizes():
 
 def test_check_architecture_names_the_mismatch():
     check_architecture("gemma_small", "gemma_small_expert", "siglip_small")
-    with pytest.raises(ValueError, match=r"must share depth .*: 2 != 4"):
+    with pytest.raises(ConfigError, match=r"must share depth .*: 2 != 4"):
         check_architecture("gemma_tiny", "gemma_small_expert", "siglip_tiny")
 
 
@@ -64,7 +65,7 @@ def test_offline_tokenizer_step_saves_its_name_and_rebuilds(tmp_path):
     loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="tok.json")
     (rebuilt,) = loaded.steps
     assert isinstance(rebuilt, OfflineTokenizerProcessorStep) and rebuilt.max_length == 16
-    with pytest.raises(ValueError, match=r"`tokenizer_name` must be one of"):
+    with pytest.raises(ConfigError, match=r"`tokenizer_name` must be one of"):
         OfflineTokenizerProcessorStep(tokenizer_name="lerobot_vla_ext/words")
 
 
