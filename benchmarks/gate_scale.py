@@ -61,13 +61,13 @@ def real_size_rows(layers: list[int]) -> tuple[dict, float]:
     from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPytorch
 
     started = time.perf_counter()
-    cameras, batch, text = 2, 2, 48
+    cameras, batch, text = 2, 1, 48
     features = {
         "input_features": {f"observation.images.cam{i}": _visual(224) for i in range(cameras)}
         | {"observation.state": _state(8)},
         "output_features": {"action": _action(7)},
     }
-    config = make_policy_config("gf_vla", device="cpu", dtype="float32", **features)
+    config = make_policy_config("gf_vla", device="cpu", dtype="bfloat16", **features)  # fp32 needs > 20 GB here
     torch.manual_seed(0)
     model = GFVLAPytorch(config).eval()
     images = [torch.rand(batch, 3, 224, 224) * 2 - 1 for _ in range(cameras)]  # SigLIP's [-1, 1]
@@ -94,7 +94,13 @@ def checkpoint_rows(path: str, dataset_root: str, layers: list[int]) -> dict:
     config = PreTrainedConfig.from_pretrained(path)
     policy = get_policy_class(config.type).from_pretrained(path, config=config)
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=path)
-    dataset = LeRobotDataset("local/gate_scale", root=dataset_root)
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("local/gate_scale", root=dataset_root)
+    dataset = LeRobotDataset(
+        "local/gate_scale", root=dataset_root, delta_timestamps=resolve_delta_timestamps(config, meta)
+    )
     raw = torch.utils.data.default_collate([dataset[i] for i in range(0, len(dataset), max(1, len(dataset) // 16))])
     batch = preprocessor(dict(raw))
     images, img_masks = policy._preprocess_images(batch)
@@ -156,7 +162,8 @@ def main() -> None:
                  and k != "output") + "`", ""]  # fmt: skip
     if not args.skip_real_size:
         results, seconds = real_size_rows(layers)
-        lines += table(f"pi0.5 at LeRobot's sizes, random weights, 2 x 224 px cameras + 48 tokens ({seconds:.0f} s)",
+        lines += table(f"pi0.5 at LeRobot's sizes (bfloat16), random weights, 2 x 224 px cameras + 48 tokens, batch 1 "
+                       f"({seconds:.0f} s)",
                        results)  # fmt: skip
     if args.checkpoint:
         lines += table(

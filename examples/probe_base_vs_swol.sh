@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Probe curves of a tiny pi0 and its SWOL version trained on the same made MetaWorld data (issue 8's demo).
 #   examples/probe_base_vs_swol.sh [output_dir] [steps]
-# Makes 4 tasks x 8 expert episodes at 32x32, trains vla_ext_pi0 and swol_pi0 (tiny sizes, same seed and
-# steps), then runs lerobot-vla-probe on both checkpoints with the frames of the same dataset.
+# Makes 4 tasks x 8 expert episodes at 32x32 with 4 paraphrased instructions per task, trains vla_ext_pi0 and
+# swol_pi0 (tiny sizes, same seed and steps), then runs lerobot-vla-probe on both checkpoints with the frames of
+# the same dataset: the semantic probe is tested on the held-out paraphrase of each task (the paper's protocol).
 set -euo pipefail
 OUT=${1:-outputs/probe_demo}
 STEPS=${2:-2000}
@@ -13,7 +14,7 @@ TINY=(--policy.paligemma_size=gemma_tiny --policy.action_expert_size=gemma_tiny_
       --policy.chunk_size=10 --policy.n_action_steps=10 --policy.device=cpu --policy.push_to_hub=false
       --policy.optimizer_lr=3e-4 --policy.scheduler_warmup_steps=100 --policy.scheduler_decay_steps="$STEPS")
 [ -d "$OUT/data" ] || lerobot-vla-data metaworld --root "$OUT/data" --tasks reach-v3,push-v3,button-press-v3,drawer-open-v3 \
-    --episodes-per-task 8 --image-height 32 --image-width 32
+    --episodes-per-task 8 --image-height 32 --image-width 32 --instructions-per-task 4
 # A finished run is reused only when it reached this STEPS; a run of another length is an error, not a reuse.
 trained_steps() {  # the step of a run's last checkpoint, 0 when it has none
   local state="$1/checkpoints/last/training_state/training_step.json"

@@ -7,6 +7,7 @@ folder): `OSError`.
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from collections.abc import Callable
@@ -15,6 +16,17 @@ from pathlib import Path
 from lerobot_vla_ext.checks import ConfigError
 
 EXPECTED = (ConfigError, ValueError, RuntimeError, OSError)  # FileExistsError, PermissionError, ... are OSErrors
+
+
+def checkpoint_comparison_parser(prog: str, doc: str, repo_id: str) -> argparse.ArgumentParser:
+    """The flags of our analyses of one or two checkpoints on a dataset (`--policy.path`, `--compare.path`,
+    `--dataset.root`, `--dataset.repo_id`), spelled as LeRobot's CLIs spell them."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy.path", dest="policy_path", required=True, help="a checkpoint folder or repo id")
+    parser.add_argument("--compare.path", dest="compare_path", default=None, help="a second checkpoint to compare")
+    parser.add_argument("--dataset.root", dest="dataset_root", required=True, help="a local LeRobot dataset")
+    parser.add_argument("--dataset.repo_id", dest="repo_id", default=repo_id)
+    return parser
 
 
 def run_cli(prog: str, body: Callable[[], int]) -> int:

@@ -95,3 +95,15 @@ def test_cli_help_documents_every_option(capsys):
 def test_images_are_not_blank(metaworld_dataset):
     image = metaworld_dataset[0]["observation.image"].numpy()
     assert image.std() > 0.05 and np.isfinite(image).all()
+
+
+def test_paraphrased_instructions_cycle_per_task_and_are_recorded(tmp_path):
+    from lerobot_vla_ext.data.instructions import PARAPHRASES
+
+    dataset = make_metaworld_dataset(make_metaworld_config(tmp_path / "ds", instructions_per_task=2))
+    record = read_maker_record(dataset.root)
+    assert [e["instruction"] for e in record["episodes"]] == [0, 1][: len(record["episodes"])]
+    loaded = LeRobotDataset("local/metaworld", root=dataset.root)
+    assert set(loaded.meta.tasks.index) == set(PARAPHRASES[MW_TASK][:2])
+    with pytest.raises(ValueError, match="`--instructions-per-task` 9: task 'reach-v3' has 4 paraphrases"):
+        make_metaworld_config(tmp_path / "x", instructions_per_task=9)

@@ -272,11 +272,15 @@ def test_bad_config_values_name_the_field(overrides, message):
 
 
 def test_pinned_loss():
-    """Regression pin: a refactor that changes GF-VLA's computation changes this number."""
-    _, gf = make_pair()
-    activate_enhancement(gf)
-    value = loss(gf, make_pi_batch()).item()
-    assert value == pytest.approx(2.140991, rel=1e-5), value
+    """Regression pin: a refactor that changes GF-VLA's computation changes this number. (2.140991 until
+    `gate_input_norm` became a field: that value is still the raw-H reading's, `none`.)"""
+    values = {}
+    for norm in ("none", "input_norm"):
+        _, gf = make_pair(gate_input_norm=norm)
+        activate_enhancement(gf)
+        values[norm] = loss(gf, make_pi_batch()).item()
+    assert values["none"] == pytest.approx(2.140991, rel=1e-5), values
+    assert values["input_norm"] == pytest.approx(2.148657, rel=1e-5), values
 
 
 def test_gradient_checkpointing_gives_the_same_gradients():

@@ -129,7 +129,7 @@ def probe_setup(tmp_path_factory):
 def test_cli_end_to_end_with_overlay_and_cache(probe_setup, tmp_path):
     dataset, base, swol = probe_setup
     args = [f"--policy.path={base}", f"--compare.path={swol}", f"--dataset.root={dataset.root}", "--layers=all",
-            f"--output-dir={tmp_path}", "--semantic-epochs=2", "--dynamics-epochs=2"]  # fmt: skip
+            f"--output-dir={tmp_path}", "--semantic-epochs=2", "--dynamics-epochs=2", "--split=episode"]  # fmt: skip
     assert probe_main(args) == 0
     with open(tmp_path / "probes.csv") as handle:
         rows = list(csv.DictReader(handle))
@@ -149,6 +149,31 @@ def test_cli_end_to_end_with_overlay_and_cache(probe_setup, tmp_path):
 def test_console_script(probe_setup, tmp_path):
     dataset, base, _ = probe_setup
     output = run_cli([str(BIN / "lerobot-vla-probe"), f"--policy.path={base}", f"--dataset.root={dataset.root}",
-                      "--layers=0,2", f"--output-dir={tmp_path}", "--semantic-epochs=1", "--dynamics-epochs=1"],
+                      "--layers=0,2", f"--output-dir={tmp_path}", "--semantic-epochs=1", "--dynamics-epochs=1",
+                      "--split=episode"],
                      cwd=tmp_path)  # fmt: skip
     assert "# Layer-wise probes" in output and (tmp_path / "probes.png").exists()
+
+
+def test_the_instruction_split_never_shows_an_instruction_on_both_sides():
+    """The paper's protocol: test on paraphrases the probe never trained on; labels are tasks, not texts."""
+    from lerobot_vla_ext.tools.probes import instruction_split
+
+    episodes = [{"episode_index": i, "task": task, "instruction": i % 4}
+                for i, task in enumerate(["push-v3", "reach-v3"] * 8)]  # fmt: skip
+    frames = torch.tensor([e["episode_index"] for e in episodes for _ in range(3)])
+    test, labels = instruction_split(frames, episodes)
+    by_frame = [episodes[int(i)] for i in frames]
+    seen = {(e["task"], e["instruction"]) for e, t in zip(by_frame, test, strict=True) if not t}
+    held = {(e["task"], e["instruction"]) for e, t in zip(by_frame, test, strict=True) if t}
+    assert held and seen and not seen & held  # no instruction of a task on both sides
+    assert {task for task, _ in held} == {"push-v3", "reach-v3"}  # every task is tested
+    assert labels.tolist() == [["push-v3", "reach-v3"].index(e["task"]) for e in by_frame]
+    with pytest.raises(ValueError, match="--instructions-per-task"):
+        instruction_split(frames, [{k: v for k, v in e.items() if k != "instruction"} for e in episodes])
+
+
+def test_the_cli_defaults_to_the_instruction_split(probe_setup, tmp_path):
+    dataset, base, _ = probe_setup  # one instruction per task: the default split refuses it, naming the fix
+    args = [f"--policy.path={base}", f"--dataset.root={dataset.root}", f"--output-dir={tmp_path}"]
+    assert probe_main(args) == 2

@@ -294,13 +294,11 @@ def make_libero_dataset(cfg: LiberoMakerConfig):
                 attempts = collect_task_episodes(
                     dataset, record, attempt, cfg.episodes_per_task,
                     cfg.episodes_per_task * cfg.max_attempts_per_episode, cfg.keep_failures, progress,
+                    expert=f"The LIBERO expert on {cfg.suite} task {task_id} ({env.task_description!r})",
                 )  # fmt: skip
-            except RuntimeError as error:
+            except RuntimeError:
                 env.close()
-                raise RuntimeError(
-                    f"The LIBERO expert on {cfg.suite} task {task_id} ({env.task_description!r}) {error}. Raise "
-                    "--max-attempts-per-episode, or pass --keep-failures."
-                ) from None
+                raise
             summary = task_summary(record, "task_id", task_id, env.task_description, started)
             record["tasks"][str(task_id)] = summary
             logging.info("%s task %d: expert success %d/%d", cfg.suite, task_id, summary["successes"], attempts)

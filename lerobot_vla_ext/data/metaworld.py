@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_vla_ext.data.instructions import instruction
 from lerobot_vla_ext.data.writer import (
     collect_task_episodes,
     image_feature,
@@ -64,6 +65,11 @@ class MetaworldMakerConfig:
         default=3, metadata={"help": "Give up on a task after episodes_per_task x this many attempts."}
     )
     fps: int = field(default=80, metadata={"help": "Frames per second recorded (MetaWorld's control rate is 80)."})
+    instructions_per_task: int = field(
+        default=1,
+        metadata={"help": "Paraphrased instructions per task (data/instructions.py); episode k uses paraphrase k mod "
+                  "n. 1: LeRobot's description, what lerobot-eval shows."},
+    )  # fmt: skip
     overwrite: bool = field(default=False, metadata={"help": "Replace an existing dataset at --root."})
 
     def __post_init__(self) -> None:
@@ -72,9 +78,12 @@ class MetaworldMakerConfig:
         validate_render_options(
             self.camera_name, self.image_height, self.image_width, ("--camera-name", "--image-height", "--image-width")
         )
-        for name in ("episodes_per_task", "max_episode_steps", "max_attempts_per_episode", "fps"):
+        counts = ("episodes_per_task", "max_episode_steps", "max_attempts_per_episode", "fps", "instructions_per_task")
+        for name in counts:
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
+        for task in self.task_names:  # every task needs that many paraphrases (refused before any rollout)
+            instruction(task, 0, self.instructions_per_task)
 
 
 def _features(cfg: MetaworldMakerConfig) -> dict:
@@ -115,20 +124,20 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
 
             def attempt(_: int, env=env, expert=expert, task=task) -> tuple[dict, bool]:
                 seed = int(rng.integers(0, 2**31 - 1))
-                success, length = _rollout(env, expert, seed, cfg.max_episode_steps, dataset)
-                return {"task": task, "seed": seed, "success": success, "length": length}, success
+                kept = sum(e["task"] == task for e in record["episodes"])
+                text, index = instruction(task, kept, cfg.instructions_per_task)
+                success, length = _rollout(env, expert, seed, cfg.max_episode_steps, dataset, text)
+                entry = {"task": task, "seed": seed, "success": success, "length": length}
+                return entry | ({"instruction": index} if cfg.instructions_per_task > 1 else {}), success
 
             started = time.perf_counter()
             try:
                 attempts = collect_task_episodes(
                     dataset, record, attempt, cfg.episodes_per_task,
                     cfg.episodes_per_task * cfg.max_attempts_per_episode, cfg.keep_failures, progress,
+                    expert=f"The {task} expert",
+                    advice="Raise --max-attempts-per-episode or --max-episode-steps, or pass --keep-failures.",
                 )  # fmt: skip
-            except RuntimeError as error:
-                raise RuntimeError(
-                    f"The {task} expert {error}. Raise --max-attempts-per-episode or --max-episode-steps, or pass "
-                    "--keep-failures."
-                ) from None
             finally:
                 env.close()
             record["tasks"][task] = summary = task_summary(record, "task", task, env.task_description, started)
@@ -137,8 +146,9 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
     return LeRobotDataset(cfg.repo_id, root=cfg.root)
 
 
-def _rollout(env, expert, seed: int, max_steps: int, dataset) -> tuple[bool, int]:
-    """Run the expert for one episode, adding every frame to `dataset`'s episode buffer."""
+def _rollout(env, expert, seed: int, max_steps: int, dataset, text: str | None = None) -> tuple[bool, int]:
+    """Run the expert for one episode, adding every frame to `dataset`'s episode buffer, labelled `text`
+    (default: the env's task description)."""
     observation, _ = env.reset(seed=seed)
     for step in range(max_steps):
         action = np.clip(expert.get_action(env.raw_state()), -1.0, 1.0).astype(np.float32)
@@ -147,7 +157,7 @@ def _rollout(env, expert, seed: int, max_steps: int, dataset) -> tuple[bool, int
                 "observation.image": observation["pixels"],
                 "observation.state": observation["agent_pos"].astype(np.float32),
                 "action": action,
-                "task": env.task_description,
+                "task": text or env.task_description,
             }
         )
         observation, _, terminated, truncated, info = env.step(action)

@@ -157,17 +157,22 @@ def collect_task_episodes(
     max_attempts: int,
     keep_failures: bool,
     progress=None,
+    expert: str = "The expert",
+    advice: str = "Raise --max-attempts-per-episode, or pass --keep-failures.",
 ) -> int:
     """The expert loop of one task: attempt until `wanted` episodes are kept; returns the number of attempts.
 
     `attempt(n)` rolls out attempt n (0, 1, ...) into the dataset's episode buffer and returns its record entry
     and whether it succeeded; successes (and failures when `keep_failures`) are saved by `finish_attempt`.
-    Raises RuntimeError once `max_attempts` attempts kept fewer than `wanted` (the caller names the task).
+    Raises RuntimeError, naming `expert` and giving `advice`, once `max_attempts` attempts kept fewer than
+    `wanted`.
     """
     kept, attempts = 0, 0
     while kept < wanted:
         if attempts >= max_attempts:
-            raise RuntimeError(f"succeeded in {kept} of {attempts} attempts; {wanted} episodes were asked")
+            raise RuntimeError(
+                f"{expert} succeeded in {kept} of {attempts} attempts; {wanted} episodes were asked. {advice}"
+            )
         entry, success = attempt(attempts)
         attempts += 1
         if finish_attempt(dataset, record, entry, keep=success or keep_failures):

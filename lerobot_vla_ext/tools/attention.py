@@ -16,14 +16,13 @@ trained on (the paper: 20 evaluation examples), e.g. one made with another `--se
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
-from lerobot_vla_ext.cli import checkpoint_path, local_dataset_root, run_cli
+from lerobot_vla_ext.cli import checkpoint_comparison_parser, checkpoint_path, local_dataset_root, run_cli
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 
@@ -97,13 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="lerobot-vla-attention", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--compare.path", dest="compare_path", default=None)
-    parser.add_argument("--dataset.root", dest="dataset_root", required=True)
-    parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/attention")
+    parser = checkpoint_comparison_parser("lerobot-vla-attention", __doc__, "local/attention")
     parser.add_argument("--num-samples", type=int, default=20)
     parser.add_argument("--layers", choices=("all", "last"), default="all")
     parser.add_argument("--output", type=Path, default=None, help="write the shares as JSON here")

@@ -11,7 +11,6 @@ checkpoint, dataset and layers match, unless --recompute), `probes.csv`, `probes
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 from pathlib import Path
@@ -21,12 +20,13 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from lerobot_vla_ext.cli import checkpoint_path, local_dataset_root, run_cli
+from lerobot_vla_ext.cli import checkpoint_comparison_parser, checkpoint_path, local_dataset_root, run_cli
 from lerobot_vla_ext.io import atomic_path, fingerprint
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
     dynamics_probe,
     episode_split,
+    instruction_split,
     next_frame_pairs,
     prefix_layer_features,
     semantic_probe,
@@ -98,16 +98,22 @@ def cached_features(args, policy_path: str, name: str, dataset) -> dict[str, tor
     return features
 
 
-def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig) -> list[dict]:
-    test = episode_split(features["episode_index"], features["task_index"], config.test_fraction, config.seed)
-    if not test.any():
-        raise ValueError("No task has two or more episodes: the episode split leaves nothing to test on.")
+def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig, episodes: list[dict] | None = None) -> list[dict]:
+    """Both probes at every cached layer. With a maker record's `episodes`, the instruction split (test on
+    held-out paraphrases, labels = tasks); without, the episode split (labels = the dataset's task index)."""
+    if episodes is not None:
+        test, labels = instruction_split(features["episode_index"], episodes)
+    else:
+        test = episode_split(features["episode_index"], features["task_index"], config.test_fraction, config.seed)
+        labels = features["task_index"]
+        if not test.any():
+            raise ValueError("No task has two or more episodes: the episode split leaves nothing to test on.")
     pairs = next_frame_pairs(features["episode_index"], features["frame_index"])
     layers = sorted(int(k.removeprefix("layer_")) for k in features if k.startswith("layer_"))
     rows = []
     for layer in tqdm(layers, desc="probes"):
         x, mask = features[f"layer_{layer}"], features["mask"]
-        row = {"layer": layer, **semantic_probe(x, mask, features["task_index"], test, config)}
+        row = {"layer": layer, **semantic_probe(x, mask, labels, test, config)}
         rows.append(row | dynamics_probe(x, mask, features["action"], pairs, test, config))
     return rows
 
@@ -154,14 +160,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="lerobot-vla-probe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--policy.path", dest="policy_path", required=True)
-    parser.add_argument("--compare.path", dest="compare_path", default=None, help="a second checkpoint to overlay")
-    parser.add_argument("--dataset.root", dest="dataset_root", required=True)
-    parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/probe")
+    parser = checkpoint_comparison_parser("lerobot-vla-probe", __doc__, "local/probe")
     parser.add_argument("--layers", default="all", help="'all' or e.g. '0,9,18'")
+    parser.add_argument(
+        "--split", choices=("instruction", "episode"), default="instruction",
+        help="instruction: test on held-out paraphrased instructions (the paper's protocol; needs a dataset made "
+        "with --instructions-per-task > 1); episode: held-out episodes, instructions shared (default: %(default)s)",
+    )  # fmt: skip
     parser.add_argument("--output-dir", type=Path, default=Path("outputs/probes"))
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--batch-size", type=int, default=32)
@@ -185,12 +190,19 @@ def _main(argv: list[str] | None) -> int:
     dataset = LeRobotDataset(args.repo_id, root=local_dataset_root(args.dataset_root))
     config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed)
     checkpoints = {"policy": args.policy_path} | ({"compare": args.compare_path} if args.compare_path else {})
+    episodes = None
+    if args.split == "instruction":
+        from lerobot_vla_ext.data.writer import read_maker_record
+
+        episodes = read_maker_record(args.dataset_root)["episodes"]
     results = {}
     for role, path in checkpoints.items():
         name = f"{role}_{json.loads((Path(path) / 'config.json').read_text())['type']}"
-        results[name] = probe_all(cached_features(args, path, name, dataset), config)
+        results[name] = probe_all(cached_features(args, path, name, dataset), config, episodes)
+    split = ("held-out paraphrased instructions (1 of each task's)" if episodes is not None
+             else f"episode, {config.test_fraction:.0%} test")  # fmt: skip
     header = (f"Dataset {args.dataset_root} ({len(dataset)} frames, {dataset.meta.total_episodes} episodes, "
-              f"{dataset.meta.total_tasks} tasks); split by episode, {config.test_fraction:.0%} test; "
+              f"{dataset.meta.total_tasks} instructions); split by {split}; "
               f"epochs {config.semantic_epochs} / {config.dynamics_epochs}.")  # fmt: skip
     write_report(results, args.output_dir, header)
     print((args.output_dir / "probes.md").read_text())

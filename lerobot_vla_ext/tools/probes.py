@@ -10,8 +10,13 @@ How well do a VLA's perception-token features generalize at each layer?
 
 Features come from `extract_features` (every layer's prefix stream of a pi0 / pi0.5 / GF-VLA / SWOL
 checkpoint on a LeRobotDataset's frames, layer convention of `lerobot_vla_ext.backbones.vlm_layers`) and are cached as
-safetensors so probes re-run without the model. The train / test split is by episode, stratified by task:
-no episode is in both parts, and every task is in both when it has two episodes or more.
+safetensors so probes re-run without the model. Splits:
+
+- "instruction" (the default, the paper's protocol): the semantic label is the task, the probe trains on
+  episodes labelled with some of each task's paraphrased instructions and is tested on episodes of held-out
+  paraphrases (`lerobot-vla-data metaworld --instructions-per-task n`), so no instruction text is seen on both
+  sides and the language tokens alone cannot give the label away;
+- "episode": by episode, stratified by task (one instruction per task: the label is in the instruction).
 """
 
 from __future__ import annotations
@@ -84,6 +89,27 @@ def episode_split(episode_index: Tensor, task_index: Tensor, test_fraction: floa
         count = min(len(of_task) - 1, max(1, round(test_fraction * len(of_task))))
         test_episodes += rng.choice(of_task, size=count, replace=False).tolist()
     return torch.from_numpy(np.isin(episodes, test_episodes))
+
+
+def instruction_split(
+    episode_index: Tensor, episodes: list[dict], held_out: int = 1
+) -> tuple[Tensor, Tensor]:
+    """(test mask (N,), task labels (N,)) of frames, from a maker record's episodes ({"episode_index", "task",
+    "instruction"}): test = episodes whose instruction is among each task's last `held_out` paraphrases."""
+    by_episode = {e["episode_index"]: e for e in episodes}
+    if any("instruction" not in e for e in episodes):
+        raise ValueError(
+            "The instruction split needs paraphrased instructions: make the dataset with "
+            "`lerobot-vla-data metaworld --instructions-per-task 4` (or probe with --split episode)."
+        )
+    tasks = sorted({e["task"] for e in episodes})
+    counts = {task: 1 + max(e["instruction"] for e in episodes if e["task"] == task) for task in tasks}
+    if min(counts.values()) <= held_out:
+        raise ValueError(f"Every task needs more than {held_out} instructions to hold some out; got {counts}.")
+    frames = [by_episode[int(i)] for i in episode_index]
+    test = torch.tensor([e["instruction"] >= counts[e["task"]] - held_out for e in frames])
+    labels = torch.tensor([tasks.index(e["task"]) for e in frames])
+    return test, labels
 
 
 def next_frame_pairs(episode_index: Tensor, frame_index: Tensor) -> tuple[Tensor, Tensor]:
