@@ -72,7 +72,7 @@ def test_task_groups_resolve():
     [
         ({"tasks": "push-v9"}, r"Unknown MetaWorld task or group 'push-v9'.*Valid groups: \['MT10'"),
         ({"tasks": " , "}, r"names no MetaWorld task"),
-        ({"episodes_per_task": 0}, r"`episodes_per_task` must be >= 1. Got 0"),
+        ({"episodes_per_task": 0}, r"`--episodes-per-task` must be an integer >= 1. Got 0"),
         ({"image_height": 4}, r"`--image-height \(pixels\)` must be an integer >= 8. Got 4"),
         ({"camera_name": "front"}, r"`--camera-name` must be one of \['behindGripper', .*Got 'front'"),
     ],

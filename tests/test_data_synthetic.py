@@ -7,6 +7,7 @@ from conftest import make_synthetic_config
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from scipy.spatial.transform import Rotation
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data import ACTION_FEATURE_NAMES, make_synthetic_dataset
 from lerobot_vla_ext.data import synthetic as synthetic_module
 from lerobot_vla_ext.data.cli import main as data_cli
@@ -81,15 +82,15 @@ def test_same_seed_same_data(tmp_path):
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        ({"num_episodes": 0}, r"`num_episodes` must be >= 1. Got 0"),
-        ({"image_height": 4}, r"`image_height` must be >= 8 pixels. Got 4"),
+        ({"num_episodes": 0}, r"`--num-episodes` must be an integer >= 1. Got 0"),
+        ({"image_height": 4}, r"`--image-height` must be >= 8 pixels. Got 4"),
         ({"action_layout": "xyz"}, r"`action_layout` must be one of \['xyz_gripper', .*Got 'xyz'"),
         ({"min_length": 9, "max_length": 3}, r"`max_length` must be >= `min_length` \(9\). Got 3"),
         ({"cameras": ("a", "a")}, r"`cameras` must be one or more distinct names"),
     ],
 )
 def test_bad_options_are_rejected(tmp_path, overrides, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ConfigError, ValueError), match=match):
         make_synthetic_config(tmp_path / "ds", **overrides)
 
 
@@ -135,4 +136,4 @@ def test_cli_makes_dataset_and_reports_bad_options(tmp_path, capsys):
     assert "2 episodes" in capsys.readouterr().out
     assert json.loads((root / "meta" / "vla_ext_maker.json").read_text())["options"]["tasks"] == ["open it", "close it"]
     assert data_cli(["synthetic", "--root", str(tmp_path / "bad"), "--image-width", "3"]) == 2
-    assert "`image_width` must be >= 8 pixels. Got 3" in capsys.readouterr().err
+    assert "`--image-width` must be >= 8 pixels. Got 3" in capsys.readouterr().err

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_vla_ext.checks import check_number
 from lerobot_vla_ext.data.writer import (
     collect_task_episodes,
     image_feature,
@@ -191,8 +192,7 @@ class LiberoMakerConfig:
             raise ValueError(f"`suite` must be one of {EXPERT_SUITES} (the expert's tasks). Got {self.suite!r}.")
         self.repo_id = self.repo_id or f"local/{self.suite}"
         for name in ("episodes_per_task", "max_episode_steps", "max_attempts_per_episode"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
+            check_number(f"--{name.replace('_', '-')}", getattr(self, name), 1, integer=True)
         if self.image_size < 32:
             raise ValueError(f"`image_size` must be >= 32. Got {self.image_size}.")
         if self.episodes_per_task * self.max_attempts_per_episode > INIT_STATES_PER_TASK:

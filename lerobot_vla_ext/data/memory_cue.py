@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_vla_ext.checks import check_number
 from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
 from lerobot_vla_ext.envs.memory_cue import MemoryCueEnv, MemoryCueExpert
 
@@ -35,8 +36,7 @@ class MemoryCueMakerConfig:
     def __post_init__(self) -> None:
         self.root = Path(self.root)
         for name in ("episodes", "cue_steps", "approach_steps", "max_episode_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
+            check_number(f"--{name.replace('_', '-')}", getattr(self, name), 1, integer=True)
         if self.approach_steps < self.cue_steps:
             raise ValueError(
                 f"`approach_steps` ({self.approach_steps}) must be >= `cue_steps` ({self.cue_steps}): the expert "

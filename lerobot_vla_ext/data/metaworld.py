@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_vla_ext.checks import check_number
 from lerobot_vla_ext.data.instructions import instruction
 from lerobot_vla_ext.data.writer import (
     collect_task_episodes,
@@ -80,8 +81,7 @@ class MetaworldMakerConfig:
         )
         counts = ("episodes_per_task", "max_episode_steps", "max_attempts_per_episode", "fps", "instructions_per_task")
         for name in counts:
-            if getattr(self, name) < 1:
-                raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
+            check_number(f"--{name.replace('_', '-')}", getattr(self, name), 1, integer=True)
         for task in self.task_names:  # every task needs that many paraphrases (refused before any rollout)
             instruction(task, 0, self.instructions_per_task)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lerobot_vla_ext.checks import check_number
 from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
 from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
 
@@ -66,13 +67,12 @@ class SyntheticMakerConfig:
     def __post_init__(self) -> None:
         self.root = Path(self.root)
         for name in ("num_episodes", "min_length", "state_dim", "fps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"`{name}` must be >= 1. Got {getattr(self, name)}.")
+            check_number(f"--{name.replace('_', '-')}", getattr(self, name), 1, integer=True)
         if self.max_length < self.min_length:
             raise ValueError(f"`max_length` must be >= `min_length` ({self.min_length}). Got {self.max_length}.")
         for name in ("image_height", "image_width"):
             if getattr(self, name) < 8:
-                raise ValueError(f"`{name}` must be >= 8 pixels. Got {getattr(self, name)}.")
+                raise ValueError(f"`--{name.replace('_', '-')}` must be >= 8 pixels. Got {getattr(self, name)}.")
         if self.action_layout not in ACTION_LAYOUTS:
             raise ValueError(f"`action_layout` must be one of {sorted(ACTION_LAYOUTS)}. Got {self.action_layout!r}.")
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
