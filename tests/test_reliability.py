@@ -339,3 +339,25 @@ def test_libero_check_is_not_ready_when_its_config_points_at_another_installatio
     config.write_text(yaml.safe_dump(libero_setup.wanted_config(other, tmp_path / "other_assets")))
     problems = libero_setup.check()
     assert any("points at another installation" in p and str(other) in p for p in problems), problems
+
+
+def test_a_full_disk_ends_the_maker_in_one_line_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """ENOSPC while an episode is written (injected where LeRobot saves episodes): one line, exit code 2,
+    nothing at --root and no staging folder left."""
+    import errno
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_vla_ext.data.cli import main as data_cli
+
+    def full_disk(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(LeRobotDataset, "save_episode", full_disk)
+    root = tmp_path / "data"
+    code = data_cli(["synthetic", "--root", str(root), "--num-episodes", "2", "--image-height", "16",
+                     "--image-width", "16"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "No space left on device" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not root.exists() and not list(tmp_path.glob(".data.*"))
