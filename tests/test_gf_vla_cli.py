@@ -1,6 +1,7 @@
 """The real CLIs with gf_vla: lerobot-train (from scratch and from a pi0.5 checkpoint), then lerobot-eval."""
 
 import json
+import re
 
 import pytest
 from conftest import eval_metaworld_cli, train_cli
@@ -30,4 +31,9 @@ def test_gf_vla_starts_from_a_pi05_checkpoint(metaworld_dataset, tmp_path):
     output = train_cli(
         metaworld_dataset, tmp_path / "gf", "gf_vla", 1, "--policy.transport_dim=16", f"--policy.pretrained_path={base}"
     )
-    assert "Initialized 10 tensors new to the checkpoint: model.gateflow.directions" in output
+    found = re.search(r"Initialized (\d+) tensors new to the checkpoint: (.*)", output)
+    assert found, output[-3000:]
+    new = found.group(2).split(", ")
+    assert int(found.group(1)) == len(new)
+    assert len([key for key in new if not key.startswith("model.ema.")]) == 10  # GateFlow's and train_steps
+    assert "model.gateflow.directions" in new and "model.ema.updates" in new  # Table 4's EMA starts fresh too
