@@ -54,8 +54,7 @@ class WeightEMA(nn.Module):
         parameters = dict(model.named_parameters())
         for name in self.names:
             average, parameter = getattr(self, _key(name)), parameters[name]
-            saved = parameter.detach().float()  # a copy for non-float32 weights; cloned below otherwise
-            saved = saved.clone() if saved.data_ptr() == parameter.data_ptr() else saved
+            saved = parameter.detach().to(torch.float32, copy=True)
             parameter.copy_(average)
             average.copy_(saved)
 
