@@ -85,7 +85,9 @@ ensure_venv() {
 install_apt_packages
 ensure_venv
 export PATH="$VENV/bin:$PATH"
-# LIBERO offline: assets linked where hf-libero looks, its config written (no prompt); idempotent.
+# LIBERO offline: assets linked where hf-libero looks, its config written (no prompt); idempotent. The config
+# is this environment's own (LIBERO's default, ~/.libero, is shared by every checkout of the user).
+export LIBERO_CONFIG_PATH="${LIBERO_CONFIG_PATH:-$VENV/libero}"
 lerobot-vla-libero check >/dev/null || lerobot-vla-libero setup >&2
 # Off-screen MuJoCo rendering on CPU.
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"

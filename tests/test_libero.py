@@ -29,15 +29,14 @@ def _libero_cli(home, *args):
 
 def test_setup_in_a_fresh_home_is_idempotent_and_offline(tmp_path):
     before = _libero_cli(tmp_path, "check")
-    assert before.returncode == 1
-    assert "assets does not exist" in before.stdout and "config.yaml does not exist" in before.stdout
+    assert before.returncode == 1 and "config.yaml does not exist" in before.stdout, before.stdout
 
     first = _libero_cli(tmp_path, "setup")
     assert first.returncode == 0, first.stdout + first.stderr
     assert "pip install" not in first.stdout  # the extra is installed: nothing to download
-    link, config = tmp_path / ".cache" / "libero" / "assets", tmp_path / ".libero" / "config.yaml"
-    assert link.is_symlink() and link.resolve() == libero_setup.installed_assets().resolve()
-    assert not libero_setup.missing_subdirs(link)
+    link, config = libero_setup.assets_link(libero_setup.hf_libero_package()), tmp_path / ".libero" / "config.yaml"
+    assert link.resolve() == libero_setup.installed_assets().resolve() and not libero_setup.missing_subdirs(link)
+    assert not (tmp_path / ".cache").exists()  # nothing per user: the link is in this environment
     written = config.stat().st_mtime_ns
 
     second = _libero_cli(tmp_path, "setup")
@@ -46,22 +45,77 @@ def test_setup_in_a_fresh_home_is_idempotent_and_offline(tmp_path):
     assert _libero_cli(tmp_path, "check").returncode == 0
 
 
-def test_setup_leaves_a_foreign_assets_folder_alone(tmp_path):
-    (tmp_path / ".cache" / "libero" / "assets").mkdir(parents=True)
-    result = _libero_cli(tmp_path, "setup")
-    assert result.returncode == 2 and "is not a link" in result.stderr and "Traceback" not in result.stderr
-    forced = _libero_cli(tmp_path, "setup", "--force")
-    assert forced.returncode == 2 and "is a folder; not deleting it" in forced.stderr
-    assert (tmp_path / ".cache" / "libero" / "assets").is_dir()
+def test_setup_ignores_another_environments_per_user_link_and_config(tmp_path):
+    """The CI failure of stop 24: `~/.cache/libero/assets` and `~/.libero/config.yaml` made by another checkout.
+    With this environment's own config (LIBERO_CONFIG_PATH, as scripts/setup.sh sets it) setup succeeds and
+    leaves both alone."""
+    other_assets = tmp_path / "other_env" / "assets"
+    for name in libero_setup.ASSET_SUBDIRS:
+        (other_assets / name).mkdir(parents=True)
+    cache_link = tmp_path / ".cache" / "libero" / "assets"
+    cache_link.parent.mkdir(parents=True)
+    cache_link.symlink_to(other_assets, target_is_directory=True)
+    (tmp_path / ".libero").mkdir()
+    (tmp_path / ".libero" / "config.yaml").write_text(f"assets: {other_assets}\n")
+    env = {**os.environ, "HOME": str(tmp_path), "HF_HUB_OFFLINE": "1", "LIBERO_CONFIG_PATH": str(tmp_path / "own")}
+    result = subprocess.run([str(BIN / "lerobot-vla-libero"), "setup"], env=env, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (tmp_path / "own" / "config.yaml").is_file()
+    assert cache_link.resolve() == other_assets.resolve()
+    assert (tmp_path / ".libero" / "config.yaml").read_text() == f"assets: {other_assets}\n"
 
 
-def test_setup_replaces_a_dangling_link(tmp_path):
-    link = tmp_path / ".cache" / "libero" / "assets"
-    link.parent.mkdir(parents=True)
+@pytest.fixture
+def fake_package(tmp_path, monkeypatch):
+    """An hf-libero package folder of our own, so that tests can break its `assets` without touching the venv."""
+    package = tmp_path / "site-packages" / "libero" / "libero"
+    for sub in ("bddl_files", "init_files"):
+        (package / sub).mkdir(parents=True)
+    monkeypatch.setattr(libero_setup, "hf_libero_package", lambda: package)
+    monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path / "config"))
+    return package
+
+
+def test_setup_links_the_assets_inside_hf_libero_and_check_is_then_clean(fake_package, capsys):
+    assert any(str(fake_package / "assets") in p for p in libero_setup.check())
+    libero_setup.setup()
+    link = fake_package / "assets"
+    assert link.is_symlink() and link.resolve() == libero_setup.installed_assets().resolve()
+    assert libero_setup.check() == []
+    assert "linked" in capsys.readouterr().out
+
+
+def test_setup_leaves_a_foreign_assets_folder_alone(fake_package):
+    (fake_package / "assets").mkdir()
+    with pytest.raises(FileExistsError, match="is not a link"):
+        libero_setup.setup()
+    with pytest.raises(FileExistsError, match="is a folder; not deleting it"):
+        libero_setup.setup(force=True)
+    assert (fake_package / "assets").is_dir() and not (fake_package / "assets").is_symlink()
+
+
+def test_setup_uses_a_complete_assets_folder_of_hf_liberos_own(fake_package, capsys):
+    for name in libero_setup.ASSET_SUBDIRS:
+        (fake_package / "assets" / name).mkdir(parents=True)
+    libero_setup.setup()
+    assert "complete assets folder" in capsys.readouterr().out and not (fake_package / "assets").is_symlink()
+
+
+def test_setup_replaces_a_dangling_link(fake_package, tmp_path, capsys):
+    link = fake_package / "assets"
     link.symlink_to(tmp_path / "gone")
-    result = _libero_cli(tmp_path, "setup")
-    assert result.returncode == 0 and "dangling" in result.stdout
+    libero_setup.setup()
+    assert "dangling" in capsys.readouterr().out
     assert link.resolve() == libero_setup.installed_assets().resolve()
+
+
+def test_setup_cli_error_is_one_line(tmp_path):
+    """A config that is not this environment's: `setup` keeps it and ends in one line, exit code 2."""
+    (tmp_path / ".libero").mkdir()
+    (tmp_path / ".libero" / "config.yaml").write_text("bddl_files: /elsewhere\n")
+    result = _libero_cli(tmp_path, "setup")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stdout + result.stderr
+    assert "not ready" in result.stderr and "keeping the existing" in result.stdout
 
 
 def test_import_creates_no_prompt_after_setup(tmp_path):

@@ -327,16 +327,16 @@ def test_libero_check_is_not_ready_when_its_config_points_at_another_installatio
         if os.environ.get("VLA_EXT_REQUIRE_LIBERO"):  # scripts/test.sh installs the extra: it must run there
             pytest.fail("the `libero` extra is not installed")
         pytest.skip("needs the `libero` extra")
-    package, assets = libero_setup.hf_libero_package(), libero_setup.installed_assets()
+    package = libero_setup.hf_libero_package()
     config = tmp_path / "config.yaml"
     monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path))
-    ours = libero_setup.wanted_config(package, assets)
+    ours = libero_setup.wanted_config(package)
     config.write_text(yaml.safe_dump(ours))
     assert not [p for p in libero_setup.check() if "another installation" in p]
     other = tmp_path / "other_env" / "libero"
     for sub in ("bddl_files", "init_files"):
         (other / sub).mkdir(parents=True)
-    config.write_text(yaml.safe_dump(libero_setup.wanted_config(other, tmp_path / "other_assets")))
+    config.write_text(yaml.safe_dump(libero_setup.wanted_config(other)))
     problems = libero_setup.check()
     assert any("points at another installation" in p and str(other) in p for p in problems), problems
 
