@@ -1,7 +1,6 @@
-"""The real CLIs with gf_vla: lerobot-train (from scratch and from a pi0.5 checkpoint), then lerobot-eval."""
+"""The real CLIs with gf_vla: lerobot-train from scratch, then lerobot-eval (from pi0.5: test_real_path.py)."""
 
 import json
-import re
 
 import pytest
 from conftest import eval_metaworld_cli, train_cli
@@ -24,16 +23,3 @@ def test_train_gf_vla_then_eval_in_our_metaworld_env(metaworld_dataset, tmp_path
     assert info["overall"]["n_episodes"] == 2
 
 
-@pytest.mark.slow
-def test_gf_vla_starts_from_a_pi05_checkpoint(metaworld_dataset, tmp_path):
-    train_cli(metaworld_dataset, tmp_path / "pi05", "vla_ext_pi05", 1)
-    base = tmp_path / "pi05" / "checkpoints" / "last" / "pretrained_model"
-    output = train_cli(
-        metaworld_dataset, tmp_path / "gf", "gf_vla", 1, "--policy.transport_dim=16", f"--policy.pretrained_path={base}"
-    )
-    found = re.search(r"Initialized (\d+) tensors new to the checkpoint: (.*)", output)
-    assert found, output[-3000:]
-    new = found.group(2).split(", ")
-    assert int(found.group(1)) == len(new)
-    assert len([key for key in new if not key.startswith("model.ema.")]) == 10  # GateFlow's and train_steps
-    assert "model.gateflow.directions" in new and "model.ema.updates" in new  # Table 4's EMA starts fresh too

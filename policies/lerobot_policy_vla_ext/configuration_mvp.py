@@ -7,6 +7,7 @@ configs/ and `lerobot_vla_ext.backbones.mvp_encoders`.
 """
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
@@ -22,6 +23,11 @@ MAX_HISTORY = 1024  # --policy.history_length bound (a 100,000-step history once
 @PreTrainedConfig.register_subclass("mvp")
 @dataclass
 class MVPConfig(PreTrainedConfig):
+    # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
+    processor_fields: ClassVar[tuple[str, ...]] = (
+        "tokenizer_name", "tokenizer_max_length", "so3_mode", "so3_max_angle_deg", "action_layout", "so3_seed",
+    )  # fmt: skip
+
     n_obs_steps: int = 1
     chunk_size: int = 16  # N, CogACT's action chunk
     n_action_steps: int = 16

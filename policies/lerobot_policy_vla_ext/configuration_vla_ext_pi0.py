@@ -6,6 +6,7 @@ without the hub. It is the base of `swol_pi0`.
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
@@ -16,6 +17,12 @@ from lerobot_vla_ext.backbones.pi_sizes import PiSizeFields, check_pi_config
 @PreTrainedConfig.register_subclass("vla_ext_pi0")
 @dataclass
 class VLAExtPI0Config(PiSizeFields, PI0Config):
+    # What the saved processors depend on (beyond features, stats and norm map, which lerobot-train passes
+    # anew): starting from a checkpoint whose values differ is refused (lerobot_vla_ext.checkpoints).
+    processor_fields: ClassVar[tuple[str, ...]] = (
+        "tokenizer_name", "tokenizer_max_length", "use_relative_actions", "relative_exclude_joints",
+    )  # fmt: skip
+
     def __post_init__(self):
         check_pi_config(self)  # our fields, and LeRobot's checks with messages naming the flag
         super().__post_init__()  # PI0Config's own

@@ -8,6 +8,7 @@ tokenizer make it trainable on a CPU without the hub.
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
@@ -18,6 +19,12 @@ from lerobot_vla_ext.backbones.pi_sizes import PiSizeFields, check_pi_config
 @PreTrainedConfig.register_subclass("vla_ext_pi05")
 @dataclass
 class VLAExtPI05Config(PiSizeFields, PI05Config):
+    # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
+    processor_fields: ClassVar[tuple[str, ...]] = (
+        "tokenizer_name", "tokenizer_max_length", "use_relative_actions", "relative_exclude_joints",
+        "discrete_state_input", "max_state_dim",
+    )  # fmt: skip
+
     # True: LeRobot's pi0.5 prompt "Task: ..., State: <256-bin discretized state>;\nAction: ". False: openpi's
     # `discrete_state_input=False` (the task text and "\n" only; pi0.5 then sees no state at all).
     discrete_state_input: bool = True

@@ -22,6 +22,8 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from torch import Tensor, nn
 
 from lerobot_vla_ext.backbones.mvp_encoders import VisualFeatures, adaptive_pool_grid, build_language_model
+from lerobot_vla_ext.cards import CardMixin
+from lerobot_vla_ext.checkpoints import check_start_checkpoint
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
 
@@ -81,7 +83,7 @@ class MVPModel(nn.Module):
         return feature, ((out.attentions, segments, mask) if output_attentions else None)
 
 
-class MVPPolicy(PreTrainedPolicy):
+class MVPPolicy(CardMixin, PreTrainedPolicy):
     config_class = MVPConfig
     name = "mvp"
     # FSDP wrap units (LeRobot after 0.6.1): the default backbones' blocks and the DiT's. Another LM by name
@@ -106,6 +108,14 @@ class MVPPolicy(PreTrainedPolicy):
         self.model = MVPModel(config)
         self.to(config.device)
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
+        """PreTrainedPolicy's loading; for training (`dataset_meta` given) a checkpoint whose processors are not
+        the ones `config` asks for is refused with the command that converts it (lerobot_vla_ext.checkpoints)."""
+        if config is not None and kwargs.get("dataset_meta") is not None:
+            check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     def get_optim_params(self):
         return self.parameters()

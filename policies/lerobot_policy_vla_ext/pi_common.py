@@ -17,6 +17,9 @@ from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file
 from torch import nn
 
+from lerobot_vla_ext.cards import CardMixin
+from lerobot_vla_ext.checkpoints import check_start_checkpoint
+
 logger = logging.getLogger(__name__)
 
 
@@ -56,7 +59,7 @@ def finish_pi_model(model: nn.Module, config) -> None:
         model.forward = torch.compile(model.forward, mode=config.compile_mode)
 
 
-class ConfigurableSizesPolicy:
+class ConfigurableSizesPolicy(CardMixin):
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
     model_class: ClassVar[type[nn.Module]]
@@ -83,8 +86,12 @@ class ConfigurableSizesPolicy:
         """PreTrainedPolicy's loading (local folder or hub repo) with the strict `_load_as_safetensor` below.
 
         `pretrained_name_or_path` may hold a checkpoint of the base or of any of our subclasses; `config`
-        (e.g. from `--policy.type=gf_vla --policy.pretrained_path=...`) decides what is built.
+        (e.g. from `--policy.type=gf_vla --policy.pretrained_path=...`) decides what is built. For training
+        (make_policy passes `dataset_meta`), a checkpoint whose processors are not ours is refused with the
+        command that converts it (lerobot_vla_ext.checkpoints).
         """
+        if config is not None and kwargs.get("dataset_meta") is not None:
+            check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
         return PreTrainedPolicy.from_pretrained.__func__(cls, pretrained_name_or_path, config=config, **kwargs)
 
     @classmethod

@@ -1,0 +1,147 @@
+"""Hub model cards for our policy types: method and paper, `base_model`, the install line, the command.
+
+LeRobot's card says "This is a gf_vla policy" and names no base model for types it does not know. Ours
+(`render_card`, used by every policy of ours through `generate_model_card`, which `--policy.push_to_hub` calls,
+and by `lerobot-vla-convert`) says what a reader needs to load the checkpoint: that the
+`lerobot_policy_vla_ext` package must be installed and imported, which method and paper, what it was
+fine-tuned from. `base_model` is a hub repo id only: a local folder is followed to the base it records in its
+own card (what `lerobot-vla-convert` writes), so a run trained from a converted checkpoint still names
+`lerobot/pi0_base`.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+from huggingface_hub import ModelCard, ModelCardData
+
+from lerobot_vla_ext.io import write_text_atomic
+
+DISTRIBUTION = "lerobot_policy_vla_ext"
+INSTALL = f"pip install {DISTRIBUTION}"  # from a clone: pip install -e .
+
+GATEFLOW = ("GateFlow (GF-VLA)", "GateFlow: Mitigating Shortcut Learning in VLA Models via Gated Flow Matching")
+SWOL = ("SWOL (hidden-space world modeling)", "On the Representation Degradation in Vision-Language-Action Models")
+MVP = ("MVP (memory-based VLA, SO(3) feedback learning)",
+       "MVP: Memory-Enhanced Vision-Language-Action Policy with Feedback Learning")  # fmt: skip
+METHODS: dict[str, tuple[str, str, str]] = {
+    # type: (method, paper title, what the policy is)
+    "gf_vla": (*GATEFLOW, "LeRobot's pi0.5 with GateFlow's transport-guided gate on the prefix features"),
+    "swol_pi0": (*SWOL, "LeRobot's pi0 trained with SWOL's world-modeling auxiliary loss"),
+    "swol_pi05": (*SWOL, "LeRobot's pi0.5 trained with SWOL's world-modeling auxiliary loss"),
+    "mvp": (*MVP, "a DINOv2 + SigLIP + Llama VLA with episodic memory and a DiT diffusion action head"),
+    "vla_ext_pi0": ("pi0 baseline", "", "LeRobot's pi0 with configurable backbone sizes (the SWOL baseline)"),
+    "vla_ext_pi05": ("pi0.5 baseline", "", "LeRobot's pi0.5 with configurable backbone sizes (the GF-VLA baseline)"),
+}
+
+TEMPLATE = """---
+{{ card_data }}
+---
+
+# {{ policy_type }}: {{ method }}
+
+{{ summary }}{% if paper %}, from the paper *{{ paper }}*{% endif %}, implemented by the
+`{{ distribution }}` package as a LeRobot plugin policy.
+{% if converted %}
+Not trained yet: written by `lerobot-vla-convert` from {{ base_model or converted_from }} (its weights, the
+tensors new to it freshly initialized) with this type's processors, to be trained with
+`lerobot-train --policy.path=<this folder>`{% if dataset %} on {{ dataset }}{% endif %}.
+{% elif base_model %}
+Fine-tuned from [{{ base_model }}](https://huggingface.co/{{ base_model }}){% if dataset %} on
+[{{ dataset }}](https://huggingface.co/datasets/{{ dataset }}){% endif %}.
+{% elif dataset %}
+Trained on [{{ dataset }}](https://huggingface.co/datasets/{{ dataset }}).
+{% endif %}
+## Load it
+
+The type `{{ policy_type }}` is registered by the `{{ distribution }}` package; without it LeRobot reports
+`Policy type '{{ policy_type }}' is not registered`.
+
+```bash
+{{ install }}
+lerobot-eval --policy.path={{ repo_or_folder }} --env.type=<your env> ...   # LeRobot's CLIs find the plugin
+```
+
+In a Python script, import the plugin before LeRobot reads the config:
+
+```python
+import lerobot_policy_vla_ext  # registers {{ policy_type }} and the other lerobot_vla_ext types
+from lerobot.policies.factory import get_policy_class
+
+policy = get_policy_class("{{ policy_type }}").from_pretrained("{{ repo_or_folder }}")
+```
+{% if command %}
+## How it was made
+
+```bash
+{{ command }}
+```
+{% endif %}"""
+
+
+def base_model_of(pretrained_path) -> str | None:
+    """The hub repo id a checkpoint descends from: a local folder's own card's `base_model`, else the path
+    itself when it reads as a hub repo id (owner/name), else None."""
+    if not pretrained_path:
+        return None
+    local = Path(str(pretrained_path)).expanduser()
+    if local.is_dir():
+        card = local / "README.md"
+        if card.is_file():
+            base = ModelCard.load(card).data.to_dict().get("base_model")
+            return base if isinstance(base, str) else None
+        return None
+    text = str(pretrained_path)
+    return text if text.count("/") == 1 and not text.startswith((".", "/", "~")) else None
+
+
+def render_card(config, *, base_model: str | None = None, dataset_repo_id: str | None = None,
+                command: str | None = None, license: str | None = None, tags: list[str] | None = None,
+                repo_id: str | None = None, converted: bool = False) -> ModelCard:  # fmt: skip
+    """Our card for `config.type` (its `base_model` resolved by `base_model_of`); `converted`: written by
+    lerobot-vla-convert, not trained yet."""
+    if config.type not in METHODS:
+        raise ValueError(f"No card for policy type {config.type!r}; known: {sorted(METHODS)}.")
+    method, paper, summary = METHODS[config.type]
+    base = base_model_of(base_model)
+    data = ModelCardData(
+        license=license or "apache-2.0",
+        library_name="lerobot",
+        pipeline_tag="robotics",
+        tags=sorted(set(tags or []) | {"robotics", "lerobot", "lerobot_vla_ext", config.type}),
+        model_name=config.type,
+        datasets=dataset_repo_id,
+        base_model=base,
+    )
+    folder = repo_id or getattr(config, "repo_id", None) or "<this repo or folder>"
+    return ModelCard.from_template(
+        data, template_str=TEMPLATE, policy_type=config.type, method=method, paper=paper, summary=summary,
+        distribution=DISTRIBUTION, install=INSTALL, base_model=base,
+        dataset=dataset_repo_id, command=command, converted=converted, converted_from=base_model,
+        repo_or_folder=folder,
+    )  # fmt: skip  (not `card.validate()`: it asks the hub; tests/test_cards.py parses the card)
+
+
+def write_card(folder: str | Path, config, **kwargs) -> Path:
+    """`render_card(config, **kwargs)` as `folder/README.md`, written atomically."""
+    return write_text_atomic(Path(folder) / "README.md", str(render_card(config, **kwargs)))
+
+
+def run_command() -> str:
+    """This process's command line (the lerobot-train call that trained the policy, when it pushes)."""
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
+
+
+class CardMixin:
+    """`generate_model_card` (what LeRobot's `push_model_to_hub` calls) with our card; placed before
+    LeRobot's policy class in the bases."""
+
+    def generate_model_card(self, dataset_repo_id: str, model_type: str, license: str | None,
+                            tags: list[str] | None, cfg=None, dataset_meta=None) -> ModelCard:  # fmt: skip
+        return render_card(
+            self.config, base_model=self.config.pretrained_path, dataset_repo_id=dataset_repo_id,
+            command=run_command() if cfg is not None else None, license=license, tags=tags,
+            repo_id=getattr(self.config, "repo_id", None),
+        )  # fmt: skip

@@ -1,0 +1,117 @@
+"""`lerobot-vla-convert`: a checkpoint of one of our types, ready for `lerobot-train --policy.path`, from a base
+checkpoint (LeRobot's pi0 / pi0.5, or one of ours) and the training dataset.
+
+    lerobot-vla-convert --policy.type=swol_pi0 --policy.pretrained_path=lerobot/pi0_base \\
+        --dataset.repo_id=HuggingFaceVLA/libero --convert_to=outputs/swol_pi0_init
+    lerobot-train --policy.path=outputs/swol_pi0_init --dataset.repo_id=HuggingFaceVLA/libero ...
+
+Why: lerobot-train 0.6.1 runs the processors saved with `--policy.pretrained_path` and never ours
+(lerobot_vla_ext.checkpoints), so a pi0 checkpoint under `--policy.type=swol_pi0` would train without SWOL's
+future-frame split. The command takes lerobot-train's own flags (`--config_path` of a train config too;
+`--steps`, `--batch_size`, `--output_dir` ... are read and not used) plus `--convert_to`, and writes there,
+all at once (a staging folder renamed into place):
+- config.json and model.safetensors: the policy `--policy.*` describes, with every tensor of the base
+  checkpoint loaded (strictly) and the tensors new to it initialized as training would;
+- policy_preprocessor.json / policy_postprocessor.json (+ their state): our factory's processors for that
+  config, with the dataset's statistics (lerobot-train's own choice when it starts a policy afresh;
+  lerobot-train replaces them by the same dataset's statistics again when it loads this folder);
+- README.md: the model card (`lerobot_vla_ext.cards`), with the base checkpoint as `base_model`.
+`--policy.path=<a checkpoint of ours>` with changed `--policy.*` flags rebuilds its processors the same way.
+"""
+
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from lerobot.configs import parser
+from lerobot.configs.train import TrainPipelineConfig
+
+from lerobot_vla_ext.checks import ConfigError
+from lerobot_vla_ext.cli import local_dataset_root, run_cli
+
+PROG = "lerobot-vla-convert"
+
+
+@dataclass
+class ConvertConfig(TrainPipelineConfig):
+    # Where the ready checkpoint is written (a new folder; an existing one is never replaced).
+    convert_to: Path | None = None
+
+
+def resolve_policy(cfg: ConvertConfig) -> None:
+    """`--policy.path` as lerobot-train reads it: the saved config, with the `--policy.*` flags over it."""
+    from lerobot.configs import PreTrainedConfig
+
+    path = parser.get_path_arg("policy")
+    if path:
+        cfg.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=parser.get_cli_overrides("policy") or [])
+        cfg.policy.pretrained_path = Path(path)
+
+
+def convert(cfg: ConvertConfig) -> Path:
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_vla_ext.cards import run_command, write_card
+    from lerobot_vla_ext.checkpoints import converting
+
+    resolve_policy(cfg)
+    policy_cfg = cfg.policy
+    if policy_cfg is None:
+        raise ConfigError("Give `--policy.type=<one of ours>` with `--policy.pretrained_path`, or `--policy.path`.")
+    if not type(policy_cfg).__module__.startswith("lerobot_policy_vla_ext"):
+        raise ConfigError(f"`--policy.type` {policy_cfg.type!r} is not one of lerobot_vla_ext's types; "
+                          "LeRobot's own types need no conversion.")  # fmt: skip
+    if not policy_cfg.pretrained_path:
+        raise ConfigError("`--policy.pretrained_path` is not set: there is no checkpoint to convert.")
+    if cfg.convert_to is None:
+        raise ConfigError("`--convert_to` is not set: give the folder to write the converted checkpoint to.")
+    target = Path(cfg.convert_to).expanduser()
+    if target.exists():
+        raise FileExistsError(f"`--convert_to` {target} exists; the converter never replaces a folder. "
+                              "Choose a new one or move it away.")  # fmt: skip
+    root = local_dataset_root(cfg.dataset.root) if cfg.dataset.root else None
+    meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root, revision=cfg.dataset.revision)
+    base = str(policy_cfg.pretrained_path)
+    with converting():
+        policy = make_policy(policy_cfg, ds_meta=meta, rename_map=cfg.rename_map)
+    preprocessor, postprocessor = make_pre_post_processors(policy_cfg, dataset_stats=meta.stats)
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    try:
+        policy.save_pretrained(staging)
+        preprocessor.save_pretrained(staging)
+        postprocessor.save_pretrained(staging)
+        write_card(staging, policy_cfg, base_model=base, dataset_repo_id=cfg.dataset.repo_id, command=run_command(),
+                   converted=True)  # fmt: skip
+        staging.rename(target)  # atomic; fails rather than merge if the target appeared meanwhile
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return target
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is not None:
+        sys.argv = [PROG, *argv]
+    from lerobot.utils.utils import init_logging
+
+    init_logging()  # lerobot-train's logging (INFO: the tensors new to the checkpoint are listed)
+    import lerobot_policy_vla_ext  # noqa: F401  (registers our types before the flags are parsed)
+
+    @parser.wrap()
+    def run(cfg: ConvertConfig) -> int:
+        target = convert(cfg)
+        print(f"Wrote {target}: a `{cfg.policy.type}` checkpoint from {cfg.policy.pretrained_path}, with "
+              f"{cfg.policy.type}'s processors. Train it with: lerobot-train --policy.path={target} "
+              "<your --dataset.* and training flags>")  # fmt: skip
+        return 0
+
+    return run_cli(PROG, run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""The real path: our types from LeRobot-shaped pi0 / pi0.5 base checkpoints (tests/hub_fixtures.py) through the
+real lerobot-train, lerobot-vla-convert, and the hub cards.
+
+Before lerobot-vla-convert and the start check, `lerobot-train --policy.type=swol_pi0
+--policy.pretrained_path=<pi0>` ran pi0's saved processors (no future-frame split) and SWOL's forward raised on
+the first step; `gf_vla` from pi0.5 kept pi0.5's state prompt. Both now stop before training with the
+command to run, and the converted checkpoint trains with our processors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+
+import pytest
+import yaml
+from conftest import BIN, MW_TASK, PI_TINY_FLAGS, make_pi_config
+from hub_fixtures import pi_base_checkpoint
+
+from lerobot_vla_ext.cards import METHODS, base_model_of, render_card
+
+
+@pytest.fixture(scope="module")
+def pi_bases(metaworld_dataset, tmp_path_factory):
+    root = tmp_path_factory.mktemp("hub")
+    return {kind: pi_base_checkpoint(root / f"{kind}_base", kind, metaworld_dataset) for kind in ("pi0", "pi05")}
+
+
+def _cli(command: list[str], cwd) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _dataset_flags(dataset) -> list[str]:
+    return ["--dataset.repo_id=local/metaworld", f"--dataset.root={dataset.root}"]
+
+
+def _train_flags(output_dir, steps: int = 1) -> list[str]:
+    return ["--env.type=vla_ext_metaworld", f"--env.task={MW_TASK}", "--env_eval_freq=0", f"--steps={steps}",
+            "--batch_size=2", "--num_workers=0", f"--save_freq={steps}", "--log_freq=1", "--wandb.enable=false",
+            f"--output_dir={output_dir}"]  # fmt: skip
+
+
+def _steps(folder) -> list[str]:
+    return [step["registry_name"] for step in json.loads((folder / "policy_preprocessor.json").read_text())["steps"]]
+
+
+def test_hub_shaped_base_checkpoints_are_what_lerobot_writes(pi_bases):
+    from safetensors import safe_open
+
+    for kind, folder in pi_bases.items():
+        assert sorted(p.name for p in folder.iterdir() if p.suffix == ".json") == [
+            "config.json", "policy_postprocessor.json", "policy_preprocessor.json"
+        ]  # fmt: skip
+        config = json.loads((folder / "config.json").read_text())
+        assert config["type"] == kind and config["paligemma_variant"] == "gemma_2b"
+        tokenizer = next(s for s in json.loads((folder / "policy_preprocessor.json").read_text())["steps"]
+                         if s["registry_name"] == "tokenizer_processor")  # fmt: skip
+        assert tokenizer["config"]["tokenizer_name"] == "google/paligemma-3b-pt-224"
+        with safe_open(str(folder / "model.safetensors"), "pt") as weights:
+            keys = list(weights.keys())
+        assert any(k.startswith("model.paligemma_with_expert.paligemma.model.language_model.layers.0.") for k in keys)
+        assert "model.action_out_proj.weight" in keys
+    assert "pi05_prepare_state_tokenizer_processor_step" in _steps(pi_bases["pi05"])
+
+
+STARTS = [
+    # (our type, base kind, flags, a step our processors have, a step of the base's they must not have)
+    ("swol_pi0", "pi0", ["--policy.swol_target_layer=1"], "lerobot_vla_ext_swol_split_future", "tokenizer_processor"),
+    ("swol_pi05", "pi05", ["--policy.swol_target_layer=1"], "lerobot_vla_ext_swol_future_prompt",
+     "tokenizer_processor"),
+    ("gf_vla", "pi05", ["--policy.transport_dim=16"], "lerobot_vla_ext_text_prompt",
+     "pi05_prepare_state_tokenizer_processor_step"),
+]  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("policy_type", "kind", "flags", "ours", "theirs"), STARTS, ids=[s[0] for s in STARTS])
+def test_start_from_a_base_checkpoint_refuses_then_converts_and_trains(
+    policy_type, kind, flags, ours, theirs, pi_bases, metaworld_dataset, tmp_path
+):
+    base = pi_bases[kind]
+    policy = [f"--policy.type={policy_type}", f"--policy.pretrained_path={base}", *PI_TINY_FLAGS, *flags]
+    direct = _cli([str(BIN / "lerobot-train"), *policy, *_dataset_flags(metaworld_dataset),
+                   *_train_flags(tmp_path / "direct")], cwd=tmp_path)  # fmt: skip
+    assert direct.returncode != 0
+    assert f"is a `{kind}` checkpoint" in direct.stderr and f"lerobot-vla-convert --policy.type={policy_type}" in (
+        direct.stderr
+    ), direct.stderr[-3000:]
+    assert not (tmp_path / "direct" / "checkpoints").exists()  # stopped before training
+
+    converted = tmp_path / "converted"
+    made = _cli([str(BIN / "lerobot-vla-convert"), *policy, *_dataset_flags(metaworld_dataset),
+                 f"--convert_to={converted}"], cwd=tmp_path)  # fmt: skip
+    assert made.returncode == 0, made.stderr[-3000:]
+    assert json.loads((converted / "config.json").read_text())["type"] == policy_type
+    steps = _steps(converted)
+    assert ours in steps and theirs not in steps, steps
+    new = re.search(r"Initialized (\d+) tensors new to the checkpoint: (.*)", made.stdout + made.stderr)
+    assert new, made.stderr[-3000:]
+    if policy_type == "gf_vla":
+        assert "model.gateflow.directions" in new.group(2) and "model.ema.updates" in new.group(2)
+    else:
+        assert "model.swol_predictor" in new.group(2)
+    card = (converted / "README.md").read_text()
+    assert "Not trained yet" in card and "lerobot-vla-convert" in card
+
+    trained = _cli([str(BIN / "lerobot-train"), f"--policy.path={converted}", *_dataset_flags(metaworld_dataset),
+                    *_train_flags(tmp_path / "train", steps=2)], cwd=tmp_path)  # fmt: skip
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    output = trained.stdout + trained.stderr
+    assert ("gateflow/wasserstein:" if policy_type == "gf_vla" else "swol_loss:") in output
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    assert _steps(checkpoint) == steps  # the processors that ran, saved again: ours
+
+    if policy_type == "gf_vla":  # same type, another processor setting: refused with the field named
+        flags = [f"--policy.path={checkpoint}", "--policy.discrete_state_input=true"]
+        changed = _cli([str(BIN / "lerobot-train"), *flags, *_dataset_flags(metaworld_dataset),
+                        *_train_flags(tmp_path / "changed")], cwd=tmp_path)  # fmt: skip
+        assert changed.returncode != 0, changed.stdout[-2000:]
+        assert "`discrete_state_input` False -> True" in changed.stderr, changed.stderr[-2000:]
+
+
+def test_convert_errors_are_one_line_without_a_traceback(tmp_path, pi_bases, metaworld_dataset, capsys):
+    from lerobot_vla_ext.tools.convert import main
+
+    base = [f"--policy.pretrained_path={pi_bases['pi0']}", *PI_TINY_FLAGS, "--policy.swol_target_layer=1",
+            *_dataset_flags(metaworld_dataset)]  # fmt: skip
+    (tmp_path / "taken").mkdir()
+    cases = [
+        (["--policy.type=swol_pi0", *base, f"--convert_to={tmp_path / 'taken'}"], "never replaces a folder"),
+        (["--policy.type=swol_pi0", *base], "`--convert_to` is not set"),
+        (["--policy.type=pi0", f"--policy.pretrained_path={pi_bases['pi0']}", *_dataset_flags(metaworld_dataset),
+          f"--convert_to={tmp_path / 'x'}"], "not one of lerobot_vla_ext's types"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()  # LeRobot's own warnings may come before the error line
+        errors = [line for line in err.splitlines() if line.startswith("lerobot-vla-convert: error:")]
+        assert "Traceback" not in err and len(errors) == 1 and message in errors[0], err
+    assert not (tmp_path / "x").exists() and list((tmp_path / "taken").iterdir()) == []
+
+
+@pytest.mark.parametrize("policy_type", sorted(METHODS))
+def test_cards_name_method_install_and_base(policy_type):
+    from lerobot_policy_vla_ext import MVPConfig
+
+    config = MVPConfig() if policy_type == "mvp" else make_pi_config(policy_type)
+    card = str(render_card(config, base_model="lerobot/pi05_base", dataset_repo_id="HuggingFaceVLA/libero",
+                           command="lerobot-train --policy.type=x", repo_id="me/run"))  # fmt: skip
+    front, body = card.split("---\n", 2)[1:]
+    data = yaml.safe_load(front)
+    assert data["base_model"] == "lerobot/pi05_base" and data["library_name"] == "lerobot"
+    assert policy_type in data["tags"] and data["license"] == "apache-2.0"
+    method, paper, _ = METHODS[policy_type]
+    assert method in body and (not paper or paper in body)
+    assert "pip install lerobot_policy_vla_ext" in body and "import lerobot_policy_vla_ext" in body
+    assert "Fine-tuned from [lerobot/pi05_base]" in body and "lerobot-train --policy.type=x" in body
+
+
+def test_card_base_model_follows_a_converted_folder(tmp_path):
+    config = make_pi_config("swol_pi0")
+    (tmp_path / "conv").mkdir()
+    (tmp_path / "conv" / "README.md").write_text(
+        str(render_card(config, base_model="lerobot/pi0_base", converted=True))
+    )
+    assert base_model_of(tmp_path / "conv") == "lerobot/pi0_base"
+    assert base_model_of(tmp_path / "nothing") is None and base_model_of("./local") is None
+    assert base_model_of("lerobot/pi0_base") == "lerobot/pi0_base"
+
+
+def test_push_uses_our_card(tmp_path):
+    """What `push_model_to_hub` calls: our card, with the command line and the base followed."""
+    from lerobot.policies.factory import get_policy_class
+
+    config = make_pi_config("gf_vla", pretrained_path="lerobot/pi05_base")
+    policy = get_policy_class("gf_vla")(config)
+    card = str(policy.generate_model_card("me/data", "gf_vla", None, ["x"], cfg=object()))
+    assert "base_model: lerobot/pi05_base" in card and "GateFlow" in card and "- x" in card
