@@ -85,6 +85,7 @@ PI_TINY_FLAGS = [
 # tiny MVP flags for lerobot-train ("--policy.type=mvp" included)
 MVP_TINY = [
     "--policy.type=mvp", "--policy.vision_backbones=[cnn_tiny]", "--policy.language_model=llama_tiny",
+    "--policy.vision_image_size=null",
     "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer", "--policy.pool_size=[2,2]", "--policy.dit_width=32",
     "--policy.dit_depth=1", "--policy.dit_heads=4", "--policy.chunk_size=4", "--policy.n_action_steps=2",
     "--policy.action_layout=xyz_gripper", "--policy.history_length=4", "--policy.repeated_diffusion_steps=2",

@@ -83,3 +83,52 @@ def pi_base_checkpoint(folder: Path, kind: str, dataset) -> Path:
     postprocessor.save_pretrained(folder)
     assert json.loads((folder / "config.json").read_text())["type"] == kind
     return folder
+
+
+# --- MVP's paper backbones: facebook/dinov2-with-registers-large, google/siglip-so400m-patch14-224,
+# meta-llama/Llama-2-7b-hf, at tiny widths and depths. Same model classes and `model_type`s, same file names
+# (config.json, model.safetensors; tokenizer.json, tokenizer_config.json, special_tokens_map.json), the real
+# image sizes and patch sizes (518 / 14, 224 / 14), DINOv2's 4 registers, SigLIP as the dual SiglipModel with
+# its text tower, Llama saved as LlamaForCausalLM (its `model.` prefix and lm_head) with a tokenizer that has
+# <unk>, <s>, </s> and no pad token. Differences: widths and depths (shapes our code derives from the
+# config, so no code path changes), no image-processor files (our encoder normalizes pixels itself, by
+# model type), and a character vocabulary without merges instead of Llama's 32,000 BPE pieces (transformers' own
+# LlamaTokenizer, Metaspace and all; the special tokens' ids 0 / 1 / 2 are Llama's).
+def dinov2_with_registers(folder: Path) -> Path:
+    from transformers import Dinov2WithRegistersConfig, Dinov2WithRegistersModel
+
+    config = Dinov2WithRegistersConfig(
+        hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, patch_size=14,
+        image_size=518, num_register_tokens=4,
+    )  # fmt: skip
+    Dinov2WithRegistersModel(config).save_pretrained(folder)
+    return folder
+
+
+def siglip(folder: Path) -> Path:
+    from transformers import SiglipConfig, SiglipModel
+
+    config = SiglipConfig(
+        text_config=dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
+                         vocab_size=128, max_position_embeddings=16),
+        vision_config=dict(hidden_size=48, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64,
+                           patch_size=14, image_size=224),
+    )  # fmt: skip
+    SiglipModel(config).save_pretrained(folder)
+    return folder
+
+
+def llama(folder: Path) -> Path:
+    import string
+
+    from transformers import LlamaConfig, LlamaForCausalLM, LlamaTokenizer
+
+    characters = string.ascii_lowercase + string.digits + string.punctuation
+    vocab = {"<unk>": 0, "<s>": 1, "</s>": 2, "\u2581": 3, **{c: i + 4 for i, c in enumerate(characters)}}
+    tokenizer = LlamaTokenizer(vocab=vocab, merges=[], add_bos_token=True)  # Llama's BPE + Metaspace, no merges
+    assert tokenizer.pad_token is None
+    tokenizer.save_pretrained(folder)
+    config = LlamaConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=4, num_key_value_heads=4,
+                         intermediate_size=64, vocab_size=len(vocab), max_position_embeddings=2048)  # fmt: skip
+    LlamaForCausalLM(config).save_pretrained(folder)
+    return folder

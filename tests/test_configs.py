@@ -1,6 +1,7 @@
 """Every configs/*.json parses as lerobot-train's config and builds its policy (tiny sizes for GPU configs)."""
 
 import dataclasses
+import math
 from pathlib import Path
 
 import draccus
@@ -33,7 +34,8 @@ def test_config_parses_and_builds_its_policy(path):
                                                               "n_action_steps": 10})  # fmt: skip
     if policy_config.type == "mvp" and "/" in policy_config.language_model:  # hub backbones: tiny presets instead
         policy_config = dataclasses.replace(policy_config, vision_backbones=("cnn_tiny",), language_model="llama_tiny",
-                                            tokenizer_name="lerobot_vla_ext/byte-tokenizer", dit_width=32, dit_depth=1,
+                                            vision_image_size=None, tokenizer_name="lerobot_vla_ext/byte-tokenizer",
+                                            dit_width=32, dit_depth=1,
                                             dit_heads=4, history_length=2, action_layout="xyz_gripper")  # fmt: skip
     if hasattr(policy_config, "pretrained_backbone_weights"):
         policy_config.pretrained_backbone_weights = None  # no hub download
@@ -96,3 +98,60 @@ def test_mvp_paper_configs_are_table_7():
         policy = cfg.policy
         assert (policy.optimizer_lr, policy.optimizer_weight_decay, policy.optimizer_grad_clip_norm) == (2e-5, 0.0, 1.0)
         assert policy.get_scheduler_preset() is None  # constant, no warmup
+
+
+def _paper_lr(step: int, peak: float, floor: float, warmup: int, decay: int) -> float:
+    """openpi's CosineDecaySchedule (optax warmup_cosine_decay_schedule): linear warmup from peak / (warmup + 1),
+    then a cosine from the end of warmup to `floor` at `decay` steps."""
+    if step < warmup:
+        start = peak / (warmup + 1)
+        return start + (peak - start) * step / warmup
+    progress = min(step - warmup, decay - warmup) / (decay - warmup)
+    return floor + (peak - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+# config, (peak, floor, warmup, decay) of the paper, steps to compare at
+PAPER_SCHEDULES = [
+    ("swol_pi0_paper.json", (2.5e-5, 2.5e-6, 1_000, 30_000), (0, 500, 1_000, 5_000, 9_999)),  # SWOL Table 4
+    ("gf_vla_libero.json", (5e-5, 2.5e-6, 10_000, 30_000), (0, 5_000, 10_000, 20_000, 29_999)),  # GateFlow Table 4
+]
+
+
+@pytest.mark.parametrize(("name", "paper", "steps"), PAPER_SCHEDULES, ids=[s[0] for s in PAPER_SCHEDULES])
+def test_paper_configs_train_with_the_papers_learning_rate_schedule(name, paper, steps):
+    """The schedule lerobot-train builds (the policy's preset, built for the config's --steps), step by step."""
+    cfg = parse(Path(__file__).parents[1] / "configs" / name)
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=cfg.policy.optimizer_lr)
+    scheduler = cfg.policy.get_scheduler_preset().build(optimizer, cfg.steps)
+    measured = {}
+    for step in range(max(steps) + 1):
+        if step in steps:
+            measured[step] = optimizer.param_groups[0]["lr"]
+        optimizer.step()
+        scheduler.step()
+    for step in steps:
+        assert measured[step] == pytest.approx(_paper_lr(step, *paper), rel=1e-6), (step, measured[step])
+    if name == "swol_pi0_paper.json":
+        assert measured[9_999] == pytest.approx(2.01e-5, rel=0.01)  # LeRobot's rescaling had reached the floor
+
+
+def test_lerobot_reading_of_the_schedule_is_lerobots_own_by_default():
+    """Without the two fields, the scheduler is LeRobot's pi0 one (runs that do not set them are unchanged)."""
+    from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+    from lerobot_policy_vla_ext import VLAExtPI0Config
+
+    config = VLAExtPI0Config()
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=config.optimizer_lr)
+    ours = config.get_scheduler_preset().build(optimizer, 2_000)
+    theirs = CosineDecayWithWarmupSchedulerConfig(
+        num_warmup_steps=config.scheduler_warmup_steps, num_decay_steps=config.scheduler_decay_steps,
+        peak_lr=config.optimizer_lr, decay_lr=config.scheduler_decay_lr,
+    ).build(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=config.optimizer_lr), 2_000)  # fmt: skip
+    steps = range(0, 2_001, 50)
+    assert [ours.lr_lambdas[0](s) for s in steps] == [theirs.lr_lambdas[0](s) for s in steps]
+
+
+@pytest.mark.parametrize("name", ["mvp_pretrain_paper.json", "mvp_finetune_paper.json"])
+def test_mvp_paper_configs_keep_a_constant_learning_rate(name):
+    cfg = parse(Path(__file__).parents[1] / "configs" / name)
+    assert cfg.policy.get_scheduler_preset() is None and cfg.policy.optimizer_lr == 2e-5  # Table 7

@@ -15,7 +15,7 @@ from lerobot_vla_ext.methods.memory import HistoryBuffer, history_indices, short
 
 IMAGE, SIZE, ACTION_DIM, CHUNK, TOKENS = "observation.images.front", 32, 4, 4, 12
 TINY_MVP = dict(
-    vision_backbones=("dinov2_tiny", "siglip_vision_tiny"), language_model="llama_tiny",
+    vision_backbones=("dinov2_tiny", "siglip_vision_tiny"), language_model="llama_tiny", vision_image_size=None,
     tokenizer_name="lerobot_vla_ext/byte-tokenizer", tokenizer_max_length=TOKENS, pool_size=(2, 2), dit_width=32,
     dit_depth=1, dit_heads=4, chunk_size=CHUNK, n_action_steps=2, action_layout="xyz_gripper", device="cpu",
     repeated_diffusion_steps=2, num_inference_steps=3,

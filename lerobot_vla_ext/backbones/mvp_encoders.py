@@ -1,14 +1,22 @@
 """MVP's backbones: vision encoders giving patch-token grids, and the causal LM, by hub name or local preset.
 
-A name containing "/" is a hub model (`from_pretrained`, never with remote code); any other name is one of the
-presets below ("dinov2_tiny", "siglip_vision_tiny": a SiglipVisionModel, not the pi family's "siglip_tiny"
-tower size; "cnn", "cnn_tiny"), built from a transformers config without weights (tests, CPU runs, offline).
-DINOv2 drops its CLS and register tokens; SigLIP has none; the CNN's last feature map is the grid.
+A name containing "/" is a hub model (or a local folder laid out as one; `from_pretrained`, never with remote
+code); any other name is one of the presets below ("dinov2_tiny", "siglip_vision_tiny": a SiglipVisionModel,
+not the pi family's "siglip_tiny" tower size; "cnn", "cnn_tiny"), built from a transformers config without
+weights (tests, CPU runs, offline).
+
+- A dual model (SigLIP's `SiglipModel`, text and vision, as `google/siglip-so400m-patch14-224` is on the hub)
+  gives its vision tower: the model is built from the config's `vision_config` (SiglipVisionModel, whose
+  parameter names are the checkpoint's `vision_model.*`; the text tower is not loaded).
+- Tokens before the patches (DINOv2's CLS, DINOv2-with-registers' CLS and registers; SigLIP has none) are
+  dropped by count: the sequence length minus the (image size / config's `patch_size`)^2 patches.
+- `image_size` (CogACT: 224 px for both, a 16 x 16 grid at patch 14) resizes the input; DINOv2 interpolates
+  its position embeddings itself (its hub config says 518 px), SigLIP is told to when the size differs.
+- `saved_config` (a transformers config dict, what `config_dict` returns) builds the model without weights
+  and without the hub: loading an MVP checkpoint, whose file holds every backbone weight.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import Tensor, nn
@@ -31,9 +39,11 @@ LM_PRESETS: dict[str, dict] = {
     "llama_small": dict(model_type="llama", hidden_size=128, num_hidden_layers=4, num_attention_heads=4,
                         num_key_value_heads=4, intermediate_size=256, vocab_size=260, max_position_embeddings=4096),
 }  # fmt: skip
-# Pixel normalization each family was trained with (images arrive in [0, 1]).
+# Pixel normalization each family was trained with (images arrive in [0, 1]); their hub image processors'.
+IMAGENET = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
 PIXEL_STATS = {
-    "dinov2": ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225)),
+    "dinov2": IMAGENET,
+    "dinov2_with_registers": IMAGENET,
     "siglip_vision_model": ((0.5,) * 3, (0.5,) * 3),
 }
 
@@ -69,29 +79,46 @@ class VisionEncoder(nn.Module):
     `hidden_states[k]` (0 = the embeddings; -2 = the input of the last block, i.e. the penultimate block's
     output, which CogACT / Prismatic read). Ignored by the CNN."""
 
-    def __init__(self, name: str, feature_layer: int = FEATURE_LAYER_LAST):
+    def __init__(self, name: str, feature_layer: int = FEATURE_LAYER_LAST, image_size: int | None = None,
+                 saved_config: dict | None = None):  # fmt: skip
         super().__init__()
         self.feature_layer = feature_layer
         _check_name("vision_backbones", name, VISION_PRESETS)
         preset = VISION_PRESETS.get(name)
         self.kind = preset["model_type"] if preset else None
+        self.interpolate = False
         if self.kind == "cnn":
             self.model = SmallCNN(tuple(preset["channels"]))
-            self.image_size, self.out_dim, self.skip = preset["image_size"], self.model.out_dim, 0
+            self.image_size, self.out_dim, self.patch_size = image_size or preset["image_size"], self.model.out_dim, 0
             mean, std = (0.0,) * 3, (1.0,) * 3
         else:
             if preset:
                 options = {k: v for k, v in preset.items() if k != "model_type"}
                 self.model = AutoModel.from_config(AutoConfig.for_model(preset["model_type"], **options))
+            elif saved_config is not None:
+                self.model = AutoModel.from_config(config_from_dict(saved_config))
             else:
-                self.model = AutoModel.from_pretrained(name)
+                config = AutoConfig.from_pretrained(name)
+                config = getattr(config, "vision_config", None) or config  # a dual model's vision tower
+                self.model = AutoModel.from_pretrained(name, config=config)
             config = self.model.config
             self.kind = config.model_type
-            self.image_size, self.out_dim = config.image_size, config.hidden_size
-            self.skip = 1 + getattr(config, "num_register_tokens", 0) if self.kind == "dinov2" else 0  # CLS, registers
-            mean, std = PIXEL_STATS.get(self.kind, ((0.5,) * 3, (0.5,) * 3))
+            if self.kind not in PIXEL_STATS:
+                raise ValueError(f"`vision_backbones` {name!r} is a {self.kind!r} model; the encoders known here are "
+                                 f"{sorted(PIXEL_STATS)} (their pixel statistics and token layout).")  # fmt: skip
+            self.image_size, self.out_dim, self.patch_size = image_size or config.image_size, config.hidden_size, (
+                config.patch_size
+            )
+            # SigLIP needs the flag for another size than its config's; DINOv2 always interpolates.
+            self.interpolate = self.kind.startswith("siglip") and self.image_size != config.image_size
+            mean, std = PIXEL_STATS[self.kind]
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def config_dict(self) -> dict | None:
+        """The transformers config the model was built from (None for the CNN), as a checkpoint stores it."""
+        return None if self.kind == "cnn" else config_to_dict(self.model.config)
 
     def forward(self, images: Tensor) -> Tensor:
         if images.shape[-2:] != (self.image_size, self.image_size):
@@ -101,13 +128,30 @@ class VisionEncoder(nn.Module):
         pixels = (images - self.mean) / self.std
         if self.kind == "cnn":
             return self.model(pixels).permute(0, 2, 3, 1)  # (B, h, w, C)
+        extra = {"interpolate_pos_encoding": True} if self.interpolate else {}
         if self.feature_layer == FEATURE_LAYER_LAST:
-            tokens = self.model(pixel_values=pixels).last_hidden_state
+            tokens = self.model(pixel_values=pixels, **extra).last_hidden_state
         else:
-            tokens = self.model(pixel_values=pixels, output_hidden_states=True).hidden_states[self.feature_layer]
-        tokens = tokens[:, self.skip :]  # (B, h * w, C)
-        side = math.isqrt(tokens.shape[1])
-        return tokens.reshape(tokens.shape[0], side, side, tokens.shape[-1])
+            out = self.model(pixel_values=pixels, output_hidden_states=True, **extra)
+            tokens = out.hidden_states[self.feature_layer]
+        side = self.image_size // self.patch_size
+        prefix = tokens.shape[1] - side * side  # CLS and register tokens come first (module docstring)
+        if prefix < 0:
+            raise ValueError(f"{self.kind}: {tokens.shape[1]} tokens for a {side} x {side} patch grid.")
+        return tokens[:, prefix:].reshape(tokens.shape[0], side, side, tokens.shape[-1])
+
+
+def config_to_dict(config) -> dict:
+    """A transformers config as plain JSON values (what MVPConfig.backbone_configs holds)."""
+    import json
+
+    return json.loads(config.to_json_string(use_diff=False))
+
+
+def config_from_dict(saved: dict):
+    """The transformers config `config_to_dict` wrote (no hub)."""
+    options = {k: v for k, v in saved.items() if k != "model_type"}
+    return AutoConfig.for_model(saved["model_type"], **options)
 
 
 PROJECTORS = ("fused_mlp", "mlp")
@@ -120,13 +164,15 @@ class VisualFeatures(nn.Module):
     Linear(4C, D) - GELU - Linear(D, D); "mlp" = Linear(C, D) - GELU - Linear(D, D)."""
 
     def __init__(self, names: tuple[str, ...], out_dim: int, projector: str = "fused_mlp",
-                 feature_layer: int = FEATURE_LAYER_LAST):  # fmt: skip
+                 feature_layer: int = FEATURE_LAYER_LAST, image_size: int | None = None,
+                 saved_configs: dict[str, dict] | None = None):  # fmt: skip
         super().__init__()
         if not names:
             raise ValueError("`vision_backbones` needs at least one name.")
         if projector not in PROJECTORS:
             raise ValueError(f"`projector` must be one of {PROJECTORS}. Got {projector!r}.")
-        self.encoders = nn.ModuleList(VisionEncoder(name, feature_layer) for name in names)
+        saved = saved_configs or {}
+        self.encoders = nn.ModuleList(VisionEncoder(name, feature_layer, image_size, saved.get(name)) for name in names)
         width = sum(encoder.out_dim for encoder in self.encoders)
         if projector == "fused_mlp":
             self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, out_dim), nn.GELU(),
@@ -147,12 +193,14 @@ def adaptive_pool_grid(grid: Tensor, size: tuple[int, int]) -> Tensor:
     return F.adaptive_avg_pool2d(grid.permute(0, 3, 1, 2), size).permute(0, 2, 3, 1)
 
 
-def build_language_model(name: str) -> nn.Module:
-    """The causal LM's base model (no LM head): we read hidden states and feed `inputs_embeds`."""
+def build_language_model(name: str, saved_config: dict | None = None) -> nn.Module:
+    """The causal LM's base model (no LM head): we read hidden states and feed `inputs_embeds`. A hub
+    LlamaForCausalLM checkpoint loads into it (transformers strips the `model.` prefix); `saved_config` builds
+    it without weights and without the hub (see the module docstring)."""
     _check_name("language_model", name, LM_PRESETS)
-    if name in LM_PRESETS:
-        preset = LM_PRESETS[name]
-        config = AutoConfig.for_model(preset["model_type"], **{k: v for k, v in preset.items() if k != "model_type"})
+    if name in LM_PRESETS or saved_config is not None:
+        saved = saved_config if saved_config is not None else LM_PRESETS[name]
+        config = config_from_dict(saved)
         config._attn_implementation = "eager"  # noqa: SLF001  (attention weights for the analysis)
         return AutoModel.from_config(config)
     return AutoModel.from_pretrained(name, attn_implementation="eager")

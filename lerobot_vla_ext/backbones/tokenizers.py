@@ -85,8 +85,43 @@ class OfflineTokenizerProcessorStep(TokenizerProcessorStep):
         return {**super().get_config(), "tokenizer_name": self.tokenizer_name}
 
 
-def make_tokenizer_step(tokenizer_name: str, **kwargs) -> TokenizerProcessorStep:
-    """Our offline step for our tokenizer names, LeRobot's own step (hub) for any other name."""
+PAD_FALLBACKS = ("unk_token", "eos_token")
+
+
+@ProcessorStepRegistry.register(name="lerobot_vla_ext_padded_tokenizer")
+@dataclass
+class PaddedTokenizerProcessorStep(TokenizerProcessorStep):
+    """LeRobot's TokenizerProcessorStep (hub tokenizer) for a tokenizer that may lack a pad token (Llama-2's).
+
+    The step pads to `max_length`; without a pad token transformers refuses. `pad_fallback` names the special
+    token that pads instead: "unk_token" (default; Llama-2's <unk>, id 0) or "eos_token". Padded positions are
+    masked out of attention (the mask is 0 there), so which id pads never reaches the model. Prismatic /
+    CogACT add a new <PAD> token and grow the embedding instead; reusing an existing token keeps the hub
+    checkpoint's embedding table as it is.
+    """
+
+    pad_fallback: str = "unk_token"
+
+    def __post_init__(self):
+        check_choice("pad_fallback", self.pad_fallback, PAD_FALLBACKS)
+        super().__post_init__()
+        tokenizer = self.input_tokenizer
+        if tokenizer.pad_token is None:
+            token = getattr(tokenizer, self.pad_fallback, None)
+            if token is None:
+                raise ValueError(f"Tokenizer {self.tokenizer_name!r} has neither a pad token nor a "
+                                 f"{self.pad_fallback}; choose another `pad_fallback` of {PAD_FALLBACKS}.")  # fmt: skip
+            tokenizer.pad_token = token
+
+    def get_config(self) -> dict:
+        return {**super().get_config(), "pad_fallback": self.pad_fallback}
+
+
+def make_tokenizer_step(tokenizer_name: str, pad_fallback: str | None = None, **kwargs) -> TokenizerProcessorStep:
+    """Our offline step for our tokenizer names; for any other name LeRobot's own step (hub), or, with
+    `pad_fallback`, `PaddedTokenizerProcessorStep` (tokenizers without a pad token)."""
     if tokenizer_name in OFFLINE_TOKENIZERS:
         return OfflineTokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
+    if pad_fallback is not None:
+        return PaddedTokenizerProcessorStep(tokenizer_name=tokenizer_name, pad_fallback=pad_fallback, **kwargs)
     return TokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)

@@ -7,7 +7,7 @@ configs/ and `lerobot_vla_ext.backbones.mvp_encoders`.
 """
 
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
@@ -45,6 +45,13 @@ class MVPConfig(PreTrainedConfig):
     # f_o's projector: "fused_mlp" = CogACT's 3-layer MLP over the fused patch features (4x hidden), "mlp" = a
     # 2-layer MLP (this project's earlier reading of eq. 6's "MLP").
     projector: str = "fused_mlp"
+    # The images every vision backbone sees (square, px): CogACT's 224 (a 16 x 16 grid at patch 14; the DINOv2
+    # hub config's own 518 would give 37 x 37). null = each backbone's own size (its config's, or the preset's).
+    vision_image_size: int | None = 224
+    # The transformers configs of the hub backbones (name -> config dict), filled when the model is first
+    # built from the hub and saved with the checkpoint, so that loading a checkpoint builds the backbones from
+    # these alone and takes every weight from the checkpoint: no hub access, no 7B download overwritten.
+    backbone_configs: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     # --- memory (eqs. 7-9, appendix A.3, Table 7) ----------------------------------------------------------
     history_length: int = 8  # K past frames and actions (0 = Markovian)
@@ -120,6 +127,9 @@ class MVPConfig(PreTrainedConfig):
         check_number("--policy.cfg_scale (1 = no guidance)", self.cfg_scale, 1)
         check_choice("--policy.so3_mode", self.so3_mode, AXIS_MODES)
         check_choice("--policy.projector", self.projector, ("fused_mlp", "mlp"))
+        if self.vision_image_size is not None:
+            check_number("--policy.vision_image_size (px; null = each backbone's own)", self.vision_image_size, 1,
+                         integer=True)  # fmt: skip
         check_choice("--policy.dit_condition", self.dit_condition, ("sum", "tokens"))
         check_number("--policy.vision_feature_layer", self.vision_feature_layer, integer=True)
         check_number("--policy.so3_max_angle_deg", self.so3_max_angle_deg, 0, 180)

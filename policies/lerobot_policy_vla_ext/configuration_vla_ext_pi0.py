@@ -12,11 +12,12 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
 from lerobot_vla_ext.backbones.pi_sizes import PiSizeFields, check_pi_config
+from lerobot_vla_ext.schedules import ScheduleFields
 
 
 @PreTrainedConfig.register_subclass("vla_ext_pi0")
 @dataclass
-class VLAExtPI0Config(PiSizeFields, PI0Config):
+class VLAExtPI0Config(PiSizeFields, ScheduleFields, PI0Config):
     # What the saved processors depend on (beyond features, stats and norm map, which lerobot-train passes
     # anew): starting from a checkpoint whose values differ is refused (lerobot_vla_ext.checkpoints).
     processor_fields: ClassVar[tuple[str, ...]] = (
@@ -25,4 +26,5 @@ class VLAExtPI0Config(PiSizeFields, PI0Config):
 
     def __post_init__(self):
         check_pi_config(self)  # our fields, and LeRobot's checks with messages naming the flag
+        self.check_schedule()
         super().__post_init__()  # PI0Config's own

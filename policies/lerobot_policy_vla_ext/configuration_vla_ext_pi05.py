@@ -14,11 +14,12 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from lerobot_vla_ext.backbones.pi_sizes import PiSizeFields, check_pi_config
+from lerobot_vla_ext.schedules import ScheduleFields
 
 
 @PreTrainedConfig.register_subclass("vla_ext_pi05")
 @dataclass
-class VLAExtPI05Config(PiSizeFields, PI05Config):
+class VLAExtPI05Config(PiSizeFields, ScheduleFields, PI05Config):
     # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
     processor_fields: ClassVar[tuple[str, ...]] = (
         "tokenizer_name", "tokenizer_max_length", "use_relative_actions", "relative_exclude_joints",
@@ -31,4 +32,5 @@ class VLAExtPI05Config(PiSizeFields, PI05Config):
 
     def __post_init__(self):
         check_pi_config(self)  # our fields, and LeRobot's checks with messages naming the flag
+        self.check_schedule()
         super().__post_init__()  # PI05Config's own

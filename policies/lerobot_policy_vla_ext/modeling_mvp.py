@@ -21,9 +21,14 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
 
-from lerobot_vla_ext.backbones.mvp_encoders import VisualFeatures, adaptive_pool_grid, build_language_model
+from lerobot_vla_ext.backbones.mvp_encoders import (
+    VisualFeatures,
+    adaptive_pool_grid,
+    build_language_model,
+    config_to_dict,
+)
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import check_start_checkpoint
+from lerobot_vla_ext.checkpoints import check_start_checkpoint, checkpoint_config
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
 
@@ -36,11 +41,17 @@ class MVPModel(nn.Module):
     def __init__(self, config: MVPConfig):
         super().__init__()
         self.config = config
-        self.language_model = build_language_model(config.language_model)
+        saved = config.backbone_configs
+        self.language_model = build_language_model(config.language_model, saved.get(config.language_model))
         width = self.language_model.config.hidden_size
         action_dim = config.action_feature.shape[0]
         self.visual = VisualFeatures(tuple(config.vision_backbones), width, config.projector,
-                                     config.vision_feature_layer)  # eq. 6  # fmt: skip
+                                     config.vision_feature_layer, config.vision_image_size, saved)  # eq. 6  # fmt: skip
+        # What a checkpoint needs to rebuild the hub backbones without the hub (MVPConfig.backbone_configs).
+        hub = {config.language_model: self.language_model.config} if "/" in config.language_model else {}
+        hub |= {name: enc.model.config for name, enc in zip(config.vision_backbones, self.visual.encoders, strict=True)
+                if "/" in name}  # fmt: skip
+        config.backbone_configs = {**{name: config_to_dict(c) for name, c in hub.items()}, **saved}
         self.action_embed = nn.Sequential(nn.Linear(action_dim, width), nn.GELU(), nn.Linear(width, width))  # eq. 7
         self.cognition = nn.Parameter(torch.randn(width) * 0.02)
         self.head = DiTActionHead(
@@ -115,6 +126,9 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
         the ones `config` asks for is refused with the command that converts it (lerobot_vla_ext.checkpoints)."""
         if config is not None and kwargs.get("dataset_meta") is not None:
             check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
+        if config is not None:  # a config of the user's (e.g. a paper config): the checkpoint's backbone configs
+            saved = (checkpoint_config(pretrained_name_or_path, kwargs.get("revision")) or {}).get("backbone_configs")
+            config.backbone_configs = {**(saved or {}), **config.backbone_configs}
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     def get_optim_params(self):

@@ -49,7 +49,11 @@ def make_mvp_pre_post_processors(
         ),
         steps.normalize,
         make_tokenizer_step(
-            config.tokenizer_name, max_length=config.tokenizer_max_length, padding_side="right", padding="max_length"
+            config.tokenizer_name,
+            pad_fallback="unk_token",  # Llama-2's tokenizer has no pad token (PaddedTokenizerProcessorStep)
+            max_length=config.tokenizer_max_length,
+            padding_side="right",
+            padding="max_length",
         ),
         steps.to_device,
     ]
