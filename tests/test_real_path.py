@@ -13,6 +13,7 @@ import json
 import os
 import re
 import subprocess
+from pathlib import Path
 
 import pytest
 import yaml
@@ -179,3 +180,72 @@ def test_push_uses_our_card(tmp_path):
     policy = get_policy_class("gf_vla")(config)
     card = str(policy.generate_model_card("me/data", "gf_vla", None, ["x"], cfg=object()))
     assert "base_model: lerobot/pi05_base" in card and "GateFlow" in card and "- x" in card
+
+
+# --- the papers' configs through the real CLIs, with only the hub names pointed at the fixtures and the sizes
+# shrunk. Also set, as the run's surroundings rather than its recipe: the dataset (a local one), --steps=2,
+# --batch_size=2, --num_workers=0, --wandb.enable=false (offline), --output_dir and --save_freq.
+PI_SIZES = ["--policy.paligemma_size=gemma_tiny", "--policy.action_expert_size=gemma_tiny_expert",
+            "--policy.vision_variant=siglip_tiny", "--policy.image_resolution=[32,32]",
+            "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer", "--policy.tokenizer_max_length=64"]  # fmt: skip
+CONFIGS = Path(__file__).parents[1] / "configs"
+
+
+def _run_flags(output_dir) -> list[str]:
+    return ["--steps=2", "--batch_size=2", "--num_workers=0", "--wandb.enable=false", "--save_freq=2",
+            "--log_freq=1", f"--output_dir={output_dir}"]  # fmt: skip
+
+
+PI_PAPER_CONFIGS = [
+    ("gf_vla_libero.json", "pi05", [], "gateflow/wasserstein:"),
+    ("swol_pi0_paper.json", "pi0", ["--policy.swol_target_layer=1"], "swol_loss:"),  # layer 9 of 2: a size
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "kind", "sizes", "logged"), PI_PAPER_CONFIGS, ids=[c[0] for c in PI_PAPER_CONFIGS])
+def test_pi_paper_config_converts_then_trains(name, kind, sizes, logged, pi_bases, metaworld_dataset, tmp_path):
+    config = [f"--config_path={CONFIGS / name}", f"--policy.pretrained_path={pi_bases[kind]}", *PI_SIZES, *sizes]
+    data = _dataset_flags(metaworld_dataset)
+    refused = _cli([str(BIN / "lerobot-train"), *config, *data, *_run_flags(tmp_path / "direct")], cwd=tmp_path)
+    assert refused.returncode != 0 and "lerobot-vla-convert" in refused.stderr, refused.stderr[-2000:]
+    made = _cli([str(BIN / "lerobot-vla-convert"), *config, *data, f"--convert_to={tmp_path / 'init'}"], cwd=tmp_path)
+    assert made.returncode == 0, made.stderr[-3000:]
+    trained = _cli([str(BIN / "lerobot-train"), f"--config_path={CONFIGS / name}", f"--policy.path={tmp_path / 'init'}",
+                    *PI_SIZES, *sizes, *data, *_run_flags(tmp_path / "train")], cwd=tmp_path)  # fmt: skip
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    assert logged in trained.stdout + trained.stderr
+    saved = json.loads((tmp_path / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    paper = json.loads((CONFIGS / name).read_text())["policy"]
+    for key in ("optimizer_lr", "scheduler_warmup_steps", "scheduler_decay_steps", "chunk_size", "dtype"):
+        assert saved[key] == paper[key], key  # the recipe survived the conversion and the flags
+
+
+@pytest.mark.slow
+def test_mvp_paper_configs_pretrain_then_finetune_on_the_paper_backbones(tmp_path):
+    from conftest import make_synthetic_config
+    from hub_fixtures import dinov2_with_registers, llama, siglip
+
+    from lerobot_vla_ext.data import make_synthetic_dataset
+
+    dataset = make_synthetic_dataset(make_synthetic_config(tmp_path / "data", action_layout="xyz_rpy_gripper",
+                                                           num_episodes=2, min_length=12, max_length=14))  # fmt: skip
+    hub = tmp_path / "hub"
+    names = [str(dinov2_with_registers(hub / "dinov2")), str(siglip(hub / "siglip")), str(llama(hub / "llama"))]
+    backbones = [f'--policy.vision_backbones=["{names[0]}","{names[1]}"]', f"--policy.language_model={names[2]}",
+                 f"--policy.tokenizer_name={names[2]}"]  # fmt: skip
+    sizes = ["--policy.dit_width=32", "--policy.dit_depth=1", "--policy.dit_heads=4"]
+    data = ["--dataset.repo_id=local/synthetic", f"--dataset.root={dataset.root}"]
+    pretrain = _cli([str(BIN / "lerobot-train"), f"--config_path={CONFIGS / 'mvp_pretrain_paper.json'}", *backbones,
+                     *sizes, *data, *_run_flags(tmp_path / "pretrain")], cwd=tmp_path)  # fmt: skip
+    assert pretrain.returncode == 0, pretrain.stderr[-3000:]
+    checkpoint = tmp_path / "pretrain" / "checkpoints" / "last" / "pretrained_model"
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert sorted(saved["backbone_configs"]) == sorted(names) and saved["vision_image_size"] == 224
+    assert saved["backbone_configs"][names[1]]["model_type"] == "siglip_vision_model"  # the tower, not the dual
+    finetune = _cli([str(BIN / "lerobot-train"), f"--config_path={CONFIGS / 'mvp_finetune_paper.json'}",
+                     f"--policy.pretrained_path={checkpoint}", *backbones, *sizes, *data,
+                     *_run_flags(tmp_path / "finetune")], cwd=tmp_path)  # fmt: skip
+    assert finetune.returncode == 0, finetune.stderr[-3000:]
+    assert json.loads((tmp_path / "finetune" / "checkpoints" / "last" / "pretrained_model" / "config.json")
+                      .read_text())["history_length"] == 128  # fmt: skip

@@ -140,10 +140,13 @@ class MVPConfig(PreTrainedConfig):
         if not self.vision_backbones:
             raise ConfigError("`--policy.vision_backbones` needs at least one name, e.g. '[cnn_tiny]'.")
         if len(self.vision_backbones) > 1 and all(len(name) == 1 for name in self.vision_backbones):
-            raise ConfigError(
-                f"`--policy.vision_backbones` got the letters {list(self.vision_backbones)} of one name: give a "
-                f"list, e.g. --policy.vision_backbones='[{''.join(self.vision_backbones)}]'."
-            )
+            text = "".join(self.vision_backbones)
+            if text.startswith("["):  # with --config_path, LeRobot parses flag values as JSON
+                names = ",".join(f'"{name.strip()}"' for name in text.strip("[]").split(","))
+                hint = f"with --config_path, flag values are JSON: --policy.vision_backbones='[{names}]'"
+            else:
+                hint = f"give a list, e.g. --policy.vision_backbones='[{text}]'"
+            raise ConfigError(f"`--policy.vision_backbones` got the letters of {text!r}, not names: {hint}.")
         from lerobot_vla_ext.backbones.mvp_encoders import LM_PRESETS, VISION_PRESETS
 
         for flag, names, presets in [("--policy.vision_backbones", self.vision_backbones, VISION_PRESETS),
