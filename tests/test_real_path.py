@@ -124,7 +124,22 @@ def test_start_from_a_base_checkpoint_refuses_then_converts_and_trains(
         assert "`discrete_state_input` False -> True" in changed.stderr, changed.stderr[-2000:]
 
 
-def test_convert_errors_are_one_line_without_a_traceback(tmp_path, pi_bases, metaworld_dataset, capsys):
+@pytest.fixture
+def global_cli_state(monkeypatch):
+    """`main(argv)` in-process sets sys.argv and LeRobot's logging handlers (on pytest's captured stream):
+    both are put back, so later tests do not log into a closed stream."""
+    import logging
+    import sys
+
+    monkeypatch.setattr(sys, "argv", list(sys.argv))
+    handlers, level = list(logging.root.handlers), logging.root.level
+    yield
+    logging.root.handlers[:] = handlers
+    logging.root.setLevel(level)
+
+
+def test_convert_errors_are_one_line_without_a_traceback(tmp_path, pi_bases, metaworld_dataset, capsys,
+                                                         global_cli_state):  # fmt: skip
     from lerobot_vla_ext.tools.convert import main
 
     base = [f"--policy.pretrained_path={pi_bases['pi0']}", *PI_TINY_FLAGS, "--policy.swol_target_layer=1",
@@ -249,3 +264,27 @@ def test_mvp_paper_configs_pretrain_then_finetune_on_the_paper_backbones(tmp_pat
     assert finetune.returncode == 0, finetune.stderr[-3000:]
     assert json.loads((tmp_path / "finetune" / "checkpoints" / "last" / "pretrained_model" / "config.json")
                       .read_text())["history_length"] == 128  # fmt: skip
+
+
+# --- evaluation: observations against the checkpoint's input features (lerobot_vla_ext.observations) -------------
+def test_inference_refuses_observations_unlike_training():
+    import torch
+    from conftest import PI_IMAGE, make_pi_batch
+    from lerobot.policies.factory import get_policy_class
+
+    from lerobot_vla_ext.checks import ConfigError
+
+    config = make_pi_config("vla_ext_pi05")
+    policy = get_policy_class("vla_ext_pi05")(config)
+    batch = {k: v for k, v in make_pi_batch(2).items() if k != "action"}
+    assert policy.predict_action_chunk(batch).shape[0] == 2  # the training shapes pass
+    bigger = dict(batch, **{"observation.images.front": torch.rand(2, 3, 2 * PI_IMAGE, 2 * PI_IMAGE)})
+    with pytest.raises(ConfigError, match=r"`observation.images.front` is \(3, 64, 64\) from the env, \(3, 32, 32\)"):
+        policy.select_action(bigger)
+    with pytest.raises(ConfigError, match=r"`observation.state` is \(7,\) from the env, \(4,\) in training"):
+        policy.predict_action_chunk(dict(batch, **{"observation.state": torch.rand(2, 7)}))
+    without = {k: v for k, v in batch.items() if k != "observation.images.front"}
+    with pytest.raises(ConfigError, match=r"trained on \['observation.images.front'\] too"):
+        policy.predict_action_chunk(without)
+    assert policy.predict_action_chunk(dict(batch, **{"observation.images.extra": bigger["observation.images.front"]}))\
+        .shape[0] == 2  # fmt: skip  (a key the checkpoint does not read is ignored)

@@ -31,6 +31,7 @@ from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import check_start_checkpoint, checkpoint_config
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
+from lerobot_vla_ext.observations import check_inference_batch
 
 from .configuration_mvp import MVPConfig
 
@@ -212,6 +213,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """The chunk (B, N, A) for the current frame and the memory so far (the memory is not advanced)."""
+        check_inference_batch(batch, self.config.input_features, self.config.type)
         self.eval()
         current, pooled = self._current(batch)
         return self._chunk(batch, current, pooled, noise)
@@ -220,6 +222,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """One action (B, A); encodes the new frame, re-plans when the queue is empty, then remembers the
         pooled frame and the action it returns (the one the env executes)."""
+        check_inference_batch(batch, self.config.input_features, self.config.type)
         self.eval()
         current, pooled = self._current(batch)
         if not self._queue:

@@ -19,6 +19,7 @@ from torch import nn
 
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import check_start_checkpoint
+from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
 
@@ -93,6 +94,11 @@ class ConfigurableSizesPolicy(CardMixin):
         if config is not None and kwargs.get("dataset_meta") is not None:
             check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
         return PreTrainedPolicy.from_pretrained.__func__(cls, pretrained_name_or_path, config=config, **kwargs)
+
+    def predict_action_chunk(self, batch, **kwargs):
+        """The base's, after `check_inference_batch` (select_action plans through here too)."""
+        check_inference_batch(batch, self.config.input_features, self.config.type)
+        return super().predict_action_chunk(batch, **kwargs)
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
