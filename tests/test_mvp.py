@@ -237,10 +237,38 @@ def test_save_load_round_trip_and_feedback_learning_step(tmp_path):
     out = pre(dict(raw))
     rotation = so3.last_rotation  # one R per sample, applied to its past actions and its chunk alike
     expected = torch.einsum("bij,btj->bti", rotation, raw["action"][..., :3])
-    # normalized with the rotation-covering range: x, y (mixed by z rotations) share +-sqrt(1^2 + 1^2)
-    expected[..., :2] /= 2**0.5
+    # the normalizer holds the dataset's own stats (here [-1, 1]: the identity) ...
     torch.testing.assert_close(out["action"][..., :3], expected, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["action"][..., 3], raw["action"][..., 3])  # gripper untouched
+    # ... and the model maps to the rotation-covering range: x, y (mixed by z rotations) share +-sqrt(1^2 + 1^2)
+    policy.model.set_action_stats(stats["action"])
+    covered = policy.model.to_covering(out["action"])
+    torch.testing.assert_close(covered[..., :2], expected[..., :2] / 2**0.5, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(covered[..., 2:], out["action"][..., 2:])
+    torch.testing.assert_close(policy.model.from_covering(covered), out["action"], rtol=1e-5, atol=1e-6)
+
+
+def test_covering_map_follows_the_training_datasets_stats_and_is_saved(tmp_path):
+    """lerobot-train fine-tuning from an MVP checkpoint hands its normalizer the new dataset's raw stats (it
+    overrides the saved ones) and passes the same stats to the policy: the covering map follows them. At
+    evaluation (no stats) the checkpoint's map is used."""
+    from lerobot_vla_ext.methods.action_layout import covering_affine
+
+    old = {"q01": -torch.ones(ACTION_DIM), "q99": torch.ones(ACTION_DIM), "min": -torch.ones(ACTION_DIM),
+           "max": torch.ones(ACTION_DIM)}  # fmt: skip
+    new = {key: value * 3 for key, value in old.items()}
+    policy = MVPPolicy(make_config(2), dataset_stats={"action": old})
+    policy.save_pretrained(tmp_path)
+    scale, shift = covering_affine(old, "xyz_gripper", "z", "QUANTILES")
+    assert torch.equal(policy.model.covering_scale, scale) and torch.allclose(scale[:2], torch.tensor(2**-0.5))
+    evaluated = MVPPolicy.from_pretrained(tmp_path)
+    assert torch.equal(evaluated.model.covering_scale, scale) and torch.equal(evaluated.model.covering_shift, shift)
+    finetuned = MVPPolicy.from_pretrained(tmp_path, dataset_stats={"action": {"q01": new["q01"] - 1,
+                                                                             "q99": new["q99"]}})  # fmt: skip
+    scale_new, shift_new = covering_affine({"q01": new["q01"] - 1, "q99": new["q99"]}, "xyz_gripper", "z", "QUANTILES")
+    assert torch.equal(finetuned.model.covering_scale, scale_new) and torch.equal(finetuned.model.covering_shift,
+                                                                                  shift_new)  # fmt: skip
+    assert not torch.equal(scale_new, scale)
 
 
 @pytest.mark.parametrize(

@@ -133,6 +133,28 @@ def rotation_covering_stats(stats: dict, layout: ActionLayout | str, mode: str) 
     return action
 
 
+COVERED_RANGES = {"QUANTILES": ("q01", "q99"), "MIN_MAX": ("min", "max")}  # what rotation_covering_stats widens
+
+
+def covering_affine(stats: dict, layout: ActionLayout | str, mode: str, norm_mode: str,
+                    eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """(scale, shift) with covering = scale * normalized + shift: from actions normalized with the dataset's own
+    stats (LeRobot's normalizer, `norm_mode` "QUANTILES" or "MIN_MAX", its eps for an empty range) to actions
+    normalized with `rotation_covering_stats`. Identity for other modes and for `mode` "off"."""
+    keys = COVERED_RANGES.get(str(norm_mode).split(".")[-1].upper())
+    reference = torch.as_tensor(next(iter(stats.values())), dtype=torch.float32)
+    if mode == "off" or keys is None:
+        return torch.ones_like(reference), torch.zeros_like(reference)
+    covered = rotation_covering_stats(stats, layout, mode)
+    low, high = (torch.as_tensor(stats[key], dtype=torch.float32) for key in keys)
+    low_c, high_c = covered[keys[0]], covered[keys[1]]
+    width, width_c = high - low, high_c - low_c
+    width = torch.where(width == 0, torch.full_like(width, eps), width)
+    width_c = torch.where(width_c == 0, torch.full_like(width_c, eps), width_c)
+    # x in [-1, 1] over [low, high] -> a = (x + 1) * width / 2 + low -> 2 (a - low_c) / width_c - 1
+    return width / width_c, (width + 2 * (low - low_c)) / width_c - 1
+
+
 def layout_of_names(names: list[str]) -> str | None:
     """The rotation representation that action dim names spell (rpy: roll / pitch / yaw; rotvec: rx or drx,
     ...), None where the names say neither (a layout cannot be checked against them)."""

@@ -29,6 +29,7 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
 )
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import check_start_checkpoint, checkpoint_config
+from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
 from lerobot_vla_ext.observations import check_inference_batch
@@ -70,6 +71,25 @@ class MVPModel(nn.Module):
             repeated_diffusion_steps=config.repeated_diffusion_steps,
             condition=config.dit_condition,
         )
+        # Actions normalized with the dataset's stats -> with the rotation-covering range (`set_action_stats`);
+        # identity until set. Saved, so inference maps back exactly as training mapped in.
+        self.register_buffer("covering_scale", torch.ones(action_dim))
+        self.register_buffer("covering_shift", torch.zeros(action_dim))
+
+    def set_action_stats(self, action_stats: dict) -> None:
+        """The covering map for the dataset stats the normalizer uses (`covering_affine`)."""
+        config = self.config
+        scale, shift = covering_affine(action_stats, config.action_layout, config.so3_mode,
+                                       config.normalization_mapping["ACTION"])  # fmt: skip
+        self.covering_scale.copy_(scale)
+        self.covering_shift.copy_(shift)
+
+    def to_covering(self, actions: Tensor) -> Tensor:
+        """Normalized actions (B, T, A) -> the range every rotation of the SO(3) step stays inside."""
+        return actions * self.covering_scale + self.covering_shift
+
+    def from_covering(self, actions: Tensor) -> Tensor:
+        return (actions - self.covering_shift) / self.covering_scale
 
     def encode_frames(self, images: list[Tensor]) -> tuple[Tensor, Tensor]:
         """Per-camera images (B', 3, H, W) -> full tokens (B', T, D) and pooled tokens (B', P, D), cameras
@@ -95,6 +115,12 @@ class MVPModel(nn.Module):
         return feature, ((out.attentions, segments, mask) if output_attentions else None)
 
 
+def _action_stats(dataset_stats, dataset_meta) -> dict | None:
+    """The training dataset's action stats (make_policy passes them with the metadata), None at evaluation."""
+    stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+    return stats.get(ACTION) if stats else None
+
+
 class MVPPolicy(CardMixin, PreTrainedPolicy):
     config_class = MVPConfig
     name = "mvp"
@@ -104,7 +130,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
         "Dinov2Layer", "SiglipEncoderLayer", "LlamaDecoderLayer", "TransformerEncoderLayer",
     ]  # fmt: skip
 
-    def __init__(self, config: MVPConfig, dataset_meta=None, **kwargs):
+    def __init__(self, config: MVPConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
         config.validate_features()
         if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
@@ -118,6 +144,9 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
                 )  # fmt: skip
         self.config = config
         self.model = MVPModel(config)
+        self._dataset_action_stats = _action_stats(dataset_stats, dataset_meta)
+        if self._dataset_action_stats is not None:
+            self.model.set_action_stats(self._dataset_action_stats)
         self.to(config.device)
         self.reset()
 
@@ -130,7 +159,10 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
         if config is not None:  # a config of the user's (e.g. a paper config): the checkpoint's backbone configs
             saved = (checkpoint_config(pretrained_name_or_path, kwargs.get("revision")) or {}).get("backbone_configs")
             config.backbone_configs = {**(saved or {}), **config.backbone_configs}
-        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        if policy._dataset_action_stats is not None:  # training: the dataset's stats, as the normalizer's
+            policy.model.set_action_stats(policy._dataset_action_stats)
+        return policy
 
     def get_optim_params(self):
         return self.parameters()
@@ -156,7 +188,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
         steps = history + 1
         current = full.view(batch_size, steps, *full.shape[1:])[:, -1]
         past_frames = pooled.view(batch_size, steps, *pooled.shape[1:])[:, :history]
-        actions = batch[ACTION]
+        actions = self.model.to_covering(batch[ACTION])
         action_pad = batch.get(f"{ACTION}_is_pad")
         if action_pad is None:
             action_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
@@ -195,8 +227,9 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
             current.shape[0], tuple(pooled.shape[1:]), action_dim, current.device, current.dtype
         )
         return self.model.cognition_feature(
-            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], frames, actions, mask, current, **kwargs
-        )
+            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], frames, self.model.to_covering(actions),
+            mask, current, **kwargs,
+        )  # fmt: skip
 
     def training_feature(self, batch: dict[str, Tensor], **kwargs):
         """f_t of a training-format batch (history from delta indices), as `forward` computes it."""
@@ -208,7 +241,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
 
     def _chunk(self, batch: dict[str, Tensor], current: Tensor, pooled: Tensor, noise: Tensor | None = None):
         feature, _ = self.memory_feature(batch, current, pooled)
-        return self.model.head.sample(feature, noise=noise)
+        return self.model.from_covering(self.model.head.sample(feature, noise=noise))
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:

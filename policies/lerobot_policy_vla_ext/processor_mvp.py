@@ -13,7 +13,6 @@ from lerobot.processor import (
 )
 
 from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
-from lerobot_vla_ext.methods.action_layout import rotation_covering_stats
 from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep
 
 from .configuration_mvp import MVPConfig
@@ -29,13 +28,10 @@ def make_mvp_pre_post_processors(
     """The SO(3) step rotates every action of a training sample (its K past actions and its chunk, one R per
     sample) in physical units, before normalization; it never acts at inference (no action in the batch).
 
-    With the rotation on, the action stats of the rotated dims are replaced by a rotation-covering symmetric
-    range (`rotation_covering_stats`), so rotated actions normalize into [-1, 1] as unrotated ones do; the
-    adjusted stats are what the saved normalizer and unnormalizer hold.
+    The normalizer holds the dataset's own action stats, as LeRobot's does (and as lerobot-train puts back
+    when it fine-tunes from a checkpoint); the rotation-covering range that keeps rotated actions in [-1, 1]
+    is an affine map inside the model (`MVPModel.to_covering`, from the same stats).
     """
-    if dataset_stats is not None and "action" in dataset_stats and config.so3_mode != "off":
-        action = rotation_covering_stats(dataset_stats["action"], config.action_layout, config.so3_mode)
-        dataset_stats = {**dataset_stats, "action": action}
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
