@@ -150,6 +150,8 @@ def test_convert_errors_are_one_line_without_a_traceback(tmp_path, pi_bases, met
         (["--policy.type=swol_pi0", *base], "`--convert_to` is not set"),
         (["--policy.type=pi0", f"--policy.pretrained_path={pi_bases['pi0']}", *_dataset_flags(metaworld_dataset),
           f"--convert_to={tmp_path / 'x'}"], "not one of lerobot_vla_ext's types"),
+        # pi0.5's architecture from a pi0 checkpoint: the strict loading names what does not match
+        (["--policy.type=swol_pi05", *base, f"--convert_to={tmp_path / 'x'}"], "does not match `swol_pi05`"),
     ]
     for argv, message in cases:
         assert main(argv) == 2
