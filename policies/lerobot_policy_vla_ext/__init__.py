@@ -2,7 +2,14 @@
 
 LeRobot's `register_third_party_plugins()` (called by lerobot-train, lerobot-eval, ...) imports every
 installed distribution whose name starts with `lerobot_policy_`; importing this module registers our
-policy types, env types and processor steps into LeRobot's registries.
+policy types, env types and processor steps into LeRobot's registries. A plain Python script registers
+them the same way, with one line before LeRobot reads a config of ours:
+
+    import lerobot_policy_vla_ext  # registers gf_vla, swol_pi0, swol_pi05, mvp, vla_ext_pi0, vla_ext_pi05
+
+The configs are imported here; the policy classes and processor factories (`GFVLAPolicy`,
+`make_gf_vla_pre_post_processors`, ...) are importable from here too, loaded on first use so that the
+CLIs' plugin import stays light.
 """
 
 import lerobot_vla_ext.backbones.tokenizers  # noqa: F401  (registers the offline tokenizer step)
@@ -17,4 +24,21 @@ from .configuration_vla_ext_pi0 import VLAExtPI0Config
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 from .processor_vla_ext_pi05 import TextPromptProcessorStep  # noqa: F401  (registers its step)
 
-__all__ = ["GFVLAConfig", "MVPConfig", "SWOLPI0Config", "SWOLPI05Config", "VLAExtPI0Config", "VLAExtPI05Config"]
+_TYPES = ("gf_vla", "mvp", "swol_pi0", "swol_pi05", "vla_ext_pi0", "vla_ext_pi05")
+_POLICIES = {"GFVLAPolicy": "gf_vla", "MVPPolicy": "mvp", "SWOLPI0Policy": "swol_pi0", "SWOLPI05Policy": "swol_pi05",
+             "VLAExtPI0Policy": "vla_ext_pi0", "VLAExtPI05Policy": "vla_ext_pi05"}  # fmt: skip
+_FACTORIES = {f"make_{name}_pre_post_processors": name for name in _TYPES}
+
+__all__ = ["GFVLAConfig", "MVPConfig", "SWOLPI0Config", "SWOLPI05Config", "VLAExtPI0Config", "VLAExtPI05Config",
+           *_POLICIES, *_FACTORIES]  # fmt: skip
+
+
+def __getattr__(name: str):
+    """The policy classes and processor factories, imported on first access (PEP 562)."""
+    import importlib
+
+    if name in _POLICIES:
+        return getattr(importlib.import_module(f"{__name__}.modeling_{_POLICIES[name]}"), name)
+    if name in _FACTORIES:
+        return getattr(importlib.import_module(f"{__name__}.processor_{_FACTORIES[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
