@@ -2,8 +2,12 @@
 
 import importlib.metadata
 import importlib.util
+import os
 import subprocess
 import sys
+from pathlib import Path
+
+import pytest
 
 PLUGIN = "lerobot_policy_vla_ext"
 
@@ -44,3 +48,68 @@ print("ok")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.strip().endswith("ok")
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _build(kind: str, out: Path) -> Path:
+    """The project's wheel or sdist, built offline with the environment's setuptools (no build isolation)."""
+    code = f"import sys; from setuptools import build_meta as b; sys.stdout.write(b.build_{kind}({str(out)!r}))"
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out / result.stdout.strip().splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset):
+    """The wheel in a fresh venv (every command run outside the checkout): configs as package data, the console
+    scripts, LeRobot's plugin discovery and a packaged config through lerobot-train. The fresh venv gets its
+    dependencies from this environment's site-packages (a path in a .pth file, which does not run this
+    environment's editable-install hook), so only the wheel provides our two packages; installing torch and
+    LeRobot again would test pip, not us."""
+    import sysconfig
+    import zipfile
+
+    wheel = _build("wheel", tmp_path / "dist")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "lerobot_vla_ext/configs/gf_vla_libero.json" in names and any(n.endswith("/licenses/LICENSE") for n in names)
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    site = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                          capture_output=True, text=True, check=True, cwd=tmp_path).stdout.strip()  # fmt: skip
+    (Path(site) / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index",
+                    "-q", str(wheel)], check=True, timeout=600)  # fmt: skip
+    where = subprocess.run([str(python), "-c", "import lerobot_vla_ext, lerobot_policy_vla_ext as p; "
+                            "print(lerobot_vla_ext.__file__); print(p.__file__)"],
+                           capture_output=True, text=True, check=True, cwd=tmp_path).stdout.split()  # fmt: skip
+    assert all(path.startswith(site) for path in where), where  # the wheel's copies, not the checkout
+    config = subprocess.run([str(venv / "bin" / "lerobot-vla-configs"), "act_metaworld_cpu.json"],
+                            capture_output=True, text=True, check=True, cwd=tmp_path).stdout.strip()  # fmt: skip
+    assert config.startswith(site)
+    helped = subprocess.run([str(venv / "bin" / "lerobot-vla-main"), "--help"], capture_output=True, cwd=tmp_path)
+    assert helped.returncode == 0
+    discovery = ("from lerobot.utils.import_utils import register_third_party_plugins as r; r(); "
+                 "from lerobot.configs import PreTrainedConfig as C; print(C.get_choice_class('gf_vla').__module__)")
+    found = subprocess.run([str(python), "-c", discovery], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert found.returncode == 0 and found.stdout.strip().endswith("configuration_gf_vla"), found.stderr[-2000:]
+    train = subprocess.run(
+        [str(python), "-m", "lerobot.scripts.lerobot_train", f"--config_path={config}", "--dataset.repo_id=local/x",
+         f"--dataset.root={synthetic_dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
+         "--policy.device=cpu", "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}", "--env_eval_freq=0"],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "HF_HUB_OFFLINE": "1"}, cwd=tmp_path,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stderr[-3000:]
+
+
+def test_the_sdist_holds_what_its_tests_need(tmp_path):
+    import tarfile
+
+    sdist = _build("sdist", tmp_path)
+    names = {name.split("/", 1)[1] for name in tarfile.open(sdist).getnames() if "/" in name}
+    needed = ("LICENSE", "tests/conftest.py", "tests/hub_fixtures.py", "lerobot_vla_ext/configs/gf_vla_libero.json",
+              "scripts/setup.sh", "scripts/test.sh", ".ci/run")
+    for name in needed:
+        assert name in names, name

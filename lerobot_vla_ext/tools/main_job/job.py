@@ -27,9 +27,9 @@ from lerobot_vla_ext.tools.main_job.eval_batch import ARGS, RESULT
 from lerobot_vla_ext.tools.main_job.report import machine_description, parse_train_log, write_report
 from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, MODES, NOTES, PROCESS_START_S, RUNS, Condition, Run
 from lerobot_vla_ext.tools.main_job.suites import SUITES
+from lerobot_vla_ext.tools.train_configs import config_dir
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
-CONFIGS = REPO_ROOT / "configs"
+CONFIGS = config_dir()  # the packaged configs (lerobot_vla_ext/configs/), from a checkout or a wheel
 
 
 class MainJob:
