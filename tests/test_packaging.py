@@ -54,9 +54,18 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _build(kind: str, out: Path) -> Path:
-    """The project's wheel or sdist, built offline with the environment's setuptools (no build isolation)."""
+    """The project's wheel or sdist, built offline with the environment's setuptools (no build isolation), from
+    a copy of the source tree (setuptools writes build/ and egg-info beside the sources; the checkout stays
+    untouched)."""
+    import shutil
+
+    source = out / "source"
+    ignore = shutil.ignore_patterns(
+        ".venv", ".git", "build", "dist", "outputs", "*.egg-info", "__pycache__", ".*_cache"
+    )
+    shutil.copytree(ROOT, source, symlinks=True, ignore=ignore)
     code = f"import sys; from setuptools import build_meta as b; sys.stdout.write(b.build_{kind}({str(out)!r}))"
-    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    result = subprocess.run([sys.executable, "-c", code], cwd=source, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     return out / result.stdout.strip().splitlines()[-1]
 
@@ -91,8 +100,10 @@ def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset
     assert config.startswith(site)
     helped = subprocess.run([str(venv / "bin" / "lerobot-vla-main"), "--help"], capture_output=True, cwd=tmp_path)
     assert helped.returncode == 0
-    discovery = ("from lerobot.utils.import_utils import register_third_party_plugins as r; r(); "
-                 "from lerobot.configs import PreTrainedConfig as C; print(C.get_choice_class('gf_vla').__module__)")
+    discovery = (
+        "from lerobot.utils.import_utils import register_third_party_plugins as r; r(); "
+        "from lerobot.configs import PreTrainedConfig as C; print(C.get_choice_class('gf_vla').__module__)"
+    )
     found = subprocess.run([str(python), "-c", discovery], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert found.returncode == 0 and found.stdout.strip().endswith("configuration_gf_vla"), found.stderr[-2000:]
     train = subprocess.run(
@@ -109,7 +120,14 @@ def test_the_sdist_holds_what_its_tests_need(tmp_path):
 
     sdist = _build("sdist", tmp_path)
     names = {name.split("/", 1)[1] for name in tarfile.open(sdist).getnames() if "/" in name}
-    needed = ("LICENSE", "tests/conftest.py", "tests/hub_fixtures.py", "lerobot_vla_ext/configs/gf_vla_libero.json",
-              "scripts/setup.sh", "scripts/test.sh", ".ci/run")
+    needed = (
+        "LICENSE",
+        "tests/conftest.py",
+        "tests/hub_fixtures.py",
+        "lerobot_vla_ext/configs/gf_vla_libero.json",
+        "scripts/setup.sh",
+        "scripts/test.sh",
+        ".ci/run",
+    )
     for name in needed:
         assert name in names, name
