@@ -53,3 +53,19 @@ def _range(low, high, low_open: bool, high_open: bool) -> str:
     if high is not None:
         return f" {'<' if high_open else '<='} {high}"
     return ""
+
+
+DISTRIBUTION = "lerobot_policy_vla_ext"
+
+
+def require_extra(import_name: str, extra: str, feature: str) -> None:
+    """An ImportError naming our extra when `import_name` (a dependency of one extra) is not installed."""
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(import_name) is not None
+    except (ImportError, ValueError):  # a broken or blocked install
+        found = False
+    if not found:
+        raise ImportError(f"{feature} needs `{import_name}`, which is not installed: "
+                          f"pip install '{DISTRIBUTION}[{extra}]' (or '{DISTRIBUTION}[all]').")  # fmt: skip

@@ -72,7 +72,7 @@ ensure_venv() {
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     log "installing the project and its dependencies into $VENV (first time: several minutes)"
     local pip_log="$VENV/pip-install.log"
-    if ! { "$VENV/bin/python" -m pip install --upgrade pip && "$VENV/bin/python" -m pip install -e "$REPO_ROOT[test,libero]"; } \
+    if ! { "$VENV/bin/python" -m pip install --upgrade pip && "$VENV/bin/python" -m pip install -e "$REPO_ROOT[all,test]"; } \
         >"$pip_log" 2>&1; then
       tail -n 40 "$pip_log" >&2
       log "pip install failed; the full log is $pip_log"

@@ -131,3 +131,28 @@ def test_the_sdist_holds_what_its_tests_need(tmp_path):
     )
     for name in needed:
         assert name in names, name
+
+
+def test_the_core_works_without_the_extras_and_names_the_one_to_install():
+    """With MetaWorld, diffusers and matplotlib hidden (as in `pip install lerobot_policy_vla_ext` alone): the
+    plugin imports and registers every type, and what needs an extra says which one."""
+    code = """
+import sys
+for name in ("metaworld", "diffusers", "matplotlib"):
+    sys.modules[name] = None  # find_spec says None, import raises: as when not installed
+import lerobot_policy_vla_ext
+from lerobot.configs import PreTrainedConfig
+assert {"gf_vla", "swol_pi0", "mvp"} <= set(PreTrainedConfig.get_known_choices())
+from lerobot_policy_vla_ext import GFVLAPolicy
+for load, extra in ((lambda: __import__("lerobot_policy_vla_ext.modeling_mvp"), "mvp"),
+                    (lambda: __import__("lerobot_vla_ext.envs.metaworld_gym"), "metaworld")):
+    try:
+        load()
+    except ImportError as error:
+        assert f"pip install 'lerobot_policy_vla_ext[{extra}]'" in str(error), error
+    else:
+        raise AssertionError(extra)
+print("ok")
+"""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-3000:]

@@ -30,7 +30,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION
 
-from lerobot_vla_ext.checks import check_choice, check_number
+from lerobot_vla_ext.checks import check_choice, check_number, require_extra
 from lerobot_vla_ext.envs.common import RobustnessFields, pixels_agent_pos_features_map, pixels_agent_pos_vector_env
 
 ENV_TYPE = "vla_ext_metaworld"
@@ -40,6 +40,7 @@ MIN_IMAGE_SIZE = 8
 
 def _metaworld_tables() -> tuple[dict[str, str], dict[str, list[str]]]:
     """(task -> language description, group -> tasks) from LeRobot's MetaWorld tables (imports MuJoCo)."""
+    require_extra("metaworld", "metaworld", "The vla_ext_metaworld env")
     import metaworld.env_dict
     from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS
 

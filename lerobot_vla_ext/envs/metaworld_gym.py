@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-import metaworld
-import mujoco
-import numpy as np
-from lerobot.envs.metaworld import MetaworldEnv
+from lerobot_vla_ext.checks import require_extra
+
+require_extra("metaworld", "metaworld", "The vla_ext_metaworld env")
+import metaworld  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from lerobot.envs.metaworld import MetaworldEnv  # noqa: E402
 
 
 class ResizedMetaworldEnv(MetaworldEnv):

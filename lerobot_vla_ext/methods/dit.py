@@ -15,9 +15,13 @@ tokens read out as the predicted noise. The condition is one token, the timestep
 from __future__ import annotations
 
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler
-from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import Tensor, nn
+
+from lerobot_vla_ext.checks import require_extra
+
+require_extra("diffusers", "mvp", "MVP's DiT head (lerobot_vla_ext.methods.dit)")
+from diffusers import DDIMScheduler, DDPMScheduler  # noqa: E402
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps  # noqa: E402
 
 CONDITIONS = ("sum", "tokens")
 

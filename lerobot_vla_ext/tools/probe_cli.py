@@ -20,6 +20,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
+from lerobot_vla_ext.checks import require_extra
 from lerobot_vla_ext.cli import checkpoint_comparison_parser, checkpoint_path, local_dataset_root, run_cli
 from lerobot_vla_ext.io import atomic_path, fingerprint
 from lerobot_vla_ext.tools.probes import (
@@ -119,6 +120,7 @@ def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig, episodes: 
 
 
 def write_report(results: dict[str, list[dict]], output_dir: Path, header: str) -> None:
+    require_extra("matplotlib", "tools", "The probe plots")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -11,6 +11,7 @@ import re
 import time
 from pathlib import Path
 
+from lerobot_vla_ext.checks import require_extra
 from lerobot_vla_ext.io import write_text_atomic
 
 # A line the main job writes into a run's train.log before each lerobot-train launch: where the step count of
@@ -89,6 +90,7 @@ def _cell(result: dict | None) -> str:
 
 
 def _success_plot(summary: dict, path: Path) -> None:
+    require_extra("matplotlib", "tools", "The report's plots")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -124,6 +126,7 @@ def _success_plot(summary: dict, path: Path) -> None:
 
 
 def _training_plot(summary: dict, path: Path) -> None:
+    require_extra("matplotlib", "tools", "The report's plots")
     import matplotlib
 
     matplotlib.use("Agg")
