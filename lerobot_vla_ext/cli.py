@@ -18,10 +18,23 @@ from lerobot_vla_ext.checks import ConfigError
 EXPECTED = (ConfigError, ValueError, RuntimeError, OSError)  # FileExistsError, PermissionError, ... are OSErrors
 
 
+class LeRobotArgumentParser(argparse.ArgumentParser):
+    """argparse spelled as LeRobot's CLIs spell flags: `--output_dir`, `--num_samples`; each hyphenated spelling
+    (`--output-dir`) stays as an alias, so older commands keep working. Subcommand parsers inherit it."""
+
+    def add_argument(self, *names, **kwargs):
+        spelled = []
+        for name in names:
+            if name.startswith("--") and "-" in name[2:]:
+                spelled.append("--" + name[2:].replace("-", "_"))
+            spelled.append(name)
+        return super().add_argument(*dict.fromkeys(spelled), **kwargs)
+
+
 def checkpoint_comparison_parser(prog: str, doc: str, repo_id: str) -> argparse.ArgumentParser:
     """The flags of our analyses of one or two checkpoints on a dataset (`--policy.path`, `--compare.path`,
     `--dataset.root`, `--dataset.repo_id`), spelled as LeRobot's CLIs spell them."""
-    parser = argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = LeRobotArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy.path", dest="policy_path", required=True, help="a checkpoint folder or repo id")
     parser.add_argument("--compare.path", dest="compare_path", default=None, help="a second checkpoint to compare")
     parser.add_argument("--dataset.root", dest="dataset_root", required=True, help="a local LeRobot dataset")

@@ -1,6 +1,7 @@
 """What a plain Python script imports: every policy, config and processor factory of ours from the plugin module,
 and registration by importing it."""
 
+import argparse
 import subprocess
 import sys
 
@@ -26,3 +27,18 @@ def test_a_plain_script_registers_the_types_with_one_import():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.split()[-2:] == ["GFVLAConfig", "gf_vla"]
+
+
+def test_our_clis_spell_flags_as_lerobot_and_keep_the_hyphenated_aliases():
+    from lerobot_vla_ext.cli import LeRobotArgumentParser
+
+    parser = LeRobotArgumentParser(prog="x")
+    parser.add_argument("--output-dir", default="a")
+    parser.add_argument("--fast-render", action=argparse.BooleanOptionalAction, default=True)
+    sub = parser.add_subparsers(dest="command").add_parser("make")
+    sub.add_argument("--num-episodes", type=int)
+    assert parser.parse_args(["--output_dir", "b"]).output_dir == "b"
+    assert parser.parse_args(["--output-dir", "c"]).output_dir == "c"
+    assert parser.parse_args(["--no-fast_render"]).fast_render is False
+    assert parser.parse_args(["make", "--num_episodes", "3"]).num_episodes == 3
+    assert "--output_dir OUTPUT_DIR" in parser.format_usage()

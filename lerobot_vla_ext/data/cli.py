@@ -6,7 +6,7 @@ import argparse
 import logging
 import sys
 
-from lerobot_vla_ext.cli import run_cli
+from lerobot_vla_ext.cli import LeRobotArgumentParser, run_cli
 from lerobot_vla_ext.data import libero, memory_cue, metaworld, synthetic
 from lerobot_vla_ext.data.options import add_dataclass_arguments, dataclass_from_args
 
@@ -40,7 +40,7 @@ MAKERS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="lerobot-vla-data", description=__doc__)
+    parser = LeRobotArgumentParser(prog="lerobot-vla-data", description=__doc__)
     subparsers = parser.add_subparsers(dest="maker", required=True, metavar="{" + ",".join(MAKERS) + "}")
     for name, (module, config_cls, make, summary) in MAKERS.items():
         sub = subparsers.add_parser(

@@ -32,7 +32,7 @@ from pathlib import Path
 
 from packaging.requirements import Requirement
 
-from lerobot_vla_ext.cli import run_cli
+from lerobot_vla_ext.cli import LeRobotArgumentParser, run_cli
 from lerobot_vla_ext.io import write_text_atomic
 
 DISTRIBUTION = "lerobot_policy_vla_ext"
@@ -196,7 +196,7 @@ def setup(force: bool = False) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = LeRobotArgumentParser(
         prog="lerobot-vla-libero", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("command", choices=("check", "setup"))

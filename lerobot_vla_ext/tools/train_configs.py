@@ -15,7 +15,7 @@ import sys
 from importlib.resources import files
 from pathlib import Path
 
-from lerobot_vla_ext.cli import run_cli
+from lerobot_vla_ext.cli import LeRobotArgumentParser, run_cli
 
 
 def config_dir() -> Path:
@@ -36,7 +36,7 @@ def config_path(name: str) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="lerobot-vla-configs", description=__doc__,
+    parser = LeRobotArgumentParser(prog="lerobot-vla-configs", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("name", nargs="?", help="one config (e.g. gf_vla_libero.json); all when left out")
     args = parser.parse_args(argv)

@@ -24,14 +24,14 @@ import os
 import sys
 from pathlib import Path
 
-from lerobot_vla_ext.cli import run_cli
+from lerobot_vla_ext.cli import LeRobotArgumentParser, run_cli
 from lerobot_vla_ext.tools.main_job.job import MainJob
 from lerobot_vla_ext.tools.main_job.runner import ENV_DEFAULTS
 from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, DEFAULT_RUNS, LIBERO_RUNS, LIBERO_TASKS, MODES, RUNS
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
+    parser = LeRobotArgumentParser(
         prog="lerobot-vla-main", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--quick", action="store_true", help=f"Smoke-size run of every stage: {MODES['quick']}.")
