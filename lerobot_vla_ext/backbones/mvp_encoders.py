@@ -12,7 +12,7 @@ weights (tests, CPU runs, offline).
   dropped by count: the sequence length minus the (image size / config's `patch_size`)^2 patches.
 - `image_size` (CogACT: 224 px for both, a 16 x 16 grid at patch 14) resizes the input; DINOv2 interpolates
   its position embeddings itself (its hub config says 518 px), SigLIP is told to when the size differs.
-- `saved_config` (a transformers config dict, what `config_dict` returns) builds the model without weights
+- `saved_config` (a transformers config dict, as `config_to_dict` writes it) builds the model without weights
   and without the hub: loading an MVP checkpoint, whose file holds every backbone weight.
 """
 
@@ -114,11 +114,6 @@ class VisionEncoder(nn.Module):
             mean, std = PIXEL_STATS[self.kind]
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
-
-    @property
-    def config_dict(self) -> dict | None:
-        """The transformers config the model was built from (None for the CNN), as a checkpoint stores it."""
-        return None if self.kind == "cnn" else config_to_dict(self.model.config)
 
     def forward(self, images: Tensor) -> Tensor:
         if images.shape[-2:] != (self.image_size, self.image_size):
