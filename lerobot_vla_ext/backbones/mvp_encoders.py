@@ -106,9 +106,8 @@ class VisionEncoder(nn.Module):
             if self.kind not in PIXEL_STATS:
                 raise ValueError(f"`vision_backbones` {name!r} is a {self.kind!r} model; the encoders known here are "
                                  f"{sorted(PIXEL_STATS)} (their pixel statistics and token layout).")  # fmt: skip
-            self.image_size, self.out_dim, self.patch_size = image_size or config.image_size, config.hidden_size, (
-                config.patch_size
-            )
+            self.image_size = image_size or config.image_size
+            self.out_dim, self.patch_size = config.hidden_size, config.patch_size
             # SigLIP needs the flag for another size than its config's; DINOv2 always interpolates.
             self.interpolate = self.kind.startswith("siglip") and self.image_size != config.image_size
             mean, std = PIXEL_STATS[self.kind]

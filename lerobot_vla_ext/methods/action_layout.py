@@ -142,7 +142,8 @@ def covering_affine(stats: dict, layout: ActionLayout | str, mode: str, norm_mod
     stats (LeRobot's normalizer, `norm_mode` "QUANTILES" or "MIN_MAX", its eps for an empty range) to actions
     normalized with `rotation_covering_stats`. Identity for other modes and for `mode` "off"."""
     keys = COVERED_RANGES.get(str(norm_mode).split(".")[-1].upper())
-    reference = torch.as_tensor(next(iter(stats.values())), dtype=torch.float32)
+    # a per-dim stat for the identity's shape (LeRobot's stats also hold a 1-element "count")
+    reference = torch.as_tensor(next(v for k, v in stats.items() if k != "count"), dtype=torch.float32)
     if mode == "off" or keys is None:
         return torch.ones_like(reference), torch.zeros_like(reference)
     covered = rotation_covering_stats(stats, layout, mode)

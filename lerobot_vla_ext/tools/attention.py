@@ -102,7 +102,7 @@ def _main(argv: list[str] | None) -> int:
     parser.add_argument("--output", type=Path, default=None, help="write the shares as JSON here")
     args = parser.parse_args(argv)
     if args.num_samples < 1:
-        parser.error(f"--num-samples must be >= 1, got {args.num_samples}")
+        parser.error(f"--num_samples must be >= 1, got {args.num_samples}")
     if args.output is not None and args.output.is_dir():
         raise IsADirectoryError(f"`--output` {args.output} is a folder; give a file path for the JSON.")
     local_dataset_root(args.dataset_root)

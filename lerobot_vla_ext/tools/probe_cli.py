@@ -180,14 +180,14 @@ def _main(argv: list[str] | None) -> int:
     args = parser.parse_args(argv)
     for name in ("batch_size", "semantic_epochs", "dynamics_epochs") + (("max_frames",) if args.max_frames else ()):
         if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     checkpoint_path(args.policy_path)
     if args.compare_path:
         checkpoint_path(args.compare_path, "--compare.path")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if args.output_dir.exists() and not args.output_dir.is_dir():
-        raise FileExistsError(f"`--output-dir` {args.output_dir} is a file, not a folder.")
+        raise FileExistsError(f"`--output_dir` {args.output_dir} is a file, not a folder.")
     args.output_dir.mkdir(parents=True, exist_ok=True)
     dataset = LeRobotDataset(args.repo_id, root=local_dataset_root(args.dataset_root))
     config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed)
