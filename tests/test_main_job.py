@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 from conftest import BIN
-from lerobot.utils.utils import format_big_number
 from scipy.stats import binomtest
 
 from lerobot_vla_ext.tools.main_job.cli import parse_args
-from lerobot_vla_ext.tools.main_job.report import START_MARKER, parse_train_log, wilson_interval, write_report
+from lerobot_vla_ext.tools.main_job.metrics import launch_history, wandb_run_files
+from lerobot_vla_ext.tools.main_job.report import wilson_interval, write_report
 from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, LIBERO_RUNS, RUNS
 
 
@@ -23,32 +23,6 @@ from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, LIBERO_RUNS, RUNS
 def test_wilson_interval_matches_scipy(k, n):
     reference = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
     assert wilson_interval(k, n) == pytest.approx((reference.low, reference.high), abs=1e-9)
-
-
-def _lerobot_line(step: int, loss: float) -> str:
-    """A training log line as LeRobot 0.6.1's MetricsTracker prints it."""
-    return (f"INFO 2026-12-13 10:00:00 ot_train.py:641 step:{format_big_number(step)} "
-            f"smpl:{format_big_number(8 * step)} ep:0 epch:0.50 loss:{loss:.3f} grdn:1.2 lr:3.0e-04 updt_s:0.2 "
-            "data_s:0.01 gateflow/gate_mean:0.9")  # fmt: skip
-
-
-def test_train_log_steps_follow_the_start_markers(tmp_path):
-    lines = [START_MARKER.format(step=0, log_freq=500)]
-    lines += [_lerobot_line(step, step / 1e4) for step in (500, 1000, 1500, 2000)]  # interrupted after 2000
-    lines += ["Traceback (most recent call last): ...", START_MARKER.format(step=1200, log_freq=500)]
-    lines += [_lerobot_line(step, 1 + step / 1e4) for step in (1500, 2000, 2500)]  # resumed from checkpoint 1200
-    (tmp_path / "train.log").write_text("\n".join(lines) + "\n")
-    records = parse_train_log(tmp_path / "train.log")
-    assert [r["step"] for r in records] == [500, 1000, 1500, 2000, 2500]
-    assert [r["loss"] for r in records] == [0.05, 0.1, 1.15, 1.2, 1.25]  # the resumed run's lines replace the old
-    assert records[0]["gateflow/gate_mean"] == 0.9 and "smpl" not in records[0]
-
-
-def test_train_log_that_does_not_continue_at_the_marker_step_is_an_error(tmp_path):
-    lines = [START_MARKER.format(step=40, log_freq=1), _lerobot_line(1, 0.5)]  # restarted at 0, not resumed at 40
-    (tmp_path / "train.log").write_text("\n".join(lines) + "\n")
-    with pytest.raises(ValueError, match="logs step '1', expected step 41"):
-        parse_train_log(tmp_path / "train.log")
 
 
 def test_report_tables_and_plots(tmp_path):
@@ -180,9 +154,11 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     assert maker_record.stat().st_mtime_ns == made_at
     assert json.loads(state.read_text())["step"] == 40
     summary = json.loads((out / "summary.json").read_text())
-    # parse_train_log checks each logged step against the markers: the resumed lerobot-train continued at
-    # interrupted_at + 1 (a fresh start would log step 1 there and raise).
+    # The curve, from the wandb offline runs of both launches: the resumed one's records replace the
+    # interrupted one's from its first step on, and every step appears once.
     assert [r["step"] for r in summary["curves"]["gf_vla"]] == list(range(1, 41))
+    launches = [launch_history(path) for path in wandb_run_files(out / "train" / "gf_vla" / "output")]
+    assert [launch[0]["step"] for launch in launches] == [1, interrupted_at + 1]  # resumed, not restarted
     assert set(summary["results"]["gf_vla"]) == {"clean", "cosine"}
     assert summary["results"]["gf_vla"]["clean"]["episodes"] == 2
 

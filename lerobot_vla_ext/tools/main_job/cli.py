@@ -27,7 +27,15 @@ from pathlib import Path
 from lerobot_vla_ext.cli import LeRobotArgumentParser, run_cli
 from lerobot_vla_ext.tools.main_job.job import MainJob
 from lerobot_vla_ext.tools.main_job.runner import ENV_DEFAULTS
-from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, DEFAULT_RUNS, LIBERO_RUNS, LIBERO_TASKS, MODES, RUNS
+from lerobot_vla_ext.tools.main_job.runs import (
+    CONDITIONS,
+    DEFAULT_RUNS,
+    GATEFLOW_RUNS,
+    LIBERO_RUNS,
+    LIBERO_TASKS,
+    MODES,
+    RUNS,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -41,7 +49,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--runs",
         help=f"Comma list of {sorted(RUNS)} (full: {','.join(DEFAULT_RUNS['full'])}; quick: the same with "
-        f"libero_gf_vla as the only LIBERO run; GateFlow's LIBERO table: {','.join(LIBERO_RUNS)}).",
+        f"libero_gf_vla as the only LIBERO run; GateFlow's LIBERO table: {','.join(LIBERO_RUNS)}; its MetaWorld "
+        f"table: {','.join(GATEFLOW_RUNS)}).",
     )
     parser.add_argument(
         "--conditions", default=",".join(CONDITIONS), help="Comma list of evaluation conditions (default: %(default)s)."
@@ -72,6 +81,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "simulators step on one core, so about one job per core.",
     )
     parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
+    parser.add_argument(
+        "--train-seeds",
+        help="Comma list of training seeds: every run is trained once per seed on the same data and evaluated "
+        "with the same env seeds; the report pools each run's seeds (default: --seed). Trainings with --seed keep "
+        "their folder train/<run>, the others are train/<run>-seed<k>.",
+    )
+    parser.add_argument(
+        "--train-jobs",
+        type=int,
+        default=1,
+        help="Trainings at once, each lerobot-train on one thread when > 1 (default: %(default)s). The tiny "
+        "presets train faster as two one-thread processes than as one on two threads.",
+    )
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     args.mode = "quick" if args.quick else "full"
@@ -91,9 +113,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name in [key for key, value in MODES["full"].items() if isinstance(value, int)]:
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.image_size < 16 or args.save_freq < 0 or args.eval_jobs < 1:
-        parser.error(f"--image-size must be >= 16, --save-freq >= 0 and --eval-jobs >= 1; got {args.image_size}, "
-                     f"{args.save_freq}, {args.eval_jobs}")  # fmt: skip
+    if args.image_size < 16 or args.save_freq < 0 or args.eval_jobs < 1 or args.train_jobs < 1:
+        parser.error(f"--image-size must be >= 16, --save-freq >= 0, --eval-jobs and --train-jobs >= 1; got "
+                     f"{args.image_size}, {args.save_freq}, {args.eval_jobs}, {args.train_jobs}")  # fmt: skip
+    try:
+        seeds = [int(seed) for seed in (args.train_seeds or str(args.seed)).split(",") if seed.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or len(set(seeds)) != len(seeds):
+        parser.error(f"--train-seeds must be a comma list of distinct integers, e.g. 0,1; got {args.train_seeds!r}")
+    args.train_seeds = seeds
     return args
 
 

@@ -16,6 +16,7 @@ import json
 import os
 import shlex
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -24,8 +25,18 @@ from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.io import write_json_atomic
 from lerobot_vla_ext.tools.main_job import runner
 from lerobot_vla_ext.tools.main_job.eval_batch import ARGS, RESULT
-from lerobot_vla_ext.tools.main_job.report import machine_description, parse_train_log, write_report
-from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, MODES, NOTES, PROCESS_START_S, RUNS, Condition, Run
+from lerobot_vla_ext.tools.main_job.metrics import WANDB_FLAGS, read_training_metrics
+from lerobot_vla_ext.tools.main_job.report import machine_description, write_report
+from lerobot_vla_ext.tools.main_job.runs import (
+    CONDITIONS,
+    MODES,
+    NOTES,
+    PROCESS_START_S,
+    RUNS,
+    Condition,
+    Run,
+    Trial,
+)
 from lerobot_vla_ext.tools.main_job.suites import SUITES
 from lerobot_vla_ext.tools.train_configs import config_dir
 
@@ -37,10 +48,16 @@ class MainJob:
         self.args = args
         self.out = args.output_dir.resolve()
         self.runs = [RUNS[name] for name in args.runs]
+        seeds = getattr(args, "train_seeds", None) or [args.seed]
+        self.trials = [
+            Trial(run, seed, run.name if seed == args.seed else f"{run.name}-seed{seed}")
+            for run in self.runs
+            for seed in seeds
+        ]
         self.conditions = [CONDITIONS[name] for name in args.conditions]
         self.datasets = list(dict.fromkeys(run.dataset for run in self.runs))
         self.started = time.monotonic()
-        self.stage, self.total = 0, len(self.datasets) + 2 * len(self.runs) + 1
+        self.stage, self.total = 0, len(self.datasets) + 2 * len(self.trials) + 1
 
     def announce(self, what: str) -> None:
         self.stage += 1
@@ -50,15 +67,19 @@ class MainJob:
     def expected_seconds(self) -> float:
         """A rough wall time from the suites' and runs' rates (measured on a 2-core CPU)."""
         a = self.args
-        total = sum(SUITES[d].data_seconds(a) for d in self.datasets)
-        evaluation = 0.0
-        for run in self.runs:
-            suite = SUITES[run.dataset]
-            total += PROCESS_START_S + self.steps(run) * (suite.train_step_s or run.train_step_s)
+        data = sum(SUITES[d].data_seconds(a) for d in self.datasets)
+        training = evaluation = 0.0
+        for trial in self.trials:
+            run, suite = trial.run, SUITES[trial.run.dataset]
+            training += PROCESS_START_S + self.steps(run) * (suite.train_step_s or run.train_step_s)
             episodes = self.eval_episodes(run) * suite.num_tasks(a)
             per_condition = 3 + episodes * (suite.episode_length(a) * suite.eval_step_s + suite.eval_reset_s)
             evaluation += PROCESS_START_S + len(self.conditions) * per_condition
-        return total + evaluation / min(a.eval_jobs, len(self.runs))
+        return data + training / self.jobs(a.train_jobs) + evaluation / self.jobs(a.eval_jobs)
+
+    def jobs(self, wanted: int) -> int:
+        """Processes at once for --train-jobs / --eval-jobs: at most one per trial."""
+        return max(1, min(wanted, len(self.trials)))
 
     # --- stages --------------------------------------------------------------------------------------------
     def dataset_root(self, dataset: str) -> Path:
@@ -84,8 +105,8 @@ class MainJob:
             print(f"    {task}: expert success {stats['successes']}/{stats['attempts']}", flush=True)
         return record
 
-    def run_dir(self, run: Run) -> Path:
-        return self.out / "train" / run.name
+    def run_dir(self, trial: Trial) -> Path:
+        return self.out / "train" / trial.name
 
     def steps(self, run: Run) -> int:
         return SUITES[run.dataset].steps(self.args)
@@ -94,12 +115,13 @@ class MainJob:
         """lerobot-eval's --eval.n_episodes: episodes per task and condition."""
         return SUITES[run.dataset].eval_episodes(self.args)
 
-    def train(self, run: Run) -> Path:
-        """lerobot-train of `run` (resumed when it has a checkpoint); its last checkpoint's pretrained_model."""
-        a, steps = self.args, self.steps(run)
-        self.announce(f"train {run.name} ({run.label}), {steps} steps")
+    def train(self, trial: Trial) -> Path:
+        """lerobot-train of `trial` (resumed when it has a checkpoint); its last checkpoint's pretrained_model.
+        With --train-jobs > 1 each lerobot-train computes on one thread (runner.ONE_THREAD)."""
+        a, run, steps = self.args, trial.run, self.steps(trial.run)
+        self.announce(f"train {trial.name} ({run.label}, seed {trial.seed}), {steps} steps")
         spec = {"config": run.config, "flags": list(run.flags), "dataset": str(self.dataset_root(run.dataset)),
-                "steps": steps, "seed": a.seed, "save_freq": a.save_freq}  # fmt: skip
+                "steps": steps, "seed": trial.seed, "save_freq": a.save_freq}  # fmt: skip
         flags = [
             f"--config_path={CONFIGS / run.config}",
             *run.flags,
@@ -107,10 +129,16 @@ class MainJob:
             f"--dataset.root={self.dataset_root(run.dataset)}",
             f"--steps={steps}",
             f"--save_freq={min(steps, a.save_freq or max(1, steps // 4))}",
-            f"--seed={a.seed}",
-            "--wandb.enable=false",
+            f"--seed={trial.seed}",
+            *WANDB_FLAGS,  # the report's curves come from these structured metrics (metrics.py)
         ]
-        return runner.train(self.run_dir(run), spec, flags, run.name)
+        env = self.one_thread() if self.jobs(a.train_jobs) > 1 else {}
+        return runner.train(self.run_dir(trial), spec, flags, trial.name, env=env)
+
+    @staticmethod
+    def one_thread() -> dict[str, str]:
+        """runner.ONE_THREAD without the variables the caller's environment sets."""
+        return {k: v for k, v in runner.ONE_THREAD.items() if k not in os.environ}
 
     def eval_args(self, run: Run, checkpoint: Path, condition: Condition) -> list[str]:
         episodes = self.eval_episodes(run)
@@ -125,12 +153,13 @@ class MainJob:
             f"--seed={self.args.seed + 1000}",  # eval scenes differ from the training episodes' seeds
         ]
 
-    def evaluate(self, run: Run, checkpoint: Path) -> dict[str, dict]:
-        """Every condition's lerobot-eval of `run` (one process, `eval_batch`); results."""
-        self.announce(f"eval {run.name}: {', '.join(c.name for c in self.conditions)}")
-        eval_dir = self.run_dir(run) / "eval"
+    def evaluate(self, trial: Trial, checkpoint: Path) -> dict[str, dict]:
+        """Every condition's lerobot-eval of `trial` (one process, `eval_batch`); results. Every trial of every
+        run is evaluated with the same env seeds."""
+        self.announce(f"eval {trial.name}: {', '.join(c.name for c in self.conditions)}")
+        eval_dir = self.run_dir(trial) / "eval"
         entries = [
-            {"args": self.eval_args(run, checkpoint, c), "output_dir": str(eval_dir / c.name),
+            {"args": self.eval_args(trial.run, checkpoint, c), "output_dir": str(eval_dir / c.name),
              "log": str(eval_dir / f"{c.name}.log")}
             for c in self.conditions
         ]  # fmt: skip
@@ -144,29 +173,33 @@ class MainJob:
         pending = [e for e in entries if not (Path(e["output_dir"]) / RESULT).exists()]
         if pending:
             spec = write_json_atomic(eval_dir / "spec.json", pending)
-            one_thread = {k: v for k, v in runner.ONE_THREAD.items() if k not in os.environ}
             command = [sys.executable, "-m", "lerobot_vla_ext.tools.main_job.eval_batch", str(spec)]
-            runner.run_logged(command, eval_dir / "eval_batch.log", env=one_thread if self.args.eval_jobs > 1 else {})
+            env = self.one_thread() if self.jobs(self.args.eval_jobs) > 1 else {}
+            runner.run_logged(command, eval_dir / "eval_batch.log", env=env)
         results = {}
         for condition in self.conditions:
             info = json.loads((eval_dir / condition.name / RESULT).read_text())
             successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
             results[condition.name] = {"successes": sum(successes), "episodes": len(successes)}
-            print(f"    {run.name}, {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
+            print(f"    {trial.name}, {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
                   f"({sum(successes)}/{len(successes)})", flush=True)  # fmt: skip
         return results
 
     def summary(self, results: dict, makers: dict, invocation_s: float) -> dict:
         a = self.args
         runs = []
-        for run in self.runs:
-            record = self.run_dir(run) / "train_stage.json"
+        for trial in self.trials:
+            run, record = trial.run, self.run_dir(trial) / "train_stage.json"
             runs.append({
-                "name": run.name, "label": run.label, "dataset": run.dataset, "config": f"configs/{run.config}",
-                "flags": list(run.flags), "steps": self.steps(run),
+                "name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
+                "config": f"configs/{run.config}", "flags": list(run.flags), "steps": self.steps(run),
                 "train_wall_s": json.loads(record.read_text())["wall_s"] if record.exists() else None,
             })  # fmt: skip
-        settings = {key: getattr(a, key) for key in MODES["full"]} | {"image_size": a.image_size, "seed": a.seed}
+        settings = {key: getattr(a, key) for key in MODES["full"]} | {
+            "image_size": a.image_size,
+            "seed": a.seed,
+            "train_seeds": sorted({t.seed for t in self.trials}),
+        }
         expert = {d: record.get("tasks", {"all": {"episodes": len(record.get("episodes", []))}})
                   for d, record in makers.items()}  # fmt: skip
         return {
@@ -180,7 +213,7 @@ class MainJob:
             "runs": runs,
             "conditions": [{"name": c.name, "label": c.label, "flags": list(c.flags)} for c in self.conditions],
             "results": results,
-            "curves": {run.name: parse_train_log(self.run_dir(run) / "train.log") for run in self.runs},
+            "curves": {t.name: read_training_metrics(self.run_dir(t) / "output") for t in self.trials},
             "notes": NOTES[a.mode],
         }
 
@@ -205,9 +238,18 @@ class MainJob:
               f"stages already finished are skipped).", flush=True)  # fmt: skip
         self.out.mkdir(parents=True, exist_ok=True)
         makers = {dataset: self.make_dataset(dataset) for dataset in self.datasets}
-        checkpoints = {run.name: self.train(run) for run in self.runs}
-        with ThreadPoolExecutor(self.args.eval_jobs) as pool:  # a failed evaluation lets the others finish
-            pending = {run.name: pool.submit(self.evaluate, run, checkpoints[run.name]) for run in self.runs}
+        # Each trial is evaluated as soon as it is trained: at most --train-jobs trainings and --eval-jobs
+        # evaluations at once, so no core waits for the slowest training. A failure lets the others finish.
+        trainings, evaluations = threading.Semaphore(self.args.train_jobs), threading.Semaphore(self.args.eval_jobs)
+
+        def train_and_evaluate(trial: Trial) -> dict[str, dict]:
+            with trainings:
+                checkpoint = self.train(trial)
+            with evaluations:
+                return self.evaluate(trial, checkpoint)
+
+        with ThreadPoolExecutor(self.jobs(max(self.args.train_jobs, self.args.eval_jobs))) as pool:
+            pending = {trial.name: pool.submit(train_and_evaluate, trial) for trial in self.trials}
         results = {name: future.result() for name, future in pending.items()}
         self.announce("report")
         summary = self.summary(results, makers, time.monotonic() - self.started)

@@ -1,5 +1,5 @@
-"""The main job's report: training curves read from lerobot-train's log, success rates with confidence
-intervals, Markdown plus PNG plots (`write_report`)."""
+"""The main job's report: success rates with confidence intervals, training curves (read from LeRobot's
+structured metrics, metrics.py), Markdown plus PNG plots (`write_report`)."""
 
 from __future__ import annotations
 
@@ -7,19 +7,11 @@ import json
 import math
 import os
 import platform
-import re
 import time
 from pathlib import Path
 
 from lerobot_vla_ext.checks import require_extra
 from lerobot_vla_ext.io import write_text_atomic
-
-# A line the main job writes into a run's train.log before each lerobot-train launch: where the step count of
-# the lines that follow starts (0, or the checkpoint step a --resume continues from) and the log interval.
-START_MARKER = "[lerobot-vla-main] lerobot-train from step {step}, log_freq {log_freq}"
-_START = re.compile(r"\[lerobot-vla-main\] lerobot-train from step (\d+), log_freq (\d+)")
-_METRIC = re.compile(r"([\w/]+):(-?[\d.]+(?:e[-+]?\d+)?)(?=\s|$)")
-_UNITS = {"K": 1e3, "M": 1e6, "B": 1e9}
 
 
 def machine_description() -> str:
@@ -45,40 +37,23 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return max(0.0, center - half), min(1.0, center + half)
 
 
-def _matches_step(formatted: str, step: int) -> bool:
-    """Whether LeRobot's `format_big_number(step)` (e.g. "750", "2K") can be `step`."""
-    unit = _UNITS.get(formatted[-1:], 1)
-    value = float(formatted[:-1] if unit != 1 else formatted)
-    return abs(step / unit - value) <= 0.5 + 1e-9
+def arms(summary: dict) -> list[dict]:
+    """The summary's runs grouped by arm (a run trained with several --train-seeds is one arm): [{"arm",
+    "label", "dataset", "trials": [run names]}] in the runs' order. A run without "arm" is its own arm."""
+    grouped: dict[str, dict] = {}
+    for run in summary["runs"]:
+        arm = run.get("arm", run["name"])
+        grouped.setdefault(arm, {"arm": arm, "label": run["label"], "dataset": run["dataset"], "trials": []})
+        grouped[arm]["trials"].append(run["name"])
+    return list(grouped.values())
 
 
-def parse_train_log(path: str | Path) -> list[dict[str, float]]:
-    """Every logged training step of a run's train.log: {"step": ..., "loss": ..., <policy metrics>}.
-
-    LeRobot logs the averages of the last `log_freq` steps at each multiple of log_freq, with the step rounded
-    ("2K"); the exact step comes from the main job's start markers, and each line's rounded step is checked
-    against it. A resumed run's lines replace those of the interrupted one from the resume step on.
-    """
-    records: list[dict[str, float]] = []
-    step = log_freq = None
-    for line in Path(path).read_text(errors="replace").splitlines():
-        start = _START.search(line)
-        if start:
-            step, log_freq = int(start.group(1)), int(start.group(2))
-            step -= step % log_freq  # the first line comes at the next multiple of log_freq
-            records = [r for r in records if r["step"] <= step]
-            continue
-        if " step:" not in line or " loss:" not in line or step is None:
-            continue
-        step += log_freq
-        formatted = line.split(" step:", 1)[1].split(" ", 1)[0]
-        if not _matches_step(formatted, step):
-            raise ValueError(f"{path}: a line logs step {formatted!r}, expected step {step}: {line.strip()}")
-        values = {key: float(value) for key, value in _METRIC.findall(line.split(" step:", 1)[1])}
-        for key in ("smpl", "ep", "epch"):
-            values.pop(key, None)
-        records.append({"step": float(step), **values})
-    return records
+def pooled(summary: dict, trials: list[str], condition: str) -> dict | None:
+    """Successes and episodes of `condition` summed over `trials`; None when none of them was evaluated."""
+    found = [r for t in trials if (r := summary["results"].get(t, {}).get(condition)) is not None]
+    if not found:
+        return None
+    return {"successes": sum(r["successes"] for r in found), "episodes": sum(r["episodes"] for r in found)}
 
 
 def _cell(result: dict | None) -> str:
@@ -101,12 +76,12 @@ def _success_plot(summary: dict, path: Path) -> None:
     conditions = summary["conditions"]
     fig, axes = plt.subplots(1, len(groups), figsize=(6.5 * len(groups), 4), squeeze=False)
     for ax, group in zip(axes[0], groups, strict=True):
-        runs = [run for run in summary["runs"] if run["dataset"] == group]
+        runs = [arm for arm in arms(summary) if arm["dataset"] == group]
         width = 0.8 / len(runs)
         for i, run in enumerate(runs):
             rates, low, high = [], [], []
             for condition in conditions:
-                result = summary["results"].get(run["name"], {}).get(condition["name"])
+                result = pooled(summary, run["trials"], condition["name"])
                 k, n = (result["successes"], result["episodes"]) if result else (0, 0)
                 lo, hi = wilson_interval(k, n)
                 rate = k / n if n else float("nan")
@@ -133,7 +108,8 @@ def _training_plot(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     curves = summary["curves"]
-    labels = {run["name"]: run["label"] for run in summary["runs"]}
+    several = any(len(arm["trials"]) > 1 for arm in arms(summary))
+    labels = {r["name"]: r["label"] + (f" (seed {r['seed']})" if several else "") for r in summary["runs"]}
     colors = {name: f"C{i}" for i, name in enumerate(curves)}  # one colour per run in every panel
     gated = {name: [r for r in records if "gateflow/gate_mean" in r] for name, records in curves.items()}
     swol = {name: [r for r in records if "swol_loss" in r] for name, records in curves.items()}
@@ -191,35 +167,47 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
         "## Success rate",
         "",
         "lerobot-eval success rate, 95 % Wilson interval and episodes. Every run of a dataset was trained with "
-        "the same data, steps and seed; every evaluation of a condition used the same env seeds.",
+        "the same data, steps and seeds; every evaluation of a condition used the same env seeds.",
         "",
     ]
+    seeds = sorted({run.get("seed", 0) for run in summary["runs"]})
+    if len(seeds) > 1:
+        lines += [f"Each run was trained with seeds {', '.join(map(str, seeds))}; a cell pools their episodes "
+                  "(the interval is the binomial one of the pooled episodes, so it leaves out the spread between "
+                  "training seeds: see the per-seed table below).", ""]  # fmt: skip
+    header = ["| run | " + " | ".join(c["label"] for c in conditions) + " |", "|---|" + "---:|" * len(conditions)]
     for group, info in summary["datasets"].items():
-        runs = [run for run in summary["runs"] if run["dataset"] == group]
+        runs = [arm for arm in arms(summary) if arm["dataset"] == group]
         if not runs:
             continue
-        lines += [f"### {info['title']}", "", info["description"], ""]
-        lines.append("| run | " + " | ".join(c["label"] for c in conditions) + " |")
-        lines.append("|---|" + "---:|" * len(conditions))
+        lines += [f"### {info['title']}", "", info["description"], "", *header]
         for run in runs:
-            results = summary["results"].get(run["name"], {})
-            lines.append(f"| {run['label']} | " + " | ".join(_cell(results.get(c["name"])) for c in conditions) + " |")
+            cells = [_cell(pooled(summary, run["trials"], c["name"])) for c in conditions]
+            lines.append(f"| {run['label']} | " + " | ".join(cells) + " |")
         lines.append("")
+        if len(seeds) > 1:
+            lines += ["Per training seed:", "", *header]
+            for run in [r for r in summary["runs"] if r["dataset"] == group]:
+                results = summary["results"].get(run["name"], {})
+                cells = [_cell(results.get(c["name"])) for c in conditions]
+                lines.append(f"| {run['label']}, seed {run.get('seed', 0)} | " + " | ".join(cells) + " |")
+            lines.append("")
     lines += ["![success rates](success.png)", "", "## Training", ""]
-    lines += ["| run | dataset | steps | first logged loss | last logged loss | train wall time |",
-              "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    lines += ["| run | seed | dataset | steps | first logged loss | last logged loss | train wall time |",
+              "|---|---:|---|---:|---:|---:|---:|"]  # fmt: skip
     for run in summary["runs"]:
         records = summary["curves"].get(run["name"], [])
         first, last = (f"{records[0]['loss']:.4f}", f"{records[-1]['loss']:.4f}") if records else ("-", "-")
         wall = run.get("train_wall_s")
         wall_text = f"{wall:.0f} s" if wall is not None else "-"
-        lines.append(f"| {run['label']} | {run['dataset']} | {run['steps']} | {first} | {last} | {wall_text} |")
+        lines.append(f"| {run['label']} | {run.get('seed', '-')} | {run['dataset']} | {run['steps']} | {first} | "
+                     f"{last} | {wall_text} |")  # fmt: skip
     lines += ["", "![training curves](training.png)", "", "## Conditions", ""]
     for condition in conditions:
         flags = " ".join(condition["flags"]) or "(no perturbation)"
         lines.append(f"- **{condition['label']}**: `{flags}`")
     lines += ["", "## Runs", ""]
-    for run in summary["runs"]:
+    for run in {r.get("arm", r["name"]): r for r in summary["runs"]}.values():
         command = " ".join([f"--config_path={run['config']}", *run["flags"]])
         lines.append(f"- **{run['label']}**: `lerobot-train {command}` on the {run['dataset']} data")
     lines += ["", "## Settings", "", "```json"]

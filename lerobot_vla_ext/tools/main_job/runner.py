@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 from lerobot_vla_ext.io import write_json_atomic
-from lerobot_vla_ext.tools.main_job.report import START_MARKER
 
 # Off-screen rendering and no hub or wandb, unless the caller's environment says otherwise.
 ENV_DEFAULTS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
@@ -21,6 +20,9 @@ ENV_DEFAULTS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "HF_HUB_OF
 # renderer) unless the caller's environment says otherwise: processes sharing cores with several threads
 # each fight over them (docs/main_job.md).
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
+# The line written into a run's train.log before each lerobot-train launch, for whoever reads the log (the
+# report's curves come from the structured metrics, metrics.py).
+START_MARKER = "[lerobot-vla-main] lerobot-train from step {step}, log_freq {log_freq}"
 
 
 def console_script(name: str) -> str:
@@ -94,10 +96,11 @@ def newest_checkpoint(checkpoints: Path) -> tuple[int, Path] | None:
     return step, folder
 
 
-def train(run_dir: Path, spec: dict, flags: list[str], name: str) -> Path:
-    """lerobot-train in `run_dir` with `flags` (fresh) or resumed from its last checkpoint; returns the last
-    checkpoint's pretrained_model. `spec` records the settings: a run is continued or reused only for the
-    same spec (steps included), and a folder that never reached a checkpoint is started again."""
+def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str, str] | None = None) -> Path:
+    """lerobot-train in `run_dir` with `flags` (fresh) or resumed from its last checkpoint (`env` added to its
+    environment); returns the last checkpoint's pretrained_model. `spec` records the settings: a run is
+    continued or reused only for the same spec (steps included), and a folder that never reached a checkpoint
+    is started again."""
     train_dir, steps = run_dir / "output", spec["steps"]
     log, record, spec_path = run_dir / "train.log", run_dir / "train_stage.json", run_dir / "run_spec.json"
     newest = newest_checkpoint(train_dir / "checkpoints")
@@ -124,7 +127,7 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str) -> Path:
     with open(log, "a") as handle:
         handle.write(START_MARKER.format(step=done, log_freq=log_freq) + "\n")
     started = time.monotonic()
-    run_logged(command, log, progress=f"train {name}")
+    run_logged(command, log, progress=f"train {name}", env=env)
     previous = json.loads(record.read_text())["wall_s"] if record.exists() else 0.0
     write_json_atomic(record, {"steps": steps, "wall_s": previous + time.monotonic() - started})
     newest = newest_checkpoint(train_dir / "checkpoints")

@@ -18,6 +18,21 @@ class Run:
 
 
 @dataclass(frozen=True)
+class Trial:
+    """One training of a run with one seed. `name` keys its folder (train/<name>), results and curves: the
+    run's name for the job's own --seed, `<run>-seed<k>` for the other --train-seeds, so adding seeds to a
+    finished job reuses what it trained."""
+
+    run: Run
+    seed: int
+    name: str
+
+    @property
+    def label(self) -> str:
+        return self.run.label
+
+
+@dataclass(frozen=True)
 class Condition:
     """One evaluation setting: lerobot-eval flags added to every run's evaluation."""
 
@@ -32,6 +47,14 @@ RUNS = {
     for run in [
         Run("pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "metaworld"),
         Run("gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "metaworld", train_step_s=0.25),
+        Run("gf_vla_layer0", "GF-VLA, gate at layer 0", "gf_vla_tiny_cpu.json", "metaworld",
+            ("--policy.gate_layer=0",), train_step_s=0.25),
+        Run("gf_vla_fixed", "GF-VLA, fixed gate 0.5", "gf_vla_tiny_cpu.json", "metaworld",
+            ("--policy.gate_mode=fixed",), train_step_s=0.25),
+        Run("gf_vla_random", "GF-VLA, random gate", "gf_vla_tiny_cpu.json", "metaworld",
+            ("--policy.gate_mode=random",), train_step_s=0.25),
+        Run("gf_vla_raw", "GF-VLA, raw H (gate_input_norm=none)", "gf_vla_tiny_cpu.json", "metaworld",
+            ("--policy.gate_input_norm=none",), train_step_s=0.25),
         Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.3),
         Run("pi0", "PI0 (base)", "vla_ext_pi0_tiny_cpu.json", "metaworld"),
         Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.25),
@@ -48,6 +71,9 @@ RUNS = {
     ]
 }  # fmt: skip
 CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
+# GateFlow's Tables 2-3 at small scale on MetaWorld: the base, the transport gate at both readings of where H is
+# taken (gate_layer -1: entering the last VLM layer; 0: the token embeddings), and the two control gates
+GATEFLOW_RUNS = ("pi05", "gf_vla", "gf_vla_layer0", "gf_vla_fixed", "gf_vla_random")
 # GateFlow's Tables 1-2 at small scale: --runs=libero_pi05,libero_gf_vla,libero_gf_vla_fixed,libero_gf_vla_random
 LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf_vla_random")
 # The full mode runs everything; the quick mode checks the LIBERO stages with one run (each LIBERO env build and

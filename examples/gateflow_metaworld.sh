@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# GateFlow's Tables 2-3 at small scale on MetaWorld (issue 20): PI05 vs GF-VLA (transport gate with H taken
+# entering the last VLM layer, and at layer 0) vs the fixed-0.5 and random gates, on the same 20 scripted
+# episodes per task, 2,000 steps, evaluated clean, under the cosine, sine and cosine+sine observation signals
+# and under the action-frame rotation, 30 episodes per training seed and condition.
+#   examples/gateflow_metaworld.sh [task] [train_seeds] [output_dir]
+# One training seed takes about 1.5 h on a 2-core CPU (5 trainings and 750 evaluation episodes, two processes at
+# a time); run it again with more seeds (e.g. 0,1) to add them: finished trainings and evaluations are reused,
+# and an interrupted run continues where it stopped (docs/main_job.md).
+set -euo pipefail
+TASK=${1:-button-press-v3}
+SEEDS=${2:-0}
+OUT=${3:-outputs/gateflow_mw_${TASK}}
+exec "$(dirname "$0")/../scripts/main.sh" --runs=pi05,gf_vla,gf_vla_layer0,gf_vla_fixed,gf_vla_random \
+    --tasks="$TASK" --episodes-per-task=20 --steps=2000 --train-seeds="$SEEDS" --eval-episodes=30 \
+    --eval-episode-length=150 --train-jobs=2 --eval-jobs=2 --output-dir="$OUT"
