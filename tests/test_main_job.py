@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -189,3 +191,51 @@ def test_a_failing_evaluation_fails_the_batch_and_leaves_no_result(tmp_path):
     assert result.returncode != 0
     assert not (tmp_path / "clean" / "result.json").exists()
     assert "Traceback" in (tmp_path / "clean.log").read_text()  # the failure is in the entry's log
+
+
+# lerobot-train with LeRobot's console line replaced by another format: what a LeRobot release that changes
+# MetricsTracker.__str__ would print. sys.argv[1:] are lerobot-train's flags.
+_OTHER_CONSOLE_FORMAT = (
+    "import sys\n"
+    "from lerobot.utils.logging_utils import MetricsTracker\n"
+    "MetricsTracker.__str__ = lambda self: f'iteration {self.steps} | objective {self.metrics[\"loss\"].avg!r}'\n"
+    "from lerobot.scripts.lerobot_train import main\n"
+    "sys.argv[0] = 'lerobot-train'\n"
+    "main()\n"
+)
+
+
+def test_training_curves_come_from_structured_metrics_whatever_the_console_prints(synthetic_dataset, tmp_path):
+    from conftest import PI_TINY_FLAGS
+
+    from lerobot_vla_ext.tools.main_job.metrics import WANDB_FLAGS, read_training_metrics
+
+    output_dir = tmp_path / "train"
+    flags = ["--policy.type=gf_vla", *PI_TINY_FLAGS, "--dataset.repo_id=local/synthetic",
+             f"--dataset.root={synthetic_dataset.root}", "--steps=3", "--batch_size=2", "--num_workers=0",
+             "--save_freq=3", "--log_freq=1", *WANDB_FLAGS, f"--output_dir={output_dir}"]  # fmt: skip
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}  # the flags' offline mode wins
+    done = subprocess.run([sys.executable, "-c", _OTHER_CONSOLE_FORMAT, *flags], env=env, capture_output=True,
+                          text=True, timeout=300, cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    console = done.stdout + done.stderr
+    assert " step:" not in console
+    printed = [float(v) for v in re.findall(r"iteration \d+ \| objective ([\d.e+-]+)", console)]
+
+    curve = read_training_metrics(output_dir)
+    assert [r["step"] for r in curve] == [1, 2, 3]
+    assert [r["loss"] for r in curve] == pytest.approx(printed, rel=1e-6) and len(printed) == 3
+    assert {"grad_norm", "lr", "gateflow/gate_mean", "gateflow/wasserstein"} <= set(curve[0])  # the policy's too
+
+    # A launch killed while wandb wrote: whatever byte the file ends at, the records before it are kept
+    # (a prefix of the curve) and nothing raises.
+    (source,) = wandb_run_files(output_dir)
+    cut = tmp_path / "cut" / "wandb" / source.parent.name / source.name
+    cut.parent.mkdir(parents=True)
+    lengths = set()
+    for end in [*range(0, source.stat().st_size, 97), source.stat().st_size]:
+        cut.write_bytes(source.read_bytes()[:end])
+        kept = read_training_metrics(tmp_path / "cut")
+        assert kept == curve[: len(kept)]
+        lengths.add(len(kept))
+    assert lengths == {0, 1, 2, 3}

@@ -27,12 +27,16 @@ _BOOKKEEPING = {"_step", "_runtime", "_timestamp", "steps", "samples", "episodes
 
 def launch_history(path: Path) -> list[dict[str, float]]:
     """The "train/" history records of one .wandb file, in order: {"step": ..., <metric>: ...}. Reading stops
-    at a record that was cut short (a process killed while writing): what came before it is kept."""
+    at a record that was cut short (a process killed while writing): what came before it is kept. wandb's
+    reader signals a short or corrupt file with AssertionError, which is why that is caught."""
     from wandb.proto import wandb_internal_pb2
     from wandb.sdk.internal.datastore import DataStore
 
     store = DataStore()
-    store.open_for_scan(str(path))
+    try:
+        store.open_for_scan(str(path))
+    except (AssertionError, struct.error):  # killed before wandb wrote the file's header
+        return []
     records = []
     while True:
         try:
