@@ -20,7 +20,11 @@ EXPECTED = (ConfigError, ValueError, RuntimeError, OSError)  # FileExistsError, 
 
 class LeRobotArgumentParser(argparse.ArgumentParser):
     """argparse spelled as LeRobot's CLIs spell flags: `--output_dir`, `--num_samples`; each hyphenated spelling
-    (`--output-dir`) stays as an alias, so older commands keep working. Subcommand parsers inherit it."""
+    (`--output-dir`) stays as an alias, so older commands keep working. Subcommand parsers inherit it.
+
+    `add_config_path()` gives the command LeRobot's `--config_path`: a JSON file of its flags, nested as
+    LeRobot's configs are ({"policy": {"path": ...}, "output_dir": ...}) or dotted ({"policy.path": ...});
+    flags on the command line override the file, and a key that is no flag of the command is an error."""
 
     def add_argument(self, *names, **kwargs):
         spelled = []
@@ -30,15 +34,108 @@ class LeRobotArgumentParser(argparse.ArgumentParser):
             spelled.append(name)
         return super().add_argument(*dict.fromkeys(spelled), **kwargs)
 
+    def add_config_path(self) -> None:
+        self.add_argument(
+            "--config_path", type=Path, default=None,
+            help="A JSON file of this command's flags, e.g. {\"policy\": {\"path\": ...}, \"output_dir\": ...}; "
+            "flags given on the command line override it.",
+        )  # fmt: skip
 
-def checkpoint_comparison_parser(prog: str, doc: str, repo_id: str) -> argparse.ArgumentParser:
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        path = _flag_value(args, "--config_path") if "--config_path" in self._option_string_actions else None
+        if path is None:
+            return super().parse_known_args(args, namespace)
+        saved = [(action, action.default, action.required) for action in self._actions]
+        try:  # the file's values are defaults of this parse only
+            self._defaults_from_config(Path(path))
+            return super().parse_known_args(args, namespace)
+        finally:
+            for action, default, required in saved:
+                action.default, action.required = default, required
+
+    def _defaults_from_config(self, path: Path) -> None:
+        import json
+
+        try:
+            flags = _flatten(json.loads(path.read_text()))
+        except (OSError, ValueError) as error:
+            self.error(f"--config_path {path}: cannot read it as JSON ({error}).")
+        if not isinstance(flags, dict):
+            self.error(f"--config_path {path}: expected a JSON object of flags, got {type(flags).__name__}.")
+        actions = {name[2:]: a for name, a in self._option_string_actions.items() if name.startswith("--")}
+        actions.pop("config_path", None)
+        actions.pop("help", None)
+        for key, value in flags.items():
+            action = actions.get(key) or actions.get(key.replace("-", "_"))
+            if action is None:
+                valid = sorted(name for name in actions if "-" not in name)
+                self.error(f"--config_path {path}: {key!r} is not a flag of {self.prog}; valid: {valid}.")
+            switch = isinstance(action, argparse._StoreConstAction | argparse.BooleanOptionalAction)
+            if switch and not isinstance(value, bool):
+                self.error(f"--config_path {path}: {key!r} must be true or false, got {value!r}.")
+            if isinstance(action, argparse._StoreConstAction):  # store_true / store_false
+                value = action.const if value else action.default
+            elif not switch and value is not None:
+                value = self._typed(path, key, action, value)
+            if action.choices is not None and value not in action.choices:
+                self.error(f"--config_path {path}: {key!r} is {value!r}; choose from {list(action.choices)}.")
+            action.default, action.required = value, False  # given by the file
+
+    def _typed(self, path: Path, key: str, action: argparse.Action, value):
+        """A JSON value as the flag's type: a string goes through the flag's type as argparse would pass it;
+        another value must already be of that type (5 for an int flag, never 5.5)."""
+        kind = action.type or str
+        if isinstance(value, str):
+            try:
+                return kind(value)
+            except (TypeError, ValueError) as error:
+                self.error(f"--config_path {path}: {key!r} is {value!r}: {error}")
+        if isinstance(kind, type) and isinstance(value, kind) and not isinstance(value, bool):
+            return value
+        name = getattr(kind, "__name__", kind)
+        self.error(f"--config_path {path}: {key!r} must be of type {name} (as on the command line, e.g. a string "
+                   f"\"a,b\" for a comma list), got {value!r}.")  # fmt: skip
+
+
+def _flag_value(args: list[str], flag: str) -> str | None:
+    """The value of `flag` (`--flag=value` or `--flag value`, also spelled with hyphens) in `args`."""
+    spellings = {flag, flag.replace("_", "-")}
+    for i, arg in enumerate(args):
+        name, _, value = arg.partition("=")
+        if name in spellings:
+            return value if "=" in arg else (args[i + 1] if i + 1 < len(args) else None)
+    return None
+
+
+def _flatten(tree, prefix: str = ""):
+    """{"policy": {"path": p}} -> {"policy.path": p}; a non-dict is returned as is."""
+    if not isinstance(tree, dict):
+        return tree
+    flat = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def checkpoint_comparison_parser(prog: str, doc: str) -> argparse.ArgumentParser:
     """The flags of our analyses of one or two checkpoints on a dataset (`--policy.path`, `--compare.path`,
-    `--dataset.root`, `--dataset.repo_id`), spelled as LeRobot's CLIs spell them."""
+    `--dataset.repo_id`, `--dataset.root`, `--config_path`), spelled as LeRobot's CLIs spell them. A checkpoint
+    is a local folder or a hub repo id; the dataset a hub repo id, a local folder, or both (see `open_dataset`)."""
     parser = LeRobotArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy.path", dest="policy_path", required=True, help="a checkpoint folder or repo id")
-    parser.add_argument("--compare.path", dest="compare_path", default=None, help="a second checkpoint to compare")
-    parser.add_argument("--dataset.root", dest="dataset_root", required=True, help="a local LeRobot dataset")
-    parser.add_argument("--dataset.repo_id", dest="repo_id", default=repo_id)
+    parser.add_argument("--policy.path", dest="policy_path", required=True,
+                        help="a checkpoint's pretrained_model folder or a hub repo id")  # fmt: skip
+    parser.add_argument("--compare.path", dest="compare_path", default=None,
+                        help="a second checkpoint (folder or repo id) to compare")  # fmt: skip
+    parser.add_argument("--dataset.repo_id", dest="repo_id", default=None,
+                        help="the dataset's repo id: without --dataset.root, LeRobot reads $HF_LEROBOT_HOME/<repo_id> "
+                        "or downloads it from the hub")  # fmt: skip
+    parser.add_argument("--dataset.root", dest="dataset_root", default=None, help="a local LeRobot dataset folder")
+    parser.add_config_path()
     return parser
 
 
@@ -79,14 +176,43 @@ def local_dataset_root(root: str | Path, flag: str = "--dataset.root") -> Path:
     return path
 
 
-def checkpoint_path(path: str, flag: str = "--policy.path") -> str:
-    """`path` when it is a local checkpoint folder (with config.json) or reads as a hub repo id (owner/name,
-    which LeRobot downloads); an error for a local path that does not hold a checkpoint."""
+def resolve_checkpoint(path: str, flag: str = "--policy.path") -> Path:
+    """The local folder of a checkpoint given as a folder (with config.json) or as a hub repo id (owner/name,
+    downloaded into the hub cache, or read from it when HF_HUB_OFFLINE=1); an error naming `flag` otherwise."""
     local = Path(path).expanduser()
     if (local / "config.json").is_file():
-        return str(local)
+        return local
     looks_like_repo = path.count("/") == 1 and not path.startswith((".", "/", "~")) and not local.exists()
-    if looks_like_repo:
-        return path
-    raise FileNotFoundError(f"`{flag}` {path} holds no config.json: give a checkpoint's pretrained_model folder "
-                            "or a hub repo id (owner/name).")  # fmt: skip
+    if not looks_like_repo:
+        raise FileNotFoundError(f"`{flag}` {path} holds no config.json: give a checkpoint's pretrained_model "
+                                "folder or a hub repo id (owner/name).")  # fmt: skip
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
+
+    try:
+        folder = Path(snapshot_download(path, repo_type="model"))
+    except (LocalEntryNotFoundError, HfHubHTTPError) as error:
+        raise FileNotFoundError(f"`{flag}` {path}: the hub repo could not be read ({type(error).__name__}; with "
+                                "HF_HUB_OFFLINE=1 only repos already in the hub cache are).") from None  # fmt: skip
+    if not (folder / "config.json").is_file():
+        raise FileNotFoundError(f"`{flag}` {path}: the hub repo holds no config.json, so it is not a checkpoint.")
+    return folder
+
+
+def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=None):
+    """The LeRobotDataset of `--dataset.repo_id` / `--dataset.root` as LeRobot's CLIs take them: a local folder
+    is checked first (`local_dataset_root`, so a broken one is never fetched from the hub in its place);
+    without a root, LeRobot reads $HF_LEROBOT_HOME/<repo_id> or downloads the repo. With `policy_config`, the
+    frames carry the policy's delta timestamps (history, future frames). `dataset.root` is the folder it was
+    read from."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    if root is None and repo_id is None:
+        raise ValueError("Give `--dataset.repo_id` (a hub dataset) or `--dataset.root` (a local folder), or both.")
+    if root is not None:
+        root = local_dataset_root(root)
+        repo_id = repo_id or f"local/{root.name}"
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    deltas = None if policy_config is None else resolve_delta_timestamps(policy_config, meta)
+    return LeRobotDataset(repo_id, root=meta.root, delta_timestamps=deltas)

@@ -132,3 +132,19 @@ def llama(folder: Path) -> Path:
                          intermediate_size=64, vocab_size=len(vocab), max_position_embeddings=2048)  # fmt: skip
     LlamaForCausalLM(config).save_pretrained(folder)
     return folder
+
+
+def in_hub_cache(folder: Path, cache: Path, repo_id: str, repo_type: str = "model") -> Path:
+    """`folder`'s files placed in a hub cache (HF_HUB_CACHE layout: `<type>s--owner--name/refs/main` naming a
+    commit, `snapshots/<commit>/<files>`), as `snapshot_download(repo_id)` leaves them; with HF_HUB_OFFLINE=1,
+    huggingface_hub then serves `repo_id` from there. Returns the snapshot folder."""
+    import hashlib
+    import shutil
+
+    repo = cache / f"{repo_type}s--{repo_id.replace('/', '--')}"
+    commit = hashlib.sha1(repo_id.encode()).hexdigest()
+    snapshot = repo / "snapshots" / commit
+    shutil.copytree(folder, snapshot)
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text(commit)
+    return snapshot

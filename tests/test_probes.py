@@ -1,6 +1,7 @@
 """Layer-wise probes: extraction returns the layer asked for, the episode split, probes find the right layer, CLI."""
 
 import csv
+import subprocess
 
 import lerobot_policy_vla_ext  # noqa: F401  (registers the policy types)
 import pytest
@@ -177,3 +178,36 @@ def test_the_cli_defaults_to_the_instruction_split(probe_setup, tmp_path):
     dataset, base, _ = probe_setup  # one instruction per task: the default split refuses it, naming the fix
     args = [f"--policy.path={base}", f"--dataset.root={dataset.root}", f"--output-dir={tmp_path}"]
     assert probe_main(args) == 2
+
+
+def test_cli_reads_a_hub_checkpoint_and_a_dataset_by_repo_id_from_a_config_file(probe_setup, tmp_path):
+    """The user's path with hub artifacts: `--policy.path` a repo id (served from the hub cache, offline), the
+    dataset by `--dataset.repo_id` alone (LeRobot's $HF_LEROBOT_HOME/<repo_id>), every flag from LeRobot's
+    `--config_path`, one overridden on the command line."""
+    import json
+    import os
+    import shutil
+
+    from hub_fixtures import in_hub_cache
+
+    dataset, base, _ = probe_setup
+    in_hub_cache(base, tmp_path / "hub", "someone/tiny_pi05")
+    shutil.copytree(dataset.root, tmp_path / "lerobot" / "someone" / "probe_data")
+    config = {"policy": {"path": "someone/tiny_pi05"}, "dataset": {"repo_id": "someone/probe_data"},
+              "layers": "0,2", "split": "episode", "semantic_epochs": 1, "dynamics_epochs": 1,
+              "output_dir": str(tmp_path / "from_config")}  # fmt: skip
+    (tmp_path / "probe.json").write_text(json.dumps(config))
+    env = {**os.environ, "HF_HUB_CACHE": str(tmp_path / "hub"), "HF_LEROBOT_HOME": str(tmp_path / "lerobot"),
+           "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    command = [str(BIN / "lerobot-vla-probe"), f"--config_path={tmp_path / 'probe.json'}", "--layers=0,1"]
+    done = subprocess.run(command, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = list(csv.DictReader(open(tmp_path / "from_config" / "probes.csv")))
+    assert sorted({int(r["layer"]) for r in rows}) == [0, 1]  # the command line's layers, not the file's
+    assert {r["checkpoint"] for r in rows} == {"policy_vla_ext_pi05"}
+    assert "someone/probe_data" in (tmp_path / "from_config" / "probes.md").read_text()
+
+    config["policy"]["path"] = "someone/not_cached"
+    (tmp_path / "probe.json").write_text(json.dumps(config))
+    done = subprocess.run(command, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "`--policy.path` someone/not_cached: the hub repo could not be read" in done.stderr

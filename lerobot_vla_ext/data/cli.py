@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             name, help=summary, description=module.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
         )
         add_dataclass_arguments(sub, config_cls)
+        sub.add_config_path()
         sub.set_defaults(config_cls=config_cls, make=make)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")

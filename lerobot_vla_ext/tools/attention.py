@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from lerobot_vla_ext.cli import checkpoint_comparison_parser, checkpoint_path, local_dataset_root, run_cli
+from lerobot_vla_ext.cli import checkpoint_comparison_parser, open_dataset, resolve_checkpoint, run_cli
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 
@@ -53,12 +53,12 @@ def attention_shares(policy, batches, layers: str = "all") -> dict[str, float]:
     return {SEGMENT_NAMES[seg]: float(value) for seg, value in zip(REPORTED, shares, strict=True)}
 
 
-def sample_batches(policy_path: str, dataset_root: str, repo_id: str, num_samples: int, batch_size: int = 10):
-    """Preprocessed batches of `num_samples` frames spread over the dataset, each with its whole history."""
+def sample_batches(policy_path: str | Path, dataset_root: str | Path | None, repo_id: str | None, num_samples: int,
+                   batch_size: int = 10):  # fmt: skip
+    """Preprocessed batches of `num_samples` frames spread over the dataset (a local folder `dataset_root`, or
+    the repo `repo_id` without one), each with its whole history."""
     import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.configs import PreTrainedConfig
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     config = PreTrainedConfig.from_pretrained(policy_path)
@@ -67,12 +67,11 @@ def sample_batches(policy_path: str, dataset_root: str, repo_id: str, num_sample
         raise ValueError(f"{policy_path}: the attention analysis is for `mvp` checkpoints, not `{config.type}`.")
     policy = get_policy_class(config.type).from_pretrained(policy_path, config=config)
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=policy_path)
-    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(config, meta))
+    dataset = open_dataset(repo_id, dataset_root, policy_config=config)
     reach = config.history_length * config.history_stride
     eligible = [i for i in range(len(dataset)) if int(dataset.hf_dataset[i]["frame_index"]) >= reach]
     if not eligible:
-        raise ValueError(f"No frame of {dataset_root} has a full history of {reach} steps.")
+        raise ValueError(f"No frame of {dataset.root} has a full history of {reach} steps.")
     step = max(1, len(eligible) // num_samples)
     chosen = eligible[::step][:num_samples]
     batches = []
@@ -96,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    parser = checkpoint_comparison_parser("lerobot-vla-attention", __doc__, "local/attention")
+    parser = checkpoint_comparison_parser("lerobot-vla-attention", __doc__)
     parser.add_argument("--num-samples", type=int, default=20)
     parser.add_argument("--layers", choices=("all", "last"), default="all")
     parser.add_argument("--output", type=Path, default=None, help="write the shares as JSON here")
@@ -105,14 +104,13 @@ def _main(argv: list[str] | None) -> int:
         parser.error(f"--num_samples must be >= 1, got {args.num_samples}")
     if args.output is not None and args.output.is_dir():
         raise IsADirectoryError(f"`--output` {args.output} is a folder; give a file path for the JSON.")
-    local_dataset_root(args.dataset_root)
-    checkpoint_path(args.policy_path)
+    given = {args.policy_path: resolve_checkpoint(args.policy_path)}
     if args.compare_path:
-        checkpoint_path(args.compare_path, "--compare.path")
+        given[args.compare_path] = resolve_checkpoint(args.compare_path, "--compare.path")
     results = {}
-    for path in filter(None, (args.policy_path, args.compare_path)):
+    for name, path in given.items():
         policy, batches = sample_batches(path, args.dataset_root, args.repo_id, args.num_samples)
-        results[path] = attention_shares(policy, batches, args.layers)
+        results[name] = attention_shares(policy, batches, args.layers)
     names = [SEGMENT_NAMES[s] for s in REPORTED]
     print("| checkpoint | " + " | ".join(names) + " |\n|---|" + "---:|" * len(names))
     for path, shares in results.items():

@@ -21,7 +21,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from lerobot_vla_ext.checks import require_extra
-from lerobot_vla_ext.cli import checkpoint_comparison_parser, checkpoint_path, local_dataset_root, run_cli
+from lerobot_vla_ext.cli import checkpoint_comparison_parser, open_dataset, resolve_checkpoint, run_cli
 from lerobot_vla_ext.io import atomic_path, fingerprint
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
@@ -46,7 +46,7 @@ def parse_layers(text: str, depth: int) -> list[int]:
     return layers
 
 
-def load_policy(path: str, device: str):
+def load_policy(path: str | Path, device: str):
     import lerobot_policy_vla_ext  # noqa: F401  (registers our types)
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -60,7 +60,7 @@ def load_policy(path: str, device: str):
     return policy.eval(), preprocessor
 
 
-def extract_features(policy_path: str, dataset, layer_text: str, batch_size: int, max_frames: int | None,
+def extract_features(policy_path: str | Path, dataset, layer_text: str, batch_size: int, max_frames: int | None,
                      device: str) -> dict[str, torch.Tensor]:  # fmt: skip
     """Each requested layer's perception features on the dataset's frames (float16), with the frames' pad
     masks, episode / frame / task indices and normalized actions."""
@@ -81,13 +81,15 @@ def extract_features(policy_path: str, dataset, layer_text: str, batch_size: int
     return {key: torch.cat(value) for key, value in parts.items()}
 
 
-def cached_features(args, policy_path: str, name: str, dataset) -> dict[str, torch.Tensor]:
+def cached_features(args, policy_path: Path, name: str, dataset) -> dict[str, torch.Tensor]:
     """Features from `features_<name>.safetensors` when it was made from the same inputs, else extracted. The
-    key holds the checkpoint's and the dataset's content fingerprints, so remaking either in place (same
-    paths, new contents) extracts again."""
+    key holds the checkpoint's and the dataset's content fingerprints (of the local folders they were read
+    from: a hub repo's cached snapshot), so remaking either in place (same paths, new contents) extracts
+    again."""
     path = args.output_dir / f"features_{name}.safetensors"
-    key = {"policy": str(Path(policy_path).resolve()), "dataset": str(Path(args.dataset_root).resolve()),
-           "policy_fingerprint": fingerprint(policy_path), "dataset_fingerprint": fingerprint(args.dataset_root),
+    root = Path(dataset.root)
+    key = {"policy": str(policy_path.resolve()), "dataset": str(root.resolve()),
+           "policy_fingerprint": fingerprint(policy_path), "dataset_fingerprint": fingerprint(root),
            "layers": args.layers, "max_frames": str(args.max_frames)}  # fmt: skip
     if path.exists() and not args.recompute:
         with safe_open(str(path), "pt") as handle:
@@ -162,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    parser = checkpoint_comparison_parser("lerobot-vla-probe", __doc__, "local/probe")
+    parser = checkpoint_comparison_parser("lerobot-vla-probe", __doc__)
     parser.add_argument("--layers", default="all", help="'all' or e.g. '0,9,18'")
     parser.add_argument(
         "--split", choices=("instruction", "episode"), default="instruction",
@@ -181,29 +183,33 @@ def _main(argv: list[str] | None) -> int:
     for name in ("batch_size", "semantic_epochs", "dynamics_epochs") + (("max_frames",) if args.max_frames else ()):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    checkpoint_path(args.policy_path)
+    checkpoints = {"policy": resolve_checkpoint(args.policy_path)}
     if args.compare_path:
-        checkpoint_path(args.compare_path, "--compare.path")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+        checkpoints["compare"] = resolve_checkpoint(args.compare_path, "--compare.path")
     if args.output_dir.exists() and not args.output_dir.is_dir():
         raise FileExistsError(f"`--output_dir` {args.output_dir} is a file, not a folder.")
     args.output_dir.mkdir(parents=True, exist_ok=True)
-    dataset = LeRobotDataset(args.repo_id, root=local_dataset_root(args.dataset_root))
+    dataset = open_dataset(args.repo_id, args.dataset_root)
     config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed)
-    checkpoints = {"policy": args.policy_path} | ({"compare": args.compare_path} if args.compare_path else {})
     episodes = None
     if args.split == "instruction":
         from lerobot_vla_ext.data.writer import read_maker_record
 
-        episodes = read_maker_record(args.dataset_root)["episodes"]
+        try:
+            episodes = read_maker_record(dataset.root)["episodes"]
+        except FileNotFoundError:
+            raise ValueError(
+                f"`--split=instruction` needs a dataset made by `lerobot-vla-data metaworld --instructions_per_task "
+                f"n` (n > 1), whose meta/vla_ext_maker.json records each episode's paraphrase; {dataset.root} has "
+                "none. Use `--split=episode` for other datasets."
+            ) from None
     results = {}
     for role, path in checkpoints.items():
-        name = f"{role}_{json.loads((Path(path) / 'config.json').read_text())['type']}"
+        name = f"{role}_{json.loads((path / 'config.json').read_text())['type']}"
         results[name] = probe_all(cached_features(args, path, name, dataset), config, episodes)
     split = ("held-out paraphrased instructions (1 of each task's)" if episodes is not None
              else f"episode, {config.test_fraction:.0%} test")  # fmt: skip
-    header = (f"Dataset {args.dataset_root} ({len(dataset)} frames, {dataset.meta.total_episodes} episodes, "
+    header = (f"Dataset {args.repo_id or dataset.root} ({len(dataset)} frames, {dataset.meta.total_episodes} episodes, "
               f"{dataset.meta.total_tasks} instructions); split by {split}; "
               f"epochs {config.semantic_epochs} / {config.dynamics_epochs}.")  # fmt: skip
     write_report(results, args.output_dir, header)

@@ -94,6 +94,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="Trainings at once, each lerobot-train on one thread when > 1 (default: %(default)s). The tiny "
         "presets train faster as two one-thread processes than as one on two threads.",
     )
+    parser.add_config_path()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     args.mode = "quick" if args.quick else "full"
