@@ -239,3 +239,35 @@ def test_training_curves_come_from_structured_metrics_whatever_the_console_print
         assert kept == curve[: len(kept)]
         lengths.add(len(kept))
     assert lengths == {0, 1, 2, 3}
+
+
+def test_training_seeds_are_trials_of_one_arm_pooled_in_the_report(tmp_path):
+    from lerobot_vla_ext.tools.main_job.job import MainJob
+
+    args = parse_args(["--runs=pi05,gf_vla_layer0", "--train-seeds=0,3", "--train-flags=--policy.optimizer_lr=1e-4",
+                       f"--output-dir={tmp_path}"])  # fmt: skip
+    job = MainJob(args)
+    assert [t.name for t in job.trials] == ["pi05", "pi05-seed3", "gf_vla_layer0", "gf_vla_layer0-seed3"]
+    assert job.run_dir(job.trials[1]) == tmp_path.resolve() / "train" / "pi05-seed3"
+    with pytest.raises(SystemExit):
+        parse_args(["--train-seeds=0,0"])
+    with pytest.raises(SystemExit):
+        parse_args(["--train-flags=policy.lr=1"])
+
+    def run(name, arm, seed):
+        return dict(name=name, arm=arm, seed=seed, label=RUNS[arm].label, dataset="metaworld", config="c", flags=[],
+                    steps=4, train_wall_s=1.0)  # fmt: skip
+
+    summary = {
+        "title": "t", "mode": "full", "wall_s": 60.0, "machine": "m", "command": "c", "settings": {},
+        "datasets": {"metaworld": {"title": "MetaWorld", "description": "d"}},
+        "runs": [run("pi05", "pi05", 0), run("pi05-seed3", "pi05", 3)],
+        "conditions": [{"name": "clean", "label": "no perturbation", "flags": []}],
+        "results": {"pi05": {"clean": {"successes": 9, "episodes": 10}},
+                    "pi05-seed3": {"clean": {"successes": 1, "episodes": 10}}},
+        "curves": {"pi05": [{"step": 1.0, "loss": 2.0}], "pi05-seed3": [{"step": 1.0, "loss": 3.0}]},
+    }  # fmt: skip
+    report = write_report(tmp_path, summary).read_text()
+    assert "| PI05 (base) | 50 % [30, 70] (10/20) |" in report  # the two seeds' episodes pooled
+    assert "| PI05 (base), seed 0 | 90 % [60, 98] (9/10) |" in report
+    assert "| PI05 (base), seed 3 | 10 % [2, 40] (1/10) |" in report

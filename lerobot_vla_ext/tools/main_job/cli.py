@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -58,6 +59,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--tasks", help=f"MetaWorld task(s) or group (full: {MODES['full']['tasks']}).")
     parser.add_argument("--episodes-per-task", type=int, help="MetaWorld expert episodes per task.")
     parser.add_argument(
+        "--instructions-per-task",
+        type=int,
+        default=1,
+        help="MetaWorld paraphrased instructions per task (lerobot-vla-data metaworld --instructions_per_task; > 1 "
+        "for lerobot-vla-probe's held-out-instruction split); evaluation shows LeRobot's description (default: "
+        "%(default)s).",
+    )
+    parser.add_argument(
         "--image-size", type=int, default=64, help="MetaWorld and LIBERO square image size (default: %(default)s)."
     )
     parser.add_argument("--steps", type=int, help="Training steps of the MetaWorld runs (full: 3000).")
@@ -86,6 +95,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="Comma list of training seeds: every run is trained once per seed on the same data and evaluated "
         "with the same env seeds; the report pools each run's seeds (default: --seed). Trainings with --seed keep "
         "their folder train/<run>, the others are train/<run>-seed<k>.",
+    )
+    parser.add_argument(
+        "--train-flags",
+        default="",
+        help='lerobot-train flags added to every run after its own, e.g. "--policy.pool_size=[4,4]" (recorded '
+        "in each run's spec: a finished run is reused only with the same flags).",
     )
     parser.add_argument(
         "--train-jobs",
@@ -124,6 +139,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not seeds or len(set(seeds)) != len(seeds):
         parser.error(f"--train-seeds must be a comma list of distinct integers, e.g. 0,1; got {args.train_seeds!r}")
     args.train_seeds = seeds
+    args.train_flags = shlex.split(args.train_flags)
+    if not all(flag.startswith("--") for flag in args.train_flags):
+        parser.error(f"--train-flags must be lerobot-train flags (--name=value ...); got {args.train_flags}")
+    if args.instructions_per_task < 1:
+        parser.error(f"--instructions-per-task must be >= 1, got {args.instructions_per_task}")
     return args
 
 

@@ -48,7 +48,7 @@ class MainJob:
         self.args = args
         self.out = args.output_dir.resolve()
         self.runs = [RUNS[name] for name in args.runs]
-        seeds = getattr(args, "train_seeds", None) or [args.seed]
+        seeds = args.train_seeds
         self.trials = [
             Trial(run, seed, run.name if seed == args.seed else f"{run.name}-seed{seed}")
             for run in self.runs
@@ -120,11 +120,12 @@ class MainJob:
         With --train-jobs > 1 each lerobot-train computes on one thread (runner.ONE_THREAD)."""
         a, run, steps = self.args, trial.run, self.steps(trial.run)
         self.announce(f"train {trial.name} ({run.label}, seed {trial.seed}), {steps} steps")
-        spec = {"config": run.config, "flags": list(run.flags), "dataset": str(self.dataset_root(run.dataset)),
+        flags = [*run.flags, *a.train_flags]
+        spec = {"config": run.config, "flags": flags, "dataset": str(self.dataset_root(run.dataset)),
                 "steps": steps, "seed": trial.seed, "save_freq": a.save_freq}  # fmt: skip
         flags = [
             f"--config_path={CONFIGS / run.config}",
-            *run.flags,
+            *spec["flags"],
             f"--dataset.repo_id=local/{run.dataset}",
             f"--dataset.root={self.dataset_root(run.dataset)}",
             f"--steps={steps}",
@@ -192,11 +193,13 @@ class MainJob:
             run, record = trial.run, self.run_dir(trial) / "train_stage.json"
             runs.append({
                 "name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
-                "config": f"configs/{run.config}", "flags": list(run.flags), "steps": self.steps(run),
+                "config": f"configs/{run.config}", "flags": [*run.flags, *a.train_flags],
+                "steps": self.steps(run),
                 "train_wall_s": json.loads(record.read_text())["wall_s"] if record.exists() else None,
             })  # fmt: skip
         settings = {key: getattr(a, key) for key in MODES["full"]} | {
             "image_size": a.image_size,
+            "instructions_per_task": a.instructions_per_task,
             "seed": a.seed,
             "train_seeds": sorted({t.seed for t in self.trials}),
         }

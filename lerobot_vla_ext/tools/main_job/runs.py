@@ -68,6 +68,8 @@ RUNS = {
             ("--policy.gate_mode=random",)),
         Run("cue_mvp_k8", "MVP K=8 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=8",)),
         Run("cue_mvp_k0", "MVP K=0 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=0",)),
+        Run("cue_mvp_k8_noso3", "MVP K=8 without SO(3) (memory task)", MVP_CPU, "memory_cue",
+            ("--policy.history_length=8", "--policy.so3_mode=off")),
     ]
 }  # fmt: skip
 CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")

@@ -54,7 +54,8 @@ class Suite:
 class MetaworldSuite(Suite):
     def maker_options(self, a):
         return {"tasks": a.tasks, "episodes_per_task": a.episodes_per_task, "image_height": a.image_size,
-                "image_width": a.image_size, "seed": a.seed}  # fmt: skip
+                "image_width": a.image_size, "seed": a.seed,
+                "instructions_per_task": a.instructions_per_task}  # fmt: skip
 
     def make(self, root, a):
         from lerobot_vla_ext.data.metaworld import MetaworldMakerConfig, make_metaworld_dataset

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# SWOL's low-data claim at small scale (issue 20): SWOL on pi0 and on pi0.5 against their bases, trained on
+# EPISODES expert episodes per task of button-press-v3 and reach-v3 (4 paraphrased instructions per task, so
+# the probes can hold instructions out), 2,000 steps, evaluated clean and under the cosine+sine signal, 30
+# episodes per task, training seed and condition; then lerobot-vla-probe (held-out-instruction split) of each
+# base against its SWOL model, per training seed.
+#   examples/swol_low_data.sh [episodes_per_task] [train_seeds] [output_dir]
+# One data size and one seed take about 1.5 h on a 2-core CPU (4 trainings, 480 evaluation episodes, 2 probe
+# runs); run it again with more seeds (e.g. 0,1) to add them: finished stages are reused.
+set -euo pipefail
+EPISODES=${1:-5}
+SEEDS=${2:-0}
+OUT=${3:-outputs/swol_low_data_${EPISODES}ep}
+HERE="$(cd "$(dirname "$0")" && pwd)"
+"$HERE/../scripts/main.sh" --runs=pi0,swol_pi0,pi05,swol_pi05 --tasks=button-press-v3,reach-v3 \
+    --episodes-per-task="$EPISODES" --instructions-per-task=4 --steps=2000 --train-seeds="$SEEDS" \
+    --conditions=clean,cosine_sine --eval-episodes=30 --eval-episode-length=150 --train-jobs=2 --eval-jobs=2 \
+    --output-dir="$OUT"
+source "$HERE/../scripts/setup.sh"
+checkpoint() { echo "$OUT/train/$1/output/checkpoints/last/pretrained_model"; }
+for seed in ${SEEDS//,/ }; do
+  suffix=$([ "$seed" = 0 ] && echo "" || echo "-seed$seed")
+  for base in pi0 pi05; do
+    probes="$OUT/probes/${base}${suffix}"
+    [ -f "$probes/probes.csv" ] || lerobot-vla-probe --policy.path="$(checkpoint "$base$suffix")" \
+        --compare.path="$(checkpoint "swol_$base$suffix")" --dataset.root="$OUT/datasets/metaworld" \
+        --split=instruction --layers=all --output_dir="$probes"
+  done
+done
