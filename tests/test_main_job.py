@@ -156,11 +156,14 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     assert maker_record.stat().st_mtime_ns == made_at
     assert json.loads(state.read_text())["step"] == 40
     summary = json.loads((out / "summary.json").read_text())
-    # The curve, from the wandb offline runs of both launches: the resumed one's records replace the
-    # interrupted one's from its first step on, and every step appears once.
-    assert [r["step"] for r in summary["curves"]["gf_vla"]] == list(range(1, 41))
+    # The curve, from the wandb offline runs of both launches: the resumed launch logged every step it ran,
+    # from the checkpoint step on (resumed, not restarted), its records replacing the interrupted launch's;
+    # every step appears once. Records the killed launch had not yet handed to disk are missing (SIGKILL
+    # stops wandb's writer too): a gap before the resume step, never a wrong or doubled step.
+    steps = [r["step"] for r in summary["curves"]["gf_vla"]]
+    assert steps == sorted(set(steps)) and set(range(interrupted_at + 1, 41)) <= set(steps) and steps[-1] == 40
     launches = [launch_history(path) for path in wandb_run_files(out / "train" / "gf_vla" / "output")]
-    assert [launch[0]["step"] for launch in launches] == [1, interrupted_at + 1]  # resumed, not restarted
+    assert len(launches) == 2 and launches[1][0]["step"] == interrupted_at + 1
     assert set(summary["results"]["gf_vla"]) == {"clean", "cosine"}
     assert summary["results"]["gf_vla"]["clean"]["episodes"] == 2
 
