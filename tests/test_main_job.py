@@ -59,16 +59,18 @@ def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_pat
     assert {"--env.type=vla_ext_libero", "--env.task=libero_object", "--env.task_ids=[0,2]", "--env.episode_length=280",
             "--env.perturbation.kind=sine", "--eval.n_episodes=2"} <= set(flags)  # fmt: skip
     assert RUNS["libero_gf_vla_random"].flags == ("--policy.gate_mode=random",)
-    assert job.steps(RUNS["libero_pi05"]) == 1000 and job.steps(RUNS["pi05"]) == 3000  # their own step counts
-    assert "--eval.n_episodes=10" in job.eval_args(RUNS["pi05"], tmp_path / "ckpt", CONDITIONS["sine"])
+    assert job.steps(RUNS["libero_pi05"]) == 1000 and job.steps(RUNS["pi05"]) == 2000  # their own step counts
+    assert "--eval.n_episodes=20" in job.eval_args(RUNS["pi05"], tmp_path / "ckpt", CONDITIONS["sine"])
 
 
-def test_full_mode_includes_gateflows_libero_table_and_checks_libero_first(tmp_path, monkeypatch):
+def test_full_mode_compares_where_the_base_learns_and_libero_is_checked_first(tmp_path, monkeypatch):
     from lerobot_vla_ext.tools import libero_setup
     from lerobot_vla_ext.tools.main_job.job import MainJob
 
     full, quick = parse_args([]), parse_args(["--quick"])
-    assert set(LIBERO_RUNS) <= set(full.runs) and {"pi05", "gf_vla", "swol_pi05", "cue_mvp_k8"} <= set(full.runs)
+    assert full.tasks == "button-press-v3" and (full.train_jobs, full.eval_jobs) == (2, 2)
+    assert set(full.runs) == {"pi05", "gf_vla", "gf_vla_fixed", "gf_vla_random", "swol_pi05", "cue_mvp_k8",
+                              "cue_mvp_k0"}  # fmt: skip
     assert [r for r in quick.runs if RUNS[r].dataset == "libero_object"] == ["libero_gf_vla"]
     monkeypatch.setattr(libero_setup, "check", lambda: ["not installed: hf-libero"])
     job = MainJob(parse_args(["--runs=pi05,libero_gf_vla", f"--output-dir={tmp_path / 'out'}"]))

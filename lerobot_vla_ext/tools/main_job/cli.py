@@ -49,9 +49,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--runs",
-        help=f"Comma list of {sorted(RUNS)} (full: {','.join(DEFAULT_RUNS['full'])}; quick: the same with "
-        f"libero_gf_vla as the only LIBERO run; GateFlow's LIBERO table: {','.join(LIBERO_RUNS)}; its MetaWorld "
-        f"table: {','.join(GATEFLOW_RUNS)}).",
+        help=f"Comma list of {sorted(RUNS)} (full: {','.join(DEFAULT_RUNS['full'])}; quick: "
+        f"{','.join(DEFAULT_RUNS['quick'])}; GateFlow's MetaWorld table: {','.join(GATEFLOW_RUNS)}; its LIBERO "
+        f"table: {','.join(LIBERO_RUNS)}).",
     )
     parser.add_argument(
         "--conditions", default=",".join(CONDITIONS), help="Comma list of evaluation conditions (default: %(default)s)."
@@ -69,7 +69,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--image-size", type=int, default=64, help="MetaWorld and LIBERO square image size (default: %(default)s)."
     )
-    parser.add_argument("--steps", type=int, help="Training steps of the MetaWorld runs (full: 3000).")
+    parser.add_argument("--steps", type=int, help=f"MetaWorld runs' training steps (full: {MODES['full']['steps']}).")
     parser.add_argument("--cue-episodes", type=int, help="Memory-task expert episodes.")
     parser.add_argument("--cue-steps", type=int, help="Training steps of the memory-task runs.")
     parser.add_argument("--eval-episodes", type=int, help="lerobot-eval episodes per task and condition.")
@@ -85,8 +85,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--eval-jobs",
         type=int,
-        default=1,
-        help="Checkpoints evaluated at once, each process on one thread when > 1 (default: %(default)s). The "
+        help="Checkpoints evaluated at once, each process on one thread when > 1 (full: 2, quick: 1). The "
         "simulators step on one core, so about one job per core.",
     )
     parser.add_argument("--seed", type=int, default=0, help="Seed of data, training and eval (default: %(default)s).")
@@ -105,9 +104,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--train-jobs",
         type=int,
-        default=1,
-        help="Trainings at once, each lerobot-train on one thread when > 1 (default: %(default)s). The tiny "
-        "presets train faster as two one-thread processes than as one on two threads.",
+        help="Trainings at once, each lerobot-train on one thread when > 1 (full: 2, quick: 1).",
     )
     parser.add_config_path()
     args = parser.parse_args(argv)
@@ -129,9 +126,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name in [key for key, value in MODES["full"].items() if isinstance(value, int)]:
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.image_size < 16 or args.save_freq < 0 or args.eval_jobs < 1 or args.train_jobs < 1:
-        parser.error(f"--image-size must be >= 16, --save-freq >= 0, --eval-jobs and --train-jobs >= 1; got "
-                     f"{args.image_size}, {args.save_freq}, {args.eval_jobs}, {args.train_jobs}")  # fmt: skip
+    if args.image_size < 16 or args.save_freq < 0:
+        parser.error(f"--image-size must be >= 16 and --save-freq >= 0; got {args.image_size}, {args.save_freq}")
     try:
         seeds = [int(seed) for seed in (args.train_seeds or str(args.seed)).split(",") if seed.strip()]
     except ValueError:

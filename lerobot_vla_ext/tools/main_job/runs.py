@@ -78,9 +78,15 @@ CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "c
 GATEFLOW_RUNS = ("pi05", "gf_vla", "gf_vla_layer0", "gf_vla_fixed", "gf_vla_random")
 # GateFlow's Tables 1-2 at small scale: --runs=libero_pi05,libero_gf_vla,libero_gf_vla_fixed,libero_gf_vla_random
 LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf_vla_random")
-# The full mode runs everything; the quick mode checks the LIBERO stages with one run (each LIBERO env build and
-# evaluation costs ~10 s more than MetaWorld's here, and the quick mode must stay a smoke test).
-DEFAULT_RUNS = {"quick": (*CORE_RUNS, "libero_gf_vla"), "full": (*CORE_RUNS, *LIBERO_RUNS)}
+# The full mode: where the base learns. On one MetaWorld task the tiny PI05 succeeds after 2,000 steps, so GF-VLA
+# (transport, fixed and random gates) and SWOL are compared against a base that works; MVP's memory is compared on
+# the memory task, where memory is needed. LIBERO is not in it: at the steps a 2-core CPU allows, every LIBERO arm
+# scored 0 (docs/results/gf_vla_libero_small), a table that ranks nothing. The quick mode checks every stage,
+# LIBERO's with one run (each LIBERO env build and evaluation costs ~10 s more than MetaWorld's).
+DEFAULT_RUNS = {
+    "quick": (*CORE_RUNS, "libero_gf_vla"),
+    "full": ("pi05", "gf_vla", "gf_vla_fixed", "gf_vla_random", "swol_pi05", "cue_mvp_k8", "cue_mvp_k0"),
+}
 CONDITIONS = {
     condition.name: condition
     for condition in [
@@ -97,12 +103,12 @@ LIBERO_TASKS = "0,2,3,4,5,6,7,8,9"
 MODES = {
     "quick": dict(tasks="reach-v3", episodes_per_task=4, steps=20, cue_episodes=20, cue_steps=20,
                   eval_episodes=2, eval_episode_length=30, libero_tasks="0", libero_episodes_per_task=1,
-                  libero_steps=20, libero_eval_episodes=2, libero_episode_length=30),
-    # LIBERO: 1,000 steps and 2 evaluation episodes per task and condition, because one 280-step LIBERO episode
-    # costs ~42 s on a 2-core CPU (9 tasks x 2 episodes x 5 conditions x 4 runs ~ 4 h of evaluation already)
-    "full": dict(tasks="reach-v3,push-v3,button-press-v3", episodes_per_task=30, steps=3000, cue_episodes=200,
-                 cue_steps=1500, eval_episodes=10, eval_episode_length=150, libero_tasks=LIBERO_TASKS,
-                 libero_episodes_per_task=10, libero_steps=1000, libero_eval_episodes=2, libero_episode_length=280),
+                  libero_steps=20, libero_eval_episodes=2, libero_episode_length=30, train_jobs=1, eval_jobs=1),
+    # button-press-v3: the tiny PI05 preset reaches 85 % there after 2,000 steps on 20 expert episodes (issue 20).
+    # LIBERO (only with --runs=libero_*): one 280-step episode costs ~42 s on a 2-core CPU.
+    "full": dict(tasks="button-press-v3", episodes_per_task=20, steps=2000, cue_episodes=200, cue_steps=1500,
+                 eval_episodes=20, eval_episode_length=150, libero_tasks=LIBERO_TASKS, libero_episodes_per_task=10,
+                 libero_steps=1000, libero_eval_episodes=2, libero_episode_length=280, train_jobs=2, eval_jobs=2),
 }  # fmt: skip
 PROCESS_START_S = 15.0  # seconds per Python process started (imports of LeRobot, torch, the simulators)
 NOTES = {
