@@ -34,6 +34,8 @@ METHODS: dict[str, tuple[str, str, str]] = {
     "mvp": (*MVP, "a DINOv2 + SigLIP + Llama VLA with episodic memory and a DiT diffusion action head"),
     "vla_ext_pi0": ("pi0 baseline", "", "LeRobot's pi0 with configurable backbone sizes (the SWOL baseline)"),
     "vla_ext_pi05": ("pi0.5 baseline", "", "LeRobot's pi0.5 with configurable backbone sizes (the GF-VLA baseline)"),
+    "vla_ext_pi0fast": ("pi0-FAST baseline", "", "LeRobot's pi0-FAST with configurable backbone sizes and an offline "
+                        "FAST action tokenizer (a SWOL base)"),
 }
 
 TEMPLATE = """---

@@ -27,8 +27,15 @@ def parse(path: Path) -> TrainPipelineConfig:
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
-def test_config_parses_and_builds_its_policy(path):
+def test_config_parses_and_builds_its_policy(path, tmp_path):
     policy_config = parse(path).policy
+    if policy_config.type == "vla_ext_pi0fast":  # a FAST tokenizer is fitted per dataset: one for this chunk size
+        from test_fast_tokenizer import smooth_chunks
+
+        from lerobot_vla_ext.backbones.fast_tokenizer import FASTActionTokenizer
+
+        fitted = FASTActionTokenizer.fit(smooth_chunks(50, policy_config.chunk_size), normalization="QUANTILES")
+        policy_config.action_tokenizer_name = str(fitted.save_pretrained(tmp_path / "fast"))
     if policy_config.type in TINY and policy_config.paligemma_size is None:  # a GPU config
         policy_config = dataclasses.replace(policy_config, **{**TINY[policy_config.type], "chunk_size": 10,
                                                               "n_action_steps": 10})  # fmt: skip

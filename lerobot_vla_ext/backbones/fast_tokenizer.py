@@ -186,3 +186,14 @@ class FASTActionTokenizer:
         return cls(bpe, config["scale"], config["vocab_size"], config["min_token"],
                    alphabet_size=config["alphabet_size"], time_horizon=config["time_horizon"],
                    action_dim=config["action_dim"], normalization=config.get("normalization"))  # fmt: skip
+
+
+def load_action_tokenizer(name_or_path: str | None) -> FASTActionTokenizer:
+    """Our FAST tokenizer by folder or hub repo id (`--policy.action_tokenizer_name` of vla_ext_pi0fast)."""
+    if not name_or_path:
+        raise ConfigError(
+            "`--policy.action_tokenizer_name` is not set: fit a FAST tokenizer on your dataset with "
+            "`lerobot-vla-fast-tokenizer --dataset.repo_id=... --chunk_size=<policy.chunk_size> --output_dir=<dir>` "
+            "and pass that folder (or the hub repo you pushed it to)."
+        )
+    return FASTActionTokenizer.from_pretrained(name_or_path)

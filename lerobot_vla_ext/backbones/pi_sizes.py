@@ -20,8 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from lerobot.policies.pi0.modeling_pi0 import PaliGemmaWithExpertModel as PI0PaliGemmaWithExpertModel
+from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPaliGemma
 from lerobot.policies.pi05.modeling_pi05 import GemmaConfig, PaliGemmaWithExpertModel, get_gemma_config
-from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM
+from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM, PiGemmaModel
 from torch import nn
 from transformers.models.auto import CONFIG_MAPPING
 
@@ -160,6 +161,23 @@ class ConfigurablePI0PaliGemmaWithExpert(ConfigurableSizesMixin, PI0PaliGemmaWit
     """pi0's PaliGemma + action expert with configurable sizes (pass `use_adarms=(False, False)`)."""
 
 
+class ConfigurablePI0FastPaliGemma(PI0FastPaliGemma):
+    """pi0-FAST's PaliGemma (no action expert) with configurable sizes: LeRobot's `PI0FastPaliGemma.__init__`
+    with its hard-coded vocabulary and SigLIP tower taken from `paligemma_hf_config`; forward, embedding and
+    precision handling are LeRobot's."""
+
+    def __init__(self, vlm_config: GemmaConfig, vision_variant: str = "siglip_so400m",
+                 vocab_size: int = PALIGEMMA_VOCAB_SIZE, use_adarms: tuple[bool, bool] = (False, True),
+                 precision: str = "bfloat16", image_size: int = 224):  # fmt: skip
+        nn.Module.__init__(self)  # LeRobot's __init__ would build the hard-coded sizes
+        config = paligemma_hf_config(vlm_config, vision_variant, vocab_size, image_size, use_adarms[0])
+        self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=config)
+        if use_adarms[0]:  # as LeRobot: the language model becomes PI Gemma (adaRMS)
+            del self.paligemma.model.language_model
+            self.paligemma.model.language_model = PiGemmaModel(self.paligemma.config.text_config)
+        self.to_bfloat16_for_selected_params(precision)
+
+
 @dataclass
 class PiSizeFields:
     """Sizes of a pi0 / pi0.5 config beyond LeRobot's (mixed in before PI0Config / PI05Config in the bases)."""
@@ -191,6 +209,9 @@ class PiSizeFields:
     @property
     def expert_gemma(self) -> GemmaConfig:
         return gemma_config(self.expert_size)
+
+    def sizes_description(self) -> str:
+        return f"{self.vlm_size} + {self.expert_size}, {self.vision_variant}, tokenizer {self.tokenizer_name}"
 
 
 def check_pi_config(config) -> None:

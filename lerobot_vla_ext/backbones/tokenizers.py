@@ -1,9 +1,12 @@
-"""Tokenizers for the pi family without the hub: the offline byte tokenizer and the tokenizer step by name.
+"""Tokenizers for the pi family without the hub: the offline byte tokenizers and the tokenizer step by name.
 
 "lerobot_vla_ext/byte-tokenizer" maps each UTF-8 byte to one token, plus <pad>, <eos>, <bos>, <unk>: 260
 tokens, built in code, so a saved processor re-creates it anywhere without files or the hub.
-`OfflineTokenizerProcessorStep` is LeRobot's TokenizerProcessorStep with that tokenizer; any other name is a
-hub tokenizer loaded by LeRobot's own step.
+"lerobot_vla_ext/byte-tokenizer-fast" is the same with 1,152 reserved tokens after the bytes (1,412 in all),
+for pi0-FAST: LeRobot's pi0-FAST writes FAST action token t as text token `vocab_size - 1 - 128 - t` (the
+last 128 skipped, as in PaliGemma's vocabulary), so a FAST vocabulary of up to 1,024 tokens lands in the
+reserved range, never on a byte. `OfflineTokenizerProcessorStep` is LeRobot's TokenizerProcessorStep with one
+of these; any other name is a hub tokenizer loaded by LeRobot's own step.
 """
 
 from __future__ import annotations
@@ -31,26 +34,36 @@ def check_tokenizer_name(tokenizer_name: str) -> None:
         check_choice("--policy.tokenizer_name", tokenizer_name, OFFLINE_TOKENIZERS)
 
 
+BYTE_TOKENIZER_FAST = "lerobot_vla_ext/byte-tokenizer-fast"
+FAST_RESERVED_TOKENS = 1024 + 128  # the FAST vocabulary LeRobot's pi0-FAST default allows, and its 128 skipped
+
+
 @cache
-def _byte_tokenizer_object():
+def _byte_tokenizer_object(reserved: int = 0, add_bos: bool = True, add_eos: bool = False) -> str:
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
 
     specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
     alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())  # the 256 byte symbols
-    vocab = {token: index for index, token in enumerate(specials + alphabet)}
+    placeholders = [f"<reserved_{i}>" for i in range(reserved)]
+    vocab = {token: index for index, token in enumerate(specials + alphabet + placeholders)}
     tokenizer = Tokenizer(models.BPE(vocab=vocab, merges=[], unk_token="<unk>"))  # no merges: one token per byte
     tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
     tokenizer.decoder = decoders.ByteLevel()
-    tokenizer.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
+    template = " ".join(["<bos>"] * add_bos + ["$A"] + ["<eos>"] * add_eos)
+    tokenizer.post_processor = processors.TemplateProcessing(
+        single=template, special_tokens=[("<eos>", 1), ("<bos>", 2)]
+    )
     return tokenizer.to_str()
 
 
-def make_byte_tokenizer() -> PreTrainedTokenizerFast:
-    """The 260-token byte tokenizer (<pad>=0, <eos>=1, <bos>=2 prepended like PaliGemma's, <unk>=3)."""
+def make_byte_tokenizer(reserved: int = 0, *, add_bos: bool = True, add_eos: bool = False) -> PreTrainedTokenizerFast:
+    """The byte tokenizer (<pad>=0, <eos>=1, <bos>=2, <unk>=3, bytes 4..259, then `reserved` placeholder
+    tokens). Encoding prepends <bos> (PaliGemma's prompt tokenization) and, with `add_eos`, appends <eos>
+    (how LeRobot's pi0-FAST loads PaliGemma's tokenizer for its action tokens: add_bos False, add_eos True)."""
     from tokenizers import Tokenizer
 
     return PreTrainedTokenizerFast(
-        tokenizer_object=Tokenizer.from_str(_byte_tokenizer_object()),
+        tokenizer_object=Tokenizer.from_str(_byte_tokenizer_object(reserved, add_bos, add_eos)),
         pad_token="<pad>",
         eos_token="<eos>",
         bos_token="<bos>",
@@ -58,7 +71,22 @@ def make_byte_tokenizer() -> PreTrainedTokenizerFast:
     )
 
 
-OFFLINE_TOKENIZERS = {BYTE_TOKENIZER: make_byte_tokenizer}
+OFFLINE_TOKENIZERS = {
+    BYTE_TOKENIZER: make_byte_tokenizer,
+    BYTE_TOKENIZER_FAST: lambda: make_byte_tokenizer(FAST_RESERVED_TOKENS),
+}
+
+
+def action_side_tokenizer(tokenizer_name: str):
+    """The text tokenizer as LeRobot's pi0-FAST loads it for action tokens (`add_bos_token=False,
+    add_eos_token=True`): ours in code, a hub tokenizer through transformers (no remote code)."""
+    if tokenizer_name == BYTE_TOKENIZER_FAST:
+        return make_byte_tokenizer(FAST_RESERVED_TOKENS, add_bos=False, add_eos=True)
+    if tokenizer_name in OFFLINE_TOKENIZERS:
+        raise ValueError(f"`{tokenizer_name}` has no room for FAST action tokens; use {BYTE_TOKENIZER_FAST!r}.")
+    from transformers import AutoTokenizer
+
+    return AutoTokenizer.from_pretrained(tokenizer_name, add_eos_token=True, add_bos_token=False)
 
 
 def tokenizer_vocab_size(tokenizer_name: str) -> int:

@@ -76,11 +76,14 @@ class ConfigurableSizesPolicy(CardMixin):
         config.validate_features()
         self.config = config
         self.init_rtc_processor()
-        self.model = self.model_class(config, rtc_processor=self.rtc_processor)
+        self.model = self.build_model(config)
         if config.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
         self.model.to(config.device)
         self.reset()
+
+    def build_model(self, config) -> nn.Module:
+        return self.model_class(config, rtc_processor=self.rtc_processor)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
@@ -110,9 +113,7 @@ class ConfigurableSizesPolicy(CardMixin):
         absent = sorted(set(missing) - set(new))
         if absent or unexpected:
             raise ValueError(
-                f"Checkpoint {model_file} does not match `{cls.name}` "
-                f"({model.config.vlm_size} + {model.config.expert_size}, "
-                f"{model.config.vision_variant}, tokenizer {model.config.tokenizer_name}): "
+                f"Checkpoint {model_file} does not match `{cls.name}` ({model.config.sizes_description()}): "
                 f"{len(absent)} missing keys {absent[:5]}, {len(unexpected)} unexpected keys {sorted(unexpected)[:5]}."
             )
         if new:

@@ -1,0 +1,102 @@
+"""`vla_ext_pi0fast`: LeRobot's pi0-FAST with configurable backbone sizes and tokenizers that need no remote code.
+
+With LeRobot's sizes (gemma_2b + SigLIP so400m, the PaliGemma tokenizer: the defaults) it builds the module
+tree of `--policy.type=pi0_fast`, parameter names included, so `lerobot/pi0fast_base`-style checkpoints load
+into it. Two things differ from LeRobot's type, both because LeRobot loads its tokenizers from the hub with
+`trust_remote_code=True`:
+
+- the FAST action tokenizer is ours (lerobot_vla_ext/backbones/fast_tokenizer.py: the FAST paper's DCT +
+  rounding + BPE, fitted on your dataset by `lerobot-vla-fast-tokenizer`, saved as plain files) and
+  `action_tokenizer_name` is its folder or hub repo; the policy saves a copy in every checkpoint
+  (`action_tokenizer/`) and a loaded checkpoint uses that copy;
+- `text_tokenizer_name` may be "lerobot_vla_ext/byte-tokenizer-fast" (offline, 1,412 tokens with room for
+  1,024 FAST tokens) instead of PaliGemma's; a hub name is loaded by transformers without remote code.
+"""
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
+
+from lerobot_vla_ext.backbones.pi_sizes import (
+    GEMMA_VARIANTS,
+    LEROBOT_GEMMA_VARIANTS,
+    VISION_VARIANTS,
+    GemmaConfig,
+    gemma_config,
+)
+from lerobot_vla_ext.backbones.tokenizers import (
+    BYTE_TOKENIZER_FAST,
+    FAST_RESERVED_TOKENS,
+    OFFLINE_TOKENIZERS,
+    check_tokenizer_name,
+)
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
+from lerobot_vla_ext.schedules import ScheduleFields
+
+
+@PreTrainedConfig.register_subclass("vla_ext_pi0fast")
+@dataclass
+class VLAExtPI0FastConfig(ScheduleFields, PI0FastConfig):
+    # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
+    processor_fields: ClassVar[tuple[str, ...]] = (
+        "text_tokenizer_name", "tokenizer_max_length", "action_tokenizer_name", "max_action_tokens",
+        "fast_skip_tokens", "max_state_dim", "use_relative_actions", "relative_exclude_joints",
+    )  # fmt: skip
+
+    # The VLM size: None = that of LeRobot's `paligemma_variant` (gemma_2b / gemma_300m); or one of the
+    # project's GEMMA_VARIANTS ("gemma_tiny", "gemma_small"; any width, 8 query heads).
+    paligemma_size: str | None = None
+    # SigLIP tower: "siglip_so400m" (LeRobot's) or "siglip_tiny" / "siglip_small" (8 px patches).
+    vision_variant: str = "siglip_so400m"
+    # Our FAST tokenizer: a folder or hub repo written by `lerobot-vla-fast-tokenizer` (required: FAST is fitted
+    # on the data it tokenizes). LeRobot's default, "lerobot/fast-action-tokenizer", is Physical Intelligence's
+    # processor, which only loads with remote code: use `--policy.type=pi0_fast` for that one.
+    action_tokenizer_name: str | None = None
+    # LeRobot checks that a decoded sequence starts with the PaliGemma tokens ["Action", ":"]; the offline byte
+    # tokenizer spells "Action: " byte by byte, so the check is off by default here (the "Action: " prefix is
+    # still removed before decoding, by LeRobot's code, token sequence by token sequence).
+    validate_action_token_prefix: bool = False
+    # The FAST paper normalizes actions by their 1st / 99th quantiles to [-1, 1] before the DCT (LeRobot's
+    # pi0-FAST config says MEAN_STD); the tokenizer must be fitted with the same mode (its config records it).
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.QUANTILES,
+        }
+    )
+
+    def __post_init__(self):
+        check_choice("--policy.paligemma_variant", self.paligemma_variant, LEROBOT_GEMMA_VARIANTS)
+        if self.paligemma_size is not None:
+            check_choice("--policy.paligemma_size", self.paligemma_size, GEMMA_VARIANTS)
+        check_choice("--policy.vision_variant", self.vision_variant, VISION_VARIANTS)
+        check_tokenizer_name(self.text_tokenizer_name)
+        if self.text_tokenizer_name in OFFLINE_TOKENIZERS and self.text_tokenizer_name != BYTE_TOKENIZER_FAST:
+            raise ConfigError(f"`--policy.text_tokenizer_name` {self.text_tokenizer_name!r} has no room for FAST "
+                              f"action tokens; use {BYTE_TOKENIZER_FAST!r} or a hub tokenizer.")  # fmt: skip
+        for name in ("chunk_size", "n_action_steps", "tokenizer_max_length", "max_state_dim", "max_action_dim",
+                     "max_action_tokens", "max_decoding_steps"):  # fmt: skip
+            check_number(f"--policy.{name}", getattr(self, name), 1, integer=True)
+        check_number("--policy.fast_skip_tokens", self.fast_skip_tokens, 0, integer=True)
+        if self.text_tokenizer_name == BYTE_TOKENIZER_FAST and self.fast_skip_tokens > FAST_RESERVED_TOKENS - 1:
+            raise ConfigError(f"`--policy.fast_skip_tokens` {self.fast_skip_tokens} leaves no reserved token of "
+                              f"{BYTE_TOKENIZER_FAST!r} ({FAST_RESERVED_TOKENS}) for FAST tokens.")  # fmt: skip
+        check_number("--policy.temperature", self.temperature, 0)
+        if len(self.image_resolution) != 2 or self.image_resolution[0] != self.image_resolution[1]:
+            raise ConfigError(f"`--policy.image_resolution` must be square [n, n]. Got {self.image_resolution}.")
+        self.check_schedule()
+        super().__post_init__()  # PI0FastConfig's own
+
+    @property
+    def vlm_size(self) -> str:
+        return self.paligemma_size or self.paligemma_variant
+
+    @property
+    def vlm_gemma(self) -> GemmaConfig:
+        return gemma_config(self.vlm_size)
+
+    def sizes_description(self) -> str:
+        return f"{self.vlm_size}, {self.vision_variant}, tokenizer {self.text_tokenizer_name}"

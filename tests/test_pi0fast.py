@@ -1,0 +1,134 @@
+"""`vla_ext_pi0fast`: LeRobot's module tree at LeRobot's sizes, the offline tokenizers end to end, strict and
+bit-exact save / load with the FAST tokenizer inside the checkpoint, clear errors, and the real CLIs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import lerobot_policy_vla_ext  # noqa: F401  (registers the policy types)
+import pytest
+import torch
+from conftest import BIN, MW_TASK, PI_TINY_FLAGS, eval_metaworld_cli, run_cli
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
+from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPytorch
+from lerobot.utils.constants import ACTION_TOKEN_MASK, ACTION_TOKENS
+from lerobot_policy_vla_ext import VLAExtPI0FastConfig, VLAExtPI0FastPolicy
+from lerobot_policy_vla_ext.modeling_vla_ext_pi0fast import ACTION_TOKENIZER_DIR, VLAExtPI0FastPytorch
+from test_fast_tokenizer import smooth_chunks
+
+from lerobot_vla_ext.backbones.fast_tokenizer import FASTActionTokenizer
+from lerobot_vla_ext.checks import ConfigError
+
+CHUNK = 5
+TINY = dict(paligemma_size="gemma_tiny", vision_variant="siglip_tiny", text_tokenizer_name="lerobot_vla_ext/"
+            "byte-tokenizer-fast", image_resolution=(32, 32), dtype="float32", chunk_size=CHUNK, n_action_steps=CHUNK,
+            tokenizer_max_length=64, max_action_tokens=40, max_decoding_steps=30, device="cpu",
+            push_to_hub=False)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def fast_folder(tmp_path_factory, metaworld_dataset):
+    from lerobot_vla_ext.tools.fast_tokenizer_cli import main
+
+    folder = tmp_path_factory.mktemp("fast") / "tokenizer"
+    args = [f"--dataset.root={metaworld_dataset.root}", f"--chunk_size={CHUNK}", "--vocab_size=512",
+            f"--output_dir={folder}"]  # fmt: skip
+    assert main(args) == 0
+    return folder
+
+
+def _shapes(module) -> dict:
+    return {name: (tuple(t.shape), t.dtype) for name, t in module.state_dict().items()}
+
+
+def test_default_sizes_build_lerobot_pi0fast_module_tree_on_meta():
+    """Same parameter names, shapes and dtypes as LeRobot's PI0Fast (so pi0fast_base-style checkpoints load)."""
+    with torch.device("meta"):
+        reference = _shapes(PI0FastPytorch(PI0FastConfig(dtype="float32")))
+        ours = _shapes(VLAExtPI0FastPytorch(VLAExtPI0FastConfig(dtype="float32")))
+    assert ours == reference
+
+
+def _batch(dataset, preprocessor, count: int = 4, with_action: bool = True):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    chunked = LeRobotDataset(dataset.repo_id, root=dataset.root,
+                             delta_timestamps={"action": [i / dataset.fps for i in range(CHUNK)]})  # fmt: skip
+    raw = torch.utils.data.default_collate([chunked[i] for i in range(count)])
+    if not with_action:
+        raw = {k: v for k, v in raw.items() if k.startswith("observation") or k == "task"}
+    return preprocessor(raw)
+
+
+def test_trains_decodes_and_loads_bit_exact_with_its_own_tokenizer_copy(metaworld_dataset, fast_folder, tmp_path):
+    config = VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(fast_folder))
+    torch.manual_seed(0)
+    policy = make_policy(config, ds_meta=metaworld_dataset.meta)
+    pre, _ = make_pre_post_processors(config, dataset_stats=metaworld_dataset.meta.stats)
+    batch = _batch(metaworld_dataset, pre)
+    tokens, mask = batch[ACTION_TOKENS], batch[ACTION_TOKEN_MASK]
+    fast = FASTActionTokenizer.from_pretrained(fast_folder)
+    expected = fast(batch["action"])  # the normalized chunk's FAST tokens, written as text tokens after "Action: "
+    vocab = len(policy._paligemma_tokenizer)
+    first = tokens[0, 9 : 9 + len(expected[0])]
+    assert first.tolist() == [vocab - 1 - config.fast_skip_tokens - t for t in expected[0]]
+    assert int(mask[0].sum()) == 1 + 8 + len(expected[0]) + 2  # <bos>, "Action: ", FAST tokens, "|", <eos>
+    loss, info = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and info["ce_loss"] > 0
+
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert (tmp_path / "ckpt" / ACTION_TOKENIZER_DIR / "tokenizer.json").is_file()
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(tmp_path / "ckpt", moved)
+    shutil.rmtree(tmp_path / "ckpt")
+    loaded = VLAExtPI0FastPolicy.from_pretrained(moved)  # the fitted folder's path is not needed any more
+    assert loaded.config.action_tokenizer_name == str(moved / ACTION_TOKENIZER_DIR)
+    state, reloaded = policy.state_dict(), loaded.state_dict()
+    assert state.keys() == reloaded.keys() and all(torch.equal(state[k], reloaded[k]) for k in state)
+    observation = _batch(metaworld_dataset, pre, with_action=False)
+    policy.eval()
+    chunk = policy.predict_action_chunk(observation)
+    assert chunk.shape == (4, CHUNK, 4)  # decoded as chunk_size actions
+    assert torch.equal(chunk, loaded.predict_action_chunk(observation))  # greedy decoding: identical
+
+
+def test_bad_settings_name_the_flag_and_the_fix(fast_folder, metaworld_dataset):
+    meta = metaworld_dataset.meta
+    with pytest.raises(ConfigError, match="`--policy.action_tokenizer_name` is not set: fit a FAST tokenizer"):
+        make_policy(VLAExtPI0FastConfig(**TINY), ds_meta=metaworld_dataset.meta)
+    with pytest.raises(ConfigError, match="fitted on chunks of 5 actions, but `--policy.chunk_size` is 8"):
+        eight = {**TINY, "chunk_size": 8, "n_action_steps": 8}
+        make_policy(VLAExtPI0FastConfig(**eight, action_tokenizer_name=str(fast_folder)), ds_meta=meta)
+    other = FASTActionTokenizer.fit(smooth_chunks(50, CHUNK), normalization="MEAN_STD")
+    folder = other.save_pretrained(fast_folder.parent / "mean_std")
+    with pytest.raises(ConfigError, match="fitted on MEAN_STD-normalized actions.*QUANTILES"):
+        make_policy(VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(folder)), ds_meta=metaworld_dataset.meta)
+    with pytest.raises(ConfigError, match="has no room for FAST action tokens"):
+        VLAExtPI0FastConfig(**{**TINY, "text_tokenizer_name": "lerobot_vla_ext/byte-tokenizer"})
+
+
+@pytest.mark.slow
+def test_train_then_eval_through_the_real_clis(metaworld_dataset, fast_folder, tmp_path):
+    flags = [f for f in PI_TINY_FLAGS if not f.startswith(("--policy.action_expert_size", "--policy.tokenizer_name",
+                                                             "--policy.num_inference_steps", "--policy.chunk_size",
+                                                             "--policy.n_action_steps"))]  # fmt: skip
+    command = [
+        str(BIN / "lerobot-train"), "--policy.type=vla_ext_pi0fast", *flags,
+        "--policy.text_tokenizer_name=lerobot_vla_ext/byte-tokenizer-fast",
+        f"--policy.action_tokenizer_name={fast_folder}", f"--policy.chunk_size={CHUNK}",
+        f"--policy.n_action_steps={CHUNK}", "--policy.max_action_tokens=40", "--policy.max_decoding_steps=30",
+        "--dataset.repo_id=local/metaworld", f"--dataset.root={metaworld_dataset.root}", "--env.type=vla_ext_metaworld",
+        f"--env.task={MW_TASK}", "--env_eval_freq=0", "--steps=3", "--batch_size=2", "--num_workers=0",
+        "--save_freq=3", "--log_freq=1", "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}",
+    ]  # fmt: skip
+    output = run_cli(command, cwd=tmp_path)
+    assert "ce_loss:" in output
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == "vla_ext_pi0fast"
+    steps = [s["registry_name"] for s in json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]]
+    assert "lerobot_vla_ext_fast_action_tokenizer" in steps and "lerobot_vla_ext_tokenizer" in steps
+    info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
+    assert info["overall"]["n_episodes"] == 2
