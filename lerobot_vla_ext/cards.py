@@ -31,6 +31,7 @@ METHODS: dict[str, tuple[str, str, str]] = {
     "gf_vla": (*GATEFLOW, "LeRobot's pi0.5 with GateFlow's transport-guided gate on the prefix features"),
     "swol_pi0": (*SWOL, "LeRobot's pi0 trained with SWOL's world-modeling auxiliary loss"),
     "swol_pi05": (*SWOL, "LeRobot's pi0.5 trained with SWOL's world-modeling auxiliary loss"),
+    "swol_pi0fast": (*SWOL, "LeRobot's pi0-FAST trained with SWOL's world-modeling auxiliary loss"),
     "mvp": (*MVP, "a DINOv2 + SigLIP + Llama VLA with episodic memory and a DiT diffusion action head"),
     "vla_ext_pi0": ("pi0 baseline", "", "LeRobot's pi0 with configurable backbone sizes (the SWOL baseline)"),
     "vla_ext_pi05": ("pi0.5 baseline", "", "LeRobot's pi0.5 with configurable backbone sizes (the GF-VLA baseline)"),

@@ -19,6 +19,9 @@ TINY = {
     "vla_ext_pi0": TINY_PI05,
     "swol_pi0": TINY_SWOL,
     "swol_pi05": TINY_SWOL,
+    "swol_pi0fast": dict(paligemma_size="gemma_tiny", vision_variant="siglip_tiny", image_resolution=(32, 32),
+                         text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast", dtype="float32",
+                         swol_target_layer=1),  # fmt: skip
 }
 
 
@@ -29,7 +32,7 @@ def parse(path: Path) -> TrainPipelineConfig:
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
 def test_config_parses_and_builds_its_policy(path, tmp_path):
     policy_config = parse(path).policy
-    if policy_config.type == "vla_ext_pi0fast":  # a FAST tokenizer is fitted per dataset: one for this chunk size
+    if policy_config.type in ("vla_ext_pi0fast", "swol_pi0fast"):  # FAST is fitted per dataset: one for this chunk
         from test_fast_tokenizer import smooth_chunks
 
         from lerobot_vla_ext.backbones.fast_tokenizer import FASTActionTokenizer

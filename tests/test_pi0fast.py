@@ -12,7 +12,7 @@ import torch
 from conftest import BIN, MW_TASK, PI_TINY_FLAGS, eval_metaworld_cli, run_cli
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
-from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPytorch
+from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy, PI0FastPytorch
 from lerobot.utils.constants import ACTION_TOKEN_MASK, ACTION_TOKENS
 from lerobot_policy_vla_ext import VLAExtPI0FastConfig, VLAExtPI0FastPolicy
 from lerobot_policy_vla_ext.modeling_vla_ext_pi0fast import ACTION_TOKENIZER_DIR, VLAExtPI0FastPytorch
@@ -111,12 +111,14 @@ def test_bad_settings_name_the_flag_and_the_fix(fast_folder, metaworld_dataset):
 
 
 @pytest.mark.slow
-def test_train_then_eval_through_the_real_clis(metaworld_dataset, fast_folder, tmp_path):
+@pytest.mark.parametrize("policy_type", ["vla_ext_pi0fast", "swol_pi0fast"])
+def test_train_then_eval_through_the_real_clis(metaworld_dataset, fast_folder, tmp_path, policy_type):
     flags = [f for f in PI_TINY_FLAGS if not f.startswith(("--policy.action_expert_size", "--policy.tokenizer_name",
                                                              "--policy.num_inference_steps", "--policy.chunk_size",
                                                              "--policy.n_action_steps"))]  # fmt: skip
     command = [
-        str(BIN / "lerobot-train"), "--policy.type=vla_ext_pi0fast", *flags,
+        str(BIN / "lerobot-train"), f"--policy.type={policy_type}", *flags,
+        *(["--policy.swol_target_layer=1"] if policy_type == "swol_pi0fast" else []),
         "--policy.text_tokenizer_name=lerobot_vla_ext/byte-tokenizer-fast",
         f"--policy.action_tokenizer_name={fast_folder}", f"--policy.chunk_size={CHUNK}",
         f"--policy.n_action_steps={CHUNK}", "--policy.max_action_tokens=40", "--policy.max_decoding_steps=30",
@@ -125,10 +127,75 @@ def test_train_then_eval_through_the_real_clis(metaworld_dataset, fast_folder, t
         "--save_freq=3", "--log_freq=1", "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}",
     ]  # fmt: skip
     output = run_cli(command, cwd=tmp_path)
-    assert "ce_loss:" in output
+    assert "ce_loss:" in output and ("swol_loss:" in output) == (policy_type == "swol_pi0fast")
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
-    assert json.loads((checkpoint / "config.json").read_text())["type"] == "vla_ext_pi0fast"
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == policy_type
     steps = [s["registry_name"] for s in json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]]
     assert "lerobot_vla_ext_fast_action_tokenizer" in steps and "lerobot_vla_ext_tokenizer" in steps
     info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2
+
+
+# --- SWOL on pi0-FAST ----------------------------------------------------------------------------------------
+def _swol_pair(fast_folder, meta):
+    """A tiny vla_ext_pi0fast and its swol_pi0fast holding the same base weights."""
+    from lerobot_policy_vla_ext import SWOLPI0FastConfig
+
+    torch.manual_seed(0)
+    plain = make_policy(VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(fast_folder)), ds_meta=meta)
+    swol = make_policy(SWOLPI0FastConfig(**TINY, action_tokenizer_name=str(fast_folder), swol_target_layer=1),
+                       ds_meta=meta)  # fmt: skip
+    missing, unexpected = swol.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(key.startswith("model.swol_predictor.") for key in missing) and not unexpected
+    return plain, swol
+
+
+def _swol_batch(policy, dataset, count: int = 4) -> dict:
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    deltas = resolve_delta_timestamps(policy.config, dataset.meta)
+    frames = LeRobotDataset(dataset.repo_id, root=dataset.root, delta_timestamps=deltas)
+    pre, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    return pre(torch.utils.data.default_collate([frames[i] for i in range(count)]))
+
+
+def test_swol_reads_the_perception_tokens_of_pi0fasts_single_sequence(metaworld_dataset, fast_folder):
+    """Z_P in pi0-FAST's training pass (images + language + action tokens) equals the perception-only pass at
+    every real perception token: the action tokens come after them and are never attended to by them."""
+    from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
+    from lerobot_vla_ext.methods.swol import FUTURE, capture_stream
+
+    _, swol = _swol_pair(fast_folder, metaworld_dataset.meta)
+    batch = _swol_batch(swol, metaworld_dataset)
+    assert any(key.startswith(FUTURE) for key in batch) and FUTURE + "observation.language.tokens" in batch
+    assert not torch.equal(batch[FUTURE + "observation.language.tokens"], batch["observation.language.tokens"])
+    lm = swol.model.paligemma_with_expert.paligemma.model.language_model
+    images, img_masks = swol._preprocess_images(batch)
+    embs, pad, mask_4d, positions = swol._perception_pass(images, img_masks, batch["observation.language.tokens"],
+                                                          batch["observation.language.attention_mask"])  # fmt: skip
+    with torch.no_grad():
+        for layer in (1, len(lm.layers)):
+            with capture_stream(lm, layer) as captured:
+                PI0FastPolicy.forward(swol, batch)
+            explicit = run_vlm_layers(lm, embs, 0, layer, mask_4d, positions)
+            perception = captured[0][:, : pad.shape[1]]
+            torch.testing.assert_close(perception[pad], explicit[pad], rtol=1e-5, atol=1e-5)
+
+
+def test_swol_pi0fast_trains_with_both_terms_and_infers_as_its_base(metaworld_dataset, fast_folder):
+    plain, swol = _swol_pair(fast_folder, metaworld_dataset.meta)
+    batch = _swol_batch(swol, metaworld_dataset)
+    swol.train()
+    loss, info = swol.forward(batch)
+    assert info["swol_loss"] > 0 and info["base_loss"] == pytest.approx(info["ce_loss"])
+    assert loss.item() == pytest.approx(info["base_loss"] + swol.config.swol_weight * info["swol_loss"], rel=1e-5)
+    loss.backward()
+    assert swol.model.swol_predictor.net[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="reduction='mean' only"):
+        swol.forward(batch, reduction="none")
+    pre, _ = make_pre_post_processors(plain.config, dataset_stats=metaworld_dataset.meta.stats)
+    observation = _batch(metaworld_dataset, pre, with_action=False)
+    plain.eval()
+    swol.eval()
+    assert torch.equal(swol.predict_action_chunk(observation), plain.predict_action_chunk(observation))

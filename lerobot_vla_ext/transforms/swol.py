@@ -19,6 +19,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import Tensor
 
 from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, make_tokenizer_step
+from lerobot_vla_ext.checks import check_choice
 from lerobot_vla_ext.methods.swol import FUTURE
 
 
@@ -60,20 +61,27 @@ class SWOLSplitFutureStep(ProcessorStep):
 @ProcessorStepRegistry.register(name="lerobot_vla_ext_swol_future_prompt")
 @dataclass
 class SWOLFuturePromptStep(ProcessorStep):
-    """Tokenize the prompt of the observation at t + c when it carries state (pi0.5's discrete state).
+    """Tokenize the prompt of the observation at t + c when it carries state (pi0.5's and pi0-FAST's discrete
+    state).
 
-    Runs LeRobot's pi0.5 prompt step and the base's tokenizer on a copy of the transition whose state is the
-    future (normalized) state; placed before the base's own prompt step, so the task is still the raw task.
+    Runs LeRobot's prompt step of the base (`prompt_format`: "pi05" or "pi0_fast") and the base's tokenizer on
+    a copy of the transition whose state is the future (normalized) state; placed before the base's own prompt
+    step, so the task is still the raw task.
     """
 
     tokenizer_name: str = PALIGEMMA_TOKENIZER
     max_length: int = 200
     max_state_dim: int = 32
+    prompt_format: str = "pi05"
 
     def __post_init__(self):
+        from lerobot.policies.pi0_fast.processor_pi0_fast import Pi0FastPrepareStateAndLanguageTokenizerProcessorStep
         from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
 
-        self._prompt = Pi05PrepareStateTokenizerProcessorStep(max_state_dim=self.max_state_dim)
+        prompts = {"pi05": Pi05PrepareStateTokenizerProcessorStep,
+                   "pi0_fast": Pi0FastPrepareStateAndLanguageTokenizerProcessorStep}  # fmt: skip
+        check_choice("prompt_format", self.prompt_format, prompts)
+        self._prompt = prompts[self.prompt_format](max_state_dim=self.max_state_dim)
         self._tokenize = make_tokenizer_step(
             self.tokenizer_name, max_length=self.max_length, padding_side="right", padding="max_length"
         )
@@ -99,6 +107,7 @@ class SWOLFuturePromptStep(ProcessorStep):
             "tokenizer_name": self.tokenizer_name,
             "max_length": self.max_length,
             "max_state_dim": self.max_state_dim,
+            "prompt_format": self.prompt_format,
         }
 
     def transform_features(

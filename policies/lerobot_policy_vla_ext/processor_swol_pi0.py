@@ -8,4 +8,4 @@ from .swol_common import add_swol_steps
 def make_swol_pi0_pre_post_processors(config: SWOLPI0Config, dataset_stats=None):
     """See `make_vla_ext_pi0_pre_post_processors` and `add_swol_steps`."""
     preprocessor, postprocessor = make_vla_ext_pi0_pre_post_processors(config, dataset_stats)
-    return add_swol_steps(preprocessor, config, future_prompt=False), postprocessor
+    return add_swol_steps(preprocessor, config, future_prompt=None), postprocessor

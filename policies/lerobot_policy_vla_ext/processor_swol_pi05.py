@@ -8,4 +8,5 @@ from .swol_common import add_swol_steps
 def make_swol_pi05_pre_post_processors(config: SWOLPI05Config, dataset_stats=None):
     """See `make_vla_ext_pi05_pre_post_processors` and `add_swol_steps`."""
     preprocessor, postprocessor = make_vla_ext_pi05_pre_post_processors(config, dataset_stats)
-    return add_swol_steps(preprocessor, config, future_prompt=config.discrete_state_input), postprocessor
+    future_prompt = "pi05" if config.discrete_state_input else None
+    return add_swol_steps(preprocessor, config, future_prompt=future_prompt), postprocessor

@@ -1,9 +1,12 @@
 """What every SWOL-augmented type shares: its config fields, the training loss and the processor steps.
 
-A SWOL type is its base (`vla_ext_pi0`, `vla_ext_pi05`: LeRobot's PI0 / PI05 at any size) plus
-`SWOLConfigFields` in the config and `SWOLPolicy` before the base policy in the bases. Only `forward`
-(training) changes; `select_action` / `predict_action_chunk` are the base's, and the predictor is never
-called there.
+A SWOL type is its base (`vla_ext_pi0`, `vla_ext_pi05`, `vla_ext_pi0fast`: LeRobot's PI0 / PI05 / PI0Fast at
+any size) plus `SWOLConfigFields` in the config and `SWOLPolicy` before the base policy in the bases. Only
+`forward` (training) changes; `select_action` / `predict_action_chunk` are the base's, and the predictor is
+never called there. Two hooks adapt it to a base: `_base_forward` (the base's loss) and `_perception_pass`
+(the perception tokens' embeddings and attention); pi0-FAST's single causal sequence [images, language,
+action tokens] has its perception tokens first, and they attend only among themselves, so their stream in
+the training pass is the prefix-only pass's.
 """
 
 from __future__ import annotations
@@ -116,6 +119,15 @@ class SWOLPolicy:
     def _language_model(self):
         return self.model.paligemma_with_expert.paligemma.model.language_model
 
+    def _base_forward(self, batch: dict[str, Tensor], reduction: str) -> tuple[Tensor, dict]:
+        """The base's training loss: per sample (B,) here (pi0 / pi0.5 take `reduction="none"`)."""
+        return super().forward(batch, reduction="none")
+
+    def _perception_pass(self, images, img_masks, tokens, masks) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(embeddings, pad masks, 4-D attention mask, position ids) of the perception tokens alone."""
+        embeddings, pad_masks, att_masks = self.model.embed_prefix(images, img_masks, tokens, masks)
+        return embeddings, pad_masks, *prefix_attention(pad_masks, att_masks)
+
     @torch.no_grad()
     def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor, int]:
         """Z^l_P' of the observation at t + c (stops after block l), its prefix pad mask (B, T) and the number
@@ -123,8 +135,7 @@ class SWOLPolicy:
         images, img_masks = self._preprocess_images(future)
         tokens = future.get(OBS_LANGUAGE_TOKENS, batch[OBS_LANGUAGE_TOKENS])  # the same prompt unless state is in it
         masks = future.get(OBS_LANGUAGE_ATTENTION_MASK, batch[OBS_LANGUAGE_ATTENTION_MASK])
-        embeddings, pad_masks, att_masks = self.model.embed_prefix(images, img_masks, tokens, masks)
-        mask_4d, position_ids = prefix_attention(pad_masks, att_masks)
+        embeddings, pad_masks, mask_4d, position_ids = self._perception_pass(images, img_masks, tokens, masks)
         target = run_vlm_layers(self._language_model, embeddings, 0, target_layer, mask_4d, position_ids)
         return target, pad_masks, len(images) * self._tokens_per_image
 
@@ -138,7 +149,7 @@ class SWOLPolicy:
             )
         input_layer, target_layer = self.config.swol_layers
         with capture_stream(self._language_model, input_layer) as captured:  # Z^L_P of the base's own pass
-            base_per_sample, loss_dict = super().forward(batch, reduction="none")
+            base_loss, loss_dict = self._base_forward(batch, reduction)
         target, future_pad, images = self._auxiliary_pass(batch, future, target_layer)
         language = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()  # (B, L)
         # The prefix is [image tokens of every camera, language tokens, (anything LeRobot appends)]; the image
@@ -152,15 +163,16 @@ class SWOLPolicy:
         sample_mask = torch.ones_like(language[:, 0]) if padded is None else ~padded
         predictor = self.model.swol_predictor
         dtype = next(predictor.parameters()).dtype  # bfloat16 VLMs hand over bfloat16 streams
-        prediction = predictor(captured[0].to(dtype), current_pad)
+        perception = captured[0][:, : current_pad.shape[1]]  # pi0-FAST's pass continues with the action tokens
+        prediction = predictor(perception.to(dtype), current_pad)
         swol_per_sample, swol = swol_loss(prediction, target, token_mask, sample_mask)
         weight = self.config.swol_weight
         loss_dict.update(base_loss=loss_dict["loss"], swol_loss=swol.item(), swol_samples=int(sample_mask.sum()))
         if reduction == "none":
-            per_sample = base_per_sample + weight * swol_per_sample
+            per_sample = base_loss + weight * swol_per_sample
             loss_dict["loss"] = per_sample.mean().item()
             return per_sample, loss_dict
-        loss = base_per_sample.mean() + weight * swol
+        loss = base_loss.mean() + weight * swol
         loss_dict["loss"] = loss.item()
         return loss, loss_dict
 
@@ -187,9 +199,11 @@ def check_future_frames(config, lengths: list[int]) -> None:
                        "loss alone.", with_future, sum(lengths), offset, flag)  # fmt: skip
 
 
-def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt: bool) -> PolicyProcessorPipeline:
+def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt: str | None,
+                   tokenizer_name: str | None = None) -> PolicyProcessorPipeline:  # fmt: skip
     """Insert the future split right after the normalizer (so t + c is normalized like t) and, when the
-    base's prompt carries state, the future prompt step right after it."""
+    base's prompt carries state, the future prompt step right after it (`future_prompt`: the base's prompt
+    format, "pi05" or "pi0_fast"; None: the prompt has no state)."""
     steps = list(preprocessor.steps)
     index = next(i for i, step in enumerate(steps) if isinstance(step, NormalizerProcessorStep)) + 1
     ndims = {key: len(feature.shape) for key, feature in config.input_features.items()}
@@ -197,7 +211,8 @@ def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt:
     if future_prompt:
         new.append(
             SWOLFuturePromptStep(
-                tokenizer_name=config.tokenizer_name,
+                prompt_format=future_prompt,
+                tokenizer_name=tokenizer_name or config.tokenizer_name,
                 max_length=config.tokenizer_max_length,
                 max_state_dim=config.max_state_dim,
             )
