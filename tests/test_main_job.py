@@ -276,3 +276,33 @@ def test_training_seeds_are_trials_of_one_arm_pooled_in_the_report(tmp_path):
     assert "| PI05 (base) | 50 % [30, 70] (10/20) |" in report  # the two seeds' episodes pooled
     assert "| PI05 (base), seed 0 | 90 % [60, 98] (9/10) |" in report
     assert "| PI05 (base), seed 3 | 10 % [2, 40] (1/10) |" in report
+
+
+def test_pi0fast_runs_train_with_a_fast_tokenizer_the_job_fits_once(tmp_path, monkeypatch):
+    from lerobot_vla_ext.tools.main_job import job as main_job
+    from lerobot_vla_ext.tools.main_job import runner
+
+    fits, trained = [], {}
+
+    def fake_fit(command, log_path, progress="", env=None):  # what lerobot-vla-fast-tokenizer leaves
+        out = Path(next(arg for arg in command if arg.startswith("--output_dir=")).split("=", 1)[1])
+        out.mkdir(parents=True)
+        (out / "fit_report.json").write_text("{}")
+        fits.append(command)
+
+    def fake_train(run_dir, spec, flags, name, env=None):
+        trained[name] = flags
+        return run_dir / "model"
+
+    monkeypatch.setattr(runner, "run_logged", fake_fit)
+    monkeypatch.setattr(runner, "train", fake_train)
+    job = main_job.MainJob(
+        parse_args(["--runs=pi0fast,swol_pi0fast,pi05", "--train-seeds=0,1", f"--output-dir={tmp_path}"])
+    )
+    for trial in job.trials:
+        job.train(trial)
+    folder = tmp_path.resolve() / "fast_tokenizers" / "metaworld_chunk10"
+    assert len(fits) == 1 and "--chunk_size=10" in fits[0] and (folder / "fit_report.json").is_file()
+    for name in ("pi0fast", "pi0fast-seed1", "swol_pi0fast", "swol_pi0fast-seed1"):
+        assert f"--policy.action_tokenizer_name={folder}" in trained[name]
+    assert not any(flag.startswith("--policy.action_tokenizer_name") for flag in trained["pi05"])

@@ -57,6 +57,7 @@ class MainJob:
         self.conditions = [CONDITIONS[name] for name in args.conditions]
         self.datasets = list(dict.fromkeys(run.dataset for run in self.runs))
         self.started = time.monotonic()
+        self.fitting = threading.Lock()
         self.stage, self.total = 0, len(self.datasets) + 2 * len(self.trials) + 1
 
     def announce(self, what: str) -> None:
@@ -121,6 +122,8 @@ class MainJob:
         a, run, steps = self.args, trial.run, self.steps(trial.run)
         self.announce(f"train {trial.name} ({run.label}, seed {trial.seed}), {steps} steps")
         flags = [*run.flags, *a.train_flags]
+        if run.fast_tokenizer:  # pi0-FAST types: a FAST tokenizer fitted on this dataset at the run's chunk size
+            flags.append(f"--policy.action_tokenizer_name={self.fast_tokenizer(run)}")
         spec = {"config": run.config, "flags": flags, "dataset": str(self.dataset_root(run.dataset)),
                 "steps": steps, "seed": trial.seed, "save_freq": a.save_freq}  # fmt: skip
         flags = [
@@ -135,6 +138,21 @@ class MainJob:
         ]
         env = self.one_thread() if self.jobs(a.train_jobs) > 1 else {}
         return runner.train(self.run_dir(trial), spec, flags, trial.name, env=env)
+
+    def fast_tokenizer(self, run: Run) -> Path:
+        """The FAST tokenizer of `run`'s dataset at its config's chunk size (lerobot-vla-fast-tokenizer with the
+        paper's settings), fitted once under fast_tokenizers/ and reused (the folder appears only when complete)."""
+        chunk = json.loads((CONFIGS / run.config).read_text())["policy"]["chunk_size"]
+        folder = self.out / "fast_tokenizers" / f"{run.dataset}_chunk{chunk}"
+        with self.fitting:  # trials of pi0-FAST runs train at once: one of them fits it
+            if not (folder / "fit_report.json").is_file():
+                staging = folder.with_name(folder.name + ".partial")
+                command = [runner.console_script("lerobot-vla-fast-tokenizer"),
+                           f"--dataset.root={self.dataset_root(run.dataset)}", f"--chunk_size={chunk}",
+                           f"--output_dir={staging}"]  # fmt: skip
+                runner.run_logged(command, self.out / "fast_tokenizers" / f"{folder.name}.log")
+                staging.rename(folder)
+        return folder
 
     @staticmethod
     def one_thread() -> dict[str, str]:

@@ -15,6 +15,7 @@ class Run:
     dataset: str  # a key of SUITES
     flags: tuple[str, ...] = ()
     train_step_s: float = 0.2  # seconds per training step at the configs' batch size 16 (2-core CPU)
+    fast_tokenizer: bool = False  # pi0-FAST types: trained with a FAST tokenizer the job fits on the dataset
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,9 @@ RUNS = {
         Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.3),
         Run("pi0", "PI0 (base)", "vla_ext_pi0_tiny_cpu.json", "metaworld"),
         Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.25),
+        Run("pi0fast", "PI0-FAST (base)", "vla_ext_pi0fast_tiny_cpu.json", "metaworld", fast_tokenizer=True),
+        Run("swol_pi0fast", "SWOL on PI0-FAST", "swol_pi0fast_tiny_cpu.json", "metaworld", train_step_s=0.25,
+            fast_tokenizer=True),
         Run("mvp_k8", "MVP K=8", MVP_CPU, "metaworld", ("--policy.history_length=8",)),
         Run("mvp_k0", "MVP K=0 (no memory)", MVP_CPU, "metaworld", ("--policy.history_length=0",)),
         Run("libero_pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "libero_object"),
