@@ -18,6 +18,7 @@ PRESETS = {
 COMMON = dict(tokenizer_name=BYTE_TOKENIZER, tokenizer_max_length=48, dtype="float32", device="cpu",
               chunk_size=10, n_action_steps=10, num_inference_steps=10)  # fmt: skip
 STATE, ACTION, TOKENS = 8, 7, 48
+FAST_TOKENS = 48  # pi0-FAST's max_action_tokens here: "Action: " + ~30 FAST tokens + "|" + eos, padded
 IMAGE = "observation.images.front"
 
 
@@ -31,8 +32,9 @@ def features(size: int) -> dict:
     )
 
 
-def make_batch(batch_size: int, size: int, future: bool = False) -> dict:
-    """A preprocessed training batch; `future` adds SWOL's frame at t + c (as its processor step leaves it)."""
+def make_batch(batch_size: int, size: int, future: bool = False, fast: bool = False) -> dict:
+    """A preprocessed training batch; `future` adds SWOL's frame at t + c (as its processor step leaves it),
+    `fast` pi0-FAST's action tokens (40 real of FAST_TOKENS) and, with `future`, the future prompt."""
     batch = {
         IMAGE: torch.rand(batch_size, 3, size, size),
         "observation.state": torch.rand(batch_size, STATE) * 2 - 1,
@@ -44,6 +46,12 @@ def make_batch(batch_size: int, size: int, future: bool = False) -> dict:
     if future:
         batch["swol_future." + IMAGE] = torch.rand(batch_size, 3, size, size)
         batch["swol_future.observation.state"] = torch.rand(batch_size, STATE) * 2 - 1
+    if fast:
+        batch["action.tokens"] = torch.randint(260, 1284, (batch_size, FAST_TOKENS))
+        batch["action.token_mask"] = torch.arange(FAST_TOKENS).expand(batch_size, -1) < 40
+        if future:
+            for key in ("observation.language.tokens", "observation.language.attention_mask"):
+                batch["swol_future." + key] = batch[key].clone()
     return batch
 
 

@@ -1,4 +1,5 @@
-"""SWOL vs its base (pi0, pi0.5): training-step time and inference latency, as ratios side by side in one run.
+"""SWOL vs its base (pi0, pi0.5, pi0-FAST): training-step time and inference latency, as ratios side by side in
+one run.
 
 Both policies hold the same base weights; the SWOL type adds the predictor and, in training, the auxiliary
 no-grad pass on the frame at t + c, which stops at the target layer. Measured per base and size preset:
@@ -23,15 +24,34 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
 from _common import interleaved, machine_line, publish  # noqa: E402
-from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
+from _pi import ACTION, COMMON, FAST_TOKENS, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_policy_config  # noqa: E402
 
 from lerobot_vla_ext.backbones.pi_sizes import gemma_config  # noqa: E402
+from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER_FAST  # noqa: E402
+
+
+def pi0fast_options(preset: dict) -> dict:
+    """vla_ext_pi0fast's sizes for a preset (no action expert) with a FAST tokenizer fitted on smooth chunks."""
+    import tempfile
+
+    import numpy as np
+
+    from lerobot_vla_ext.backbones.fast_tokenizer import FASTActionTokenizer
+
+    t = np.linspace(0, 1, COMMON["chunk_size"])[None, :, None]
+    phases = np.random.default_rng(0).uniform(0, 1, (200, 1, ACTION))
+    fitted = FASTActionTokenizer.fit(np.sin(2 * np.pi * (t * 0.5 + phases)), normalization="QUANTILES")
+    folder = fitted.save_pretrained(Path(tempfile.mkdtemp()) / "fast")
+    sizes = {k: v for k, v in preset.items() if k != "action_expert_size"}
+    common = {k: v for k, v in COMMON.items() if k not in ("tokenizer_name", "num_inference_steps")}
+    return dict(**sizes, **common, text_tokenizer_name=BYTE_TOKENIZER_FAST, action_tokenizer_name=str(folder),
+                max_action_tokens=FAST_TOKENS, max_decoding_steps=FAST_TOKENS)  # fmt: skip
 
 
 def make_policies(base: str, preset: dict):
     size = preset["image_resolution"][0]
-    options = dict(**preset, **COMMON, **features(size))
+    options = dict(**(pi0fast_options(preset) if base == "pi0fast" else {**preset, **COMMON}), **features(size))
     target = gemma_config(preset["paligemma_size"]).depth // 2
     torch.manual_seed(0)
     plain = get_policy_class(f"vla_ext_{base}")(make_policy_config(f"vla_ext_{base}", **options))
@@ -44,7 +64,9 @@ def measure(base: str, preset: dict, args) -> tuple[dict, dict, int]:
     plain, swol, target = make_policies(base, preset)
     policies = {"base": plain, "SWOL": swol}
     size = preset["image_resolution"][0]
-    batches = {"base": make_batch(args.batch_size, size), "SWOL": make_batch(args.batch_size, size, future=True)}
+    fast = base == "pi0fast"
+    batches = {"base": make_batch(args.batch_size, size, fast=fast),
+               "SWOL": make_batch(args.batch_size, size, future=True, fast=fast)}  # fmt: skip
     optimizers = {name: torch.optim.AdamW(policy.parameters(), lr=1e-5) for name, policy in policies.items()}
     train = interleaved(
         {name: name for name in policies},
@@ -87,7 +109,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--train-steps", type=int, default=20)
     parser.add_argument("--chunk-calls", type=int, default=10)
-    parser.add_argument("--bases", nargs="+", default=["pi0", "pi05"], choices=["pi0", "pi05"])
+    parser.add_argument("--bases", nargs="+", default=["pi0", "pi05", "pi0fast"], choices=["pi0", "pi05", "pi0fast"])
     parser.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
@@ -97,7 +119,8 @@ def main() -> None:
         "",
         machine_line(args.rounds),
         "",
-        f"Batch {args.batch_size}, chunk 10, 10 Euler steps; one image (plus its t + c frame for SWOL).",
+        f"Batch {args.batch_size}, chunk 10, 10 Euler steps (pi0-FAST: {FAST_TOKENS} action tokens, decoded greedily "
+        f"up to {FAST_TOKENS} steps); one image (plus its t + c frame and prompt for SWOL).",
         "",
         "| base | preset | target layer / L | training step base | SWOL | ratio | chunk base | SWOL | ratio |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|",
