@@ -161,6 +161,10 @@ TINY_PI05 = dict(
 )
 TINY_GF_VLA = dict(TINY_PI05, transport_dim=16, num_projections=8)
 TINY_SWOL = dict(TINY_PI05, swol_target_layer=1)  # the paper's layer 9 of 18 does not exist in 2 layers
+# pi0-FAST has no action expert, and its text tokenizer needs room for the FAST tokens
+TINY_PI0FAST = dict(paligemma_size="gemma_tiny", vision_variant="siglip_tiny", image_resolution=(PI_IMAGE, PI_IMAGE),
+                    text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast", dtype="float32", tokenizer_max_length=64,
+                    max_action_tokens=40, max_decoding_steps=30, device="cpu", push_to_hub=False)  # fmt: skip
 
 
 def pi_features() -> dict:
@@ -176,11 +180,13 @@ def pi_features() -> dict:
 
 
 def make_pi_config(policy_type: str = "gf_vla", **overrides):
-    """A tiny config of one of our pi types (vla_ext_pi0/pi05, gf_vla, swol_pi0/pi05) with `pi_features()`."""
+    """A tiny config of one of our pi types (vla_ext_pi0/pi05/pi0fast, gf_vla, swol_pi0/pi05/pi0fast) with
+    `pi_features()` (pi0-FAST's also needs an `action_tokenizer_name` to build a policy)."""
     import lerobot_policy_vla_ext  # noqa: F401  (registers the types)
     from lerobot.policies.factory import make_policy_config
 
-    tiny = {"gf_vla": TINY_GF_VLA, "swol_pi0": TINY_SWOL, "swol_pi05": TINY_SWOL}.get(policy_type, TINY_PI05)
+    tiny = {"gf_vla": TINY_GF_VLA, "swol_pi0": TINY_SWOL, "swol_pi05": TINY_SWOL, "vla_ext_pi0fast": TINY_PI0FAST,
+            "swol_pi0fast": dict(TINY_PI0FAST, swol_target_layer=1)}.get(policy_type, TINY_PI05)  # fmt: skip
     options = dict(tiny, **pi_features())
     options.update(overrides)
     return make_policy_config(policy_type, **options)

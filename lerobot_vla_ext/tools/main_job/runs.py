@@ -14,7 +14,9 @@ class Run:
     config: str
     dataset: str  # a key of SUITES
     flags: tuple[str, ...] = ()
-    train_step_s: float = 0.2  # seconds per training step at the configs' batch size 16 (2-core CPU)
+    # Seconds per training step of one lerobot-train process at the configs' batch size 16 and 64 px, two
+    # processes at a time on a 2-core CPU (one thread each; measured: PI05 0.69, GF-VLA 0.74 on button-press).
+    train_step_s: float = 0.7
     fast_tokenizer: bool = False  # pi0-FAST types: trained with a FAST tokenizer the job fits on the dataset
 
 
@@ -43,37 +45,44 @@ class Condition:
 
 
 MVP_CPU = "mvp_memory_cue_cpu.json"  # MVP's CPU preset (cnn_tiny + llama_mini, DiT 64 x 2)
+MVP_STEP_S = 0.33  # its step, two at a time (1,200 steps in 6.5 min each, docs/results/mvp_memory.md)
+
+
+def mvp_run(name: str, label: str, dataset: str, *flags: str) -> Run:
+    return Run(name, label, MVP_CPU, dataset, flags, train_step_s=MVP_STEP_S)
+
+
 RUNS = {
     run.name: run
     for run in [
         Run("pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "metaworld"),
-        Run("gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "metaworld", train_step_s=0.25),
+        Run("gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "metaworld", train_step_s=0.75),
         Run("gf_vla_layer0", "GF-VLA, gate at layer 0", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_layer=0",), train_step_s=0.25),
+            ("--policy.gate_layer=0",), train_step_s=0.75),
         Run("gf_vla_fixed", "GF-VLA, fixed gate 0.5", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_mode=fixed",), train_step_s=0.25),
+            ("--policy.gate_mode=fixed",), train_step_s=0.75),
         Run("gf_vla_random", "GF-VLA, random gate", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_mode=random",), train_step_s=0.25),
+            ("--policy.gate_mode=random",), train_step_s=0.75),
         Run("gf_vla_raw", "GF-VLA, raw H (gate_input_norm=none)", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_input_norm=none",), train_step_s=0.25),
-        Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.3),
+            ("--policy.gate_input_norm=none",), train_step_s=0.75),
+        Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.9),
         Run("pi0", "PI0 (base)", "vla_ext_pi0_tiny_cpu.json", "metaworld"),
-        Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.25),
+        Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.75),
         Run("pi0fast", "PI0-FAST (base)", "vla_ext_pi0fast_tiny_cpu.json", "metaworld", fast_tokenizer=True),
-        Run("swol_pi0fast", "SWOL on PI0-FAST", "swol_pi0fast_tiny_cpu.json", "metaworld", train_step_s=0.25,
+        Run("swol_pi0fast", "SWOL on PI0-FAST", "swol_pi0fast_tiny_cpu.json", "metaworld", train_step_s=0.9,
             fast_tokenizer=True),
-        Run("mvp_k8", "MVP K=8", MVP_CPU, "metaworld", ("--policy.history_length=8",)),
-        Run("mvp_k0", "MVP K=0 (no memory)", MVP_CPU, "metaworld", ("--policy.history_length=0",)),
+        mvp_run("mvp_k8", "MVP K=8", "metaworld", "--policy.history_length=8"),
+        mvp_run("mvp_k0", "MVP K=0 (no memory)", "metaworld", "--policy.history_length=0"),
         Run("libero_pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "libero_object"),
         Run("libero_gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "libero_object"),
         Run("libero_gf_vla_fixed", "GF-VLA, fixed gate 0.5", "gf_vla_tiny_cpu.json", "libero_object",
             ("--policy.gate_mode=fixed",)),
         Run("libero_gf_vla_random", "GF-VLA, random gate", "gf_vla_tiny_cpu.json", "libero_object",
             ("--policy.gate_mode=random",)),
-        Run("cue_mvp_k8", "MVP K=8 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=8",)),
-        Run("cue_mvp_k0", "MVP K=0 (memory task)", MVP_CPU, "memory_cue", ("--policy.history_length=0",)),
-        Run("cue_mvp_k8_noso3", "MVP K=8 without SO(3) (memory task)", MVP_CPU, "memory_cue",
-            ("--policy.history_length=8", "--policy.so3_mode=off")),
+        mvp_run("cue_mvp_k8", "MVP K=8 (memory task)", "memory_cue", "--policy.history_length=8"),
+        mvp_run("cue_mvp_k0", "MVP K=0 (memory task)", "memory_cue", "--policy.history_length=0"),
+        mvp_run("cue_mvp_k8_noso3", "MVP K=8 without SO(3) (memory task)", "memory_cue", "--policy.history_length=8",
+                "--policy.so3_mode=off"),
     ]
 }  # fmt: skip
 CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
