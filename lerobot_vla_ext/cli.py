@@ -176,16 +176,23 @@ def local_dataset_root(root: str | Path, flag: str = "--dataset.root") -> Path:
     return path
 
 
+def check_checkpoint_flag(path: str, flag: str = "--policy.path") -> bool:
+    """Without reading the hub: True for a local checkpoint folder (with config.json), False for what reads as a
+    hub repo id (owner/name); an error naming `flag` for a local path that holds no checkpoint."""
+    local = Path(path).expanduser()
+    if (local / "config.json").is_file():
+        return True
+    if path.count("/") == 1 and not path.startswith((".", "/", "~")) and not local.exists():
+        return False
+    raise FileNotFoundError(f"`{flag}` {path} holds no config.json: give a checkpoint's pretrained_model folder or "
+                            "a hub repo id (owner/name).")  # fmt: skip
+
+
 def resolve_checkpoint(path: str, flag: str = "--policy.path") -> Path:
     """The local folder of a checkpoint given as a folder (with config.json) or as a hub repo id (owner/name,
     downloaded into the hub cache, or read from it when HF_HUB_OFFLINE=1); an error naming `flag` otherwise."""
-    local = Path(path).expanduser()
-    if (local / "config.json").is_file():
-        return local
-    looks_like_repo = path.count("/") == 1 and not path.startswith((".", "/", "~")) and not local.exists()
-    if not looks_like_repo:
-        raise FileNotFoundError(f"`{flag}` {path} holds no config.json: give a checkpoint's pretrained_model "
-                                "folder or a hub repo id (owner/name).")  # fmt: skip
+    if check_checkpoint_flag(path, flag):
+        return Path(path).expanduser()
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
@@ -199,6 +206,15 @@ def resolve_checkpoint(path: str, flag: str = "--policy.path") -> Path:
     return folder
 
 
+def check_dataset_flags(repo_id: str | None, root: str | Path | None) -> None:
+    """What `open_dataset` checks before reading anything: one of the flags given, a local root readable. CLIs
+    call it first, so a wrong local path is reported before any hub download is tried."""
+    if root is None and repo_id is None:
+        raise ValueError("Give `--dataset.repo_id` (a hub dataset) or `--dataset.root` (a local folder), or both.")
+    if root is not None:
+        local_dataset_root(root)
+
+
 def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=None):
     """The LeRobotDataset of `--dataset.repo_id` / `--dataset.root` as LeRobot's CLIs take them: a local folder
     is checked first (`local_dataset_root`, so a broken one is never fetched from the hub in its place);
@@ -208,8 +224,7 @@ def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=Non
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    if root is None and repo_id is None:
-        raise ValueError("Give `--dataset.repo_id` (a hub dataset) or `--dataset.root` (a local folder), or both.")
+    check_dataset_flags(repo_id, root)
     if root is not None:
         root = local_dataset_root(root)
         repo_id = repo_id or f"local/{root.name}"

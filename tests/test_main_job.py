@@ -112,9 +112,12 @@ def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, mon
     main_job.MainJob(parse_args(args))()
 
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["results"]["gf_vla"] == {c: {"successes": 1, "episodes": 2} for c in ("clean", "sine")}
-    assert summary["results"]["pi05"]["clean"] == {"successes": 0, "episodes": 2} and set(summary["results"]) == {
-        "pi05", "gf_vla", "mvp_k8"}  # fmt: skip
+    assert summary["results"]["gf_vla"] == {
+        c: {"successes": 1, "episodes": 2, "outcomes": [True, False]} for c in ("clean", "sine")}  # fmt: skip
+    assert summary["results"]["pi05"]["clean"] == {"successes": 0, "episodes": 2, "outcomes": [False, False]}
+    assert set(summary["results"]) == {"pi05", "gf_vla", "mvp_k8"}
+    report = (tmp_path / "report.md").read_text()  # paired on the same episodes: gf_vla solved one pi05 did not
+    assert "| GF-VLA | +50 pp (1+ / 0-, p = 1.00) | +50 pp (1+ / 0-, p = 1.00) |" in report
     assert all(env == {"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} for env in envs.values()), envs
     assert spans["gf_vla"][0] < spans["pi05"][1] and spans["pi05"][0] < spans["gf_vla"][1]  # overlapping
     assert spans["mvp_k8"][0] >= min(spans["pi05"][1], spans["gf_vla"][1])  # at most 2 at once
@@ -306,3 +309,29 @@ def test_pi0fast_runs_train_with_a_fast_tokenizer_the_job_fits_once(tmp_path, mo
     for name in ("pi0fast", "pi0fast-seed1", "swol_pi0fast", "swol_pi0fast-seed1"):
         assert f"--policy.action_tokenizer_name={folder}" in trained[name]
     assert not any(flag.startswith("--policy.action_tokenizer_name") for flag in trained["pi05"])
+
+
+def test_paired_comparison_pairs_episodes_by_training_seed_and_tests_the_discordant_ones():
+    from lerobot_vla_ext.tools.main_job.report import arms, paired_comparison
+
+    base_s0, base_s1 = [True] * 5 + [False] * 5, [False] * 10
+    arm_s0, arm_s1 = [True] * 10, [True] * 4 + [False] * 6  # 5 + 4 solved only by the arm, 0 only by the base
+    runs = [
+        dict(name=n, arm=a, seed=k, label=a, dataset="metaworld")
+        for n, a, k in [
+            ("pi05", "pi05", 0),
+            ("pi05-seed1", "pi05", 1),
+            ("gf_vla", "gf_vla", 0),
+            ("gf_vla-seed1", "gf_vla", 1),
+        ]
+    ]
+    results = {
+        name: {"clean": {"outcomes": o, "successes": sum(o), "episodes": 10}}
+        for name, o in [("pi05", base_s0), ("pi05-seed1", base_s1), ("gf_vla", arm_s0), ("gf_vla-seed1", arm_s1)]
+    }
+    summary = {"runs": runs, "results": results}  # fmt: skip
+    base, arm = arms(summary)
+    result = paired_comparison(summary, arm, base, "clean")
+    assert (result["better"], result["worse"], result["pairs"]) == (9, 0, 20)
+    assert result["p"] == pytest.approx(binomtest(0, 9, 0.5).pvalue) and result["p"] < 0.01
+    assert paired_comparison(summary, arm, base, "sine") is None  # not evaluated there

@@ -288,7 +288,7 @@ CLI_ERRORS = [
         "`--dataset.root` /nonexistent/data is not a folder",
     ),
     (
-        ["lerobot-vla-attention", "--policy.path=/nonexistent/ckpt", "--dataset.root={corrupt}"],
+        ["lerobot-vla-attention", "--policy.path=owner/model", "--dataset.root={corrupt}"],  # checked before the hub
         "meta/info.json is not valid JSON",
     ),
     (

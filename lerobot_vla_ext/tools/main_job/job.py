@@ -199,7 +199,7 @@ class MainJob:
         for condition in self.conditions:
             info = json.loads((eval_dir / condition.name / RESULT).read_text())
             successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
-            results[condition.name] = {"successes": sum(successes), "episodes": len(successes)}
+            results[condition.name] = {"successes": sum(successes), "episodes": len(successes), "outcomes": successes}
             print(f"    {trial.name}, {condition.label}: {100 * sum(successes) / len(successes):.0f} % "
                   f"({sum(successes)}/{len(successes)})", flush=True)  # fmt: skip
         return results

@@ -56,6 +56,37 @@ def pooled(summary: dict, trials: list[str], condition: str) -> dict | None:
     return {"successes": sum(r["successes"] for r in found), "episodes": sum(r["episodes"] for r in found)}
 
 
+def paired_comparison(summary: dict, arm: dict, base: dict, condition: str) -> dict | None:
+    """`arm` against `base` on the same evaluation episodes (every trial of a condition runs the same env seeds,
+    so episode i is the same initial state in both): the discordant pairs pooled over the training seeds both
+    have, and the exact McNemar test (two-sided binomial test of the discordant pairs). None without outcomes."""
+    from scipy.stats import binomtest
+
+    seeds = {r["name"]: r.get("seed", 0) for r in summary["runs"]}
+    base_by_seed = {seeds[t]: t for t in base["trials"]}
+    better = worse = pairs = 0
+    for trial in arm["trials"]:
+        other = base_by_seed.get(seeds[trial])
+        ours = summary["results"].get(trial, {}).get(condition, {}).get("outcomes")
+        theirs = summary["results"].get(other, {}).get(condition, {}).get("outcomes") if other else None
+        if ours is None or theirs is None or len(ours) != len(theirs):
+            continue
+        better += sum(a and not b for a, b in zip(ours, theirs, strict=True))
+        worse += sum(b and not a for a, b in zip(ours, theirs, strict=True))
+        pairs += len(ours)
+    if not pairs:
+        return None
+    p_value = binomtest(min(better, worse), better + worse, 0.5).pvalue if better + worse else 1.0
+    return {"better": better, "worse": worse, "pairs": pairs, "p": p_value}
+
+
+def _paired_cell(result: dict | None) -> str:
+    if result is None:
+        return "-"
+    delta = 100 * (result["better"] - result["worse"]) / result["pairs"]
+    return f"{delta:+.0f} pp ({result['better']}+ / {result['worse']}-, p = {result['p']:.2f})"
+
+
 def _cell(result: dict | None) -> str:
     if result is None:
         return "-"
@@ -185,6 +216,19 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
             cells = [_cell(pooled(summary, run["trials"], c["name"])) for c in conditions]
             lines.append(f"| {run['label']} | " + " | ".join(cells) + " |")
         lines.append("")
+        if len(runs) > 1 and any(pooled(summary, r["trials"], c["name"]) for r in runs for c in conditions):
+            base = runs[0]
+            compared = [r for r in runs[1:] if any(paired_comparison(summary, r, base, c["name"]) for c in conditions)]
+            if compared:
+                lines += [
+                    f"Against {base['label']} on the same episodes: success-rate difference, episodes only this run "
+                    f"solved (+) / only {base['label']} solved (-), and the exact McNemar p-value of those discordant "
+                    "pairs (two-sided; no correction for the number of cells).", "", *header,
+                ]  # fmt: skip
+                for run in compared:
+                    cells = [_paired_cell(paired_comparison(summary, run, base, c["name"])) for c in conditions]
+                    lines.append(f"| {run['label']} | " + " | ".join(cells) + " |")
+                lines.append("")
         if len(seeds) > 1:
             lines += ["Per training seed:", "", *header]
             for run in [r for r in summary["runs"] if r["dataset"] == group]:
