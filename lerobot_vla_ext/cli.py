@@ -215,6 +215,18 @@ def check_dataset_flags(repo_id: str | None, root: str | Path | None) -> None:
         local_dataset_root(root)
 
 
+def resolve_comparison(args) -> dict[str, Path]:
+    """The checkpoints of a `checkpoint_comparison_parser` command, {"policy": folder, "compare": folder}
+    ("compare" only when given), each a local folder or a hub repo's cached snapshot. Local problems (a path
+    without a checkpoint, a dataset flag) are reported before any download is tried."""
+    given = {"policy": ("--policy.path", args.policy_path), "compare": ("--compare.path", args.compare_path)}
+    given = {role: flag_and_path for role, flag_and_path in given.items() if flag_and_path[1]}
+    for flag, path in given.values():
+        check_checkpoint_flag(path, flag)
+    check_dataset_flags(args.repo_id, args.dataset_root)
+    return {role: resolve_checkpoint(path, flag) for role, (flag, path) in given.items()}
+
+
 def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=None):
     """The LeRobotDataset of `--dataset.repo_id` / `--dataset.root` as LeRobot's CLIs take them: a local folder
     is checked first (`local_dataset_root`, so a broken one is never fetched from the hub in its place);

@@ -22,14 +22,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from lerobot_vla_ext.cli import (
-    check_checkpoint_flag,
-    check_dataset_flags,
-    checkpoint_comparison_parser,
-    open_dataset,
-    resolve_checkpoint,
-    run_cli,
-)
+from lerobot_vla_ext.cli import checkpoint_comparison_parser, open_dataset, resolve_comparison, run_cli
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 
@@ -111,17 +104,10 @@ def _main(argv: list[str] | None) -> int:
         parser.error(f"--num_samples must be >= 1, got {args.num_samples}")
     if args.output is not None and args.output.is_dir():
         raise IsADirectoryError(f"`--output` {args.output} is a folder; give a file path for the JSON.")
-    for flag, path in (("--policy.path", args.policy_path), ("--compare.path", args.compare_path)):
-        if path:
-            check_checkpoint_flag(path, flag)  # local problems first, before any download
-    check_dataset_flags(args.repo_id, args.dataset_root)
-    given = {args.policy_path: resolve_checkpoint(args.policy_path)}
-    if args.compare_path:
-        given[args.compare_path] = resolve_checkpoint(args.compare_path, "--compare.path")
     results = {}
-    for name, path in given.items():
+    for role, path in resolve_comparison(args).items():  # keyed by the flag's value, as given
         policy, batches = sample_batches(path, args.dataset_root, args.repo_id, args.num_samples)
-        results[name] = attention_shares(policy, batches, args.layers)
+        results[getattr(args, f"{role}_path")] = attention_shares(policy, batches, args.layers)
     names = [SEGMENT_NAMES[s] for s in REPORTED]
     print("| checkpoint | " + " | ".join(names) + " |\n|---|" + "---:|" * len(names))
     for path, shares in results.items():

@@ -21,14 +21,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from lerobot_vla_ext.checks import require_extra
-from lerobot_vla_ext.cli import (
-    check_checkpoint_flag,
-    check_dataset_flags,
-    checkpoint_comparison_parser,
-    open_dataset,
-    resolve_checkpoint,
-    run_cli,
-)
+from lerobot_vla_ext.cli import checkpoint_comparison_parser, open_dataset, resolve_comparison, run_cli
 from lerobot_vla_ext.io import atomic_path, fingerprint
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
@@ -190,13 +183,7 @@ def _main(argv: list[str] | None) -> int:
     for name in ("batch_size", "semantic_epochs", "dynamics_epochs") + (("max_frames",) if args.max_frames else ()):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    for flag, path in (("--policy.path", args.policy_path), ("--compare.path", args.compare_path)):
-        if path:
-            check_checkpoint_flag(path, flag)  # local problems first, before any download
-    check_dataset_flags(args.repo_id, args.dataset_root)
-    checkpoints = {"policy": resolve_checkpoint(args.policy_path)}
-    if args.compare_path:
-        checkpoints["compare"] = resolve_checkpoint(args.compare_path, "--compare.path")
+    checkpoints = resolve_comparison(args)
     if args.output_dir.exists() and not args.output_dir.is_dir():
         raise FileExistsError(f"`--output_dir` {args.output_dir} is a file, not a folder.")
     args.output_dir.mkdir(parents=True, exist_ok=True)

@@ -6,18 +6,16 @@ from typing import Any
 import torch
 from lerobot.policies.pi0.processor_pi0 import Pi0NewLineProcessor
 from lerobot.processor import (
-    AbsoluteActionsProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     ProcessorStep,
-    RelativeActionsProcessorStep,
     make_default_policy_processor_steps,
-    make_policy_processor_pipelines,
 )
 
 from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
 
 from .configuration_vla_ext_pi0 import VLAExtPI0Config
+from .pi_processors import pi_pipelines, relative_actions_step
 
 
 def make_vla_ext_pi0_pre_post_processors(
@@ -29,11 +27,7 @@ def make_vla_ext_pi0_pre_post_processors(
 ]:
     """LeRobot's `make_pi0_pre_post_processors` order: rename, batch, newline, tokenize, device, relative,
     normalize | unnormalize, absolute, cpu."""
-    relative_step = RelativeActionsProcessorStep(
-        enabled=config.use_relative_actions,
-        exclude_joints=getattr(config, "relative_exclude_joints", []),
-        action_names=getattr(config, "action_feature_names", None),
-    )
+    relative_step = relative_actions_step(config)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
@@ -46,9 +40,4 @@ def make_vla_ext_pi0_pre_post_processors(
         relative_step,
         steps.normalize,
     ]
-    output_steps: list[ProcessorStep] = [
-        steps.unnormalize,
-        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
-        steps.to_cpu,
-    ]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+    return pi_pipelines(config, input_steps, steps, relative_step)

@@ -13,19 +13,17 @@ from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
 from lerobot.processor import (
-    AbsoluteActionsProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     ProcessorStep,
     ProcessorStepRegistry,
-    RelativeActionsProcessorStep,
     make_default_policy_processor_steps,
-    make_policy_processor_pipelines,
 )
 
 from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
+from .pi_processors import pi_pipelines, relative_actions_step
 
 
 @ProcessorStepRegistry.register(name="lerobot_vla_ext_text_prompt")
@@ -65,11 +63,7 @@ def make_vla_ext_pi05_pre_post_processors(
 ]:
     """LeRobot's `make_pi05_pre_post_processors` order: rename, batch, relative, normalize, prompt, tokenize,
     device | unnormalize, absolute, cpu."""
-    relative_step = RelativeActionsProcessorStep(
-        enabled=config.use_relative_actions,
-        exclude_joints=getattr(config, "relative_exclude_joints", []),
-        action_names=getattr(config, "action_feature_names", None),
-    )
+    relative_step = relative_actions_step(config)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     prompt_step = (
         Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim)  # needs the normalized state
@@ -90,9 +84,4 @@ def make_vla_ext_pi05_pre_post_processors(
         ),
         steps.to_device,
     ]
-    output_steps: list[ProcessorStep] = [
-        steps.unnormalize,
-        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
-        steps.to_cpu,
-    ]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+    return pi_pipelines(config, input_steps, steps, relative_step)

@@ -9,21 +9,19 @@ from typing import Any
 import torch
 from lerobot.policies.pi0_fast.processor_pi0_fast import Pi0FastPrepareStateAndLanguageTokenizerProcessorStep
 from lerobot.processor import (
-    AbsoluteActionsProcessorStep,
     ActionTokenizerProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     ProcessorStep,
     ProcessorStepRegistry,
-    RelativeActionsProcessorStep,
     make_default_policy_processor_steps,
-    make_policy_processor_pipelines,
 )
 
 from lerobot_vla_ext.backbones.fast_tokenizer import load_action_tokenizer
 from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, action_side_tokenizer, make_tokenizer_step
 
 from .configuration_vla_ext_pi0fast import VLAExtPI0FastConfig
+from .pi_processors import pi_pipelines, relative_actions_step
 
 
 @ProcessorStepRegistry.register(name="lerobot_vla_ext_fast_action_tokenizer")
@@ -65,11 +63,7 @@ def make_vla_ext_pi0fast_pre_post_processors(
 ]:
     """LeRobot's `make_pi0_fast_pre_post_processors` order: rename, batch, relative, normalize, state + prompt,
     tokenize, action tokens, device | unnormalize, absolute, cpu."""
-    relative_step = RelativeActionsProcessorStep(
-        enabled=config.use_relative_actions,
-        exclude_joints=getattr(config, "relative_exclude_joints", []),
-        action_names=getattr(config, "action_feature_names", None),
-    )
+    relative_step = relative_actions_step(config)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
@@ -91,9 +85,4 @@ def make_vla_ext_pi0fast_pre_post_processors(
         ),
         steps.to_device,
     ]
-    output_steps: list[ProcessorStep] = [
-        steps.unnormalize,
-        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
-        steps.to_cpu,
-    ]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+    return pi_pipelines(config, input_steps, steps, relative_step)
