@@ -98,7 +98,7 @@ def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, mon
         spans[run] = (started, time.monotonic())
 
     def fake_train(job, run):
-        (job.run_dir(run) / "train.log").parent.mkdir(parents=True)
+        (job.run_dir(run) / "train.log").parent.mkdir(parents=True, exist_ok=True)
         (job.run_dir(run) / "train.log").write_text("")
         return tmp_path / run.name / "pretrained_model"
 
@@ -121,6 +121,9 @@ def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, mon
     assert all(env == {"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} for env in envs.values()), envs
     assert spans["gf_vla"][0] < spans["pi05"][1] and spans["pi05"][0] < spans["gf_vla"][1]  # overlapping
     assert spans["mvp_k8"][0] >= min(spans["pi05"][1], spans["gf_vla"][1])  # at most 2 at once
+    main_job.MainJob(parse_args(args))()  # again: every stage reused, the report rebuilt; both invocations kept
+    assert len(json.loads((tmp_path / "invocations.json").read_text())) == 2
+    assert "2 finished invocations of this output folder took" in (tmp_path / "report.md").read_text()
 
 
 def test_arguments_are_checked():

@@ -274,6 +274,14 @@ class MainJob:
         results = {name: future.result() for name, future in pending.items()}
         self.announce("report")
         summary = self.summary(results, makers, time.monotonic() - self.started)
+        # Every finished invocation of this output folder, so a report rebuilt by a later invocation (stages
+        # reused) still shows what the work took; an interrupted invocation's time is not recorded.
+        record = self.out / "invocations.json"
+        invocations = json.loads(record.read_text()) if record.exists() else []
+        invocations.append({"command": summary["command"], "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                            "wall_s": summary["wall_s"]})  # fmt: skip
+        write_json_atomic(record, invocations)
+        summary["invocations"] = invocations
         write_json_atomic(self.out / "summary.json", summary)
         report = write_report(self.out, summary)
         print(f"Report: {report} (wall time {summary['wall_s'] / 60:.1f} min)", flush=True)

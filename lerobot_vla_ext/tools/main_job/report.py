@@ -177,6 +177,14 @@ def _training_plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _invocations_text(invocations: list[dict]) -> str:
+    if len(invocations) < 2:
+        return ""
+    total = sum(entry["wall_s"] for entry in invocations) / 60
+    return (f" (this invocation; {len(invocations)} finished invocations of this output folder took {total:.1f} min "
+            f"in all: {', '.join(f'{entry['wall_s'] / 60:.1f}' for entry in invocations)} min)")  # fmt: skip
+
+
 def write_report(out_dir: str | Path, summary: dict) -> Path:
     """report.md, success.png and training.png in `out_dir` from the main job's summary; the report's path.
 
@@ -192,7 +200,9 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
     lines = [
         f"# {summary['title']}",
         "",
-        f"Mode `{summary['mode']}`, wall time {summary['wall_s'] / 60:.1f} min on {summary['machine']}.",
+        f"Mode `{summary['mode']}`, wall time {summary['wall_s'] / 60:.1f} min on {summary['machine']}"
+        + _invocations_text(summary.get("invocations", []))
+        + ".",
         f"Command: `{summary['command']}`",
         "",
         "## Success rate",
