@@ -259,8 +259,9 @@ class MainJob:
               f"stages already finished are skipped).", flush=True)  # fmt: skip
         self.out.mkdir(parents=True, exist_ok=True)
         makers = {dataset: self.make_dataset(dataset) for dataset in self.datasets}
-        # Each trial is evaluated as soon as it is trained: at most --train-jobs trainings and --eval-jobs
-        # evaluations at once, so no core waits for the slowest training. A failure lets the others finish.
+        # Each trial is evaluated as soon as it is trained, overlapping the trainings still running: at most
+        # --train-jobs trainings and --eval-jobs evaluations, and max of the two processes, at once. A failure
+        # lets the others finish.
         trainings, evaluations = threading.Semaphore(self.args.train_jobs), threading.Semaphore(self.args.eval_jobs)
 
         def train_and_evaluate(trial: Trial) -> dict[str, dict]:
