@@ -188,16 +188,17 @@ def check_checkpoint_flag(path: str, flag: str = "--policy.path") -> bool:
                             "a hub repo id (owner/name).")  # fmt: skip
 
 
-def resolve_checkpoint(path: str, flag: str = "--policy.path") -> Path:
-    """The local folder of a checkpoint given as a folder (with config.json) or as a hub repo id (owner/name,
-    downloaded into the hub cache, or read from it when HF_HUB_OFFLINE=1); an error naming `flag` otherwise."""
+def resolve_checkpoint(path: str, flag: str = "--policy.path", revision: str | None = None) -> Path:
+    """The local folder of a checkpoint given as a folder (with config.json) or as a hub repo id (owner/name, at
+    `revision`, downloaded into the hub cache, or read from it when HF_HUB_OFFLINE=1); an error naming `flag`
+    otherwise."""
     if check_checkpoint_flag(path, flag):
         return Path(path).expanduser()
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
     try:
-        folder = Path(snapshot_download(path, repo_type="model"))
+        folder = Path(snapshot_download(path, repo_type="model", revision=revision))
     except (LocalEntryNotFoundError, HfHubHTTPError) as error:
         raise FileNotFoundError(f"`{flag}` {path}: the hub repo could not be read ({type(error).__name__}; with "
                                 "HF_HUB_OFFLINE=1 only repos already in the hub cache are).") from None  # fmt: skip
