@@ -6,7 +6,9 @@
 # (the env executes R^T a, R about z within +-45 deg per episode), 50 episodes per training seed and condition;
 # then the attention shares of the cognition token on 20 frames of held-out episodes, per seed.
 #   examples/mvp_feedback.sh [train_seeds] [output_dir]
-# Two seeds take about 45 min on a 2-core CPU; finished stages are reused when it is run again.
+# Two seeds take about 1.5 h on a 2-core CPU: about 0.7 s per step with two trainings at once, since the 4 x 4
+# pooled history is 4 times longer than the preset's (the job's printed estimate assumes the 2 x 2 preset and is
+# too low). Finished stages are reused when it is run again.
 set -euo pipefail
 SEEDS=${1:-0,1}
 OUT=${2:-outputs/mvp_feedback}
