@@ -90,7 +90,8 @@ class LeRobotArgumentParser(argparse.ArgumentParser):
             try:
                 return kind(value)
             except (TypeError, ValueError) as error:
-                self.error(f"--config_path {path}: {key!r} is {value!r}: {error}")
+                self.error(f"--config_path {path}: {key!r} is {value!r}, not a valid "
+                           f"{getattr(kind, '__name__', kind)} ({error}).")  # fmt: skip
         if isinstance(kind, type) and isinstance(value, kind) and not isinstance(value, bool):
             return value
         name = getattr(kind, "__name__", kind)
@@ -207,13 +208,12 @@ def resolve_checkpoint(path: str, flag: str = "--policy.path", revision: str | N
     return folder
 
 
-def check_dataset_flags(repo_id: str | None, root: str | Path | None) -> None:
-    """What `open_dataset` checks before reading anything: one of the flags given, a local root readable. CLIs
-    call it first, so a wrong local path is reported before any hub download is tried."""
+def check_dataset_flags(repo_id: str | None, root: str | Path | None) -> Path | None:
+    """What `open_dataset` checks before reading anything: one of the flags given, a local root readable (it is
+    returned, checked). CLIs call it first, so a wrong local path is reported before any hub download."""
     if root is None and repo_id is None:
         raise ValueError("Give `--dataset.repo_id` (a hub dataset) or `--dataset.root` (a local folder), or both.")
-    if root is not None:
-        local_dataset_root(root)
+    return None if root is None else local_dataset_root(root)
 
 
 def resolve_comparison(args) -> dict[str, Path]:
@@ -237,9 +237,8 @@ def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=Non
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    check_dataset_flags(repo_id, root)
+    root = check_dataset_flags(repo_id, root)
     if root is not None:
-        root = local_dataset_root(root)
         repo_id = repo_id or f"local/{root.name}"
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     deltas = None if policy_config is None else resolve_delta_timestamps(policy_config, meta)

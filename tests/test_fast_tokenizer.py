@@ -78,7 +78,7 @@ def test_lerobots_pi0_fast_decoder_decodes_our_tokens(fitted):
     np.testing.assert_allclose(lerobot, tokenizer.decode(tokens), atol=1e-12)
 
 
-def test_out_of_range_coefficients_are_clipped_counted_and_logged(fitted, caplog):
+def test_out_of_range_coefficients_are_clipped_counted_and_logged(caplog):
     tokenizer = FASTActionTokenizer.fit(smooth_chunks(50), scale=10.0, vocab_size=256)
     with caplog.at_level(logging.WARNING):
         decoded = tokenizer.decode(tokenizer(np.full((1, 10, 4), 5.0)))  # far outside the fitted [-1, 1]

@@ -338,3 +338,20 @@ def test_paired_comparison_pairs_episodes_by_training_seed_and_tests_the_discord
     assert (result["better"], result["worse"], result["pairs"]) == (9, 0, 20)
     assert result["p"] == pytest.approx(binomtest(0, 9, 0.5).pvalue) and result["p"] < 0.01
     assert paired_comparison(summary, arm, base, "sine") is None  # not evaluated there
+
+
+def test_the_fast_tokenizer_is_fitted_at_the_chunk_size_the_run_trains_with(tmp_path, monkeypatch):
+    from lerobot_vla_ext.tools.main_job import job as main_job
+    from lerobot_vla_ext.tools.main_job import runner
+
+    fits = []
+
+    def fake_fit(command, log_path, progress="", env=None):
+        Path(command[-1].split("=", 1)[1]).mkdir(parents=True)
+        (Path(command[-1].split("=", 1)[1]) / "fit_report.json").write_text("{}")
+        fits.append(command)
+
+    monkeypatch.setattr(runner, "run_logged", fake_fit)
+    flags = "--train-flags=--policy.chunk_size=5 --policy.n_action_steps=5"
+    job = main_job.MainJob(parse_args(["--runs=pi0fast", flags, f"--output-dir={tmp_path}"]))
+    assert job.fast_tokenizer(RUNS["pi0fast"]).name == "metaworld_chunk5" and "--chunk_size=5" in fits[0]

@@ -2,7 +2,6 @@
 base's (autoregressive FAST decoding)."""
 
 from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
-from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy
 from torch import Tensor
 
 from .configuration_swol_pi0fast import SWOLPI0FastConfig
@@ -22,7 +21,7 @@ class SWOLPI0FastPolicy(SWOLPolicy, VLAExtPI0FastPolicy):
         per-sample reduction cannot be had from it."""
         if reduction != "mean":
             raise ValueError(f"`swol_pi0fast` supports reduction='mean' only (pi0-FAST's loss), got {reduction!r}.")
-        return PI0FastPolicy.forward(self, batch)
+        return super(SWOLPolicy, self).forward(batch)  # the base policy's (PI0FastPolicy.forward)
 
     def _perception_pass(self, images, img_masks, tokens, masks):
         """pi0-FAST's embedding of images + language (no action tokens) and its attention: bidirectional among

@@ -143,6 +143,9 @@ class MainJob:
         """The FAST tokenizer of `run`'s dataset at its config's chunk size (lerobot-vla-fast-tokenizer with the
         paper's settings), fitted once under fast_tokenizers/ and reused (the folder appears only when complete)."""
         chunk = json.loads((CONFIGS / run.config).read_text())["policy"]["chunk_size"]
+        for flag in (*run.flags, *self.args.train_flags):  # a later flag overrides the config, as in lerobot-train
+            if flag.startswith("--policy.chunk_size="):
+                chunk = int(flag.split("=", 1)[1])
         folder = self.out / "fast_tokenizers" / f"{run.dataset}_chunk{chunk}"
         with self.fitting:  # trials of pi0-FAST runs train at once: one of them fits it
             if not (folder / "fit_report.json").is_file():

@@ -226,7 +226,7 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
             cells = [_cell(pooled(summary, run["trials"], c["name"])) for c in conditions]
             lines.append(f"| {run['label']} | " + " | ".join(cells) + " |")
         lines.append("")
-        if len(runs) > 1 and any(pooled(summary, r["trials"], c["name"]) for r in runs for c in conditions):
+        if len(runs) > 1:
             base = runs[0]
             compared = [r for r in runs[1:] if any(paired_comparison(summary, r, base, c["name"]) for c in conditions)]
             if compared:

@@ -30,10 +30,6 @@ class Trial:
     seed: int
     name: str
 
-    @property
-    def label(self) -> str:
-        return self.run.label
-
 
 @dataclass(frozen=True)
 class Condition:
