@@ -82,3 +82,16 @@ class ScheduleFields:
             peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr, fit_to_steps=self.scheduler_fit_to_steps,
             cosine_origin=self.scheduler_cosine_origin,
         )  # fmt: skip
+
+
+@LRSchedulerConfig.register_subclass("vla_ext_step_decay")
+@dataclass
+class StepDecaySchedulerConfig(LRSchedulerConfig):
+    """OpenVLA-OFT's schedule (torch MultiStepLR with one milestone): lr x `factor` from step `decay_after` on."""
+
+    decay_after: int
+    factor: float
+    num_warmup_steps: int = 0  # LRSchedulerConfig's field; OFT has no warmup
+
+    def build(self, optimizer: Optimizer, num_training_steps: int) -> LRScheduler:
+        return LambdaLR(optimizer, lambda step: self.factor if step >= self.decay_after else 1.0, -1)
