@@ -32,11 +32,14 @@ METHODS: dict[str, tuple[str, str, str]] = {
     "swol_pi0": (*SWOL, "LeRobot's pi0 trained with SWOL's world-modeling auxiliary loss"),
     "swol_pi05": (*SWOL, "LeRobot's pi0.5 trained with SWOL's world-modeling auxiliary loss"),
     "swol_pi0fast": (*SWOL, "LeRobot's pi0-FAST trained with SWOL's world-modeling auxiliary loss"),
+    "swol_oft": (*SWOL, "an OpenVLA-OFT-style VLA trained with SWOL's world-modeling auxiliary loss"),
     "mvp": (*MVP, "a DINOv2 + SigLIP + Llama VLA with episodic memory and a DiT diffusion action head"),
     "vla_ext_pi0": ("pi0 baseline", "", "LeRobot's pi0 with configurable backbone sizes (the SWOL baseline)"),
     "vla_ext_pi05": ("pi0.5 baseline", "", "LeRobot's pi0.5 with configurable backbone sizes (the GF-VLA baseline)"),
     "vla_ext_pi0fast": ("pi0-FAST baseline", "", "LeRobot's pi0-FAST with configurable backbone sizes and an offline "
                         "FAST action tokenizer (a SWOL base)"),
+    "vla_ext_oft": ("OpenVLA-OFT baseline", "", "an OpenVLA-OFT-style VLA (DINOv2 + SigLIP into a Llama LM, parallel "
+                    "decoding, L1 action head, LoRA; a SWOL base)"),
 }
 
 TEMPLATE = """---

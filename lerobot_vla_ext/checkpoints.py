@@ -50,6 +50,13 @@ def checkpoint_config(path: str | Path, revision: str | None = None) -> dict[str
         return None
 
 
+def keep_saved_backbone_configs(config, path: str | Path, revision: str | None = None) -> None:
+    """A config of the user's (e.g. a paper config) given with a checkpoint of `mvp` / `vla_ext_oft` takes the
+    checkpoint's saved backbone configs, so the backbones build without the hub (MVPConfig.backbone_configs)."""
+    saved = (checkpoint_config(path, revision) or {}).get("backbone_configs")
+    config.backbone_configs = {**(saved or {}), **config.backbone_configs}
+
+
 def convert_command(config, pretrained_path: str | Path) -> str:
     """The command that writes a `config.type` checkpoint from `pretrained_path` (flags as in lerobot-train)."""
     target = f"outputs/{Path(str(pretrained_path)).name or 'base'}_{config.type}"

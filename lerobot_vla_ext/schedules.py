@@ -89,9 +89,8 @@ class ScheduleFields:
 class StepDecaySchedulerConfig(LRSchedulerConfig):
     """OpenVLA-OFT's schedule (torch MultiStepLR with one milestone): lr x `factor` from step `decay_after` on."""
 
-    decay_after: int
-    factor: float
-    num_warmup_steps: int = 0  # LRSchedulerConfig's field; OFT has no warmup
+    decay_after: int = 100_000
+    factor: float = 0.1
 
     def build(self, optimizer: Optimizer, num_training_steps: int) -> LRScheduler:
         return LambdaLR(optimizer, lambda step: self.factor if step >= self.decay_after else 1.0, -1)

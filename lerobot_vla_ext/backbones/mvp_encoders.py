@@ -48,6 +48,26 @@ PIXEL_STATS = {
 }
 
 
+def check_backbone_names(vision_backbones, language_model: str) -> None:
+    """The config-level check of `--policy.vision_backbones` / `--policy.language_model` (mvp, vla_ext_oft)."""
+    from lerobot_vla_ext.checks import ConfigError
+
+    if len(vision_backbones) > 1 and all(len(name) == 1 for name in vision_backbones):
+        text = "".join(vision_backbones)
+        if text.startswith("["):  # with --config_path, LeRobot parses flag values as JSON
+            names = ",".join(f'"{name.strip()}"' for name in text.strip("[]").split(","))
+            hint = f"with --config_path, flag values are JSON: --policy.vision_backbones='[{names}]'"
+        else:
+            hint = f"give a list, e.g. --policy.vision_backbones='[{text}]'"
+        raise ConfigError(f"`--policy.vision_backbones` got the letters of {text!r}, not names: {hint}.")
+    for flag, names, presets in [("--policy.vision_backbones", vision_backbones, VISION_PRESETS),
+                                 ("--policy.language_model", [language_model], LM_PRESETS)]:  # fmt: skip
+        for name in names:
+            if "/" not in name and name not in presets:
+                raise ConfigError(f"`{flag}` {name!r} is neither a hub name (owner/model) nor a preset "
+                                  f"{sorted(presets)}.")  # fmt: skip
+
+
 def _check_name(kind: str, name: str, presets: dict) -> None:
     if "/" not in name and name not in presets:
         raise ValueError(f"`{kind}` {name!r} is neither a hub name (owner/model) nor a preset {sorted(presets)}.")
@@ -185,6 +205,23 @@ class VisualFeatures(nn.Module):
 def adaptive_pool_grid(grid: Tensor, size: tuple[int, int]) -> Tensor:
     """Adaptive average pooling of a token grid (B, h, w, C) -> (B, size[0], size[1], C)."""
     return F.adaptive_avg_pool2d(grid.permute(0, 3, 1, 2), size).permute(0, 2, 3, 1)
+
+
+def language_model_config(name: str, saved_config: dict | None = None):
+    """The LM's transformers config: the saved one, the preset's, or the hub / local folder's (no weights)."""
+    _check_name("language_model", name, LM_PRESETS)
+    if saved_config is not None or name in LM_PRESETS:
+        return config_from_dict(saved_config if saved_config is not None else LM_PRESETS[name])
+    return AutoConfig.from_pretrained(name)
+
+
+def hub_backbone_configs(config, language_model: nn.Module, visual: VisualFeatures) -> dict[str, dict]:
+    """`config.backbone_configs` completed with the configs of the backbones built from the hub (names with
+    "/"), so that a checkpoint rebuilds them without the hub (MVPConfig.backbone_configs)."""
+    hub = {config.language_model: language_model.config} if "/" in config.language_model else {}
+    hub |= {name: encoder.model.config for name, encoder in zip(config.vision_backbones, visual.encoders, strict=True)
+            if "/" in name}  # fmt: skip
+    return {**{name: config_to_dict(c) for name, c in hub.items()}, **config.backbone_configs}
 
 
 def build_language_model(name: str, saved_config: dict | None = None) -> nn.Module:

@@ -139,23 +139,9 @@ class MVPConfig(PreTrainedConfig):
         check_number("--policy.optimizer_grad_clip_norm", self.optimizer_grad_clip_norm, 0, low_open=True)
         if not self.vision_backbones:
             raise ConfigError("`--policy.vision_backbones` needs at least one name, e.g. '[cnn_tiny]'.")
-        if len(self.vision_backbones) > 1 and all(len(name) == 1 for name in self.vision_backbones):
-            text = "".join(self.vision_backbones)
-            if text.startswith("["):  # with --config_path, LeRobot parses flag values as JSON
-                names = ",".join(f'"{name.strip()}"' for name in text.strip("[]").split(","))
-                hint = f"with --config_path, flag values are JSON: --policy.vision_backbones='[{names}]'"
-            else:
-                hint = f"give a list, e.g. --policy.vision_backbones='[{text}]'"
-            raise ConfigError(f"`--policy.vision_backbones` got the letters of {text!r}, not names: {hint}.")
-        from lerobot_vla_ext.backbones.mvp_encoders import LM_PRESETS, VISION_PRESETS
+        from lerobot_vla_ext.backbones.mvp_encoders import check_backbone_names
 
-        for flag, names, presets in [("--policy.vision_backbones", self.vision_backbones, VISION_PRESETS),
-                                     ("--policy.language_model", [self.language_model], LM_PRESETS)]:  # fmt: skip
-            for name in names:
-                if "/" not in name and name not in presets:
-                    raise ConfigError(
-                        f"`{flag}` {name!r} is neither a hub name (owner/model) nor a preset {sorted(presets)}."
-                    )
+        check_backbone_names(self.vision_backbones, self.language_model)
 
     def validate_features(self) -> None:
         if not self.image_features:

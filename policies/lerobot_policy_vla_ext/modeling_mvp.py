@@ -25,10 +25,10 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
     VisualFeatures,
     adaptive_pool_grid,
     build_language_model,
-    config_to_dict,
+    hub_backbone_configs,
 )
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import check_start_checkpoint, checkpoint_config
+from lerobot_vla_ext.checkpoints import check_start_checkpoint, keep_saved_backbone_configs
 from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
@@ -49,11 +49,7 @@ class MVPModel(nn.Module):
         action_dim = config.action_feature.shape[0]
         self.visual = VisualFeatures(tuple(config.vision_backbones), width, config.projector,
                                      config.vision_feature_layer, config.vision_image_size, saved)  # eq. 6  # fmt: skip
-        # What a checkpoint needs to rebuild the hub backbones without the hub (MVPConfig.backbone_configs).
-        hub = {config.language_model: self.language_model.config} if "/" in config.language_model else {}
-        hub |= {name: enc.model.config for name, enc in zip(config.vision_backbones, self.visual.encoders, strict=True)
-                if "/" in name}  # fmt: skip
-        config.backbone_configs = {**{name: config_to_dict(c) for name, c in hub.items()}, **saved}
+        config.backbone_configs = hub_backbone_configs(config, self.language_model, self.visual)
         self.action_embed = nn.Sequential(nn.Linear(action_dim, width), nn.GELU(), nn.Linear(width, width))  # eq. 7
         self.cognition = nn.Parameter(torch.randn(width) * 0.02)
         self.head = DiTActionHead(
@@ -156,9 +152,8 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
         the ones `config` asks for is refused with the command that converts it (lerobot_vla_ext.checkpoints)."""
         if config is not None and kwargs.get("dataset_meta") is not None:
             check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
-        if config is not None:  # a config of the user's (e.g. a paper config): the checkpoint's backbone configs
-            saved = (checkpoint_config(pretrained_name_or_path, kwargs.get("revision")) or {}).get("backbone_configs")
-            config.backbone_configs = {**(saved or {}), **config.backbone_configs}
+        if config is not None:
+            keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
         policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
         if policy._dataset_action_stats is not None:  # training: the dataset's stats, as the normalizer's
             policy.model.set_action_stats(policy._dataset_action_stats)

@@ -29,9 +29,12 @@ from .pi_processors import pi_pipelines, relative_actions_step
 @ProcessorStepRegistry.register(name="lerobot_vla_ext_text_prompt")
 @dataclass
 class TextPromptProcessorStep(ProcessorStep):
-    """openpi's prompt without discrete state: the cleaned task text followed by "\\n"."""
+    """The cleaned task text (underscores and newlines to spaces) written into `template`: openpi's prompt without
+    discrete state by default (the task followed by "\\n"); OpenVLA's for `vla_ext_oft` (lower-cased)."""
 
     task_key: str = "task"
+    template: str = "{task}\n"
+    lowercase: bool = False
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         tasks = transition.get(TransitionKey.COMPLEMENTARY_DATA, {}).get(self.task_key)
@@ -41,12 +44,16 @@ class TextPromptProcessorStep(ProcessorStep):
         transition = transition.copy()
         transition[TransitionKey.COMPLEMENTARY_DATA] = {
             **transition[TransitionKey.COMPLEMENTARY_DATA],
-            self.task_key: [task.strip().replace("_", " ").replace("\n", " ") + "\n" for task in tasks],
+            self.task_key: [self.template.replace("{task}", self._clean(task)) for task in tasks],
         }
         return transition
 
+    def _clean(self, task: str) -> str:
+        task = task.strip().replace("_", " ").replace("\n", " ")
+        return task.lower() if self.lowercase else task
+
     def get_config(self) -> dict[str, Any]:
-        return {"task_key": self.task_key}
+        return {"task_key": self.task_key, "template": self.template, "lowercase": self.lowercase}
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]

@@ -1,12 +1,13 @@
 """What every SWOL-augmented type shares: its config fields, the training loss and the processor steps.
 
 A SWOL type is its base (`vla_ext_pi0`, `vla_ext_pi05`, `vla_ext_pi0fast`: LeRobot's PI0 / PI05 / PI0Fast at
-any size) plus `SWOLConfigFields` in the config and `SWOLPolicy` before the base policy in the bases. Only
+any size; `vla_ext_oft`) plus `SWOLConfigFields` in the config and `SWOLPolicy` before the base policy in the bases. Only
 `forward` (training) changes; `select_action` / `predict_action_chunk` are the base's, and the predictor is
 never called there. Two hooks adapt it to a base: `_base_forward` (the base's loss) and `_perception_pass`
 (the perception tokens' embeddings and attention); pi0-FAST's single causal sequence [images, language,
 action tokens] has its perception tokens first, and they attend only among themselves, so their stream in
-the training pass is the prefix-only pass's.
+the training pass is the prefix-only pass's. OFT's perception tokens attend to its (empty) action slots too, so
+its auxiliary pass is the whole parallel-decoding sequence at t + c, cut to the perception tokens.
 """
 
 from __future__ import annotations
@@ -68,23 +69,28 @@ class SWOLConfigFields:
                             ("swol_dwm_target", DWM_TARGETS)]:  # fmt: skip
             check_choice(f"--policy.{name}", getattr(self, name), valid)
         check_number("--policy.swol_weight", self.swol_weight, 0)
-        depth = self.vlm_gemma.depth
+        depth = self.swol_vlm_depth
         for name in ("swol_input_layer", "swol_target_layer"):
-            check_number(f"--policy.{name} (for {self.vlm_size!r}, {depth} layers)", getattr(self, name),
-                         -(depth + 1), depth, integer=True)  # fmt: skip
+            check_number(f"--policy.{name} (for a VLM of {depth} layers)", getattr(self, name), -(depth + 1),
+                         depth, integer=True)  # fmt: skip
         for name in ("swol_future_offset", "swol_predictor_hidden_dim"):
             if getattr(self, name) is not None:
                 check_number(f"--policy.{name} (or null)", getattr(self, name), 1, integer=True)
         check_number("--policy.swol_predictor_heads", self.swol_predictor_heads, 1, integer=True)
-        if self.use_relative_actions:
+        if getattr(self, "use_relative_actions", False):
             raise ConfigError(
                 "`--policy.use_relative_actions=true` is not supported with SWOL (two-frame observations)."
             )
 
     @property
+    def swol_vlm_depth(self) -> int:
+        """L, the VLM's number of blocks (the pi family's PaliGemma; `swol_oft` overrides it)."""
+        return self.vlm_gemma.depth
+
+    @property
     def swol_layers(self) -> tuple[int, int]:
         """(input layer, target layer) as indices in 0..L."""
-        depth = self.vlm_gemma.depth
+        depth = self.swol_vlm_depth
         layers = (self.swol_input_layer, self.swol_target_layer)
         return resolve_layers(self.swol_mode, *layers, depth, self.swol_dwm_target)
 
@@ -103,7 +109,7 @@ class SWOLPolicy:
         super().__init__(config, **kwargs)
         if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
             check_future_frames(config, episode_lengths(dataset_meta))
-        width = config.vlm_gemma.width
+        width = self._language_model.config.hidden_size  # d, the VLM width
         predictor = Predictor(
             width, config.swol_predictor, config.swol_predictor_hidden_dim, config.swol_predictor_heads
         )

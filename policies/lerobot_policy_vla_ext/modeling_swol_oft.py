@@ -1,0 +1,37 @@
+"""`swol_oft`: the OFT-style policy with SWOL's training loss (lerobot_vla_ext/methods/swol.py); inference is the
+base's (one parallel-decoding pass)."""
+
+import torch
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from torch import Tensor
+
+from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
+
+from .configuration_swol_oft import SWOLOFTConfig
+from .modeling_vla_ext_oft import VLAExtOFTPolicy
+from .swol_common import SWOLPolicy
+
+
+class SWOLOFTPolicy(SWOLPolicy, VLAExtOFTPolicy):
+    config_class = SWOLOFTConfig
+    name = "swol_oft"
+
+    def __init__(self, config: SWOLOFTConfig, **kwargs):
+        super().__init__(config, **kwargs)
+
+    @property
+    def _language_model(self):
+        return self.model.language_model
+
+    @torch.no_grad()
+    def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor, int]:
+        """Z^l_P' of the observation at t + c: OFT's whole sequence at t + c (patches, prompt, proprio, empty
+        action slots, under the policy's attention) run to block l and cut to the perception tokens; their pad
+        mask; and the number of patch tokens before the prompt."""
+        images = [future[key] for key in self.config.image_keys]
+        tokens = future.get(OBS_LANGUAGE_TOKENS, batch[OBS_LANGUAGE_TOKENS])
+        masks = future.get(OBS_LANGUAGE_ATTENTION_MASK, batch[OBS_LANGUAGE_ATTENTION_MASK])
+        state = future.get(OBS_STATE) if self.config.use_proprio else None
+        embeddings, pad, mask_4d, positions, perception = self.model.embed(images, tokens, masks, state)
+        target = run_vlm_layers(self._language_model, embeddings, 0, target_layer, mask_4d, positions)
+        return target[:, :perception], pad[:, :perception], perception - tokens.shape[1]

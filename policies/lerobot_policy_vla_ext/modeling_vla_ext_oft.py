@@ -1,0 +1,196 @@
+"""`vla_ext_oft`: the OpenVLA-OFT-style model (configuration_vla_ext_oft.py) and its LeRobot policy.
+
+Batch contract (training and inference alike; OFT uses no history):
+    "observation.images.<cam>": (B, 3, H, W) in [0, 1]
+    "observation.state": (B, S) normalized (only with `use_proprio`)
+    "observation.language.tokens" / "...attention_mask": (B, L) the prompt, right-padded
+    "action": (B, N, A) normalized, "action_is_pad": (B, N)     (training)
+
+The LM sees [patches of every camera | prompt | (proprio) | N x A action slots] in one pass: the slots' input
+embeddings are zero, each slot has its own position, and `attention_mode` sets who attends to whom. The last
+hidden states of the slots go to the L1-regression head, which outputs the whole chunk at once.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import ClassVar
+
+import torch
+from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_vla_ext.backbones.mvp_encoders import VisualFeatures, build_language_model, hub_backbone_configs
+from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
+from lerobot_vla_ext.cards import CardMixin
+from lerobot_vla_ext.checkpoints import check_start_checkpoint, keep_saved_backbone_configs
+from lerobot_vla_ext.checks import require_extra
+from lerobot_vla_ext.observations import check_inference_batch
+
+from .configuration_vla_ext_oft import VLAExtOFTConfig
+
+
+class ResidualBlock(nn.Module):
+    """x + ReLU(Linear(LayerNorm(x))): a block of OFT's MLPResNet."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.ReLU())
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.net(x)
+
+
+class L1RegressionHead(nn.Module):
+    """OFT's action head: per chunk step, the A slots' hidden states (A x d, concatenated) -> the A-D action."""
+
+    def __init__(self, width: int, action_dim: int, hidden_dim: int, blocks: int):
+        super().__init__()
+        self.action_dim = action_dim
+        self.norm_in = nn.LayerNorm(action_dim * width)
+        self.fc_in = nn.Linear(action_dim * width, hidden_dim)
+        self.blocks = nn.Sequential(*(ResidualBlock(hidden_dim) for _ in range(blocks)))
+        self.norm_out = nn.LayerNorm(hidden_dim)
+        self.fc_out = nn.Linear(hidden_dim, action_dim)
+
+    def forward(self, slots: Tensor) -> Tensor:
+        """(B, N x A, d) slot states -> (B, N, A) actions."""
+        steps = slots.reshape(slots.shape[0], -1, self.action_dim * slots.shape[-1])
+        hidden = self.blocks(torch.relu(self.fc_in(self.norm_in(steps))))
+        return self.fc_out(self.norm_out(hidden))
+
+
+UNUSED_HEADS = ("vision_model.head.", "head.")  # SigLIP's pooling head (SiglipVisionModel, or its tower alone)
+
+
+def add_lora(module: nn.Module, rank: int, alpha: float, dropout: float) -> None:
+    """LoRA (peft, Gaussian init as OFT's) on every nn.Linear of `module` but SigLIP's attention-pooling head,
+    which the patch features never reach; only the adapters stay trainable."""
+    require_extra("peft", "oft", "LoRA fine-tuning (--policy.lora_rank > 0; 0 = full fine-tuning)")
+    from peft import LoraConfig, inject_adapter_in_model
+
+    targets = [name for name, child in module.named_modules()
+               if isinstance(child, nn.Linear) and not name.startswith(UNUSED_HEADS)]  # fmt: skip
+    lora = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=dropout, target_modules=targets,
+                      init_lora_weights="gaussian")  # fmt: skip
+    inject_adapter_in_model(lora, module)
+    for name, parameter in module.named_parameters():
+        parameter.requires_grad = "lora_" in name
+
+
+class OFTModel(nn.Module):
+    def __init__(self, config: VLAExtOFTConfig):
+        super().__init__()
+        self.config = config
+        saved = config.backbone_configs
+        self.language_model = build_language_model(config.language_model, saved.get(config.language_model))
+        width = self.language_model.config.hidden_size
+        self.visual = VisualFeatures(tuple(config.vision_backbones), width, config.projector,
+                                     config.vision_feature_layer, config.vision_image_size, saved)  # fmt: skip
+        config.backbone_configs = hub_backbone_configs(config, self.language_model, self.visual)
+        self.action_dim = config.action_feature.shape[0]
+        self.num_slots = config.chunk_size * self.action_dim
+        self.proprio = None
+        if config.use_proprio:  # OFT's ProprioProjector
+            state_dim = config.robot_state_feature.shape[0]
+            self.proprio = nn.Sequential(nn.Linear(state_dim, width), nn.GELU(), nn.Linear(width, width))
+        hidden = config.action_head_hidden_dim or width
+        self.action_head = L1RegressionHead(width, self.action_dim, hidden, config.action_head_blocks)
+        if config.lora_rank:
+            towers = [encoder.model for encoder in self.visual.encoders if encoder.kind != "cnn"]
+            for module in (self.language_model, *towers):  # a CNN preset is not pretrained: it trains in full
+                add_lora(module, config.lora_rank, config.lora_scale_alpha, config.lora_dropout)
+
+    def embed(self, images: list[Tensor], tokens: Tensor, token_mask: Tensor, state: Tensor | None):
+        """The LM's input: embeddings (B, T, d), pad mask (B, T), 4-D additive attention mask, position ids,
+        and the number of perception tokens (patches + prompt) at the start of the sequence."""
+        patches = [self.visual(camera).flatten(1, 2) for camera in images]  # (B, h w, d) per camera
+        language = self.language_model.get_input_embeddings()(tokens)
+        batch, width = language.shape[0], language.shape[-1]
+        tail = [] if self.proprio is None else [self.proprio(state).unsqueeze(1)]
+        tail.append(language.new_zeros(batch, self.num_slots, width))  # the empty action embeddings
+        embeddings = torch.cat([*patches, language, *tail], dim=1)
+        perception = embeddings.shape[1] - sum(part.shape[1] for part in tail)
+        ones = torch.ones(batch, 1, dtype=torch.bool, device=language.device)
+        pad = torch.cat([ones.expand(batch, perception - tokens.shape[1]), token_mask.bool(),
+                         ones.expand(batch, embeddings.shape[1] - perception)], dim=1)  # fmt: skip
+        blocks = torch.zeros_like(pad, dtype=torch.long)  # "bidirectional": one block, all attend to all
+        if self.config.attention_mode == "causal_prefix":  # causal perception, then one block that sees all
+            blocks[:, : perception + 1] = 1
+        mask_4d = prepare_attention_masks_4d(make_att_2d_masks(pad, blocks), dtype=embeddings.dtype)
+        return embeddings, pad, mask_4d, pad.cumsum(dim=1) - 1, perception
+
+    def forward(self, images: list[Tensor], tokens: Tensor, token_mask: Tensor, state: Tensor | None) -> Tensor:
+        """The chunk (B, N, A), normalized, from one parallel-decoding pass."""
+        embeddings, _, mask_4d, positions, _ = self.embed(images, tokens, token_mask, state)
+        lm = self.language_model
+        hidden = lm.norm(run_vlm_layers(lm, embeddings, 0, len(lm.layers), mask_4d, positions))
+        return self.action_head(hidden[:, -self.num_slots :].float())
+
+
+class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
+    config_class = VLAExtOFTConfig
+    name = "vla_ext_oft"
+    _fsdp_wrap_modules: ClassVar[list[str]] = ["Dinov2Layer", "Dinov2WithRegistersLayer", "SiglipEncoderLayer",
+                                               "LlamaDecoderLayer"]  # fmt: skip
+
+    def __init__(self, config: VLAExtOFTConfig, dataset_meta=None, dataset_stats=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = OFTModel(config)
+        self.to(config.device)
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
+        """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs, and for training
+        a checkpoint with other processors is refused with the command that converts it (as `mvp`)."""
+        if config is not None and kwargs.get("dataset_meta") is not None:
+            check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
+        if config is not None:
+            keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    def get_optim_params(self):
+        """The trainable parameters: LoRA adapters, projector, proprio projector and action head (all of them
+        with `lora_rank=0`)."""
+        return [parameter for parameter in self.parameters() if parameter.requires_grad]
+
+    def reset(self):
+        self._queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+
+    def _chunk(self, batch: dict[str, Tensor]) -> Tensor:
+        state = batch[OBS_STATE] if self.config.use_proprio else None
+        images = [batch[key] for key in self.config.image_keys]
+        return self.model(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """OFT's L1 loss between the predicted and the true normalized chunk, over the real (not padded) steps:
+        the mean over every real element ("mean"), or each sample's mean ("none", (B,))."""
+        prediction = self._chunk(batch)
+        target = batch[ACTION]
+        pad = batch.get(f"{ACTION}_is_pad")
+        real = torch.ones(target.shape[:2], device=target.device) if pad is None else (~pad.bool()).float()
+        error = (prediction - target).abs().mean(dim=-1) * real  # (B, N)
+        if reduction == "none":
+            per_sample = error.sum(dim=1) / real.sum(dim=1).clamp(min=1)
+            return per_sample, {"loss": per_sample.mean().item(), "l1_loss": per_sample.mean().item()}
+        loss = error.sum() / real.sum().clamp(min=1)
+        return loss, {"loss": loss.item(), "l1_loss": loss.item()}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        check_inference_batch(batch, self.config.input_features, self.config.type)
+        self.eval()
+        return self._chunk(batch)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One action (B, A) from the queue, which is refilled with the first `n_action_steps` of a new chunk."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._queue.extend(chunk.transpose(0, 1))
+        return self._queue.popleft()

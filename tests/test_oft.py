@@ -1,0 +1,213 @@
+"""`vla_ext_oft` and `swol_oft`: parallel decoding under both attention readings, LoRA on the backbones, the paper's
+defaults, bit-exact save / load, hub-shaped backbones that a checkpoint no longer needs, SWOL's perception tokens
+and inference as its base, and the real CLIs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import lerobot_policy_vla_ext  # noqa: F401  (registers the policy types)
+import pytest
+import torch
+from conftest import BIN, MW_TASK, eval_metaworld_cli, run_cli
+from hub_fixtures import dinov2_with_registers, llama, siglip
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot_policy_vla_ext import SWOLOFTConfig, VLAExtOFTConfig, VLAExtOFTPolicy
+
+from lerobot_vla_ext.checks import ConfigError
+
+CHUNK = 3
+# Two LM layers: in one layer every empty action slot gets the same update (zero queries attend uniformly),
+# so the slots differ only from the second layer on, through their positions. The towers have one layer, so
+# their patch features are the last layer's (OFT's -2 would be the embeddings).
+TINY = dict(vision_backbones=("dinov2_tiny", "siglip_vision_tiny"), language_model="llama_mini",
+            tokenizer_name="lerobot_vla_ext/byte-tokenizer", tokenizer_max_length=48, vision_image_size=None,
+            vision_feature_layer=-1,
+            chunk_size=CHUNK, n_action_steps=CHUNK, lora_rank=4, device="cpu", push_to_hub=False)  # fmt: skip
+TINY_FLAGS = [
+    "--policy.vision_backbones=[dinov2_tiny,siglip_vision_tiny]", "--policy.language_model=llama_mini",
+    "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer", "--policy.vision_image_size=null",
+    "--policy.vision_feature_layer=-1",
+    f"--policy.chunk_size={CHUNK}", f"--policy.n_action_steps={CHUNK}", "--policy.lora_rank=4", "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+]  # fmt: skip
+
+
+def _policy(meta, cls=VLAExtOFTConfig, seed: int = 0, **overrides):
+    torch.manual_seed(seed)
+    return make_policy(cls(**{**TINY, **overrides}), ds_meta=meta)
+
+
+def _batch(policy, dataset, count: int = 4, with_action: bool = True) -> dict:
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    frames = LeRobotDataset(dataset.repo_id, root=dataset.root,
+                            delta_timestamps=resolve_delta_timestamps(policy.config, dataset.meta))  # fmt: skip
+    raw = torch.utils.data.default_collate([frames[i] for i in range(count)])
+    if not with_action:
+        raw = {key: value for key, value in raw.items() if not key.startswith("action")}
+    pre, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
+    return pre(raw)
+
+
+def test_defaults_are_table_6_and_the_oft_code_bases():
+    config = VLAExtOFTConfig()
+    assert (config.lora_rank, config.lora_scale_alpha, config.lora_dropout, config.optimizer_lr) == (32, 16, 0.0, 5e-4)
+    assert (config.chunk_size, config.n_action_steps, config.vision_image_size, config.use_proprio) == (10, 10, 224, False)
+    assert config.attention_mode == "bidirectional" and config.vision_feature_layer == -2
+    assert config.language_model == "meta-llama/Llama-2-7b-hf"
+    assert config.get_optimizer_preset().grad_clip_norm == float("inf")  # OFT does not clip
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    scheduler = config.get_scheduler_preset().build(optimizer, 200_000)
+    assert [scheduler.lr_lambdas[0](step) for step in (0, 99_999, 100_000)] == [1.0, 1.0, 0.1]
+
+
+def test_trains_only_the_adapters_and_new_heads_and_loads_bit_exact(metaworld_dataset, tmp_path):
+    policy = _policy(metaworld_dataset.meta)
+    trainable = {name for name, p in policy.named_parameters() if p.requires_grad}
+    assert trainable and all("lora_" in name or not name.startswith(("model.language_model.", "model.visual.encoders."))
+                             for name in trainable)  # fmt: skip
+    assert any(name.startswith("model.visual.encoders.0.") and "lora_" in name for name in trainable)  # DINOv2
+    assert any(name.startswith("model.visual.mlp.") for name in trainable)  # the new projector trains in full
+    frozen = policy.model.language_model.layers[0].mlp.up_proj.base_layer.weight
+    assert not frozen.requires_grad
+    batch = _batch(policy, metaworld_dataset)
+    policy.train()
+    loss, info = policy.forward(batch)
+    per_sample, _ = policy.forward(batch, reduction="none")
+    assert per_sample.shape == (4,) and loss.item() == pytest.approx(info["l1_loss"])
+    loss.backward()
+    assert all(p.grad is not None for p in policy.parameters() if p.requires_grad)
+    assert frozen.grad is None
+    full = _policy(metaworld_dataset.meta, lora_rank=0)
+    assert all(p.requires_grad for p in full.parameters()) and not any("lora_" in n for n, _ in full.named_parameters())
+
+    observation = _batch(policy, metaworld_dataset, with_action=False)
+    chunk = policy.predict_action_chunk(observation)
+    assert chunk.shape == (4, CHUNK, 4) and not torch.allclose(chunk[:, 0], chunk[:, 1])
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = VLAExtOFTPolicy.from_pretrained(tmp_path / "ckpt")
+    assert torch.equal(loaded.predict_action_chunk(observation), chunk)
+    policy.reset()
+    actions = [policy.select_action(observation) for _ in range(CHUNK)]
+    assert torch.equal(torch.stack(actions, dim=1), chunk)
+
+
+@pytest.mark.parametrize("mode, sees_the_tail", [("bidirectional", True), ("causal_prefix", False)])
+def test_attention_modes(metaworld_dataset, mode, sees_the_tail):
+    """Bidirectional: the perception tokens see the proprio token after them; causal_prefix: they do not, and
+    each sees only the tokens before it. The action slots see everything in both."""
+    policy = _policy(metaworld_dataset.meta, attention_mode=mode, use_proprio=True)
+    batch = _batch(policy, metaworld_dataset, count=2, with_action=False)
+    model, lm = policy.model, policy.model.language_model
+    from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
+
+    def streams(state):
+        images = [batch[key] for key in policy.config.image_keys]
+        tokens, mask = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+        embeddings, pad, mask_4d, positions, perception = model.embed(images, tokens, mask, state)
+        with torch.no_grad():
+            return run_vlm_layers(lm, embeddings, 0, len(lm.layers), mask_4d, positions), perception
+
+    (before, perception), (after, _) = streams(batch["observation.state"]), streams(batch["observation.state"] + 1)
+    changed = ~torch.isclose(before[:, :perception], after[:, :perception]).all(dim=-1)
+    assert changed.any().item() == sees_the_tail
+    assert not torch.allclose(before[:, -1], after[:, -1])  # the last action slot sees the proprio token
+
+
+def test_bad_settings_name_the_field():
+    for overrides, message in [
+        (dict(lora_rank=-1), "--policy.lora_rank"), (dict(attention_mode="causal"), "--policy.attention_mode"),
+        (dict(prompt_template="do it"), "--policy.prompt_template"), (dict(n_action_steps=20), "n_action_steps"),
+        (dict(language_model="gpt"), "--policy.language_model"), (dict(lora_dropout=1.0), "--policy.lora_dropout"),
+    ]:  # fmt: skip
+        with pytest.raises(ConfigError, match=message):
+            VLAExtOFTConfig(**{**TINY, **overrides})
+    with pytest.raises(ConfigError, match="--policy.swol_target_layer.*2 layers"):
+        SWOLOFTConfig(**TINY, swol_target_layer=9)
+
+
+def test_hub_shaped_backbones_give_their_weights_and_a_checkpoint_builds_without_them(metaworld_dataset, tmp_path):
+    """OFT's backbones from hub-shaped folders (DINOv2 with registers, the dual SiglipModel, LlamaForCausalLM):
+    the LoRA-wrapped layers hold the folders' weights; the checkpoint loads after the folders are gone."""
+    from transformers import AutoModel, LlamaForCausalLM
+
+    root = tmp_path / "hub"
+    folders = [dinov2_with_registers(root / "dinov2"), siglip(root / "siglip"), llama(root / "llama")]
+    policy = _policy(metaworld_dataset.meta, vision_backbones=(str(folders[0]), str(folders[1])),
+                     language_model=str(folders[2]), tokenizer_name=str(folders[2]), vision_image_size=224)  # fmt: skip
+    reference = LlamaForCausalLM.from_pretrained(folders[2]).model.layers[0].self_attn.q_proj.weight
+    assert torch.equal(policy.model.language_model.layers[0].self_attn.q_proj.base_layer.weight, reference)
+    dino = AutoModel.from_pretrained(folders[0]).encoder.layer[0].attention.attention.query.weight
+    ours = policy.model.visual.encoders[0].model.encoder.layer[0].attention.attention.query.base_layer.weight
+    assert torch.equal(ours, dino)
+    observation = _batch(policy, metaworld_dataset, count=2, with_action=False)
+    chunk = policy.predict_action_chunk(observation)
+    policy.save_pretrained(tmp_path / "ckpt")
+    saved = json.loads((tmp_path / "ckpt" / "config.json").read_text())["backbone_configs"]
+    assert set(saved) == {str(folder) for folder in folders}
+    for folder in folders[:2]:  # the tokenizer (the LM's folder) stays: the processor loads it by name
+        shutil.rmtree(folder)
+    assert torch.equal(VLAExtOFTPolicy.from_pretrained(tmp_path / "ckpt").predict_action_chunk(observation), chunk)
+
+
+# --- SWOL on OFT ---------------------------------------------------------------------------------------------
+def _swol_pair(meta):
+    plain = _policy(meta)
+    swol = _policy(meta, cls=SWOLOFTConfig, swol_target_layer=1)
+    missing, unexpected = swol.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(key.startswith("model.swol_predictor.") for key in missing) and not unexpected
+    return plain, swol
+
+
+def test_swol_target_is_ofts_own_pass_at_t_plus_c_cut_to_the_perception_tokens(metaworld_dataset):
+    """With the frame at t + c set to the frame at t, Z^l_P' equals the main pass's stream at layer l on the
+    perception tokens (which, under bidirectional attention, also saw the empty action slots)."""
+    from lerobot_vla_ext.methods.swol import FUTURE, capture_stream, split_future
+
+    _, swol = _swol_pair(metaworld_dataset.meta)
+    batch = _batch(swol, metaworld_dataset)
+    assert any(key.startswith(FUTURE) for key in batch)
+    current = {key: batch[key] for key in split_future(batch)}
+    lm = swol.model.language_model
+    with torch.no_grad(), capture_stream(lm, 1) as captured:
+        VLAExtOFTPolicy.forward(swol, batch)
+    target, pad, images = swol._auxiliary_pass(batch, current, 1)
+    assert images == 16 * len(swol.config.image_keys) and pad.shape[1] == images + batch["observation.language.tokens"].shape[1]
+    torch.testing.assert_close(target[pad], captured[0][:, : pad.shape[1]][pad], rtol=1e-5, atol=1e-5)
+
+
+def test_swol_oft_trains_with_both_terms_and_infers_as_its_base(metaworld_dataset):
+    plain, swol = _swol_pair(metaworld_dataset.meta)
+    assert swol.model.swol_predictor.net[0].in_features == swol.model.language_model.config.hidden_size
+    batch = _batch(swol, metaworld_dataset)
+    swol.train()
+    loss, info = swol.forward(batch)
+    assert info["swol_loss"] > 0 and info["swol_samples"] > 0
+    assert loss.item() == pytest.approx(info["base_loss"] + swol.config.swol_weight * info["swol_loss"], rel=1e-5)
+    loss.backward()
+    assert swol.model.swol_predictor.net[0].weight.grad.abs().sum() > 0
+    observation = _batch(plain, metaworld_dataset, with_action=False)
+    assert torch.equal(swol.predict_action_chunk(observation), plain.predict_action_chunk(observation))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy_type", ["vla_ext_oft", "swol_oft"])
+def test_train_then_eval_through_the_real_clis(metaworld_dataset, tmp_path, policy_type):
+    command = [
+        str(BIN / "lerobot-train"), f"--policy.type={policy_type}", *TINY_FLAGS,
+        *(["--policy.swol_target_layer=1"] if policy_type == "swol_oft" else []),
+        "--dataset.repo_id=local/metaworld", f"--dataset.root={metaworld_dataset.root}", "--env.type=vla_ext_metaworld",
+        f"--env.task={MW_TASK}", "--env_eval_freq=0", "--steps=3", "--batch_size=2", "--num_workers=0",
+        "--save_freq=3", "--log_freq=1", "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}",
+    ]  # fmt: skip
+    output = run_cli(command, cwd=tmp_path)
+    assert "l1_loss:" in output and ("swol_loss:" in output) == (policy_type == "swol_oft")
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == policy_type
+    train_config = json.loads((checkpoint / "train_config.json").read_text())
+    assert train_config["optimizer"]["grad_clip_norm"] == float("inf")
+    info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
+    assert info["overall"]["n_episodes"] == 2
