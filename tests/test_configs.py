@@ -47,6 +47,11 @@ def test_config_parses_and_builds_its_policy(path, tmp_path):
                                             vision_image_size=None, tokenizer_name="lerobot_vla_ext/byte-tokenizer",
                                             dit_width=32, dit_depth=1,
                                             dit_heads=4, history_length=2, action_layout="xyz_gripper")  # fmt: skip
+    if policy_config.type in ("vla_ext_oft", "swol_oft") and "/" in policy_config.language_model:  # hub backbones
+        swol = {"swol_target_layer": 1} if policy_config.type == "swol_oft" else {}
+        policy_config = dataclasses.replace(policy_config, vision_backbones=("dinov2_tiny",), language_model="llama_mini",
+                                            vision_image_size=None, tokenizer_name="lerobot_vla_ext/byte-tokenizer",
+                                            vision_feature_layer=-1, **swol)  # fmt: skip
     if hasattr(policy_config, "pretrained_backbone_weights"):
         policy_config.pretrained_backbone_weights = None  # no hub download
     features = pi_features()
@@ -108,6 +113,20 @@ def test_mvp_paper_configs_are_table_7():
         policy = cfg.policy
         assert (policy.optimizer_lr, policy.optimizer_weight_decay, policy.optimizer_grad_clip_norm) == (2e-5, 0.0, 1.0)
         assert policy.get_scheduler_preset() is None  # constant, no warmup
+
+
+@pytest.mark.parametrize("name", ["vla_ext_oft_paper", "swol_oft_paper"])
+def test_oft_paper_configs_are_table_6(name):
+    cfg = parse(next(p for p in CONFIGS if p.stem == name))
+    policy = cfg.policy
+    # batch_size is per process: x 4 GPUs (accelerate launch --num_processes 4) = Table 6's 32 (8 per GPU)
+    assert (cfg.steps, cfg.batch_size * 4, policy.optimizer_lr, policy.lora_rank) == (50_000, 32, 5e-4, 32)
+    assert (policy.chunk_size, policy.vision_image_size, policy.use_proprio) == (10, 224, False)  # CALVIN's
+    assert policy.get_scheduler_preset().build(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0),
+                                               cfg.steps).lr_lambdas[0](cfg.steps - 1) == 1.0  # no decay by 50k
+    if name == "swol_oft_paper":
+        assert (policy.swol_weight, policy.swol_predictor, policy.swol_predictor_hidden_dim) == (1e-4, "mlp", None)
+        assert policy.swol_vlm_depth is None  # Llama-2 7B's depth is read when the model is built (no hub here)
 
 
 def _paper_lr(step: int, peak: float, floor: float, warmup: int, decay: int) -> float:

@@ -54,8 +54,9 @@ def _batch(policy, dataset, count: int = 4, with_action: bool = True) -> dict:
 
 def test_defaults_are_table_6_and_the_oft_code_bases():
     config = VLAExtOFTConfig()
-    assert (config.lora_rank, config.lora_scale_alpha, config.lora_dropout, config.optimizer_lr) == (32, 16, 0.0, 5e-4)
-    assert (config.chunk_size, config.n_action_steps, config.vision_image_size, config.use_proprio) == (10, 10, 224, False)
+    assert (config.lora_rank, config.lora_scale_alpha, config.lora_dropout) == (32, 16, 0.0)
+    assert (config.optimizer_lr, config.chunk_size, config.n_action_steps) == (5e-4, 10, 10)
+    assert (config.vision_image_size, config.use_proprio) == (224, False)
     assert config.attention_mode == "bidirectional" and config.vision_feature_layer == -2
     assert config.language_model == "meta-llama/Llama-2-7b-hf"
     assert config.get_optimizer_preset().grad_clip_norm == float("inf")  # OFT does not clip
@@ -143,6 +144,7 @@ def test_hub_shaped_backbones_give_their_weights_and_a_checkpoint_builds_without
     dino = AutoModel.from_pretrained(folders[0]).encoder.layer[0].attention.attention.query.weight
     ours = policy.model.visual.encoders[0].model.encoder.layer[0].attention.attention.query.base_layer.weight
     assert torch.equal(ours, dino)
+    assert set(policy._fsdp_wrap_modules) <= {type(module).__name__ for module in policy.modules()}
     observation = _batch(policy, metaworld_dataset, count=2, with_action=False)
     chunk = policy.predict_action_chunk(observation)
     policy.save_pretrained(tmp_path / "ckpt")
@@ -175,7 +177,8 @@ def test_swol_target_is_ofts_own_pass_at_t_plus_c_cut_to_the_perception_tokens(m
     with torch.no_grad(), capture_stream(lm, 1) as captured:
         VLAExtOFTPolicy.forward(swol, batch)
     target, pad, images = swol._auxiliary_pass(batch, current, 1)
-    assert images == 16 * len(swol.config.image_keys) and pad.shape[1] == images + batch["observation.language.tokens"].shape[1]
+    prompt = batch["observation.language.tokens"].shape[1]
+    assert images == 16 * len(swol.config.image_keys) and pad.shape[1] == images + prompt
     torch.testing.assert_close(target[pad], captured[0][:, : pad.shape[1]][pad], rtol=1e-5, atol=1e-5)
 
 

@@ -9,6 +9,7 @@ width (appendix C.3: 4096 for OpenVLA-OFT, i.e. Llama-2 7B's). The paper gives S
 """
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from lerobot.configs import PreTrainedConfig
 
@@ -24,6 +25,10 @@ class SWOLOFTConfig(SWOLConfigFields, VLAExtOFTConfig):
         self.validate_swol()
 
     @property
-    def swol_vlm_depth(self) -> int:
-        """The LM's depth (its preset, saved config, or hub / local config.json)."""
+    def swol_vlm_depth(self) -> int | None:
+        """The LM's depth from its preset, saved config or local folder; None for a hub name not built yet (the
+        config is parsed without the hub; the policy checks the layers once the LM is built)."""
+        name = self.language_model
+        if name not in self.backbone_configs and "/" in name and not Path(name).is_dir():
+            return None
         return self.language_model_shape()[0]

@@ -133,8 +133,8 @@ class OFTModel(nn.Module):
 class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
     config_class = VLAExtOFTConfig
     name = "vla_ext_oft"
-    _fsdp_wrap_modules: ClassVar[list[str]] = ["Dinov2Layer", "Dinov2WithRegistersLayer", "SiglipEncoderLayer",
-                                               "LlamaDecoderLayer"]  # fmt: skip
+    # FSDP wrap units (LeRobot after 0.6.1): the default backbones' blocks (as `mvp`'s).
+    _fsdp_wrap_modules: ClassVar[list[str]] = ["Dinov2WithRegistersLayer", "SiglipEncoderLayer", "LlamaDecoderLayer"]
 
     def __init__(self, config: VLAExtOFTConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)

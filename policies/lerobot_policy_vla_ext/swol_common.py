@@ -1,13 +1,14 @@
 """What every SWOL-augmented type shares: its config fields, the training loss and the processor steps.
 
 A SWOL type is its base (`vla_ext_pi0`, `vla_ext_pi05`, `vla_ext_pi0fast`: LeRobot's PI0 / PI05 / PI0Fast at
-any size; `vla_ext_oft`) plus `SWOLConfigFields` in the config and `SWOLPolicy` before the base policy in the bases. Only
-`forward` (training) changes; `select_action` / `predict_action_chunk` are the base's, and the predictor is
-never called there. Two hooks adapt it to a base: `_base_forward` (the base's loss) and `_perception_pass`
-(the perception tokens' embeddings and attention); pi0-FAST's single causal sequence [images, language,
-action tokens] has its perception tokens first, and they attend only among themselves, so their stream in
-the training pass is the prefix-only pass's. OFT's perception tokens attend to its (empty) action slots too, so
-its auxiliary pass is the whole parallel-decoding sequence at t + c, cut to the perception tokens.
+any size; `vla_ext_oft`) plus `SWOLConfigFields` in the config and `SWOLPolicy` before the base policy in the
+bases. Only `forward` (training) changes; `select_action` / `predict_action_chunk` are the base's, and the
+predictor is never called there. Hooks adapt it to a base: `_base_forward` (the base's loss), `_perception_pass`
+(the perception tokens' embeddings and attention) or the whole `_auxiliary_pass` (OFT); pi0-FAST's single causal
+sequence [images, language, action tokens] has its perception tokens first, and they attend only among themselves,
+so their stream in the training pass is the prefix-only pass's. OFT's perception tokens attend to its (empty)
+action slots too, so its auxiliary pass is the whole parallel-decoding sequence at t + c, cut to the perception
+tokens.
 """
 
 from __future__ import annotations
@@ -69,10 +70,11 @@ class SWOLConfigFields:
                             ("swol_dwm_target", DWM_TARGETS)]:  # fmt: skip
             check_choice(f"--policy.{name}", getattr(self, name), valid)
         check_number("--policy.swol_weight", self.swol_weight, 0)
-        depth = self.swol_vlm_depth
+        depth = self.swol_vlm_depth  # None: known once the model is built (SWOLPolicy checks again then)
         for name in ("swol_input_layer", "swol_target_layer"):
-            check_number(f"--policy.{name} (for a VLM of {depth} layers)", getattr(self, name), -(depth + 1),
-                         depth, integer=True)  # fmt: skip
+            low, high = (None, None) if depth is None else (-(depth + 1), depth)
+            check_number(f"--policy.{name} (for a VLM of {depth} layers)", getattr(self, name), low, high,
+                         integer=True)  # fmt: skip
         for name in ("swol_future_offset", "swol_predictor_hidden_dim"):
             if getattr(self, name) is not None:
                 check_number(f"--policy.{name} (or null)", getattr(self, name), 1, integer=True)
@@ -83,7 +85,7 @@ class SWOLConfigFields:
             )
 
     @property
-    def swol_vlm_depth(self) -> int:
+    def swol_vlm_depth(self) -> int | None:
         """L, the VLM's number of blocks (the pi family's PaliGemma; `swol_oft` overrides it)."""
         return self.vlm_gemma.depth
 
@@ -107,6 +109,7 @@ class SWOLPolicy:
 
     def __init__(self, config, dataset_meta=None, **kwargs):
         super().__init__(config, **kwargs)
+        config.validate_swol()  # the layers against the built VLM's depth (a hub LM's is known only now)
         if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
             check_future_frames(config, episode_lengths(dataset_meta))
         width = self._language_model.config.hidden_size  # d, the VLM width
