@@ -49,9 +49,9 @@ def test_config_parses_and_builds_its_policy(path, tmp_path):
                                             dit_heads=4, history_length=2, action_layout="xyz_gripper")  # fmt: skip
     if policy_config.type in ("vla_ext_oft", "swol_oft") and "/" in policy_config.language_model:  # hub backbones
         swol = {"swol_target_layer": 1} if policy_config.type == "swol_oft" else {}
-        policy_config = dataclasses.replace(policy_config, vision_backbones=("dinov2_tiny",), language_model="llama_mini",
-                                            vision_image_size=None, tokenizer_name="lerobot_vla_ext/byte-tokenizer",
-                                            vision_feature_layer=-1, **swol)  # fmt: skip
+        tiny = dict(vision_backbones=("dinov2_tiny",), language_model="llama_mini", vision_image_size=None,
+                    tokenizer_name="lerobot_vla_ext/byte-tokenizer", vision_feature_layer=-1)
+        policy_config = dataclasses.replace(policy_config, **tiny, **swol)
     if hasattr(policy_config, "pretrained_backbone_weights"):
         policy_config.pretrained_backbone_weights = None  # no hub download
     features = pi_features()

@@ -67,6 +67,8 @@ RUNS = {
         Run("pi0fast", "PI0-FAST (base)", "vla_ext_pi0fast_tiny_cpu.json", "metaworld", fast_tokenizer=True),
         Run("swol_pi0fast", "SWOL on PI0-FAST", "swol_pi0fast_tiny_cpu.json", "metaworld", train_step_s=0.9,
             fast_tokenizer=True),
+        Run("oft", "OpenVLA-OFT-style (base)", "vla_ext_oft_tiny_cpu.json", "metaworld"),
+        Run("swol_oft", "SWOL on OFT", "swol_oft_tiny_cpu.json", "metaworld"),
         mvp_run("mvp_k8", "MVP K=8", "metaworld", "--policy.history_length=8"),
         mvp_run("mvp_k0", "MVP K=0 (no memory)", "metaworld", "--policy.history_length=0"),
         Run("libero_pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "libero_object"),
