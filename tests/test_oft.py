@@ -196,16 +196,19 @@ def test_swol_oft_trains_with_both_terms_and_infers_as_its_base(metaworld_datase
     assert torch.equal(swol.predict_action_chunk(observation), plain.predict_action_chunk(observation))
 
 
+def _train_flags(dataset, output_dir, steps: int = 3) -> list[str]:
+    return ["--dataset.repo_id=local/metaworld", f"--dataset.root={dataset.root}", "--env.type=vla_ext_metaworld",
+            f"--env.task={MW_TASK}", "--env_eval_freq=0", f"--steps={steps}", "--batch_size=2", "--num_workers=0",
+            f"--save_freq={steps}", "--log_freq=1", "--wandb.enable=false", f"--output_dir={output_dir}"]  # fmt: skip
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", ["vla_ext_oft", "swol_oft"])
 def test_train_then_eval_through_the_real_clis(metaworld_dataset, tmp_path, policy_type):
-    command = [
-        str(BIN / "lerobot-train"), f"--policy.type={policy_type}", *TINY_FLAGS,
-        *(["--policy.swol_target_layer=1"] if policy_type == "swol_oft" else []),
-        "--dataset.repo_id=local/metaworld", f"--dataset.root={metaworld_dataset.root}", "--env.type=vla_ext_metaworld",
-        f"--env.task={MW_TASK}", "--env_eval_freq=0", "--steps=3", "--batch_size=2", "--num_workers=0",
-        "--save_freq=3", "--log_freq=1", "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}",
-    ]  # fmt: skip
+    """Train and evaluate; from the trained base, `lerobot-vla-convert` writes a swol_oft checkpoint that trains."""
+    swol = ["--policy.swol_target_layer=1"]
+    command = [str(BIN / "lerobot-train"), f"--policy.type={policy_type}", *TINY_FLAGS,
+               *(swol if policy_type == "swol_oft" else []), *_train_flags(metaworld_dataset, tmp_path / "train")]
     output = run_cli(command, cwd=tmp_path)
     assert "l1_loss:" in output and ("swol_loss:" in output) == (policy_type == "swol_oft")
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
@@ -214,3 +217,11 @@ def test_train_then_eval_through_the_real_clis(metaworld_dataset, tmp_path, poli
     assert train_config["optimizer"]["grad_clip_norm"] == float("inf")
     info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2
+    if policy_type == "vla_ext_oft":
+        converted = tmp_path / "swol_init"
+        run_cli([str(BIN / "lerobot-vla-convert"), "--policy.type=swol_oft", *TINY_FLAGS, *swol,
+                 f"--policy.pretrained_path={checkpoint}", *_train_flags(metaworld_dataset, tmp_path / "unused"),
+                 f"--convert_to={converted}"], cwd=tmp_path)  # fmt: skip
+        trained = run_cli([str(BIN / "lerobot-train"), f"--policy.path={converted}",
+                           *_train_flags(metaworld_dataset, tmp_path / "swol", steps=1)], cwd=tmp_path)  # fmt: skip
+        assert "swol_loss:" in trained

@@ -163,9 +163,11 @@ def test_convert_errors_are_one_line_without_a_traceback(tmp_path, pi_bases, met
 
 @pytest.mark.parametrize("policy_type", sorted(METHODS))
 def test_cards_name_method_install_and_base(policy_type):
-    from lerobot_policy_vla_ext import MVPConfig
+    from lerobot.configs import PreTrainedConfig
 
-    config = MVPConfig() if policy_type == "mvp" else make_pi_config(policy_type)
+    # Hub-backbone types with their defaults (no hub needed to build the config), the pi family tiny.
+    hub_defaults = policy_type in ("mvp", "vla_ext_oft", "swol_oft")
+    config = PreTrainedConfig.get_choice_class(policy_type)() if hub_defaults else make_pi_config(policy_type)
     card = str(render_card(config, base_model="lerobot/pi05_base", dataset_repo_id="HuggingFaceVLA/libero",
                            command="lerobot-train --policy.type=x", repo_id="me/run"))  # fmt: skip
     front, body = card.split("---\n", 2)[1:]
