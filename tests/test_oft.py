@@ -71,6 +71,7 @@ def test_trains_only_the_adapters_and_new_heads_and_loads_bit_exact(metaworld_da
     assert trainable and all("lora_" in name or not name.startswith(("model.language_model.", "model.visual.encoders."))
                              for name in trainable)  # fmt: skip
     assert any(name.startswith("model.visual.encoders.0.") and "lora_" in name for name in trainable)  # DINOv2
+    assert not any("vision_model.head." in name for name in trainable)  # SigLIP's pooling head is never used
     assert any(name.startswith("model.visual.mlp.") for name in trainable)  # the new projector trains in full
     frozen = policy.model.language_model.layers[0].mlp.up_proj.base_layer.weight
     assert not frozen.requires_grad
@@ -126,7 +127,7 @@ def test_bad_settings_name_the_field():
     ]:  # fmt: skip
         with pytest.raises(ConfigError, match=message):
             VLAExtOFTConfig(**{**TINY, **overrides})
-    with pytest.raises(ConfigError, match="--policy.swol_target_layer.*2 layers"):
+    with pytest.raises(ConfigError, match="--policy.swol_target_layer .for .llama_mini., 2 layers"):
         SWOLOFTConfig(**TINY, swol_target_layer=9)
 
 

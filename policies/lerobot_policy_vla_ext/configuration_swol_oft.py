@@ -25,6 +25,10 @@ class SWOLOFTConfig(SWOLConfigFields, VLAExtOFTConfig):
         self.validate_swol()
 
     @property
+    def swol_vlm_name(self) -> str:
+        return self.language_model
+
+    @property
     def swol_vlm_depth(self) -> int | None:
         """The LM's depth from its preset, saved config or local folder; None for a hub name not built yet (the
         config is parsed without the hub; the policy checks the layers once the LM is built)."""

@@ -62,7 +62,7 @@ class L1RegressionHead(nn.Module):
         return self.fc_out(self.norm_out(hidden))
 
 
-UNUSED_HEADS = ("vision_model.head.", "head.")  # SigLIP's pooling head (SiglipVisionModel, or its tower alone)
+UNUSED_HEADS = ("vision_model.head.",)  # SigLIP's attention-pooling head (SiglipVisionModel)
 
 
 def add_lora(module: nn.Module, rank: int, alpha: float, dropout: float) -> None:
