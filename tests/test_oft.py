@@ -107,7 +107,7 @@ def test_attention_modes(metaworld_dataset, mode, sees_the_tail):
     from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 
     def streams(state):
-        images = [batch[key] for key in policy.config.image_keys]
+        images = [batch[key] for key in policy.config.image_features]
         tokens, mask = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
         embeddings, pad, mask_4d, positions, perception = model.embed(images, tokens, mask, state)
         with torch.no_grad():
@@ -179,7 +179,7 @@ def test_swol_target_is_ofts_own_pass_at_t_plus_c_cut_to_the_perception_tokens(m
         VLAExtOFTPolicy.forward(swol, batch)
     target, pad, images = swol._auxiliary_pass(batch, current, 1)
     prompt = batch["observation.language.tokens"].shape[1]
-    assert images == 16 * len(swol.config.image_keys) and pad.shape[1] == images + prompt
+    assert images == 16 * len(swol.config.image_features) and pad.shape[1] == images + prompt
     torch.testing.assert_close(target[pad], captured[0][:, : pad.shape[1]][pad], rtol=1e-5, atol=1e-5)
 
 

@@ -215,13 +215,19 @@ def language_model_config(name: str, saved_config: dict | None = None):
     return AutoConfig.from_pretrained(name)
 
 
-def hub_backbone_configs(config, language_model: nn.Module, visual: VisualFeatures) -> dict[str, dict]:
-    """`config.backbone_configs` completed with the configs of the backbones built from the hub (names with
-    "/"), so that a checkpoint rebuilds them without the hub (MVPConfig.backbone_configs)."""
+def build_backbones(config) -> tuple[nn.Module, VisualFeatures]:
+    """The LM and the fused visual features (eq. 6) of an `mvp` / `vla_ext_oft` config, with
+    `config.backbone_configs` completed by the configs of the backbones built from the hub (names with "/"), so
+    that a checkpoint rebuilds them without the hub (MVPConfig.backbone_configs)."""
+    saved = config.backbone_configs
+    language_model = build_language_model(config.language_model, saved.get(config.language_model))
+    visual = VisualFeatures(tuple(config.vision_backbones), language_model.config.hidden_size, config.projector,
+                            config.vision_feature_layer, config.vision_image_size, saved)  # fmt: skip
     hub = {config.language_model: language_model.config} if "/" in config.language_model else {}
     hub |= {name: encoder.model.config for name, encoder in zip(config.vision_backbones, visual.encoders, strict=True)
             if "/" in name}  # fmt: skip
-    return {**{name: config_to_dict(c) for name, c in hub.items()}, **config.backbone_configs}
+    config.backbone_configs = {**{name: config_to_dict(c) for name, c in hub.items()}, **saved}
+    return language_model, visual
 
 
 def build_language_model(name: str, saved_config: dict | None = None) -> nn.Module:

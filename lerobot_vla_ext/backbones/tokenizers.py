@@ -153,3 +153,10 @@ def make_tokenizer_step(tokenizer_name: str, pad_fallback: str | None = None, **
     if pad_fallback is not None:
         return PaddedTokenizerProcessorStep(tokenizer_name=tokenizer_name, pad_fallback=pad_fallback, **kwargs)
     return TokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
+
+
+def make_llama_prompt_step(tokenizer_name: str, max_length: int) -> TokenizerProcessorStep:
+    """The prompt tokenizer of the Llama-LM types (`mvp`, `vla_ext_oft`): right-padded to `max_length`, with
+    <unk> as padding where the tokenizer has no pad token (Llama-2's; PaddedTokenizerProcessorStep)."""
+    return make_tokenizer_step(tokenizer_name, pad_fallback="unk_token", max_length=max_length,
+                               padding_side="right", padding="max_length")  # fmt: skip

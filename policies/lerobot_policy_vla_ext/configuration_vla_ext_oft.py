@@ -14,7 +14,7 @@ folders laid out as hub models, or the tiny presets. Tiny CPU presets are in con
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
@@ -157,10 +157,6 @@ class VLAExtOFTConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
-
-    @property
-    def image_keys(self) -> list[str]:
-        return [key for key, feature in self.input_features.items() if feature.type is FeatureType.VISUAL]
 
     def language_model_shape(self) -> tuple[int, int]:
         """(depth, width) of the LM: from the preset or the saved config, else its hub / local config."""

@@ -22,10 +22,8 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from torch import Tensor, nn
 
 from lerobot_vla_ext.backbones.mvp_encoders import (
-    VisualFeatures,
     adaptive_pool_grid,
-    build_language_model,
-    hub_backbone_configs,
+    build_backbones,
 )
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import check_start_checkpoint, keep_saved_backbone_configs
@@ -43,13 +41,9 @@ class MVPModel(nn.Module):
     def __init__(self, config: MVPConfig):
         super().__init__()
         self.config = config
-        saved = config.backbone_configs
-        self.language_model = build_language_model(config.language_model, saved.get(config.language_model))
+        self.language_model, self.visual = build_backbones(config)  # eq. 6's f_o and the LM
         width = self.language_model.config.hidden_size
         action_dim = config.action_feature.shape[0]
-        self.visual = VisualFeatures(tuple(config.vision_backbones), width, config.projector,
-                                     config.vision_feature_layer, config.vision_image_size, saved)  # eq. 6  # fmt: skip
-        config.backbone_configs = hub_backbone_configs(config, self.language_model, self.visual)
         self.action_embed = nn.Sequential(nn.Linear(action_dim, width), nn.GELU(), nn.Linear(width, width))  # eq. 7
         self.cognition = nn.Parameter(torch.randn(width) * 0.02)
         self.head = DiTActionHead(

@@ -28,7 +28,7 @@ class SWOLOFTPolicy(SWOLPolicy, VLAExtOFTPolicy):
         """Z^l_P' of the observation at t + c: OFT's whole sequence at t + c (patches, prompt, proprio, empty
         action slots, under the policy's attention) run to block l and cut to the perception tokens; their pad
         mask; and the number of patch tokens before the prompt."""
-        images = [future[key] for key in self.config.image_keys]
+        images = [future[key] for key in self.config.image_features]
         tokens = future.get(OBS_LANGUAGE_TOKENS, batch[OBS_LANGUAGE_TOKENS])
         masks = future.get(OBS_LANGUAGE_ATTENTION_MASK, batch[OBS_LANGUAGE_ATTENTION_MASK])
         state = future.get(OBS_STATE) if self.config.use_proprio else None

@@ -22,7 +22,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_vla_ext.backbones.mvp_encoders import VisualFeatures, build_language_model, hub_backbone_configs
+from lerobot_vla_ext.backbones.mvp_encoders import build_backbones
 from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import check_start_checkpoint, keep_saved_backbone_configs
@@ -84,12 +84,8 @@ class OFTModel(nn.Module):
     def __init__(self, config: VLAExtOFTConfig):
         super().__init__()
         self.config = config
-        saved = config.backbone_configs
-        self.language_model = build_language_model(config.language_model, saved.get(config.language_model))
+        self.language_model, self.visual = build_backbones(config)  # the LM and the fused patch features
         width = self.language_model.config.hidden_size
-        self.visual = VisualFeatures(tuple(config.vision_backbones), width, config.projector,
-                                     config.vision_feature_layer, config.vision_image_size, saved)  # fmt: skip
-        config.backbone_configs = hub_backbone_configs(config, self.language_model, self.visual)
         self.action_dim = config.action_feature.shape[0]
         self.num_slots = config.chunk_size * self.action_dim
         self.proprio = None
@@ -164,7 +160,7 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
 
     def _chunk(self, batch: dict[str, Tensor]) -> Tensor:
         state = batch[OBS_STATE] if self.config.use_proprio else None
-        images = [batch[key] for key in self.config.image_keys]
+        images = [batch[key] for key in self.config.image_features]
         return self.model(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:

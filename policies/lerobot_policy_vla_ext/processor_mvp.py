@@ -12,7 +12,7 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
-from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
+from lerobot_vla_ext.backbones.tokenizers import make_llama_prompt_step
 from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep
 
 from .configuration_mvp import MVPConfig
@@ -44,13 +44,7 @@ def make_mvp_pre_post_processors(
             seed=config.so3_seed,
         ),
         steps.normalize,
-        make_tokenizer_step(
-            config.tokenizer_name,
-            pad_fallback="unk_token",  # Llama-2's tokenizer has no pad token (PaddedTokenizerProcessorStep)
-            max_length=config.tokenizer_max_length,
-            padding_side="right",
-            padding="max_length",
-        ),
+        make_llama_prompt_step(config.tokenizer_name, config.tokenizer_max_length),
         steps.to_device,
     ]
     output_steps: list[ProcessorStep] = [steps.unnormalize, steps.to_cpu]

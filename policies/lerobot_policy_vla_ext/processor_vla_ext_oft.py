@@ -12,7 +12,7 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
-from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
+from lerobot_vla_ext.backbones.tokenizers import make_llama_prompt_step
 
 from .configuration_vla_ext_oft import VLAExtOFTConfig
 from .processor_vla_ext_pi05 import TextPromptProcessorStep
@@ -31,13 +31,7 @@ def make_vla_ext_oft_pre_post_processors(
         steps.add_batch_dim,
         steps.normalize,
         TextPromptProcessorStep(template=config.prompt_template, lowercase=True),  # OpenVLA lower-cases the task
-        make_tokenizer_step(
-            config.tokenizer_name,
-            pad_fallback="unk_token",  # Llama-2's tokenizer has no pad token (PaddedTokenizerProcessorStep)
-            max_length=config.tokenizer_max_length,
-            padding_side="right",
-            padding="max_length",
-        ),
+        make_llama_prompt_step(config.tokenizer_name, config.tokenizer_max_length),
         steps.to_device,
     ]
     output_steps: list[ProcessorStep] = [steps.unnormalize, steps.to_cpu]
