@@ -73,8 +73,9 @@ class SWOLConfigFields:
         depth = self.swol_vlm_depth  # None: known once the model is built (SWOLPolicy checks again then)
         for name in ("swol_input_layer", "swol_target_layer"):
             low, high = (None, None) if depth is None else (-(depth + 1), depth)
-            check_number(f"--policy.{name} (for {self.swol_vlm_name!r}, {depth} layers)", getattr(self, name), low,
-                         high, integer=True)  # fmt: skip
+            layers = "" if depth is None else f", {depth} layers"
+            check_number(f"--policy.{name} (for {self.swol_vlm_name!r}{layers})", getattr(self, name), low, high,
+                         integer=True)  # fmt: skip
         for name in ("swol_future_offset", "swol_predictor_hidden_dim"):
             if getattr(self, name) is not None:
                 check_number(f"--policy.{name} (or null)", getattr(self, name), 1, integer=True)
