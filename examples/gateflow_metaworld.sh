@@ -6,11 +6,14 @@
 #   examples/gateflow_metaworld.sh [task] [train_seeds] [output_dir]
 # One training seed takes about 1.5 h on a 2-core CPU (5 trainings and 750 evaluation episodes, two processes at
 # a time); run it again with more seeds (e.g. 0,1) to add them: finished trainings and evaluations are reused,
-# and an interrupted run continues where it stopped (docs/main_job.md).
+# and an interrupted run continues where it stopped (docs/main_job.md). In a fresh checkout (no outputs/), the
+# committed table's seeds are taken from its summary.json instead of being run again:
+#   IMPORT_SUMMARY=docs/results/gateflow_metaworld/summary.json examples/gateflow_metaworld.sh button-press-v3 0,1
 set -euo pipefail
 TASK=${1:-button-press-v3}
 SEEDS=${2:-0}
 OUT=${3:-outputs/gateflow_mw_${TASK}}
 exec "$(dirname "$0")/../scripts/main.sh" --runs=pi05,gf_vla,gf_vla_layer0,gf_vla_fixed,gf_vla_random \
     --tasks="$TASK" --episodes-per-task=20 --steps=2000 --train-seeds="$SEEDS" --eval-episodes=30 \
-    --eval-episode-length=150 --train-jobs=2 --eval-jobs=2 --output-dir="$OUT"
+    --eval-episode-length=150 --train-jobs=2 --eval-jobs=2 --output-dir="$OUT" \
+    ${IMPORT_SUMMARY:+--import-summary="$IMPORT_SUMMARY"}

@@ -284,6 +284,56 @@ def test_training_seeds_are_trials_of_one_arm_pooled_in_the_report(tmp_path):
     assert "| PI05 (base), seed 3 | 10 % [2, 40] (1/10) |" in report
 
 
+def test_a_committed_summary_continues_in_a_new_folder_with_more_seeds(tmp_path, monkeypatch):
+    """--import-summary: the seed-0 trials of a finished job are taken from its summary.json (as committed under
+    docs/results/), only seed 1 is trained and evaluated, and the report pools both; other settings are refused."""
+    from lerobot_vla_ext.tools.main_job import job as main_job
+    from lerobot_vla_ext.tools.main_job import runner
+
+    done = []
+
+    def fake_eval_batch(command, log_path, progress="", env=None):
+        trial = log_path.parent.parent.name
+        for entry in json.loads(Path(command[-1]).read_text()):
+            Path(entry["output_dir"]).mkdir(parents=True)
+            (Path(entry["output_dir"]) / "args.json").write_text(json.dumps(entry["args"]))
+            result = {"per_task": [{"metrics": {"successes": [trial.startswith("gf_vla"), trial.endswith("seed1")]}}]}
+            (Path(entry["output_dir"]) / "result.json").write_text(json.dumps(result))
+
+    def fake_train(job, trial):
+        done.append(trial.name)
+        return tmp_path / trial.name / "pretrained_model"
+
+    monkeypatch.setattr(runner, "run_logged", fake_eval_batch)
+    monkeypatch.setattr(main_job.MainJob, "make_dataset", lambda job, dataset: {})
+    monkeypatch.setattr(main_job.MainJob, "train", fake_train)
+    common = ["--runs=pi05,gf_vla", "--conditions=clean,sine", "--steps=40"]
+    main_job.MainJob(parse_args([*common, f"--output-dir={tmp_path / 'first'}"]))()
+    committed = tmp_path / "docs" / "summary.json"
+    committed.parent.mkdir()
+    committed.write_text((tmp_path / "first" / "summary.json").read_text())
+    first = json.loads(committed.read_text())
+
+    done.clear()
+    later = [*common, "--train-seeds=0,1", f"--import-summary={committed}", f"--output-dir={tmp_path / 'later'}"]
+    main_job.MainJob(parse_args(later))()
+    assert sorted(done) == ["gf_vla-seed1", "pi05-seed1"]  # seed 0 was not trained again
+    summary = json.loads((tmp_path / "later" / "summary.json").read_text())
+    assert summary["results"]["gf_vla"] == first["results"]["gf_vla"]
+    assert summary["results"]["pi05-seed1"]["clean"]["outcomes"] == [False, True]
+    assert [run["name"] for run in summary["runs"]] == ["pi05", "pi05-seed1", "gf_vla", "gf_vla-seed1"]
+    assert summary["imported"][0]["trials"] == ["pi05", "gf_vla"]
+    report = (tmp_path / "later" / "report.md").read_text()
+    assert f"Imported from `{committed}`" in report and "seed" in report
+
+    with pytest.raises(ValueError, match=r"other settings: steps 40 \(here 50\)"):
+        main_job.MainJob(parse_args(["--runs=pi05", "--steps=50", f"--import-summary={committed}",
+                                     f"--output-dir={tmp_path / 'other'}"]))  # fmt: skip
+    with pytest.raises(ValueError, match="trial pi05 was trained with other flags"):
+        main_job.MainJob(parse_args([*common, "--train-flags=--policy.chunk_size=5", f"--import-summary={committed}",
+                                     f"--output-dir={tmp_path / 'flags'}"]))  # fmt: skip
+
+
 def test_pi0fast_runs_train_with_a_fast_tokenizer_the_job_fits_once(tmp_path, monkeypatch):
     from lerobot_vla_ext.tools.main_job import job as main_job
     from lerobot_vla_ext.tools.main_job import runner

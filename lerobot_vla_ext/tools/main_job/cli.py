@@ -106,6 +106,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=int,
         help="Trainings at once, each lerobot-train on one thread when > 1 (full: 2, quick: 1).",
     )
+    parser.add_argument(
+        "--import-summary",
+        action="append",
+        type=Path,
+        default=[],
+        help="A finished job's summary.json (e.g. a table committed under docs/results/; repeatable): its trials "
+        "that this job would run, with the same spec, settings and conditions, are taken from it instead of being "
+        "trained and evaluated again, so a table can be continued (more seeds) in a later session.",
+    )
     parser.add_config_path()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)

@@ -41,6 +41,7 @@ from lerobot_vla_ext.tools.main_job.suites import SUITES
 from lerobot_vla_ext.tools.train_configs import config_dir
 
 CONFIGS = config_dir()  # the packaged configs (lerobot_vla_ext/configs/), from a checkout or a wheel
+SPEC_KEYS = ("arm", "seed", "config", "flags", "steps", "dataset")  # what makes an imported trial this job's
 
 
 class MainJob:
@@ -58,7 +59,8 @@ class MainJob:
         self.datasets = list(dict.fromkeys(run.dataset for run in self.runs))
         self.started = time.monotonic()
         self.fitting = threading.Lock()
-        self.stage, self.total = 0, len(self.datasets) + 2 * len(self.trials) + 1
+        self.imported = self.load_imports()
+        self.stage, self.total = 0, len(self.datasets) + 2 * (len(self.trials) - len(self.imported)) + 1
 
     def announce(self, what: str) -> None:
         self.stage += 1
@@ -77,6 +79,54 @@ class MainJob:
             per_condition = 3 + episodes * (suite.episode_length(a) * suite.eval_step_s + suite.eval_reset_s)
             evaluation += PROCESS_START_S + len(self.conditions) * per_condition
         return data + training / self.jobs(a.train_jobs) + evaluation / self.jobs(a.eval_jobs)
+
+    def settings(self) -> dict:
+        """What every trial of this job shares (the summary's "settings", without the experts' record)."""
+        a = self.args
+        return {key: getattr(a, key) for key in MODES["full"]} | {
+            "image_size": a.image_size,
+            "instructions_per_task": a.instructions_per_task,
+            "seed": a.seed,
+            "train_seeds": sorted({t.seed for t in self.trials}),
+        }
+
+    def run_entry(self, trial: Trial) -> dict:
+        """The summary's record of a trial's spec (train_wall_s added by `summary`)."""
+        run = trial.run
+        return {"name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
+                "config": f"configs/{run.config}", "flags": [*run.flags, *self.args.train_flags],
+                "steps": self.steps(run)}  # fmt: skip
+
+    def load_imports(self) -> dict[str, dict]:
+        """The trials of this job finished in earlier jobs (--import-summary): name -> {"run", "results",
+        "curves", "source"}. A trial is taken when its spec is the same and every condition of this job was
+        evaluated; the summaries' settings (data, steps, seeds, evaluation) must be this job's."""
+        imported: dict[str, dict] = {}
+        mine, wanted = self.settings(), [c.name for c in self.conditions]
+        trials = {trial.name: trial for trial in self.trials}
+        for path in self.args.import_summary:
+            summary = json.loads(Path(path).read_text())
+            theirs = summary["settings"]
+            differ = sorted(k for k in mine if k != "train_seeds" and k in theirs and theirs[k] != mine[k])
+            if differ:
+                raise ValueError(f"--import-summary {path} was made with other settings: " + ", ".join(
+                    f"{k} {theirs[k]!r} (here {mine[k]!r})" for k in differ))  # fmt: skip
+            for entry in summary["runs"]:
+                trial = trials.get(entry["name"])
+                if trial is None or entry["name"] in imported:
+                    continue
+                spec = self.run_entry(trial)
+                if changed := [k for k in SPEC_KEYS if entry[k] != spec[k]]:
+                    listed = ", ".join(f"{k} {entry[k]!r} (here {spec[k]!r})" for k in changed)
+                    raise ValueError(f"--import-summary {path}: trial {trial.name} was trained with other {listed}.")
+                results = summary["results"].get(trial.name, {})
+                if missing := [c for c in wanted if c not in results]:
+                    print(f"    {trial.name}: not imported from {path} (no {', '.join(missing)})", flush=True)
+                    continue
+                imported[trial.name] = {"run": entry, "results": {c: results[c] for c in wanted},
+                                        "curves": summary.get("curves", {}).get(trial.name, []), "source": str(path),
+                                        "invocations": summary.get("invocations", [])}  # fmt: skip
+        return imported
 
     def jobs(self, wanted: int) -> int:
         """Processes at once for --train-jobs / --eval-jobs: at most one per trial."""
@@ -209,21 +259,21 @@ class MainJob:
 
     def summary(self, results: dict, makers: dict, invocation_s: float) -> dict:
         a = self.args
-        runs = []
+        runs, curves = [], {}
         for trial in self.trials:
-            run, record = trial.run, self.run_dir(trial) / "train_stage.json"
-            runs.append({
-                "name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
-                "config": f"configs/{run.config}", "flags": [*run.flags, *a.train_flags],
-                "steps": self.steps(run),
-                "train_wall_s": json.loads(record.read_text())["wall_s"] if record.exists() else None,
-            })  # fmt: skip
-        settings = {key: getattr(a, key) for key in MODES["full"]} | {
-            "image_size": a.image_size,
-            "instructions_per_task": a.instructions_per_task,
-            "seed": a.seed,
-            "train_seeds": sorted({t.seed for t in self.trials}),
-        }
+            if trial.name in self.imported:
+                runs.append(self.imported[trial.name]["run"])
+                curves[trial.name] = self.imported[trial.name]["curves"]
+                continue
+            record = self.run_dir(trial) / "train_stage.json"
+            wall = json.loads(record.read_text())["wall_s"] if record.exists() else None
+            runs.append(self.run_entry(trial) | {"train_wall_s": wall})
+            curves[trial.name] = read_training_metrics(self.run_dir(trial) / "output")
+        sources = dict.fromkeys(entry["source"] for entry in self.imported.values())
+        imported = [{"source": source, "trials": [n for n, e in self.imported.items() if e["source"] == source],
+                     "invocations": next(e["invocations"] for e in self.imported.values() if e["source"] == source)}
+                    for source in sources]  # fmt: skip
+        settings = self.settings()
         expert = {d: record.get("tasks", {"all": {"episodes": len(record.get("episodes", []))}})
                   for d, record in makers.items()}  # fmt: skip
         return {
@@ -237,7 +287,8 @@ class MainJob:
             "runs": runs,
             "conditions": [{"name": c.name, "label": c.label, "flags": list(c.flags)} for c in self.conditions],
             "results": results,
-            "curves": {t.name: read_training_metrics(self.run_dir(t) / "output") for t in self.trials},
+            "curves": curves,
+            "imported": imported,
             "notes": NOTES[a.mode],
         }
 
@@ -268,6 +319,9 @@ class MainJob:
         trainings, evaluations = threading.Semaphore(self.args.train_jobs), threading.Semaphore(self.args.eval_jobs)
 
         def train_and_evaluate(trial: Trial) -> dict[str, dict]:
+            if trial.name in self.imported:
+                print(f"    {trial.name}: imported from {self.imported[trial.name]['source']}", flush=True)
+                return self.imported[trial.name]["results"]
             with trainings:
                 checkpoint = self.train(trial)
             with evaluations:

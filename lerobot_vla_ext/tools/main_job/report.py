@@ -185,6 +185,16 @@ def _invocations_text(invocations: list[dict]) -> str:
             f"in all: {', '.join(f'{entry['wall_s'] / 60:.1f}' for entry in invocations)} min)")  # fmt: skip
 
 
+def _imported_lines(imported: list[dict]) -> list[str]:
+    """Where the trials taken from earlier jobs (--import-summary) come from, and what those jobs took."""
+    lines = []
+    for entry in imported:
+        wall = sum(invocation["wall_s"] for invocation in entry["invocations"]) / 60
+        lines.append(f"Imported from `{entry['source']}` (finished invocations there: {wall:.1f} min): "
+                     f"{', '.join(entry['trials'])}.")  # fmt: skip
+    return lines
+
+
 def write_report(out_dir: str | Path, summary: dict) -> Path:
     """report.md, success.png and training.png in `out_dir` from the main job's summary; the report's path.
 
@@ -204,6 +214,7 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
         + _invocations_text(summary.get("invocations", []))
         + ".",
         f"Command: `{summary['command']}`",
+        *_imported_lines(summary.get("imported", [])),
         "",
         "## Success rate",
         "",
