@@ -410,3 +410,48 @@ def test_the_literal_refinement_warmup_gates_with_the_models_own_prediction_afte
 def loss_dict(policy, batch) -> dict:
     policy.train()
     return policy.forward(batch)[1]
+
+
+def test_from_start_time_is_euler_from_s_to_0_at_the_full_step_size():
+    """The warm-start refinement's integration: LeRobot's euler_integrate (t from 1 to 0) on the re-timed field
+    is forward Euler from t = s to 0 with round(s * N) steps of size s / k."""
+    from lerobot.policies.common.flow_matching import euler_integrate
+
+    from lerobot_vla_ext.methods.gateflow import from_start_time, renoise, start_steps
+
+    velocity = lambda x, t: x * t[:, None] + 1.0  # noqa: E731  (depends on t: a wrong clock shows)
+    s, total = 0.4, 10
+    k = start_steps(s, total)
+    x_s = renoise(torch.full((2, 3), 2.0), torch.zeros(2, 3), s)  # (1 - s) * actions with zero noise
+    expected = x_s.clone()
+    for i in range(k):
+        t = torch.full((2,), s - i * s / k)
+        expected = expected - s / k * velocity(expected, t)
+    torch.testing.assert_close(euler_integrate(from_start_time(velocity, s), x_s, k), expected)
+    assert (k, start_steps(1.0, total), start_steps(0.01, total)) == (4, 10, 1)
+
+
+def test_warm_start_refinement_renoises_the_previous_prediction_and_runs_fewer_steps(monkeypatch):
+    import lerobot_policy_vla_ext.modeling_gf_vla as modeling
+
+    _, gf = make_pair(refinement_start_time=0.5, num_inference_steps=4)
+    activate_enhancement(gf)
+    calls, real_integrate = [], modeling.euler_integrate
+
+    def integrate(velocity, x_1, num_steps, **kwargs):
+        calls.append((x_1, num_steps, real_integrate(velocity, x_1, num_steps, **kwargs)))
+        return calls[-1][2]
+
+    monkeypatch.setattr(modeling, "euler_integrate", integrate)
+    batch = make_pi_batch()
+    warm = chunk(gf, batch)
+    noise = calls[0][0]
+    assert [steps for _, steps, _ in calls] == [4, 2, 2]  # a_0 in 4 steps, each refinement from t = 0.5 in 2
+    for n in (1, 2):  # refinement n starts from a_{n-1} re-noised to t = 0.5 (the same noise as a_0)
+        torch.testing.assert_close(calls[n][0], 0.5 * noise + 0.5 * calls[n - 1][2])
+    gf.config.refinement_start_time = 1.0  # the paper's: every refinement from noise
+    calls.clear()
+    assert not torch.allclose(chunk(gf, batch), warm) and [steps for _, steps, _ in calls] == [4, 4, 4]
+    assert all(torch.equal(x_1, noise) for x_1, _, _ in calls)
+    with pytest.raises(ConfigError, match="refinement_start_time"):
+        make_pi_config("gf_vla", refinement_start_time=0.0)

@@ -280,3 +280,20 @@ def warmup_gamma(gamma: float, step: int, warmup_steps: int, schedule: str) -> f
     if schedule == "step":
         return 0.0
     raise ValueError(f"`refinement_warmup_schedule` must be 'linear' or 'step'. Got {schedule!r}.")
+
+
+def renoise(actions: torch.Tensor, noise: torch.Tensor, start_time: float) -> torch.Tensor:
+    """x_s = s * noise + (1 - s) * actions: a prediction carried back to flow time s (pi's interpolation)."""
+    return start_time * noise + (1 - start_time) * actions
+
+
+def start_steps(start_time: float, num_steps: int) -> int:
+    """Euler steps from flow time s to 0 at the full integration's step size 1 / num_steps (at least 1)."""
+    return max(1, round(start_time * num_steps))
+
+
+def from_start_time(velocity, start_time: float):
+    """`velocity(x, t)` seen by an integrator that runs from 1 to 0 (LeRobot's `euler_integrate`) as the field
+    of the integration from s to 0: t' in [0, 1] maps to t = s t', so dx/dt' = s v(x, s t')."""
+    return lambda x_t, t: start_time * velocity(x_t, start_time * t)
+

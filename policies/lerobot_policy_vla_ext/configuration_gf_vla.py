@@ -77,6 +77,11 @@ class GFVLAConfig(VLAExtPI05Config):
     # layers from the gate up are recomputed per refinement. False: the whole prefix is recomputed (reference
     # for the benchmark; both give the same actions).
     refinement_kv_reuse: bool = True
+    # Where each refinement starts in flow time: 1.0 = from noise, the whole denoising again (Algorithm 2, the
+    # paper); s < 1 = the previous prediction re-noised to t = s (x_s = s * noise + (1 - s) * a_{n-1}, the
+    # noise per `refinement_noise`) and integrated from s with round(s * num_inference_steps) Euler steps of the
+    # same size, so a refinement costs a fraction s of a_0's denoising. Not the paper's computation.
+    refinement_start_time: float = 1.0
     # "Refinement warmup steps 1,000", read as: the enhancement that refinement relies on is warmed up over the
     # first 1,000 optimizer steps: gamma_t = gamma * t / 1000 ("linear"), or 0 before step 1000 and gamma
     # after ("step"). At inference gamma is always the full `gamma`. Steps are counted by `update()` (called
@@ -114,6 +119,8 @@ class GFVLAConfig(VLAExtPI05Config):
         check_number("--policy.gamma", self.gamma, 0)  # the enhancement strength; 0 = no enhancement
         if self.ema_decay is not None:
             check_number("--policy.ema_decay (or null)", self.ema_decay, 0, 1, low_open=True, high_open=True)
+        check_number("--policy.refinement_start_time (1 = from noise)", self.refinement_start_time, 0, 1,
+                     low_open=True)  # fmt: skip
         for name in ("refinement_iterations", "refinement_warmup_steps"):
             check_number(f"--policy.{name}", getattr(self, name), 0, integer=True)
         depth = self.vlm_gemma.depth

@@ -31,7 +31,7 @@ from transformers import DynamicCache
 from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
 from lerobot_vla_ext.methods.ema import WeightEMA
-from lerobot_vla_ext.methods.gateflow import GateFlow, warmup_gamma
+from lerobot_vla_ext.methods.gateflow import GateFlow, from_start_time, renoise, start_steps, warmup_gamma
 
 from .configuration_gf_vla import GFVLAConfig
 from .modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch
@@ -229,11 +229,17 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         lower = DynamicCache()
         hidden = run_vlm_layers(language_model, prefix_embs, 0, gate, mask_4d, position_ids, lower)
 
-        def integrate(cache: DynamicCache, x_1: Tensor) -> Tensor:
+        def integrate(cache: DynamicCache, x_1: Tensor, start_time: float = 1.0) -> Tensor:
+            velocity = lambda x_t, t: self.denoise_step(prefix_pad_masks, cache, x_t, t)  # noqa: E731
+            if start_time < 1.0:
+                if self._rtc_enabled():
+                    raise ValueError("`--policy.refinement_start_time` < 1 does not combine with real-time chunking "
+                                     "(RTC guides the integration from t = 1).")  # fmt: skip
+                velocity = from_start_time(velocity, start_time)
             return euler_integrate(
-                lambda x_t, t: self.denoise_step(prefix_pad_masks, cache, x_t, t),
+                velocity,
                 x_1,
-                num_steps,
+                num_steps if start_time == 1.0 else start_steps(start_time, num_steps),
                 rtc_processor=self.rtc_processor,
                 rtc_enabled=self._rtc_enabled(),
                 inference_delay=kwargs.get("inference_delay"),
@@ -261,7 +267,8 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             )
             self.refinement_telemetry.append(telemetry)
             x_1 = noise if config.refinement_noise == "same" else self.sample_noise(noise.shape, device)
-            actions = integrate(cache_for(enhanced), x_1)
+            start = config.refinement_start_time  # 1: from noise (Algorithm 2); s < 1: a_{n-1} re-noised to s
+            actions = integrate(cache_for(enhanced), x_1 if start == 1.0 else renoise(actions, x_1, start), start)
         return actions
 
 
