@@ -6,7 +6,9 @@ made non-zero so the enhancement is really computed). Measured on this machine, 
 1. training step: forward + backward + AdamW step on one batch (lerobot-train's update without data loading);
 2. `predict_action_chunk` (what `select_action` runs once per `n_action_steps` env steps): PI05; GF-VLA with
    no refinement; GF-VLA with N = 2 refinements reusing the key/value cache below the gate (the default);
-   GF-VLA with N = 2 recomputing the whole prefix per refinement (`refinement_kv_reuse=false`).
+   GF-VLA with N = 2 recomputing the whole prefix per refinement (`refinement_kv_reuse=false`); and with KV
+   reuse and each refinement started from the previous prediction re-noised to t = 0.5 / 0.2
+   (`refinement_start_time`: 5 / 2 of the 10 Euler steps per refinement; not the paper's computation).
 
 Tiny presets are dominated by the action expert's Euler steps, which every refinement repeats; pi0.5 at its
 real size is dominated by the 2B-parameter prefix. The report therefore adds an analytic estimate for the
@@ -80,12 +82,17 @@ def paper_scale_estimate(refinements: int = 2) -> dict[str, float]:
     }
 
 
+FROM_NOISE = {"refinement_start_time": 1.0}  # the paper's refinement (every case sets it: options persist)
 CHUNK_CASES = {
     "PI05": ("base", {}),
-    "GF-VLA, no refinement": ("gf", {"refinement_iterations": 0}),
-    "GF-VLA, N = 2, KV reuse": ("gf", {"refinement_iterations": 2, "refinement_kv_reuse": True}),
-    "GF-VLA, N = 2, full prefix": ("gf", {"refinement_iterations": 2, "refinement_kv_reuse": False}),
-}
+    "GF-VLA, no refinement": ("gf", {"refinement_iterations": 0, **FROM_NOISE}),
+    "GF-VLA, N = 2, KV reuse": ("gf", {"refinement_iterations": 2, "refinement_kv_reuse": True, **FROM_NOISE}),
+    "GF-VLA, N = 2, full prefix": ("gf", {"refinement_iterations": 2, "refinement_kv_reuse": False, **FROM_NOISE}),
+    "GF-VLA, N = 2, KV reuse, refinements from t = 0.5": (
+        "gf", {"refinement_iterations": 2, "refinement_kv_reuse": True, "refinement_start_time": 0.5}),
+    "GF-VLA, N = 2, KV reuse, refinements from t = 0.2": (
+        "gf", {"refinement_iterations": 2, "refinement_kv_reuse": True, "refinement_start_time": 0.2}),
+}  # fmt: skip
 
 
 def measure_preset(preset: dict, args) -> tuple[dict, dict, int]:
