@@ -30,6 +30,7 @@ from lerobot_vla_ext.tools.main_job.job import MainJob
 from lerobot_vla_ext.tools.main_job.runner import ENV_DEFAULTS
 from lerobot_vla_ext.tools.main_job.runs import (
     CONDITIONS,
+    DEFAULT_CONDITIONS,
     DEFAULT_RUNS,
     GATEFLOW_RUNS,
     LIBERO_RUNS,
@@ -54,7 +55,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         f"table: {','.join(LIBERO_RUNS)}).",
     )
     parser.add_argument(
-        "--conditions", default=",".join(CONDITIONS), help="Comma list of evaluation conditions (default: %(default)s)."
+        "--conditions",
+        default=",".join(DEFAULT_CONDITIONS),
+        help=f"Comma list of evaluation conditions among {sorted(CONDITIONS)} (default: %(default)s; the "
+        "*_refine_t05 ones set a GF-VLA flag and are for gf_vla runs only).",
     )
     parser.add_argument("--tasks", help=f"MetaWorld task(s) or group (full: {MODES['full']['tasks']}).")
     parser.add_argument("--episodes-per-task", type=int, help="MetaWorld expert episodes per task.")

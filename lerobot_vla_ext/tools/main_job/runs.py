@@ -106,8 +106,16 @@ CONDITIONS = {
         Condition("sine", "sine", ("--env.perturbation.kind=sine",)),
         Condition("cosine_sine", "cosine+sine", ("--env.perturbation.kind=cosine_sine",)),
         Condition("rotation", "action rotation z +-45", ("--env.action_rotation.mode=z",)),
+        # GF-VLA runs only (a policy flag): refinements from the previous prediction re-noised to t = 0.5
+        # (`refinement_start_time`, issue 23) instead of from noise, on the same checkpoint.
+        Condition("clean_refine_t05", "no perturbation, refinements from t = 0.5",
+                  ("--policy.refinement_start_time=0.5",)),
+        Condition("cosine_sine_refine_t05", "cosine+sine, refinements from t = 0.5",
+                  ("--env.perturbation.kind=cosine_sine", "--policy.refinement_start_time=0.5")),
     ]
 }
+# The default evaluation: clean and every perturbation (the GF-VLA-only refinement conditions are asked for).
+DEFAULT_CONDITIONS = ("clean", "cosine", "sine", "cosine_sine", "rotation")
 # LIBERO-Object tasks of the LIBERO runs: all but 1 (cream cheese), which the scripted expert cannot lift
 # (docs/results/libero_expert.md). 280 steps is LeRobot's episode limit for libero_object.
 LIBERO_TASKS = "0,2,3,4,5,6,7,8,9"
