@@ -116,8 +116,8 @@ class MainJob:
                 if trial is None or entry["name"] in imported:
                     continue
                 spec = self.run_entry(trial)
-                if changed := [k for k in SPEC_KEYS if entry[k] != spec[k]]:
-                    listed = ", ".join(f"{k} {entry[k]!r} (here {spec[k]!r})" for k in changed)
+                if changed := [k for k in SPEC_KEYS if entry.get(k) != spec[k]]:
+                    listed = ", ".join(f"{k} {entry.get(k)!r} (here {spec[k]!r})" for k in changed)
                     raise ValueError(f"--import-summary {path}: trial {trial.name} was trained with other {listed}.")
                 results = summary["results"].get(trial.name, {})
                 if missing := [c for c in wanted if c not in results]:
