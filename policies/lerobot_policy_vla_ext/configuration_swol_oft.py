@@ -35,4 +35,4 @@ class SWOLOFTConfig(SWOLConfigFields, VLAExtOFTConfig):
         name = self.language_model
         if name not in self.backbone_configs and "/" in name and not Path(name).is_dir():
             return None
-        return self.language_model_shape()[0]
+        return self.language_model_depth()

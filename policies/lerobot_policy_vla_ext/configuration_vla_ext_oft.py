@@ -158,9 +158,9 @@ class VLAExtOFTConfig(PreTrainedConfig):
     def reward_delta_indices(self) -> None:
         return None
 
-    def language_model_shape(self) -> tuple[int, int]:
-        """(depth, width) of the LM: from the preset or the saved config, else its hub / local config."""
+    def language_model_depth(self) -> int:
+        """The LM's number of blocks: from the preset or the saved config, else its hub / local config."""
         from lerobot_vla_ext.backbones.mvp_encoders import language_model_config
 
-        lm = language_model_config(self.language_model, self.backbone_configs.get(self.language_model))
-        return lm.num_hidden_layers, lm.hidden_size
+        saved = self.backbone_configs.get(self.language_model)
+        return language_model_config(self.language_model, saved).num_hidden_layers

@@ -123,7 +123,7 @@ class OFTModel(nn.Module):
         embeddings, _, mask_4d, positions, _ = self.embed(images, tokens, token_mask, state)
         lm = self.language_model
         hidden = lm.norm(run_vlm_layers(lm, embeddings, 0, len(lm.layers), mask_4d, positions))
-        return self.action_head(hidden[:, -self.num_slots :].float())
+        return self.action_head(hidden[:, -self.num_slots :])
 
 
 class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
