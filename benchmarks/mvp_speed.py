@@ -4,7 +4,9 @@ The policy is the memory-cue CPU preset (configs/mvp_memory_cue_cpu.json: small 
 DiT width 64) on 32x32 frames, one env. `select_action` re-plans every step (n_action_steps = 1: the
 worst case) and with the preset's chunking (2 of 4 actions executed); each step encodes only the new frame,
 the K past frames come pooled from the ring buffer. Peak memory is the process's maximum RSS, each K
-measured in its own subprocess.
+measured in its own subprocess. A second table times the parts of a re-planning step alone (`breakdown`): the
+new frame's encoding, the LM over the window, the DiT's sampling. The LM attends with SDPA (eager attention
+only for the attention analysis); `benchmarks/paper_size.py --part mvp` measures the same at CogACT's size.
 
     python benchmarks/mvp_speed.py --output benchmarks/results/mvp_speed.md
 """
@@ -23,6 +25,16 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 CONFIG = Path(__file__).parents[1] / "configs" / "mvp_memory_cue_cpu.json"
+
+
+def observation() -> dict:
+    import torch
+
+    return {
+        "observation.image": torch.rand(1, 3, 32, 32),
+        "observation.language.tokens": torch.randint(4, 260, (1, 40)),
+        "observation.language.attention_mask": torch.ones(1, 40, dtype=torch.bool),
+    }
 
 
 def make_policy(history: int, n_action_steps: int):
@@ -49,11 +61,7 @@ def measure(history: int, n_action_steps: int, steps: int) -> float:
     import torch
 
     policy = make_policy(history, n_action_steps)
-    obs = {
-        "observation.image": torch.rand(1, 3, 32, 32),
-        "observation.language.tokens": torch.randint(4, 260, (1, 40)),
-        "observation.language.attention_mask": torch.ones(1, 40, dtype=torch.bool),
-    }
+    obs = observation()
     with torch.no_grad():
         for _ in range(history + 2):  # fill the memory
             policy.select_action(obs)
@@ -61,6 +69,29 @@ def measure(history: int, n_action_steps: int, steps: int) -> float:
         for _ in range(steps):
             policy.select_action(obs)
     return (time.perf_counter() - start) / steps
+
+
+def breakdown(policy, observation: dict, calls: int) -> dict[str, float]:
+    """Seconds per call of the parts of a re-planning `select_action` (memory full): the new frame's encoding
+    (vision towers, projector, pooling), the LM over the window (eq. 9's cognition feature, the memory's
+    gather included), and the DiT's DDIM sampling with guidance."""
+    import torch
+
+    with torch.no_grad():
+        current, pooled = policy._current(observation)  # noqa: SLF001
+        feature, _ = policy.memory_feature(observation, current, pooled)
+        parts = {
+            "encode frame": lambda: policy._current(observation),  # noqa: SLF001
+            "LM over the window": lambda: policy.memory_feature(observation, current, pooled),
+            "DiT sampling": lambda: policy.model.head.sample(feature),
+        }
+        seconds = {}
+        for name, part in parts.items():
+            start = time.perf_counter()
+            for _ in range(calls):
+                part()
+            seconds[name] = (time.perf_counter() - start) / calls
+    return seconds
 
 
 def child(history: int, steps: int) -> None:
@@ -86,6 +117,15 @@ def main() -> None:
 
     replan = interleaved({k: k for k in args.lengths}, lambda k: measure(k, 1, args.steps), args.rounds)
     chunked = interleaved({k: k for k in args.lengths}, lambda k: measure(k, 2, args.steps), args.rounds)
+    import torch
+
+    parts = {}
+    for k in args.lengths:
+        policy, obs = make_policy(k, 1), observation()
+        with torch.no_grad():
+            for _ in range(k + 2):  # fill the memory
+                policy.select_action(obs)
+        parts[k] = breakdown(policy, obs, args.steps)
     peaks = {}
     for k in args.lengths:
         out = subprocess.run([sys.executable, __file__, "--child", str(k), "--steps", "5"], capture_output=True,
@@ -107,6 +147,18 @@ def main() -> None:
             f"| {k} | {1e3 * replan[k]:.1f} ms | {replan[k] / replan[base]:.3f} | {1e3 * chunked[k]:.1f} ms | "
             f"{chunked[k] / chunked[base]:.3f} | {peaks[k]:.0f} MB |"
         )
+    names = list(parts[base])
+    lines += [
+        "",
+        f"Where a re-planning step goes (each part timed alone, {args.steps} calls, after the rounds above):",
+        "",
+        "| K | " + " | ".join(names) + " |",
+        "|---:|" + "---:|" * len(names),
+    ]
+    for k in args.lengths:
+        total = sum(parts[k].values())
+        cells = [f"{1e3 * parts[k][name]:.1f} ms ({100 * parts[k][name] / total:.0f} %)" for name in names]
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
     publish(lines, args.output)
 
 

@@ -328,6 +328,19 @@ def test_attention_shares_sum_and_masked_history_gets_none():
         cognition_attention_shares(attentions, segments, "first")
 
 
+def test_the_lm_attends_with_sdpa_and_switches_to_eager_only_for_attention_weights():
+    policy = make_policy(3).eval()
+    language_model = policy.model.language_model
+    batch = training_batch(3, pad_first=1)
+    assert language_model.config._attn_implementation == "sdpa"
+    with torch.no_grad():
+        fast, none = policy.training_feature(batch)
+        eager, (attentions, _, _) = policy.training_feature(batch, output_attentions=True)
+    assert none is None and len(attentions) == language_model.config.num_hidden_layers
+    assert language_model.config._attn_implementation == "sdpa"  # restored after the analysis pass
+    torch.testing.assert_close(fast, eager, rtol=1e-4, atol=1e-5)  # the same attention, two kernels
+
+
 def test_attention_cli(tmp_path, capsys):
     import json
 

@@ -18,6 +18,9 @@ weights (tests, CPU runs, offline).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F  # noqa: N812
@@ -233,11 +236,25 @@ def build_backbones(config) -> tuple[nn.Module, VisualFeatures]:
 def build_language_model(name: str, saved_config: dict | None = None) -> nn.Module:
     """The causal LM's base model (no LM head): we read hidden states and feed `inputs_embeds`. A hub
     LlamaForCausalLM checkpoint loads into it (transformers strips the `model.` prefix); `saved_config` builds
-    it without weights and without the hub (see the module docstring)."""
+    it without weights and without the hub (see the module docstring). It attends with torch's SDPA; a pass
+    that returns attention weights switches to eager attention for itself (`eager_attention`)."""
     _check_name("language_model", name, LM_PRESETS)
     if name in LM_PRESETS or saved_config is not None:
         saved = saved_config if saved_config is not None else LM_PRESETS[name]
         config = config_from_dict(saved)
-        config._attn_implementation = "eager"  # noqa: SLF001  (attention weights for the analysis)
+        config._attn_implementation = "sdpa"  # noqa: SLF001
         return AutoModel.from_config(config)
-    return AutoModel.from_pretrained(name, attn_implementation="eager")
+    return AutoModel.from_pretrained(name, attn_implementation="sdpa")
+
+
+@contextmanager
+def eager_attention(model: nn.Module, enabled: bool = True) -> Iterator[None]:
+    """Eager attention inside the block (SDPA returns no attention weights), the model's own after it."""
+    previous = model.config._attn_implementation  # noqa: SLF001
+    if enabled:
+        model.set_attn_implementation("eager")
+    try:
+        yield
+    finally:
+        if enabled:
+            model.set_attn_implementation(previous)

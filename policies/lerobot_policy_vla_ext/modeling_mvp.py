@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from lerobot_vla_ext.backbones.mvp_encoders import (
     adaptive_pool_grid,
     build_backbones,
+    eager_attention,
 )
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import check_start_checkpoint, keep_saved_backbone_configs
@@ -84,11 +85,12 @@ class MVPModel(nn.Module):
     def encode_frames(self, images: list[Tensor]) -> tuple[Tensor, Tensor]:
         """Per-camera images (B', 3, H, W) -> full tokens (B', T, D) and pooled tokens (B', P, D), cameras
         concatenated along the tokens."""
-        full, pooled = [], []
-        for camera in images:
-            grid = self.visual(camera)  # (B', h, w, D)
-            full.append(grid.flatten(1, 2))
-            pooled.append(adaptive_pool_grid(grid, tuple(self.config.pool_size)).flatten(1, 2))
+        if len({camera.shape for camera in images}) == 1:  # one pass of the towers for all cameras
+            grids = self.visual(torch.cat(images)).chunk(len(images))  # (B', h, w, D) each
+        else:
+            grids = [self.visual(camera) for camera in images]
+        full = [grid.flatten(1, 2) for grid in grids]
+        pooled = [adaptive_pool_grid(grid, tuple(self.config.pool_size)).flatten(1, 2) for grid in grids]
         return torch.cat(full, dim=1), torch.cat(pooled, dim=1)
 
     def cognition_feature(self, tokens, token_mask, past_frames, past_actions, history_mask, current,
@@ -98,9 +100,9 @@ class MVPModel(nn.Module):
         embeddings, mask, segments = interleave(
             language, token_mask, past_frames, self.action_embed(past_actions), history_mask, current, self.cognition
         )
-        out = self.language_model(
-            inputs_embeds=embeddings, attention_mask=mask.long(), output_attentions=output_attentions
-        )
+        with eager_attention(self.language_model, enabled=output_attentions):
+            out = self.language_model(inputs_embeds=embeddings, attention_mask=mask.long(), use_cache=False,
+                                      output_attentions=output_attentions)  # fmt: skip
         feature = out.last_hidden_state[:, -1]  # the cognition token's last hidden state
         return feature, ((out.attentions, segments, mask) if output_attentions else None)
 
