@@ -18,9 +18,9 @@ this CPU has no bf16 matmul units (a bf16 matmul runs at well under 1 % of the f
   MLP predictor, pi0's 48 prompt tokens; configs/swol_pi0_paper.json, which trains with gradient
   checkpointing, as here), batch 1:
   forward + backward. The base is LeRobot's pi0 `forward` on the same object. The optimizer step is left out:
-  AdamW's state for 3.5 B fp32 parameters (28 GB) does not fit in this machine's 24 GB, so gradients are
-  dropped as soon as they are accumulated (a post-accumulate hook), and the 18 Gemma-2B layers share one
-  layer's weights (see `tie_layers`): the computation is the untied model's, 7 GB less memory.
+  the weights, gradients and AdamW state of 2.7 B fp32 parameters (11 + 11 + 22 GB) do not fit in this
+  machine's 24 GB, so gradients are dropped as soon as they are accumulated (a post-accumulate hook), and the
+  18 Gemma-2B layers share one layer's weights (see `tie_layers`): the computation is the untied model's.
 - `mvp`: MVP `select_action` re-planning every step (n_action_steps = 1) with K = 0, 8, 128 past steps at
   CogACT's size: DINOv2-L/14 with registers + SigLIP so400m/14 at 224 px, Llama-2-7B's shape, DiT-B, one
   camera, pooling 2 x 2 and chunk 16 (configs/mvp_finetune_paper.json), DDIM 10 steps with CFG. The 32 Llama
@@ -105,6 +105,11 @@ def tie_layers(layers: torch.nn.ModuleList) -> None:
                 module._parameters[key] = source._parameters[key]  # noqa: SLF001
 
 
+def untied_parameters(module: torch.nn.Module) -> int:
+    """The parameter count of the untied model: a shared layer counts once per use."""
+    return sum(parameter.numel() for _, parameter in module.named_parameters(remove_duplicate=False))
+
+
 def drop_gradients(module: torch.nn.Module) -> None:
     """Free each parameter's gradient as soon as backward has accumulated it (the compute stays)."""
 
@@ -171,7 +176,7 @@ def part_gf(args) -> dict:
     medians = interleaved(cases, measure, args.rounds)
     return dict(
         medians=medians,
-        parameters=sum(p.numel() for p in policy.parameters()),
+        parameters=untied_parameters(policy),
         setup=pi_setup(config, f"{config.num_inference_steps} Euler steps, N = {config.refinement_iterations}"),
     )
 
@@ -197,7 +202,7 @@ def part_gf_train(args) -> dict:
     cases = {"PI05": lambda b: VLAExtPI05Policy.forward(policy, b), "GF-VLA": policy.forward}
     return dict(
         medians=training_medians(cases, batch, args),
-        parameters=sum(p.numel() for p in policy.parameters()),
+        parameters=untied_parameters(policy),
         setup=pi_setup(config, "gradient checkpointing, forward + backward (A* gate, full gamma, no EMA)"),
     )
 
@@ -242,7 +247,7 @@ def part_swol(args) -> dict:
     auxiliary = interleaved({"aux": 0}, lambda _: seconds(lambda: policy._auxiliary_pass(batch, future, target_layer),
                                                           args.calls), args.rounds)  # noqa: SLF001  # fmt: skip
     medians["auxiliary pass alone"] = auxiliary["aux"]
-    return dict(medians=medians, parameters=sum(p.numel() for p in policy.parameters()),
+    return dict(medians=medians, parameters=untied_parameters(policy),
                 setup=pi_setup(config, f"target layer {target_layer} of 18, {config.swol_predictor} predictor, "
                                        "gradient checkpointing, forward + backward"))  # fmt: skip
 
@@ -252,10 +257,15 @@ LLAMA_2_7B = dict(model_type="llama", hidden_size=4096, intermediate_size=11008,
                   rms_norm_eps=1e-5)  # fmt: skip
 DINOV2_L_REG = dict(model_type="dinov2_with_registers", hidden_size=1024, num_hidden_layers=24, num_attention_heads=16,
                     intermediate_size=4096, patch_size=14, image_size=518, num_register_tokens=4)  # fmt: skip
-SIGLIP_SO400M = dict(model_type="siglip", vision_config=dict(hidden_size=1152, intermediate_size=4304,
-                     num_hidden_layers=27, num_attention_heads=16, patch_size=14, image_size=224),
-                     text_config=dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
-                                      num_attention_heads=16))  # fmt: skip
+SIGLIP_SO400M = dict(
+    model_type="siglip_vision_model",
+    hidden_size=1152,
+    intermediate_size=4304,
+    num_hidden_layers=27,
+    num_attention_heads=16,
+    patch_size=14,
+    image_size=224,
+)  # the vision tower MVP keeps
 
 
 def mvp_policy(history: int):
@@ -316,7 +326,7 @@ def part_mvp(args) -> dict:
             return seconds(lambda: policy.select_action(observation), args.calls)
 
     medians = interleaved({f"K = {k}": k for k in lengths}, measure, args.rounds)
-    return dict(medians=medians, parameters=sum(p.numel() for p in base.parameters()),
+    return dict(medians=medians, parameters=untied_parameters(base),
                 setup="DINOv2-L/14 reg + SigLIP so400m/14 at 224 px, Llama-2-7B shape (32 tied layers), DiT-B, "
                       "1 camera, pool 2 x 2, chunk 16, DDIM 10 + CFG, re-planning every step, batch 1")  # fmt: skip
 
@@ -350,7 +360,8 @@ def report(results: Path, output: Path | None) -> None:
             f"## `{part}`: {data['setup']}",
             "",
             f"{data['machine']}; {data['parameters'] / 1e9:.2f} B parameters; peak RSS {data['peak_gb']:.1f} GB; "
-            f"part wall time {data['wall_min']:.1f} min. Command: `{data['command']}`.",
+            f"part wall time {data['wall_min']:.1f} min. Command: `{data['command']}`."
+            + (f" Parameter count {data['parameters_note']}." if "parameters_note" in data else ""),
             "",
             "| case | median |",
             "|---|---:|",
