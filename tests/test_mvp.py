@@ -425,3 +425,20 @@ def test_the_attention_analysis_never_augments_its_inputs(tmp_path, monkeypatch)
     monkeypatch.setattr(SO3AugmentationStep, "__call__", recording)
     attention.sample_batches(str(tmp_path / "ckpt"), str(dataset.root), "local/cue", num_samples=4)
     assert calls and not any(calls)  # the step ran and never acted
+
+
+def test_cameras_of_one_size_are_encoded_in_one_batch_with_the_same_tokens():
+    policy = make_policy(0).eval()
+    generator = torch.Generator().manual_seed(3)
+    cameras = [torch.rand(2, 3, SIZE, SIZE, generator=generator) for _ in range(2)]
+    calls = []
+    policy.model.visual.register_forward_hook(lambda module, args, output: calls.append(args[0].shape[0]))
+    with torch.no_grad():
+        full, pooled = policy.model.encode_frames(cameras)
+        alone = [policy.model.visual(camera) for camera in cameras]
+    assert calls[0] == 4  # both cameras' frames in the first (batched) call
+    grid = alone[0].shape[1] * alone[0].shape[2]
+    for index, camera_grid in enumerate(alone):  # camera order along the tokens, as per-camera passes give it
+        torch.testing.assert_close(full[:, index * grid : (index + 1) * grid], camera_grid.flatten(1, 2),
+                                   rtol=1e-5, atol=1e-6)  # fmt: skip
+    assert pooled.shape[1] == 2 * 4  # 2 x 2 pooled tokens per camera
