@@ -10,6 +10,7 @@
 # continue a committed table with its summary (the trials in it are not trained again):
 #   IMPORT_SUMMARY=docs/results/swol_low_data_5ep/summary.json examples/swol_low_data.sh 5 0,1
 # An imported trial has no checkpoint here, so its probes are skipped (they are in its committed folder).
+# The probes train EPOCHS epochs (default 15; the paper's 500 / 200 take hours per checkpoint on this CPU).
 set -euo pipefail
 EPISODES=${1:-5}
 SEEDS=${2:-0}
@@ -30,6 +31,7 @@ for seed in ${SEEDS//,/ }; do
     fi
     [ -f "$probes/probes.csv" ] || lerobot-vla-probe --policy.path="$(checkpoint "$base$suffix")" \
         --compare.path="$(checkpoint "swol_$base$suffix")" --dataset.root="$OUT/datasets/metaworld" \
-        --split=instruction --layers=all --output_dir="$probes"
+        --split=instruction --layers=all --semantic-epochs="${EPOCHS:-15}" --dynamics-epochs="${EPOCHS:-15}" \
+        --output_dir="$probes"
   done
 done
