@@ -45,6 +45,7 @@ import copy
 import json
 import os
 import resource
+import statistics
 import sys
 import time
 import types
@@ -103,6 +104,18 @@ def tie_layers(layers: torch.nn.ModuleList) -> None:
         for module, source in zip(layer.modules(), first.modules(), strict=True):
             for key in list(module._parameters):  # noqa: SLF001
                 module._parameters[key] = source._parameters[key]  # noqa: SLF001
+
+
+def repeat_first_layer(layers: torch.nn.ModuleList, depth: int) -> None:
+    """Grow a 1-layer Llama stack to `depth` layers that use layer 0's modules (so its weights), each with its
+    own attention module for its `layer_idx`: the untied model never has to exist in memory."""
+    first = layers[0]
+    for index in range(1, depth):
+        layer = copy.copy(first)
+        layer._modules = dict(first._modules)  # noqa: SLF001
+        layer._modules["self_attn"] = attention = copy.copy(first.self_attn)  # noqa: SLF001
+        attention.layer_idx = index
+        layers.append(layer)
 
 
 def untied_parameters(module: torch.nn.Module) -> int:
@@ -244,9 +257,8 @@ def part_swol(args) -> dict:
 
     future = split_future(batch)
     target_layer = config.swol_layers[1]
-    auxiliary = interleaved({"aux": 0}, lambda _: seconds(lambda: policy._auxiliary_pass(batch, future, target_layer),
-                                                          args.calls), args.rounds)  # noqa: SLF001  # fmt: skip
-    medians["auxiliary pass alone"] = auxiliary["aux"]
+    auxiliary = lambda: policy._auxiliary_pass(batch, future, target_layer)  # noqa: E731, SLF001
+    medians["auxiliary pass alone"] = statistics.median(seconds(auxiliary, args.calls) for _ in range(args.rounds))
     return dict(medians=medians, parameters=untied_parameters(policy),
                 setup=pi_setup(config, f"target layer {target_layer} of 18, {config.swol_predictor} predictor, "
                                        "gradient checkpointing, forward + backward"))  # fmt: skip
@@ -268,7 +280,7 @@ SIGLIP_SO400M = dict(
 )  # the vision tower MVP keeps
 
 
-def mvp_policy(history: int):
+def mvp_policy():
     import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.factory import make_policy_config
@@ -283,33 +295,19 @@ def mvp_policy(history: int):
     features = dict(input_features={"observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 224, 224))},
                     output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))})  # fmt: skip
     config = make_policy_config("mvp", device="cpu", vision_backbones=names, language_model=lm,
-                                tokenizer_name=BYTE_TOKENIZER, backbone_configs=configs, history_length=history,
-                                pool_size=(2, 2), n_action_steps=1, **features)  # fmt: skip
+                                tokenizer_name=BYTE_TOKENIZER, backbone_configs=configs, pool_size=(2, 2),
+                                n_action_steps=1, **features)  # fmt: skip
     torch.manual_seed(0)
     policy = MVPPolicy(config).eval()
     language_model = policy.model.language_model
-    layers = language_model.layers
-    for index in range(1, LLAMA_2_7B["num_hidden_layers"]):
-        layer = copy.copy(layers[0])  # shares layer 0's submodules, then gets its own attention module
-        layer._modules = dict(layers[0]._modules)  # noqa: SLF001
-        attention = copy.copy(layers[0].self_attn)
-        attention.layer_idx = index
-        layer._modules["self_attn"] = attention  # noqa: SLF001
-        layers.append(layer)
+    repeat_first_layer(language_model.layers, LLAMA_2_7B["num_hidden_layers"])
     language_model.config.num_hidden_layers = LLAMA_2_7B["num_hidden_layers"]
     return policy
 
 
 def part_mvp(args) -> dict:
     lengths = (0, 8, 128)
-    policies = {k: mvp_policy(k) for k in lengths[:1]}
-    base = policies[0]
-    for k in lengths[1:]:  # the same weights, another memory length
-        other = copy.copy(base)
-        other.config = copy.copy(base.config)
-        other.config.history_length = k
-        other.reset()
-        policies[k] = other
+    policy = mvp_policy()  # one model; K only sizes the memory, which `reset` rebuilds from the config
     observation = {
         "observation.images.image": torch.rand(1, 3, 224, 224),
         "observation.language.tokens": torch.randint(4, 260, (1, 32)),
@@ -317,7 +315,7 @@ def part_mvp(args) -> dict:
     }
 
     def measure(k) -> float:
-        policy = policies[k]
+        policy.config.history_length = k
         policy.reset()
         with torch.no_grad():
             _, pooled = policy._current(observation)  # noqa: SLF001
@@ -326,7 +324,7 @@ def part_mvp(args) -> dict:
             return seconds(lambda: policy.select_action(observation), args.calls)
 
     medians = interleaved({f"K = {k}": k for k in lengths}, measure, args.rounds)
-    return dict(medians=medians, parameters=untied_parameters(base),
+    return dict(medians=medians, parameters=untied_parameters(policy),
                 setup="DINOv2-L/14 reg + SigLIP so400m/14 at 224 px, Llama-2-7B shape (32 tied layers), DiT-B, "
                       "1 camera, pool 2 x 2, chunk 16, DDIM 10 + CFG, re-planning every step, batch 1")  # fmt: skip
 
