@@ -139,6 +139,36 @@ def test_arguments_are_checked():
         parse_args(["--eval-jobs=0"])
 
 
+def test_libero_data_must_not_start_from_the_evaluations_initial_states(tmp_path):
+    """The data takes LIBERO's initial states 49, 48, ... (one per attempt), lerobot-eval 0, 1, ...: a made or
+    reused dataset that reaches the evaluation's states is refused, naming the flags."""
+    from lerobot_vla_ext.data.writer import MAKER_RECORD
+    from lerobot_vla_ext.tools.main_job.job import MainJob
+    from lerobot_vla_ext.tools.main_job.suites import SUITES
+
+    libero = SUITES["libero_object"]
+    args = parse_args(["--libero-episodes-per-task=40", "--libero-attempts-per-episode=1", "--libero-eval-episodes=10"])
+    assert libero.maker_options(args)["max_attempts_per_episode"] == 1
+    assert parse_args([]).libero_attempts_per_episode == 2
+    record = {"episodes": [{"task_id": 0, "init_state": 49 - n} for n in range(40)]}  # states 49 .. 10
+    libero.check_record(record, args)
+    record["episodes"].append({"task_id": 2, "init_state": 8})  # a task whose expert needed more attempts
+    with pytest.raises(ValueError, match=r"--libero-eval-episodes 10 .* states 0-9.*\[8\].*at most 8 evaluation"):
+        libero.check_record(record, args)
+    with pytest.raises(SystemExit):
+        parse_args(["--libero-attempts-per-episode=0"])
+    # The job checks a reused dataset too (here one made for 40 episodes with one attempt each).
+    job = MainJob(parse_args(["--runs=libero_pi05", "--libero-tasks=0,2", "--libero-episodes-per-task=40",
+                              "--libero-attempts-per-episode=1", f"--output-dir={tmp_path}"]))  # fmt: skip
+    root = job.dataset_root("libero_object")
+    (root / MAKER_RECORD).parent.mkdir(parents=True)
+    (root / MAKER_RECORD).write_text(json.dumps({"options": libero.maker_options(job.args), **record}))
+    assert job.make_dataset("libero_object")["episodes"] == record["episodes"]  # 2 evaluation episodes: 0, 1
+    job.args.libero_eval_episodes = 10
+    with pytest.raises(ValueError, match="--libero-eval-episodes 10"):
+        job.make_dataset("libero_object")
+
+
 @pytest.mark.slow
 def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     out = tmp_path / "main"

@@ -80,6 +80,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--eval-episode-length", type=int, help="MetaWorld evaluation step limit.")
     parser.add_argument("--libero-tasks", help=f"LIBERO-Object task ids of the libero_* runs (full: {LIBERO_TASKS}).")
     parser.add_argument("--libero-episodes-per-task", type=int, help="LIBERO-Object expert episodes per task.")
+    parser.add_argument(
+        "--libero-attempts-per-episode",
+        type=int,
+        help="The LIBERO expert's attempts per kept episode (lerobot-vla-data libero --max_attempts_per_episode; "
+        "full: 2). The data takes LIBERO's initial states 49, 48, ... and the evaluation 0, 1, ...; episodes per "
+        "task x attempts must stay <= 50, and the job refuses data whose states reach the evaluation's.",
+    )
     parser.add_argument("--libero-steps", type=int, help="Training steps of the LIBERO runs (full: 1000).")
     parser.add_argument(
         "--libero-eval-episodes", type=int, help="lerobot-eval episodes per LIBERO task and condition (full: 2)."

@@ -154,6 +154,7 @@ class MainJob:
         record = read_maker_record(root)
         for task, stats in record.get("tasks", {}).items():
             print(f"    {task}: expert success {stats['successes']}/{stats['attempts']}", flush=True)
+        suite.check_record(record, self.args)
         return record
 
     def run_dir(self, trial: Trial) -> Path:

@@ -122,12 +122,14 @@ LIBERO_TASKS = "0,2,3,4,5,6,7,8,9"
 MODES = {
     "quick": dict(tasks="reach-v3", episodes_per_task=4, steps=20, cue_episodes=20, cue_steps=20,
                   eval_episodes=2, eval_episode_length=30, libero_tasks="0", libero_episodes_per_task=1,
-                  libero_steps=20, libero_eval_episodes=2, libero_episode_length=30, train_jobs=1, eval_jobs=1),
+                  libero_attempts_per_episode=2, libero_steps=20, libero_eval_episodes=2, libero_episode_length=30,
+                  train_jobs=1, eval_jobs=1),
     # button-press-v3: the tiny PI05 preset reaches 85 % there after 2,000 steps on 20 expert episodes (issue 20).
     # LIBERO (only with --runs=libero_*): one 280-step episode costs ~42 s on a 2-core CPU.
     "full": dict(tasks="button-press-v3", episodes_per_task=20, steps=2000, cue_episodes=200, cue_steps=1500,
                  eval_episodes=20, eval_episode_length=150, libero_tasks=LIBERO_TASKS, libero_episodes_per_task=10,
-                 libero_steps=1000, libero_eval_episodes=2, libero_episode_length=280, train_jobs=2, eval_jobs=2),
+                 libero_attempts_per_episode=2, libero_steps=1000, libero_eval_episodes=2, libero_episode_length=280,
+                 train_jobs=2, eval_jobs=2),
 }  # fmt: skip
 PROCESS_START_S = 15.0  # seconds per Python process started (imports of LeRobot, torch, the simulators)
 NOTES = {

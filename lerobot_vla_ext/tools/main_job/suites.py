@@ -32,6 +32,9 @@ class Suite:
     def make(self, root: Path, a: Namespace) -> None:
         raise NotImplementedError
 
+    def check_record(self, record: dict, a: Namespace) -> None:
+        """Raise ValueError when the made (or reused) data cannot serve this job's evaluation."""
+
     def env_flags(self, a: Namespace) -> list[str]:
         raise NotImplementedError
 
@@ -77,7 +80,19 @@ class MetaworldSuite(Suite):
 
 class LiberoSuite(Suite):
     def maker_options(self, a):
-        return {"task_ids": a.libero_tasks, "episodes_per_task": a.libero_episodes_per_task, "image_size": a.image_size}
+        return {"task_ids": a.libero_tasks, "episodes_per_task": a.libero_episodes_per_task, "image_size": a.image_size,
+                "max_attempts_per_episode": a.libero_attempts_per_episode}  # fmt: skip
+
+    def check_record(self, record, a):
+        """The evaluation's initial states (0 .. --libero-eval-episodes - 1) must be none the data started from."""
+        shared = sorted({e["init_state"] for e in record["episodes"] if e["init_state"] < a.libero_eval_episodes})
+        if shared:
+            lowest = min(e["init_state"] for e in record["episodes"])
+            raise ValueError(
+                f"--libero-eval-episodes {a.libero_eval_episodes} evaluates on LIBERO's initial states 0-"
+                f"{a.libero_eval_episodes - 1}, but the data's episodes start from {shared} of them. Use at most "
+                f"{lowest} evaluation episodes, or fewer --libero-episodes-per-task x --libero-attempts-per-episode."
+            )
 
     def make(self, root, a):
         from lerobot_vla_ext.data.libero import LiberoMakerConfig, make_libero_dataset
