@@ -420,6 +420,32 @@ def test_paired_comparison_pairs_episodes_by_training_seed_and_tests_the_discord
     assert paired_comparison(summary, arm, base, "sine") is None  # not evaluated there
 
 
+@pytest.mark.parametrize("recorded", [True, False], ids=["base-recorded", "summary-without-base"])
+def test_each_arm_is_compared_with_its_own_base_not_the_first_run(tmp_path, recorded):
+    """A SWOL table trains two bases: SWOL on PI05 is paired with PI05, not with PI0 (the first run). Summaries
+    written before the runs recorded their base fall back to RUNS."""
+    from lerobot_vla_ext.tools.main_job.job import MainJob
+
+    job = MainJob(parse_args(["--runs=pi0,swol_pi0,pi05,swol_pi05", f"--output-dir={tmp_path}"]))
+    runs = [job.run_entry(trial) | {"train_wall_s": 1.0} for trial in job.trials]
+    assert [run["base"] for run in runs] == [None, "pi0", None, "pi05"]
+    if not recorded:
+        runs = [{k: v for k, v in run.items() if k != "base"} for run in runs]
+    outcomes = {"pi0": [False] * 10, "swol_pi0": [True] * 2 + [False] * 8, "pi05": [True] * 10,
+                "swol_pi05": [True] * 7 + [False] * 3}  # fmt: skip
+    summary = {
+        "title": "t", "mode": "full", "wall_s": 60.0, "machine": "m", "command": "c", "settings": {},
+        "datasets": {"metaworld": {"title": "MetaWorld", "description": "d"}}, "runs": runs,
+        "conditions": [{"name": "clean", "label": "no perturbation", "flags": []}],
+        "results": {n: {"clean": {"outcomes": o, "successes": sum(o), "episodes": 10}} for n, o in outcomes.items()},
+        "curves": {},
+    }  # fmt: skip
+    report = write_report(tmp_path, summary).read_text()
+    assert "| SWOL on PI0 | PI0 (base) | +20 pp (2+ / 0-, p = 0.50) |" in report
+    assert "| SWOL on PI05 | PI05 (base) | -30 pp (0+ / 3-, p = 0.25) |" in report
+    assert "| PI05 (base) | PI0 (base) |" not in report  # a base is not compared with the other base
+
+
 def test_the_fast_tokenizer_is_fitted_at_the_chunk_size_the_run_trains_with(tmp_path, monkeypatch):
     from lerobot_vla_ext.tools.main_job import job as main_job
     from lerobot_vla_ext.tools.main_job import runner

@@ -95,7 +95,7 @@ class MainJob:
         run = trial.run
         return {"name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
                 "config": f"configs/{run.config}", "flags": [*run.flags, *self.args.train_flags],
-                "steps": self.steps(run)}  # fmt: skip
+                "steps": self.steps(run), "base": run.base}  # fmt: skip
 
     def load_imports(self) -> dict[str, dict]:
         """The trials of this job finished in earlier jobs (--import-summary): name -> {"run", "results",

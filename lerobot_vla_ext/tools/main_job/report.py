@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lerobot_vla_ext.checks import require_extra
 from lerobot_vla_ext.io import write_text_atomic
+from lerobot_vla_ext.tools.main_job.runs import RUNS
 
 
 def machine_description() -> str:
@@ -39,11 +40,15 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 
 def arms(summary: dict) -> list[dict]:
     """The summary's runs grouped by arm (a run trained with several --train-seeds is one arm): [{"arm",
-    "label", "dataset", "trials": [run names]}] in the runs' order. A run without "arm" is its own arm."""
+    "label", "dataset", "base", "trials": [run names]}] in the runs' order. A run without "arm" is its own arm;
+    "base" is the arm it is compared with (a summary written before runs recorded it: the run's own in RUNS)."""
     grouped: dict[str, dict] = {}
     for run in summary["runs"]:
         arm = run.get("arm", run["name"])
-        grouped.setdefault(arm, {"arm": arm, "label": run["label"], "dataset": run["dataset"], "trials": []})
+        base = run["base"] if "base" in run else getattr(RUNS.get(arm), "base", None)
+        grouped.setdefault(
+            arm, {"arm": arm, "label": run["label"], "dataset": run["dataset"], "base": base, "trials": []}
+        )
         grouped[arm]["trials"].append(run["name"])
     return list(grouped.values())
 
@@ -237,19 +242,25 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
             cells = [_cell(pooled(summary, run["trials"], c["name"])) for c in conditions]
             lines.append(f"| {run['label']} | " + " | ".join(cells) + " |")
         lines.append("")
-        if len(runs) > 1:
-            base = runs[0]
-            compared = [r for r in runs[1:] if any(paired_comparison(summary, r, base, c["name"]) for c in conditions)]
-            if compared:
-                lines += [
-                    f"Against {base['label']} on the same episodes: success-rate difference, episodes only this run "
-                    f"solved (+) / only {base['label']} solved (-), and the exact McNemar p-value of those discordant "
-                    "pairs (two-sided; no correction for the number of cells).", "", *header,
-                ]  # fmt: skip
-                for run in compared:
-                    cells = [_paired_cell(paired_comparison(summary, run, base, c["name"])) for c in conditions]
-                    lines.append(f"| {run['label']} | " + " | ".join(cells) + " |")
-                lines.append("")
+        by_arm = {arm["arm"]: arm for arm in runs}
+        pairs = [
+            (run, by_arm[run["base"]])
+            for run in runs
+            if run["base"] in by_arm
+            and any(paired_comparison(summary, run, by_arm[run["base"]], c["name"]) for c in conditions)
+        ]
+        if pairs:
+            lines += [
+                "Each run against its base on the same episodes: success-rate difference, episodes only the run "
+                "solved (+) / only its base solved (-), and the exact McNemar p-value of those discordant pairs "
+                "(two-sided; no correction for the number of cells).", "",
+                "| run | against | " + " | ".join(c["label"] for c in conditions) + " |",
+                "|---|---|" + "---:|" * len(conditions),
+            ]  # fmt: skip
+            for run, base in pairs:
+                cells = [_paired_cell(paired_comparison(summary, run, base, c["name"])) for c in conditions]
+                lines.append(f"| {run['label']} | {base['label']} | " + " | ".join(cells) + " |")
+            lines.append("")
         if len(seeds) > 1:
             lines += ["Per training seed:", "", *header]
             for run in [r for r in summary["runs"] if r["dataset"] == group]:

@@ -18,6 +18,9 @@ class Run:
     # processes at a time on a 2-core CPU (one thread each; measured: PI05 0.69, GF-VLA 0.74 on button-press).
     train_step_s: float = 0.7
     fast_tokenizer: bool = False  # pi0-FAST types: trained with a FAST tokenizer the job fits on the dataset
+    # The run this one is compared with in the report's paired table, when the job ran it: a method's own base
+    # (SWOL on PI0 against PI0, not against the first run of the table), or the arm an ablation takes away from.
+    base: str | None = None
 
 
 @dataclass(frozen=True)
@@ -44,43 +47,44 @@ MVP_CPU = "mvp_memory_cue_cpu.json"  # MVP's CPU preset (cnn_tiny + llama_mini, 
 MVP_STEP_S = 0.33  # its step, two at a time (1,200 steps in 6.5 min each, docs/results/mvp_memory.md)
 
 
-def mvp_run(name: str, label: str, dataset: str, *flags: str) -> Run:
-    return Run(name, label, MVP_CPU, dataset, flags, train_step_s=MVP_STEP_S)
+def mvp_run(name: str, label: str, dataset: str, *flags: str, base: str | None = None) -> Run:
+    return Run(name, label, MVP_CPU, dataset, flags, train_step_s=MVP_STEP_S, base=base)
 
 
 RUNS = {
     run.name: run
     for run in [
         Run("pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "metaworld"),
-        Run("gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "metaworld", train_step_s=0.75),
+        Run("gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "metaworld", train_step_s=0.75, base="pi05"),
         Run("gf_vla_layer0", "GF-VLA, gate at layer 0", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_layer=0",), train_step_s=0.75),
+            ("--policy.gate_layer=0",), train_step_s=0.75, base="pi05"),
         Run("gf_vla_fixed", "GF-VLA, fixed gate 0.5", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_mode=fixed",), train_step_s=0.75),
+            ("--policy.gate_mode=fixed",), train_step_s=0.75, base="pi05"),
         Run("gf_vla_random", "GF-VLA, random gate", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_mode=random",), train_step_s=0.75),
+            ("--policy.gate_mode=random",), train_step_s=0.75, base="pi05"),
         Run("gf_vla_raw", "GF-VLA, raw H (gate_input_norm=none)", "gf_vla_tiny_cpu.json", "metaworld",
-            ("--policy.gate_input_norm=none",), train_step_s=0.75),
-        Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.9),
+            ("--policy.gate_input_norm=none",), train_step_s=0.75, base="pi05"),
+        Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.9, base="pi05"),
         Run("pi0", "PI0 (base)", "vla_ext_pi0_tiny_cpu.json", "metaworld"),
-        Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.75),
+        Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.75, base="pi0"),
         Run("pi0fast", "PI0-FAST (base)", "vla_ext_pi0fast_tiny_cpu.json", "metaworld", fast_tokenizer=True),
         Run("swol_pi0fast", "SWOL on PI0-FAST", "swol_pi0fast_tiny_cpu.json", "metaworld", train_step_s=0.9,
-            fast_tokenizer=True),
+            fast_tokenizer=True, base="pi0fast"),
         Run("oft", "OpenVLA-OFT-style (base)", "vla_ext_oft_tiny_cpu.json", "metaworld"),
-        Run("swol_oft", "SWOL on OFT", "swol_oft_tiny_cpu.json", "metaworld"),
-        mvp_run("mvp_k8", "MVP K=8", "metaworld", "--policy.history_length=8"),
+        Run("swol_oft", "SWOL on OFT", "swol_oft_tiny_cpu.json", "metaworld", base="oft"),
+        mvp_run("mvp_k8", "MVP K=8", "metaworld", "--policy.history_length=8", base="mvp_k0"),
         mvp_run("mvp_k0", "MVP K=0 (no memory)", "metaworld", "--policy.history_length=0"),
         Run("libero_pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "libero_object"),
-        Run("libero_gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "libero_object"),
+        Run("libero_gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "libero_object", base="libero_pi05"),
         Run("libero_gf_vla_fixed", "GF-VLA, fixed gate 0.5", "gf_vla_tiny_cpu.json", "libero_object",
-            ("--policy.gate_mode=fixed",)),
+            ("--policy.gate_mode=fixed",), base="libero_pi05"),
         Run("libero_gf_vla_random", "GF-VLA, random gate", "gf_vla_tiny_cpu.json", "libero_object",
-            ("--policy.gate_mode=random",)),
-        mvp_run("cue_mvp_k8", "MVP K=8 (memory task)", "memory_cue", "--policy.history_length=8"),
+            ("--policy.gate_mode=random",), base="libero_pi05"),
+        mvp_run("cue_mvp_k8", "MVP K=8 (memory task)", "memory_cue", "--policy.history_length=8",
+                base="cue_mvp_k0"),
         mvp_run("cue_mvp_k0", "MVP K=0 (memory task)", "memory_cue", "--policy.history_length=0"),
         mvp_run("cue_mvp_k8_noso3", "MVP K=8 without SO(3) (memory task)", "memory_cue", "--policy.history_length=8",
-                "--policy.so3_mode=off"),
+                "--policy.so3_mode=off", base="cue_mvp_k8"),
     ]
 }  # fmt: skip
 CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
