@@ -252,6 +252,43 @@ def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
 
 
 @pytest.mark.slow
+def test_init_state_offset_starts_evaluation_episodes_from_the_datas_initial_states(libero_dataset):
+    """--env.init_state_offset=48 with 2 sub-envs: episodes start from states 48 and 49 (then 50 and 51, i.e. 0
+    and 1), so sub-env 1's first frame is the dataset's first frame (the maker's state 49)."""
+    from lerobot.envs.factory import make_env as make_vector_env
+    from lerobot.envs.utils import preprocess_observation
+    from lerobot.processor.env_processor import LiberoProcessorStep
+
+    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+
+    config = VlaExtLiberoEnvConfig(task="libero_object", task_ids=[0], observation_height=IMAGE,
+                                   observation_width=IMAGE, init_state_offset=48)  # fmt: skip
+    vector_env = make_vector_env(config, n_envs=2, use_async_envs=False)["libero_object"][0]
+    try:
+        assert [env.unwrapped.init_state_id for env in vector_env.envs] == [48, 49]
+        observation, _ = vector_env.reset(seed=0)
+        assert [env.unwrapped.init_state_id for env in vector_env.envs] == [50, 51]  # LeRobot's stride, n_envs
+    finally:
+        vector_env.close()
+    processed = LiberoProcessorStep().observation(preprocess_observation(observation))
+    frame = libero_dataset[0]
+    for camera in ("image", "image2"):
+        key = f"observation.images.{camera}"
+        np.testing.assert_allclose(frame[key].numpy(), processed[key][1].numpy(), atol=1 / 255 + 1e-6)
+        assert np.abs(frame[key].numpy() - processed[key][0].numpy()).max() > 0.1  # state 48 is another scene
+
+
+def test_init_state_offset_outside_libero_s_states_is_refused():
+    from lerobot_vla_ext.checks import ConfigError
+    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+
+    assert VlaExtLiberoEnvConfig(init_state_offset=49).init_state_offset == 49
+    for value in (-1, 50, 1.5):
+        with pytest.raises(ConfigError, match=r"`--env.init_state_offset` must be an integer in \[0, 49\]"):
+            VlaExtLiberoEnvConfig(init_state_offset=value)
+
+
+@pytest.mark.slow
 def test_train_on_made_data_then_lerobot_eval_on_libero_with_a_perturbation(libero_dataset, tmp_path):
     output_dir = tmp_path / "train"
     run_cli([str(BIN / "lerobot-train"), "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",

@@ -26,7 +26,8 @@ uint8 files:
 
 Initial states: LIBERO ships 50 fixed initial states per task; `lerobot-eval` uses states 0, 1, 2, ... (one
 per episode). The maker takes them from the other end (49, 48, ...), so data and evaluation scenes are
-disjoint as long as attempts + evaluation episodes <= 50 per task. Resets are soft (no model rebuild).
+disjoint as long as attempts + evaluation episodes <= 50 per task (`--env.init_state_offset` evaluates on the
+data's own states instead, e.g. 40 for states 40-49). Resets are soft (no model rebuild).
 
     lerobot-vla-data libero --root data/libero_object --episodes-per-task 10 --image-size 128
     lerobot-vla-data libero --suite libero_spatial --root data/libero_spatial --task-ids 0,1,2,3,5,7,8,9
@@ -51,11 +52,11 @@ from lerobot_vla_ext.data.writer import (
     task_summary,
     vector_feature,
 )
+from lerobot_vla_ext.envs.libero import INIT_STATES_PER_TASK
 
 STATE_NAMES = ["x", "y", "z", "ax", "ay", "az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
 CAMERAS = {"agentview_image": "image", "robot0_eye_in_hand_image": "image2"}  # LeRobot's LIBERO mapping
-INIT_STATES_PER_TASK = 50
 # Suites with pick-and-place tasks the expert handles (docs/results/libero_expert.md): LIBERO-Object (objects
 # into the basket), LIBERO-Spatial (a black bowl onto the plate, grasped at its rim) and LIBERO-Goal's
 # pick-and-place tasks (1, 4, 6, 8: targets that are regions, e.g. the stove's cook region; pass --task-ids,
