@@ -117,7 +117,7 @@ def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, mon
     assert summary["results"]["pi05"]["clean"] == {"successes": 0, "episodes": 2, "outcomes": [False, False]}
     assert set(summary["results"]) == {"pi05", "gf_vla", "mvp_k8"}
     report = (tmp_path / "report.md").read_text()  # paired on the same episodes: gf_vla solved one pi05 did not
-    assert "| GF-VLA | +50 pp (1+ / 0-, p = 1.00) | +50 pp (1+ / 0-, p = 1.00) |" in report
+    assert "| GF-VLA | PI05 (base) | +50 pp (1+ / 0-, p = 1.00) | +50 pp (1+ / 0-, p = 1.00) |" in report
     assert all(env == {"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} for env in envs.values()), envs
     assert spans["gf_vla"][0] < spans["pi05"][1] and spans["pi05"][0] < spans["gf_vla"][1]  # overlapping
     assert spans["mvp_k8"][0] >= min(spans["pi05"][1], spans["gf_vla"][1])  # at most 2 at once
