@@ -8,8 +8,9 @@
 # One data size and one seed take about 1.5-2 h on a 2-core CPU for the main-job part (4 trainings, 480
 # evaluation episodes: 113 min at 5 episodes, 112 min at 20); the 2 probe runs add about 10 min at 5 episodes
 # per task, and far more at 20 (the probe's cost grows with the frames: one layer of one model took 9.6 min on
-# a busy machine, 10 per pair). Run it again with more seeds (e.g. 0,1) to add them: finished stages are reused. In a fresh checkout,
-# continue a committed table with its summary (the trials in it are not trained again):
+# a busy machine, and a pair probes 5 layers of 2 models). Run it again with more seeds (e.g. 0,1) to add them:
+# finished stages are reused. In a fresh checkout, continue a committed table with its summary (the trials in it
+# are not trained again):
 #   IMPORT_SUMMARY=docs/results/swol_low_data_5ep/summary.json examples/swol_low_data.sh 5 0,1
 # An imported trial has no checkpoint here, so its probes are skipped (they are in its committed folder).
 # The probes train EPOCHS epochs (default 15; the paper's 500 / 200 take hours per checkpoint on this CPU).
