@@ -7,8 +7,10 @@
 #   examples/swol_low_data.sh [episodes_per_task] [train_seeds] [output_dir]
 # One data size and one seed take about 1.5-2 h on a 2-core CPU for the main-job part (4 trainings, 480
 # evaluation episodes: 113 min at 5 episodes, 112 min at 20); the 2 probe runs add about 10 min at 5 episodes
-# per task, and far more at 20 (the probe's cost grows with the frames: one layer of one model took 9.6 min on
-# a busy machine, and a pair probes 5 layers of 2 models). Run it again with more seeds (e.g. 0,1) to add them:
+# per task. The probe's cost grows with the frames (at every frame of 20 episodes, one layer of one model took
+# 9.6 min on a busy machine, and a pair probes 5 layers of 2 models), so the probes take every PROBE_STRIDE-th
+# frame of each episode (default EPISODES / 5: 1 at 5 episodes, 4 at 20), the same number of probe samples at
+# every data size. Run it again with more seeds (e.g. 0,1) to add them:
 # finished stages are reused. In a fresh checkout, continue a committed table with its summary (the trials in it
 # are not trained again):
 #   IMPORT_SUMMARY=docs/results/swol_low_data_5ep/summary.json examples/swol_low_data.sh 5 0,1
@@ -18,6 +20,7 @@ set -euo pipefail
 EPISODES=${1:-5}
 SEEDS=${2:-0}
 OUT=${3:-outputs/swol_low_data_${EPISODES}ep}
+PROBE_STRIDE=${PROBE_STRIDE:-$(( EPISODES >= 5 ? EPISODES / 5 : 1 ))}
 HERE="$(cd "$(dirname "$0")" && pwd)"
 "$HERE/../scripts/main.sh" --runs=pi0,swol_pi0,pi05,swol_pi05 --tasks=button-press-v3,reach-v3 \
     --episodes-per-task="$EPISODES" --instructions-per-task=4 --steps=2000 --train-seeds="$SEEDS" \
@@ -35,6 +38,6 @@ for seed in ${SEEDS//,/ }; do
     [ -f "$probes/probes.csv" ] || lerobot-vla-probe --policy.path="$(checkpoint "$base$suffix")" \
         --compare.path="$(checkpoint "swol_$base$suffix")" --dataset.root="$OUT/datasets/metaworld" \
         --split=instruction --layers=all --semantic-epochs="${EPOCHS:-15}" --dynamics-epochs="${EPOCHS:-15}" \
-        --output_dir="$probes"
+        --frame-stride="$PROBE_STRIDE" --output_dir="$probes"
   done
 done

@@ -21,6 +21,7 @@ from lerobot_vla_ext.tools.probes import (
     next_frame_pairs,
     prefix_layer_features,
     semantic_probe,
+    strided_frames,
 )
 
 
@@ -62,6 +63,42 @@ def test_next_frame_pairs_stay_inside_episodes():
     frames = torch.tensor([0, 1, 2, 0, 1, 0])
     first, second = next_frame_pairs(episodes, frames)
     assert list(zip(first.tolist(), second.tolist(), strict=True)) == [(0, 1), (1, 2), (3, 4)]
+
+
+def test_a_frame_stride_keeps_every_kth_frame_and_the_frame_after_it():
+    frames = torch.arange(10)
+    assert strided_frames(frames, 4).nonzero().squeeze(-1).tolist() == [0, 1, 4, 5, 8, 9]
+    assert strided_frames(frames, 1).all() and strided_frames(frames, 2).all()
+    with pytest.raises(ValueError, match="`frame_stride` must be >= 1 .* Got 0"):
+        ProbeConfig(frame_stride=0)
+
+
+def test_probes_at_a_frame_stride_see_the_strided_frames_and_their_next_frame_pairs(monkeypatch):
+    """The semantic probe gets the frames t = 0, k, 2k, ...; the dynamics probe the pairs (t, t + 1) from those t."""
+    from lerobot_vla_ext.tools import probe_cli
+
+    seen = {}
+
+    def semantic(x, mask, labels, test, config):
+        seen["semantic"] = x[:, 0, 0].tolist()  # each token carries its frame's global index
+        return {"train_accuracy": 1.0, "test_accuracy": 1.0}
+
+    def dynamics(x, mask, actions, pairs, test, config):
+        seen["dynamics"] = list(zip(x[pairs[0], 0, 0].tolist(), x[pairs[1], 0, 0].tolist(), strict=True))
+        return {"train_mse": 0.0, "test_mse": 0.0}
+
+    monkeypatch.setattr(probe_cli, "semantic_probe", semantic)
+    monkeypatch.setattr(probe_cli, "dynamics_probe", dynamics)
+    frame_index = torch.tensor([t for _ in range(4) for t in range(7)])
+    episode_index = torch.arange(4).repeat_interleave(7)
+    keep = strided_frames(frame_index, 3)  # what extraction keeps: t in {0, 1, 3, 4, 6}
+    index = torch.arange(len(frame_index), dtype=torch.float32)[keep]
+    features = {"layer_1": index[:, None, None].expand(-1, 2, 3), "mask": torch.ones(len(index), 2, dtype=torch.bool),
+                "action": torch.zeros(len(index), 2), "frame_index": frame_index[keep],
+                "episode_index": episode_index[keep], "task_index": episode_index[keep] % 2}  # fmt: skip
+    probe_cli.probe_all(features, ProbeConfig(frame_stride=3, test_fraction=0.5))
+    assert seen["semantic"] == [7 * e + t for e in range(4) for t in (0, 3, 6)]
+    assert seen["dynamics"] == [(7 * e + t, 7 * e + t + 1) for e in range(4) for t in (0, 3)]
 
 
 def test_probes_find_the_layer_that_encodes_the_label():
@@ -144,6 +181,15 @@ def test_cli_end_to_end_with_overlay_and_cache(probe_setup, tmp_path):
         assert handle.get_tensor("layer_1").dtype == torch.float16
     stamp = cache.stat().st_mtime_ns
     assert probe_main(args) == 0 and cache.stat().st_mtime_ns == stamp  # reused, not recomputed
+
+    assert probe_main([*args, "--frame-stride=3"]) == 0  # a new stride extracts again, only the frames it needs
+    with safe_open(str(cache), "pt") as handle:
+        frame_index = handle.get_tensor("frame_index")
+    expected = torch.as_tensor(dataset.hf_dataset["frame_index"])
+    assert torch.equal(frame_index, expected[expected % 3 <= 1])
+    assert "frames t = 0, 3, 6, ..." in (tmp_path / "probes.md").read_text()
+    with pytest.raises(SystemExit):
+        probe_main([*args, "--frame-stride=0"])
 
 
 @pytest.mark.slow

@@ -31,6 +31,7 @@ from lerobot_vla_ext.tools.probes import (
     next_frame_pairs,
     prefix_layer_features,
     semantic_probe,
+    strided_frames,
 )
 
 
@@ -61,14 +62,16 @@ def load_policy(path: str | Path, device: str):
 
 
 def extract_features(policy_path: str | Path, dataset, layer_text: str, batch_size: int, max_frames: int | None,
-                     device: str) -> dict[str, torch.Tensor]:  # fmt: skip
+                     device: str, frame_stride: int = 1) -> dict[str, torch.Tensor]:  # fmt: skip
     """Each requested layer's perception features on the dataset's frames (float16), with the frames' pad
-    masks, episode / frame / task indices and normalized actions."""
+    masks, episode / frame / task indices and normalized actions: the frames a probe at `frame_stride` needs
+    (`strided_frames`), the first `max_frames` of them."""
     policy, preprocessor = load_policy(policy_path, device)
     depth = len(policy.model.paligemma_with_expert.paligemma.model.language_model.layers)
     layers = parse_layers(layer_text, depth)
-    count = len(dataset) if max_frames is None else min(max_frames, len(dataset))
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, range(count)), batch_size=batch_size)
+    frames = strided_frames(torch.as_tensor(dataset.hf_dataset["frame_index"]), frame_stride).nonzero().squeeze(-1)
+    subset = torch.utils.data.Subset(dataset, frames[:max_frames].tolist())
+    loader = torch.utils.data.DataLoader(subset, batch_size=batch_size)
     parts: dict[str, list[torch.Tensor]] = {}
     for raw in tqdm(loader, desc=f"features {Path(policy_path).name}"):
         batch = preprocessor(dict(raw))
@@ -90,12 +93,13 @@ def cached_features(args, policy_path: Path, name: str, dataset) -> dict[str, to
     root = Path(dataset.root)
     key = {"policy": str(policy_path.resolve()), "dataset": str(root.resolve()),
            "policy_fingerprint": fingerprint(policy_path), "dataset_fingerprint": fingerprint(root),
-           "layers": args.layers, "max_frames": str(args.max_frames)}  # fmt: skip
+           "layers": args.layers, "max_frames": str(args.max_frames), "frame_stride": str(args.frame_stride)}  # fmt: skip
     if path.exists() and not args.recompute:
         with safe_open(str(path), "pt") as handle:
             if handle.metadata() == key:
                 return {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118
-    features = extract_features(policy_path, dataset, args.layers, args.batch_size, args.max_frames, args.device)
+    features = extract_features(policy_path, dataset, args.layers, args.batch_size, args.max_frames, args.device,
+                                args.frame_stride)
     with atomic_path(path) as tmp:  # a crash never leaves a half-written cache
         save_file({k: v.contiguous() for k, v in features.items()}, str(tmp), metadata=key)
     return features
@@ -103,7 +107,9 @@ def cached_features(args, policy_path: Path, name: str, dataset) -> dict[str, to
 
 def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig, episodes: list[dict] | None = None) -> list[dict]:
     """Both probes at every cached layer. With a maker record's `episodes`, the instruction split (test on
-    held-out paraphrases, labels = tasks); without, the episode split (labels = the dataset's task index)."""
+    held-out paraphrases, labels = tasks); without, the episode split (labels = the dataset's task index). At
+    `config.frame_stride` k the semantic probe sees the frames t = 0, k, 2k, ... and the dynamics probe their pairs
+    (t, t + 1)."""
     if episodes is not None:
         test, labels = instruction_split(features["episode_index"], episodes)
     else:
@@ -111,12 +117,15 @@ def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig, episodes: 
         labels = features["task_index"]
         if not test.any():
             raise ValueError("No task has two or more episodes: the episode split leaves nothing to test on.")
-    pairs = next_frame_pairs(features["episode_index"], features["frame_index"])
+    anchors = (features["frame_index"] % config.frame_stride == 0).nonzero().squeeze(-1)
+    first, second = next_frame_pairs(features["episode_index"], features["frame_index"])
+    starts = features["frame_index"][first] % config.frame_stride == 0
+    pairs = first[starts], second[starts]
     layers = sorted(int(k.removeprefix("layer_")) for k in features if k.startswith("layer_"))
     rows = []
     for layer in tqdm(layers, desc="probes"):
         x, mask = features[f"layer_{layer}"], features["mask"]
-        row = {"layer": layer, **semantic_probe(x, mask, labels, test, config)}
+        row = {"layer": layer, **semantic_probe(x[anchors], mask[anchors], labels[anchors], test[anchors], config)}
         rows.append(row | dynamics_probe(x, mask, features["action"], pairs, test, config))
     return rows
 
@@ -173,6 +182,11 @@ def _main(argv: list[str] | None) -> int:
     )  # fmt: skip
     parser.add_argument("--output-dir", type=Path, default=Path("outputs/probes"))
     parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument(
+        "--frame-stride", type=int, default=ProbeConfig.frame_stride,
+        help="probe the frames t = 0, k, 2k, ... of each episode (semantic) and their pairs (t, t + 1) (dynamics), "
+        "extracting only those: a k-times larger dataset at the same probe cost (default: %(default)s, every frame)",
+    )  # fmt: skip
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--semantic-epochs", type=int, default=ProbeConfig.semantic_epochs)
     parser.add_argument("--dynamics-epochs", type=int, default=ProbeConfig.dynamics_epochs)
@@ -180,7 +194,9 @@ def _main(argv: list[str] | None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--recompute", action="store_true", help="ignore cached features")
     args = parser.parse_args(argv)
-    for name in ("batch_size", "semantic_epochs", "dynamics_epochs") + (("max_frames",) if args.max_frames else ()):
+    for name in ("batch_size", "semantic_epochs", "dynamics_epochs", "frame_stride") + (
+        ("max_frames",) if args.max_frames is not None else ()
+    ):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     checkpoints = resolve_comparison(args)
@@ -188,7 +204,8 @@ def _main(argv: list[str] | None) -> int:
         raise FileExistsError(f"`--output_dir` {args.output_dir} is a file, not a folder.")
     args.output_dir.mkdir(parents=True, exist_ok=True)
     dataset = open_dataset(args.repo_id, args.dataset_root)
-    config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed)
+    config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed,
+                         frame_stride=args.frame_stride)  # fmt: skip
     episodes = None
     if args.split == "instruction":
         from lerobot_vla_ext.data.writer import read_maker_record
@@ -207,6 +224,9 @@ def _main(argv: list[str] | None) -> int:
         results[name] = probe_all(cached_features(args, path, name, dataset), config, episodes)
     split = ("held-out paraphrased instructions (1 of each task's)" if episodes is not None
              else f"episode, {config.test_fraction:.0%} test")  # fmt: skip
+    if config.frame_stride > 1:
+        k = config.frame_stride
+        split += f"; frames t = 0, {k}, {2 * k}, ... of each episode (and t + 1, for the dynamics pairs)"
     header = (f"Dataset {args.repo_id or dataset.root} ({len(dataset)} frames, {dataset.meta.total_episodes} episodes, "
               f"{dataset.meta.total_tasks} instructions); split by {split}; "
               f"epochs {config.semantic_epochs} / {config.dynamics_epochs}.")  # fmt: skip

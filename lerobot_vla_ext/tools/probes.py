@@ -48,8 +48,14 @@ class ProbeConfig:
     batch_size: int = 64
     test_fraction: float = 0.2
     seed: int = 0
+    # Not the paper's (it probes every frame): 1 probes every frame; k > 1 the frames t = 0, k, 2k, ... of each
+    # episode (semantic) and their pairs (t, t + 1) (dynamics), so a k-times larger dataset is probed on as many
+    # samples, at the cost of one k-th (issue 20: 20 episodes per task at k = 4 against 5 at k = 1).
+    frame_stride: int = 1
 
     def __post_init__(self):
+        if self.frame_stride < 1:
+            raise ValueError(f"`frame_stride` must be >= 1 (1 = every frame). Got {self.frame_stride}.")
         if not 0 < self.test_fraction < 1:
             raise ValueError(f"`test_fraction` must be in (0, 1). Got {self.test_fraction}.")
         if self.embed_dim % self.num_heads:
@@ -110,6 +116,12 @@ def instruction_split(
     test = torch.tensor([e["instruction"] >= counts[e["task"]] - held_out for e in frames])
     labels = torch.tensor([tasks.index(e["task"]) for e in frames])
     return test, labels
+
+
+def strided_frames(frame_index: Tensor, stride: int) -> Tensor:
+    """(N,) True for the frames a probe at `frame_stride` = `stride` needs: t = 0, k, 2k, ... of each episode and
+    the t + 1 that pairs with each (every frame at stride 1)."""
+    return frame_index % stride <= min(1, stride - 1)
 
 
 def next_frame_pairs(episode_index: Tensor, frame_index: Tensor) -> tuple[Tensor, Tensor]:
