@@ -93,7 +93,8 @@ def cached_features(args, policy_path: Path, name: str, dataset) -> dict[str, to
     root = Path(dataset.root)
     key = {"policy": str(policy_path.resolve()), "dataset": str(root.resolve()),
            "policy_fingerprint": fingerprint(policy_path), "dataset_fingerprint": fingerprint(root),
-           "layers": args.layers, "max_frames": str(args.max_frames), "frame_stride": str(args.frame_stride)}  # fmt: skip
+           "layers": args.layers, "max_frames": str(args.max_frames),
+           "frame_stride": str(args.frame_stride)}  # fmt: skip
     if path.exists() and not args.recompute:
         with safe_open(str(path), "pt") as handle:
             if handle.metadata() == key:
