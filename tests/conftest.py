@@ -192,6 +192,21 @@ def make_pi_config(policy_type: str = "gf_vla", **overrides):
     return make_policy_config(policy_type, **options)
 
 
+def save_pi_checkpoint(policy_type: str, dataset, path: Path, seed: int = 0) -> Path:
+    """An untrained tiny checkpoint of `policy_type` for `dataset` (features and normalization stats from it),
+    saved as training saves one: a pretrained_model folder with the policy and its processors."""
+    import torch
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    config = make_pi_config(policy_type, input_features={}, output_features={})
+    torch.manual_seed(seed)
+    policy = make_policy(config, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(path)
+    return path
+
+
 def make_pi_batch(batch_size: int = 3, seed: int = 0) -> dict:
     """A preprocessed batch (what the policies' forward / predict_action_chunk receive), 2 padded tokens."""
     import torch

@@ -6,8 +6,8 @@ import subprocess
 import lerobot_policy_vla_ext  # noqa: F401  (registers the policy types)
 import pytest
 import torch
-from conftest import BIN, make_pi_batch, make_pi_config, make_synthetic_config, run_cli
-from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
+from conftest import BIN, make_pi_batch, make_pi_config, make_synthetic_config, run_cli, save_pi_checkpoint
+from lerobot.policies.factory import get_policy_class
 from safetensors import safe_open
 
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
@@ -141,16 +141,6 @@ def test_parse_layers_and_bad_values():
         ProbeConfig(test_fraction=1.0)
 
 
-def _checkpoint(policy_type: str, dataset, path):
-    config = make_pi_config(policy_type, input_features={}, output_features={})
-    torch.manual_seed(0)
-    policy = make_policy(config, ds_meta=dataset.meta)
-    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
-    for part in (policy, pre, post):
-        part.save_pretrained(path)
-    return path
-
-
 @pytest.fixture(scope="module")
 def probe_setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("probe")
@@ -159,8 +149,8 @@ def probe_setup(tmp_path_factory):
     )
     return (
         dataset,
-        _checkpoint("vla_ext_pi05", dataset, root / "base"),
-        _checkpoint("swol_pi05", dataset, root / "swol"),
+        save_pi_checkpoint("vla_ext_pi05", dataset, root / "base"),
+        save_pi_checkpoint("swol_pi05", dataset, root / "swol"),
     )
 
 

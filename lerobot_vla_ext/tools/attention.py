@@ -22,7 +22,14 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from lerobot_vla_ext.cli import checkpoint_comparison_parser, open_dataset, resolve_comparison, run_cli
+from lerobot_vla_ext.cli import (
+    checkpoint_comparison_parser,
+    evaluation_inputs,
+    load_checkpoint,
+    open_dataset,
+    resolve_comparison,
+    run_cli,
+)
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 
@@ -57,16 +64,12 @@ def sample_batches(policy_path: str | Path, dataset_root: str | Path | None, rep
                    batch_size: int = 10):  # fmt: skip
     """Preprocessed batches of `num_samples` frames spread over the dataset (a local folder `dataset_root`, or
     the repo `repo_id` without one), each with its whole history."""
-    import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    config = PreTrainedConfig.from_pretrained(policy_path)
-    config.device = "cpu"
-    if config.type != "mvp":
-        raise ValueError(f"{policy_path}: the attention analysis is for `mvp` checkpoints, not `{config.type}`.")
-    policy = get_policy_class(config.type).from_pretrained(policy_path, config=config)
-    preprocessor, _ = make_pre_post_processors(config, pretrained_path=policy_path)
+    kind = PreTrainedConfig.from_pretrained(policy_path).type
+    if kind != "mvp":
+        raise ValueError(f"{policy_path}: the attention analysis is for `mvp` checkpoints, not `{kind}`.")
+    config, policy, preprocessor, _ = load_checkpoint(policy_path)
     dataset = open_dataset(repo_id, dataset_root, policy_config=config)
     reach = config.history_length * config.history_stride
     eligible = [i for i in range(len(dataset)) if int(dataset.hf_dataset[i]["frame_index"]) >= reach]
@@ -79,15 +82,6 @@ def sample_batches(policy_path: str | Path, dataset_root: str | Path | None, rep
         items = [dataset[i] for i in chosen[start : start + batch_size]]
         batches.append(evaluation_inputs(preprocessor, torch.utils.data.default_collate(items)))
     return policy, batches
-
-
-def evaluation_inputs(preprocessor, raw: dict) -> dict:
-    """`raw` through the saved preprocessor as evaluation sees it: no SO(3) augmentation, no autograd."""
-    from lerobot_vla_ext.transforms import set_so3_training
-
-    set_so3_training(preprocessor, False)
-    with torch.no_grad():
-        return preprocessor(dict(raw))
 
 
 def main(argv: list[str] | None = None) -> int:

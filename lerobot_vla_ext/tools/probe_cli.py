@@ -21,7 +21,13 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from lerobot_vla_ext.checks import require_extra
-from lerobot_vla_ext.cli import checkpoint_comparison_parser, open_dataset, resolve_comparison, run_cli
+from lerobot_vla_ext.cli import (
+    checkpoint_comparison_parser,
+    load_checkpoint,
+    open_dataset,
+    resolve_comparison,
+    run_cli,
+)
 from lerobot_vla_ext.io import atomic_path, fingerprint
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
@@ -48,17 +54,10 @@ def parse_layers(text: str, depth: int) -> list[int]:
 
 
 def load_policy(path: str | Path, device: str):
-    import lerobot_policy_vla_ext  # noqa: F401  (registers our types)
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
-    config = PreTrainedConfig.from_pretrained(path)
-    config.device = device
-    policy = get_policy_class(config.type).from_pretrained(path, config=config)
-    if not hasattr(policy.model, "paligemma_with_expert"):
+    config, policy, preprocessor, _ = load_checkpoint(path, device)
+    if not hasattr(getattr(policy, "model", None), "paligemma_with_expert"):
         raise ValueError(f"{path}: `{config.type}` is not a pi0 / pi0.5-family policy (no PaliGemma VLM to probe).")
-    preprocessor, _ = make_pre_post_processors(config, pretrained_path=path)
-    return policy.eval(), preprocessor
+    return policy, preprocessor
 
 
 def extract_features(policy_path: str | Path, dataset, layer_text: str, batch_size: int, max_frames: int | None,
@@ -99,8 +98,9 @@ def cached_features(args, policy_path: Path, name: str, dataset) -> dict[str, to
         with safe_open(str(path), "pt") as handle:
             if handle.metadata() == key:
                 return {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118
-    features = extract_features(policy_path, dataset, args.layers, args.batch_size, args.max_frames, args.device,
-                                args.frame_stride)
+    features = extract_features(
+        policy_path, dataset, args.layers, args.batch_size, args.max_frames, args.device, args.frame_stride
+    )
     with atomic_path(path) as tmp:  # a crash never leaves a half-written cache
         save_file({k: v.contiguous() for k, v in features.items()}, str(tmp), metadata=key)
     return features
