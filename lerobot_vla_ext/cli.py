@@ -140,6 +140,17 @@ def checkpoint_comparison_parser(prog: str, doc: str) -> argparse.ArgumentParser
     return parser
 
 
+def add_json_output(parser: argparse.ArgumentParser, what: str) -> None:
+    """`--output FILE`: where an analysis writes `what` as JSON (checked by `check_json_output`)."""
+    parser.add_argument("--output", type=Path, default=None, help=f"write {what} as JSON here")
+
+
+def check_json_output(path: Path | None) -> None:
+    """An `--output` that is a folder is refused before any work is done."""
+    if path is not None and path.is_dir():
+        raise IsADirectoryError(f"`--output` {path} is a folder; give a file path for the JSON.")
+
+
 def run_cli(prog: str, body: Callable[[], int]) -> int:
     """`body()`'s exit code; an expected error becomes `<prog>: error: <message>` and exit code 2."""
     try:

@@ -23,6 +23,8 @@ import torch
 from torch import Tensor
 
 from lerobot_vla_ext.cli import (
+    add_json_output,
+    check_json_output,
     checkpoint_comparison_parser,
     evaluation_inputs,
     load_checkpoint,
@@ -92,12 +94,11 @@ def _main(argv: list[str] | None) -> int:
     parser = checkpoint_comparison_parser("lerobot-vla-attention", __doc__)
     parser.add_argument("--num-samples", type=int, default=20)
     parser.add_argument("--layers", choices=("all", "last"), default="all")
-    parser.add_argument("--output", type=Path, default=None, help="write the shares as JSON here")
+    add_json_output(parser, "the shares")
     args = parser.parse_args(argv)
     if args.num_samples < 1:
         parser.error(f"--num_samples must be >= 1, got {args.num_samples}")
-    if args.output is not None and args.output.is_dir():
-        raise IsADirectoryError(f"`--output` {args.output} is a folder; give a file path for the JSON.")
+    check_json_output(args.output)
     results = {}
     for role, path in resolve_comparison(args).items():  # keyed by the flag's value, as given
         policy, batches = sample_batches(path, args.dataset_root, args.repo_id, args.num_samples)

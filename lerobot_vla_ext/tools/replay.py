@@ -18,12 +18,13 @@ the inputs differ from training's).
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
 from lerobot_vla_ext.cli import (
+    add_json_output,
+    check_json_output,
     checkpoint_comparison_parser,
     evaluation_inputs,
     load_checkpoint,
@@ -106,12 +107,11 @@ def _main(argv: list[str] | None) -> int:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--seed", type=int, default=0, help="seeds the policy's sampling noise")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--output", type=Path, default=None, help="write the results as JSON here")
+    add_json_output(parser, "the results")
     args = parser.parse_args(argv)
     if args.batch_size < 1:
         parser.error(f"--batch_size must be >= 1, got {args.batch_size}")
-    if args.output is not None and args.output.is_dir():
-        raise IsADirectoryError(f"`--output` {args.output} is a folder; give a file path for the JSON.")
+    check_json_output(args.output)
     results = {}
     names = None
     for role, path in resolve_comparison(args).items():
