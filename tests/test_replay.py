@@ -71,7 +71,7 @@ def test_cli_compares_two_checkpoints_on_chosen_episodes_reproducibly(replay_set
     assert replay_main(args) == 0 and json.loads((tmp_path / "replay.json").read_text()) == first  # seeded
 
 
-def test_bad_episodes_are_refused_naming_the_flag_and_the_range(replay_setup, tmp_path, capsys):
+def test_bad_episodes_and_a_folder_as_output_are_refused_naming_the_flag(replay_setup, tmp_path, capsys):
     dataset, base, _ = replay_setup
     assert parse_episodes(None, 4) is None and parse_episodes("3,1", 4) == [1, 3]
     with pytest.raises(ValueError, match=r"`--episodes` must lie in \[0, 3\] \(the dataset has 4\). Got '4'"):
@@ -80,6 +80,8 @@ def test_bad_episodes_are_refused_naming_the_flag_and_the_range(replay_setup, tm
         parse_episodes("first", 4)
     assert replay_main([f"--policy.path={base}", f"--dataset.root={dataset.root}", "--episodes=9"]) == 2
     assert "`--episodes` must lie in [0, 3]" in capsys.readouterr().err
+    assert replay_main([f"--policy.path={base}", f"--dataset.root={dataset.root}", f"--output={tmp_path}"]) == 2
+    assert f"`--output` {tmp_path} is a folder" in capsys.readouterr().err
 
 
 def test_console_script_is_installed():
