@@ -254,29 +254,3 @@ def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=Non
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     deltas = None if policy_config is None else resolve_delta_timestamps(policy_config, meta)
     return LeRobotDataset(repo_id, root=meta.root, delta_timestamps=deltas)
-
-
-def load_checkpoint(path: str | Path, device: str = "cpu"):
-    """(config, policy in eval mode, preprocessor, postprocessor) of a checkpoint's pretrained_model folder,
-    loaded as `lerobot-eval` loads it (LeRobot's factory, the checkpoint's own saved processors)."""
-    import lerobot_policy_vla_ext  # noqa: F401  (registers our types)
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
-    config = PreTrainedConfig.from_pretrained(path)
-    config.device = device
-    policy = get_policy_class(config.type).from_pretrained(path, config=config)
-    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=path)
-    return config, policy.eval(), preprocessor, postprocessor
-
-
-def evaluation_inputs(preprocessor, raw: dict) -> dict:
-    """`raw` (a collated batch of dataset frames) through a checkpoint's saved preprocessor as evaluation sees
-    it: no SO(3) augmentation, no autograd."""
-    import torch
-
-    from lerobot_vla_ext.transforms import set_so3_training
-
-    set_so3_training(preprocessor, False)
-    with torch.no_grad():
-        return preprocessor(dict(raw))

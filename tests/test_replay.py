@@ -7,8 +7,9 @@ import pytest
 import torch
 from conftest import BIN, make_synthetic_config, save_pi_checkpoint
 
-from lerobot_vla_ext.cli import load_checkpoint, open_dataset
+from lerobot_vla_ext.cli import open_dataset
 from lerobot_vla_ext.data import make_synthetic_dataset
+from lerobot_vla_ext.tools.loading import load_checkpoint
 from lerobot_vla_ext.tools.replay import main as replay_main
 from lerobot_vla_ext.tools.replay import parse_episodes, replay
 

@@ -26,14 +26,13 @@ from lerobot_vla_ext.cli import (
     add_json_output,
     check_json_output,
     checkpoint_comparison_parser,
-    evaluation_inputs,
-    load_checkpoint,
     open_dataset,
     resolve_comparison,
     run_cli,
 )
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
+from lerobot_vla_ext.tools.loading import evaluation_inputs, load_checkpoint
 
 REPORTED = (CURRENT, PAST_FRAME, PAST_ACTION, LANGUAGE)
 

@@ -23,12 +23,12 @@ from tqdm import tqdm
 from lerobot_vla_ext.checks import require_extra
 from lerobot_vla_ext.cli import (
     checkpoint_comparison_parser,
-    load_checkpoint,
     open_dataset,
     resolve_comparison,
     run_cli,
 )
 from lerobot_vla_ext.io import atomic_path, fingerprint
+from lerobot_vla_ext.tools.loading import load_checkpoint
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
     dynamics_probe,

@@ -26,13 +26,12 @@ from lerobot_vla_ext.cli import (
     add_json_output,
     check_json_output,
     checkpoint_comparison_parser,
-    evaluation_inputs,
-    load_checkpoint,
     open_dataset,
     resolve_comparison,
     run_cli,
 )
 from lerobot_vla_ext.io import write_text_atomic
+from lerobot_vla_ext.tools.loading import evaluation_inputs, load_checkpoint
 
 
 def parse_episodes(text: str | None, total: int) -> list[int] | None:
