@@ -70,7 +70,7 @@ def test_full_mode_compares_where_the_base_learns_and_libero_is_checked_first(tm
     full, quick = parse_args([]), parse_args(["--quick"])
     assert full.tasks == "button-press-v3" and (full.train_jobs, full.eval_jobs) == (2, 2)
     assert set(full.runs) == {"pi05", "gf_vla", "gf_vla_fixed", "gf_vla_random", "swol_pi05", "cue_mvp_k8",
-                              "cue_mvp_k0"}  # fmt: skip
+                              "cue_mvp_k0", "cue_mvp_k8_noso3"}  # fmt: skip
     assert [r for r in quick.runs if RUNS[r].dataset == "libero_object"] == ["libero_gf_vla"]
     monkeypatch.setattr(libero_setup, "check", lambda: ["not installed: hf-libero"])
     job = MainJob(parse_args(["--runs=pi05,libero_gf_vla", f"--output-dir={tmp_path / 'out'}"]))
