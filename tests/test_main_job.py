@@ -461,3 +461,10 @@ def test_the_fast_tokenizer_is_fitted_at_the_chunk_size_the_run_trains_with(tmp_
     flags = "--train-flags=--policy.chunk_size=5 --policy.n_action_steps=5"
     job = main_job.MainJob(parse_args(["--runs=pi0fast", flags, f"--output-dir={tmp_path}"]))
     assert job.fast_tokenizer(RUNS["pi0fast"]).name == "metaworld_chunk5" and "--chunk_size=5" in fits[0]
+
+
+def test_a_tiny_p_value_is_not_printed_as_zero():
+    from lerobot_vla_ext.tools.main_job.report import _paired_cell
+
+    assert _paired_cell({"better": 12, "worse": 0, "pairs": 20, "p": 2 * 0.5**12}) == "+60 pp (12+ / 0-, p < 0.01)"
+    assert _paired_cell({"better": 10, "worse": 2, "pairs": 20, "p": 0.0386}) == "+40 pp (10+ / 2-, p = 0.04)"

@@ -89,7 +89,8 @@ def _paired_cell(result: dict | None) -> str:
     if result is None:
         return "-"
     delta = 100 * (result["better"] - result["worse"]) / result["pairs"]
-    return f"{delta:+.0f} pp ({result['better']}+ / {result['worse']}-, p = {result['p']:.2f})"
+    p = "p < 0.01" if result["p"] < 0.005 else f"p = {result['p']:.2f}"  # never "p = 0.00"
+    return f"{delta:+.0f} pp ({result['better']}+ / {result['worse']}-, {p})"
 
 
 def _cell(result: dict | None) -> str:
