@@ -98,7 +98,8 @@ LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf
 # the memory task, where memory is needed, with SO(3) augmentation (MVP's training) and without it (K = 8 without
 # SO(3) is the run in which memory shows: 80 % against 18 % with it, docs/results/mvp_memory.md). LIBERO is not
 # in it: at the steps a 2-core CPU allows, every LIBERO arm scored 0 (docs/results/gf_vla_libero_small), a table
-# that ranks nothing. The quick mode checks every stage, LIBERO's with one run (each LIBERO env build and evaluation costs ~10 s more than MetaWorld's).
+# that ranks nothing. The quick mode checks every stage, LIBERO's with one run (each LIBERO env build and
+# evaluation costs ~10 s more than MetaWorld's).
 DEFAULT_RUNS = {
     "quick": (*CORE_RUNS, "libero_gf_vla"),
     "full": ("pi05", "gf_vla", "gf_vla_fixed", "gf_vla_random", "swol_pi05", "cue_mvp_k8", "cue_mvp_k0",
