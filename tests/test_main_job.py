@@ -468,3 +468,33 @@ def test_a_tiny_p_value_is_not_printed_as_zero():
 
     assert _paired_cell({"better": 12, "worse": 0, "pairs": 20, "p": 2 * 0.5**12}) == "+60 pp (12+ / 0-, p < 0.01)"
     assert _paired_cell({"better": 10, "worse": 2, "pairs": 20, "p": 0.0386}) == "+40 pp (10+ / 2-, p = 0.04)"
+
+
+def test_the_estimate_counts_only_what_is_left(tmp_path):
+    from lerobot_vla_ext.tools.main_job import runner
+    from lerobot_vla_ext.tools.main_job.eval_batch import RESULT
+    from lerobot_vla_ext.tools.main_job.job import MainJob
+
+    job = MainJob(parse_args(["--runs=pi05,gf_vla", "--conditions=clean,sine", f"--output-dir={tmp_path}"]))
+    fresh = job.expected_seconds()
+    job.dataset_root("metaworld").mkdir(parents=True)
+    no_data = job.expected_seconds()
+    assert 0 < no_data < fresh
+
+    pi05 = job.run_dir(job.trials[0])
+    half = pi05 / "output" / "checkpoints" / "001000"  # a complete checkpoint at half of the 2,000 steps
+    for name in runner.CHECKPOINT_FILES:
+        (half / name).parent.mkdir(parents=True, exist_ok=True)
+        (half / name).write_text(json.dumps({"step": 1000}) if name.endswith(".json") else "weights")
+    half_trained = job.expected_seconds()
+    assert 0 < half_trained < no_data
+
+    for trial in job.trials:
+        done = job.run_dir(trial) / "output" / "checkpoints" / "002000"
+        for name in runner.CHECKPOINT_FILES:
+            (done / name).parent.mkdir(parents=True, exist_ok=True)
+            (done / name).write_text(json.dumps({"step": 2000}) if name.endswith(".json") else "weights")
+        for condition in ("clean", "sine"):
+            (job.run_dir(trial) / "eval" / condition).mkdir(parents=True)
+            (job.run_dir(trial) / "eval" / condition / RESULT).write_text("{}")
+    assert job.expected_seconds() == 0

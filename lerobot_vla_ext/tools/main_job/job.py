@@ -68,16 +68,23 @@ class MainJob:
         print(f"[{self.stage}/{self.total}] {what}  (elapsed {elapsed / 60:.1f} min)", flush=True)
 
     def expected_seconds(self) -> float:
-        """A rough wall time from the suites' and runs' rates (measured on a 2-core CPU)."""
+        """A rough wall time of what is left, from the suites' and runs' rates (measured on a 2-core CPU): made
+        datasets, checkpointed steps, finished evaluations and imported trials cost nothing."""
         a = self.args
-        data = sum(SUITES[d].data_seconds(a) for d in self.datasets)
+        data = sum(SUITES[d].data_seconds(a) for d in self.datasets if not self.dataset_root(d).exists())
         training = evaluation = 0.0
         for trial in self.trials:
-            run, suite = trial.run, SUITES[trial.run.dataset]
-            training += PROCESS_START_S + self.steps(run) * (suite.train_step_s or run.train_step_s)
+            if trial.name in self.imported:
+                continue
+            run, suite, steps = trial.run, SUITES[trial.run.dataset], self.steps(trial.run)
+            left = steps - min(steps, runner.steps_done(self.run_dir(trial) / "output" / "checkpoints"))
+            if left:
+                training += PROCESS_START_S + left * (suite.train_step_s or run.train_step_s)
+            pending = [c for c in self.conditions if not (self.run_dir(trial) / "eval" / c.name / RESULT).exists()]
             episodes = self.eval_episodes(run) * suite.num_tasks(a)
             per_condition = 3 + episodes * (suite.episode_length(a) * suite.eval_step_s + suite.eval_reset_s)
-            evaluation += PROCESS_START_S + len(self.conditions) * per_condition
+            if pending:
+                evaluation += PROCESS_START_S + len(pending) * per_condition
         return data + training / self.jobs(a.train_jobs) + evaluation / self.jobs(a.eval_jobs)
 
     def settings(self) -> dict:
@@ -310,8 +317,8 @@ class MainJob:
         self.check_simulators()
         expected = self.expected_seconds()
         print(f"Main job ({self.args.mode} mode) -> {self.out}\n"
-              f"Expected wall time: about {expected / 60:.0f} min on a 2-core CPU (from rates measured there; "
-              f"stages already finished are skipped).", flush=True)  # fmt: skip
+              f"Expected wall time: about {expected / 60:.0f} min on a 2-core CPU (what is left, from rates measured "
+              f"there; finished stages are skipped).", flush=True)  # fmt: skip
         self.out.mkdir(parents=True, exist_ok=True)
         makers = {dataset: self.make_dataset(dataset) for dataset in self.datasets}
         # Each trial is evaluated as soon as it is trained, overlapping the trainings still running: at most

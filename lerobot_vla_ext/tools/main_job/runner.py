@@ -76,6 +76,11 @@ def checkpoint_step(folder: Path) -> int | None:
         return None
 
 
+def steps_done(checkpoints: Path) -> int:
+    """The step of the newest complete checkpoint under `checkpoints`, 0 without one (reads only)."""
+    return max((step for folder in checkpoints.glob("*") if (step := checkpoint_step(folder)) is not None), default=0)
+
+
 def newest_checkpoint(checkpoints: Path) -> tuple[int, Path] | None:
     """(step, folder) of the newest complete checkpoint, read from the folders themselves: LeRobot's `last`
     link is only a pointer, and a kill between its unlink and symlink (or a copy that drops links) loses it.
