@@ -481,19 +481,18 @@ def test_the_estimate_counts_only_what_is_left(tmp_path):
     no_data = job.expected_seconds()
     assert 0 < no_data < fresh
 
-    pi05 = job.run_dir(job.trials[0])
-    half = pi05 / "output" / "checkpoints" / "001000"  # a complete checkpoint at half of the 2,000 steps
-    for name in runner.CHECKPOINT_FILES:
-        (half / name).parent.mkdir(parents=True, exist_ok=True)
-        (half / name).write_text(json.dumps({"step": 1000}) if name.endswith(".json") else "weights")
+    def checkpoint(trial, step):  # a complete checkpoint folder, as runner.checkpoint_step reads it
+        folder = job.run_dir(trial) / "output" / "checkpoints" / f"{step:06d}"
+        for name in runner.CHECKPOINT_FILES:
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            (folder / name).write_text(json.dumps({"step": step}) if name.endswith(".json") else "weights")
+
+    checkpoint(job.trials[0], 1000)  # half of the 2,000 steps
     half_trained = job.expected_seconds()
     assert 0 < half_trained < no_data
 
     for trial in job.trials:
-        done = job.run_dir(trial) / "output" / "checkpoints" / "002000"
-        for name in runner.CHECKPOINT_FILES:
-            (done / name).parent.mkdir(parents=True, exist_ok=True)
-            (done / name).write_text(json.dumps({"step": 2000}) if name.endswith(".json") else "weights")
+        checkpoint(trial, 2000)
         for condition in ("clean", "sine"):
             (job.run_dir(trial) / "eval" / condition).mkdir(parents=True)
             (job.run_dir(trial) / "eval" / condition / RESULT).write_text("{}")
