@@ -497,3 +497,17 @@ def test_the_estimate_counts_only_what_is_left(tmp_path):
             (job.run_dir(trial) / "eval" / condition).mkdir(parents=True)
             (job.run_dir(trial) / "eval" / condition / RESULT).write_text("{}")
     assert job.expected_seconds() == 0
+
+
+def test_larger_cameras_than_the_presets_resolution_are_pointed_out(tmp_path):
+    from lerobot_vla_ext.tools.main_job.job import MainJob
+
+    def notes(*flags):
+        runs = "--runs=pi05,libero_pi05,cue_mvp_k8"
+        return MainJob(parse_args([runs, *flags, f"--output-dir={tmp_path}"])).resolution_notes()
+
+    assert notes() == []  # 64 px cameras, 64 px presets; the memory-cue cameras are fixed
+    wide = notes("--image-size=128")
+    assert [note.split()[1] for note in wide] == ["pi05", "libero_pi05"]
+    assert 'add --train-flags="--policy.image_resolution=[128,128]"' in wide[0]
+    assert notes("--image-size=128", "--train-flags=--policy.image_resolution=[128,128]") == []

@@ -71,7 +71,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "%(default)s).",
     )
     parser.add_argument(
-        "--image-size", type=int, default=64, help="MetaWorld and LIBERO square image size (default: %(default)s)."
+        "--image-size",
+        type=int,
+        default=64,
+        help="MetaWorld and LIBERO square camera size of the data and the evaluation (default: %(default)s). The pi "
+        "presets resize images to their policy.image_resolution (64 x 64): to train at another size, add "
+        '--train-flags="--policy.image_resolution=[S,S]" (the job prints a note when they differ).',
     )
     parser.add_argument("--steps", type=int, help=f"MetaWorld runs' training steps (full: {MODES['full']['steps']}).")
     parser.add_argument("--cue-episodes", type=int, help="Memory-task expert episodes.")

@@ -200,10 +200,7 @@ class MainJob:
     def fast_tokenizer(self, run: Run) -> Path:
         """The FAST tokenizer of `run`'s dataset at its config's chunk size (lerobot-vla-fast-tokenizer with the
         paper's settings), fitted once under fast_tokenizers/ and reused (the folder appears only when complete)."""
-        chunk = json.loads((CONFIGS / run.config).read_text())["policy"]["chunk_size"]
-        for flag in (*run.flags, *self.args.train_flags):  # a later flag overrides the config, as in lerobot-train
-            if flag.startswith("--policy.chunk_size="):
-                chunk = int(flag.split("=", 1)[1])
+        chunk = int(self.policy_field(run, "chunk_size"))
         folder = self.out / "fast_tokenizers" / f"{run.dataset}_chunk{chunk}"
         with self.fitting:  # trials of pi0-FAST runs train at once: one of them fits it
             if not (folder / "fit_report.json").is_file():
@@ -214,6 +211,34 @@ class MainJob:
                 runner.run_logged(command, self.out / "fast_tokenizers" / f"{folder.name}.log")
                 staging.rename(folder)
         return folder
+
+    def policy_field(self, run: Run, field: str):
+        """`policy.<field>` as `run` trains it: its config's value (None if the config has none), overridden
+        by the run's flags and then --train-flags, as in lerobot-train (a later flag wins)."""
+        value = json.loads((CONFIGS / run.config).read_text())["policy"].get(field)
+        for flag in (*run.flags, *self.args.train_flags):
+            if flag.startswith(f"--policy.{field}="):
+                text = flag.split("=", 1)[1]
+                try:
+                    value = json.loads(text)
+                except json.JSONDecodeError:
+                    value = text
+        return value
+
+    def resolution_notes(self) -> list[str]:
+        """A note for each run whose model sees its cameras at another size than --image-size: the pi presets
+        resize every image to their `policy.image_resolution` (64 x 64), so larger cameras alone change only
+        the data and the simulator, not what the model is given."""
+        notes = []
+        for run in self.runs:
+            size, resolution = SUITES[run.dataset].image_size(self.args), self.policy_field(run, "image_resolution")
+            if size is not None and resolution is not None and list(resolution) != [size, size]:
+                notes.append(
+                    f"Note: {run.name} resizes the {size} px cameras to its policy.image_resolution "
+                    f'{list(resolution)}; add --train-flags="--policy.image_resolution=[{size},{size}]" to train it '
+                    f"at {size} px."
+                )
+        return notes
 
     @staticmethod
     def one_thread() -> dict[str, str]:
@@ -319,6 +344,8 @@ class MainJob:
         print(f"Main job ({self.args.mode} mode) -> {self.out}\n"
               f"Expected wall time: about {expected / 60:.0f} min on a 2-core CPU (what is left, from rates measured "
               f"there; finished stages are skipped).", flush=True)  # fmt: skip
+        for note in self.resolution_notes():
+            print(note, flush=True)
         self.out.mkdir(parents=True, exist_ok=True)
         makers = {dataset: self.make_dataset(dataset) for dataset in self.datasets}
         # Each trial is evaluated as soon as it is trained, overlapping the trainings still running: at most

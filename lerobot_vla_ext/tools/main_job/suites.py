@@ -53,6 +53,10 @@ class Suite:
     def data_seconds(self, a: Namespace) -> float:
         return 0.0
 
+    def image_size(self, a: Namespace) -> int | None:
+        """The square camera size of the data and the evaluation (--image-size), or None where it is fixed."""
+        return a.image_size
+
 
 class MetaworldSuite(Suite):
     def maker_options(self, a):
@@ -141,6 +145,9 @@ class MemoryCueSuite(Suite):
 
     def episode_length(self, a):
         return 40
+
+    def image_size(self, a):
+        return None
 
 
 SUITES: dict[str, Suite] = {
