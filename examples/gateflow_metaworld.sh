@@ -9,6 +9,10 @@
 # and evaluations are reused, and an interrupted run continues where it stopped (docs/main_job.md). In a fresh checkout (no outputs/), the
 # committed table's seeds are taken from its summary.json instead of being run again:
 #   IMPORT_SUMMARY=docs/results/gateflow_metaworld/summary.json examples/gateflow_metaworld.sh button-press-v3 0,1
+# CONDITIONS (a comma list of lerobot-vla-main --conditions) replaces the five default conditions; drawer-open's
+# table adds the half-strength signal, where the paper's leaves every arm near 0:
+#   CONDITIONS=clean,cosine,sine,cosine_sine,rotation,cosine_sine_half \
+#   IMPORT_SUMMARY=docs/results/gateflow_metaworld_drawer_open/summary.json examples/gateflow_metaworld.sh drawer-open-v3 0,1
 set -euo pipefail
 TASK=${1:-button-press-v3}
 SEEDS=${2:-0}
@@ -16,4 +20,4 @@ OUT=${3:-outputs/gateflow_mw_${TASK}}
 exec "$(dirname "$0")/../scripts/main.sh" --runs=pi05,gf_vla,gf_vla_layer0,gf_vla_fixed,gf_vla_random \
     --tasks="$TASK" --episodes-per-task=20 --steps=2000 --train-seeds="$SEEDS" --eval-episodes=30 \
     --eval-episode-length=150 --train-jobs=2 --eval-jobs=2 --output-dir="$OUT" \
-    ${IMPORT_SUMMARY:+--import-summary="$IMPORT_SUMMARY"}
+    ${CONDITIONS:+--conditions="$CONDITIONS"} ${IMPORT_SUMMARY:+--import-summary="$IMPORT_SUMMARY"}

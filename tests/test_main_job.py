@@ -511,3 +511,20 @@ def test_larger_cameras_than_the_presets_resolution_are_pointed_out(tmp_path):
     assert [note.split()[1] for note in wide] == ["pi05", "libero_pi05"]
     assert 'add --train-flags="--policy.image_resolution=[128,128]"' in wide[0]
     assert notes("--image-size=128", "--train-flags=--policy.image_resolution=[128,128]") == []
+
+
+def test_every_conditions_env_flags_parse_as_the_env_config():
+    from dataclasses import make_dataclass
+
+    import draccus
+    from lerobot.envs.configs import EnvConfig
+
+    import lerobot_vla_ext.envs  # noqa: F401  (registers the env types)
+
+    EnvOnly = make_dataclass("EnvOnly", [("env", EnvConfig)])
+
+    for condition in CONDITIONS.values():
+        env_flags = [flag for flag in condition.flags if flag.startswith("--env.")]
+        draccus.parse(EnvOnly, args=["--env.type=vla_ext_metaworld", *env_flags])
+    half = draccus.parse(EnvOnly, args=["--env.type=vla_ext_metaworld", *CONDITIONS["cosine_sine_half"].flags]).env
+    assert (half.perturbation.kind, half.perturbation.std, half.perturbation.mean) == ("cosine_sine", 0.25, 0.01)

@@ -113,6 +113,10 @@ CONDITIONS = {
         Condition("sine", "sine", ("--env.perturbation.kind=sine",)),
         Condition("cosine_sine", "cosine+sine", ("--env.perturbation.kind=cosine_sine",)),
         Condition("rotation", "action rotation z +-45", ("--env.action_rotation.mode=z",)),
+        # Not the paper's setting: cosine+sine with the coefficients' spread halved (c_i ~ N(0.01, 0.25)), for
+        # tasks where the paper's signal leaves every arm at 0 (drawer-open-v3, docs/results/gateflow_metaworld.md).
+        Condition("cosine_sine_half", "cosine+sine, std 0.25",
+                  ("--env.perturbation.kind=cosine_sine", "--env.perturbation.std=0.25")),
         # GF-VLA runs only (a policy flag): refinements from the previous prediction re-noised to t = 0.5
         # (`refinement_start_time`, issue 23) instead of from noise, on the same checkpoint.
         Condition("clean_refine_t05", "no perturbation, refinements from t = 0.5",
