@@ -9,10 +9,9 @@
 # and evaluations are reused, and an interrupted run continues where it stopped (docs/main_job.md). In a fresh checkout (no outputs/), the
 # committed table's seeds are taken from its summary.json instead of being run again:
 #   IMPORT_SUMMARY=docs/results/gateflow_metaworld/summary.json examples/gateflow_metaworld.sh button-press-v3 0,1
-# CONDITIONS (a comma list of lerobot-vla-main --conditions) replaces the five default conditions; drawer-open's
-# table adds the half-strength signal, where the paper's leaves every arm near 0:
-#   CONDITIONS=clean,cosine,sine,cosine_sine,rotation,cosine_sine_half \
-#   IMPORT_SUMMARY=docs/results/gateflow_metaworld_drawer_open/summary.json examples/gateflow_metaworld.sh drawer-open-v3 0,1
+# CONDITIONS (a comma list of lerobot-vla-main --conditions) replaces the five default conditions, e.g. adding
+# cosine_sine_half (the signal at half spread; not the paper's):
+#   CONDITIONS=clean,cosine,sine,cosine_sine,rotation,cosine_sine_half examples/gateflow_metaworld.sh drawer-open-v3 0
 set -euo pipefail
 TASK=${1:-button-press-v3}
 SEEDS=${2:-0}
