@@ -4,7 +4,7 @@
 # episodes per task, 2,000 steps, evaluated clean, under the cosine, sine and cosine+sine observation signals
 # and under the action-frame rotation, 30 episodes per training seed and condition.
 #   examples/gateflow_metaworld.sh [task] [train_seeds] [output_dir]
-# One training seed takes about 2 h on a 2-core CPU (118 and 122 min measured on button-press, 99 on drawer-open:
+# One training seed takes about 2 h on a 2-core CPU (118 and 122 min measured on button-press, 99 and about 118 on drawer-open, the latter with six conditions:
 # 5 trainings and 750 evaluation episodes, two processes at a time); run it again with more seeds (e.g. 0,1) to add them: finished trainings
 # and evaluations are reused, and an interrupted run continues where it stopped (docs/main_job.md). In a fresh checkout (no outputs/), the
 # committed table's seeds are taken from its summary.json instead of being run again:
