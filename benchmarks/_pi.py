@@ -22,29 +22,37 @@ FAST_TOKENS = 48  # pi0-FAST's max_action_tokens here: "Action: " + ~30 FAST tok
 IMAGE = "observation.images.front"
 
 
-def features(size: int) -> dict:
+def features(size: int, cameras: tuple[str, ...] = (IMAGE,)) -> dict:
     return dict(
         input_features={
-            IMAGE: PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+            **{camera: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for camera in cameras},
             "observation.state": PolicyFeature(FeatureType.STATE, (STATE,)),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))},
     )
 
 
-def make_batch(batch_size: int, size: int, future: bool = False, fast: bool = False) -> dict:
+def make_batch(
+    batch_size: int,
+    size: int,
+    future: bool = False,
+    fast: bool = False,
+    cameras: tuple[str, ...] = (IMAGE,),
+    tokens: int = TOKENS,
+) -> dict:
     """A preprocessed training batch; `future` adds SWOL's frame at t + c (as its processor step leaves it),
     `fast` pi0-FAST's action tokens (40 real of FAST_TOKENS) and, with `future`, the future prompt."""
     batch = {
-        IMAGE: torch.rand(batch_size, 3, size, size),
+        **{camera: torch.rand(batch_size, 3, size, size) for camera in cameras},
         "observation.state": torch.rand(batch_size, STATE) * 2 - 1,
-        "observation.language.tokens": torch.randint(4, 260, (batch_size, TOKENS)),
-        "observation.language.attention_mask": torch.ones(batch_size, TOKENS, dtype=torch.bool),
+        "observation.language.tokens": torch.randint(4, 260, (batch_size, tokens)),
+        "observation.language.attention_mask": torch.ones(batch_size, tokens, dtype=torch.bool),
         "action": torch.randn(batch_size, COMMON["chunk_size"], ACTION),
         "action_is_pad": torch.zeros(batch_size, COMMON["chunk_size"], dtype=torch.bool),
     }
     if future:
-        batch["swol_future." + IMAGE] = torch.rand(batch_size, 3, size, size)
+        for camera in cameras:
+            batch["swol_future." + camera] = torch.rand(batch_size, 3, size, size)
         batch["swol_future.observation.state"] = torch.rand(batch_size, STATE) * 2 - 1
     if fast:
         batch["action.tokens"] = torch.randint(260, 1284, (batch_size, FAST_TOKENS))

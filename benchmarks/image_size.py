@@ -23,8 +23,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
 from _common import interleaved, machine_line, publish  # noqa: E402
-from _pi import ACTION, STATE, train_step_seconds  # noqa: E402
-from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from _pi import features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 
 PRESET = Path(__file__).resolve().parents[1] / "configs" / "vla_ext_pi05_tiny_cpu.json"
@@ -39,27 +38,8 @@ def make_policy(size: int):
     options = json.loads(PRESET.read_text())["policy"]
     options.pop("type")
     options.update(image_resolution=(size, size))
-    features = dict(
-        input_features={
-            **{camera: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for camera in CAMERAS},
-            "observation.state": PolicyFeature(FeatureType.STATE, (STATE,)),
-        },
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION,))},
-    )
     torch.manual_seed(0)
-    return VLAExtPI05Policy(make_policy_config("vla_ext_pi05", **options, **features))
-
-
-def make_batch(policy, batch_size: int, size: int) -> dict:
-    tokens, chunk = policy.config.tokenizer_max_length, policy.config.chunk_size
-    return {
-        **{camera: torch.rand(batch_size, 3, size, size) for camera in CAMERAS},
-        "observation.state": torch.rand(batch_size, STATE) * 2 - 1,
-        "observation.language.tokens": torch.randint(4, 260, (batch_size, tokens)),
-        "observation.language.attention_mask": torch.ones(batch_size, tokens, dtype=torch.bool),
-        "action": torch.randn(batch_size, chunk, ACTION),
-        "action_is_pad": torch.zeros(batch_size, chunk, dtype=torch.bool),
-    }
+    return VLAExtPI05Policy(make_policy_config("vla_ext_pi05", **options, **features(size, CAMERAS)))
 
 
 def attention_share(policy, batch: dict) -> float:
@@ -91,7 +71,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     policies = {size: make_policy(size) for size in args.sizes}
-    batches = {size: make_batch(policies[size], args.batch_size, size) for size in args.sizes}
+    batches = {
+        size: make_batch(args.batch_size, size, cameras=CAMERAS, tokens=policies[size].config.tokenizer_max_length)
+        for size in args.sizes
+    }
     optimizers = {size: torch.optim.AdamW(policies[size].parameters(), lr=1e-5) for size in args.sizes}
     for size in args.sizes:  # warm-up
         train_step_seconds(policies[size], optimizers[size], batches[size], 1)

@@ -114,8 +114,8 @@ CONDITIONS = {
         Condition("cosine_sine", "cosine+sine", ("--env.perturbation.kind=cosine_sine",)),
         Condition("rotation", "action rotation z +-45", ("--env.action_rotation.mode=z",)),
         # Not the paper's setting: cosine+sine with the coefficients' spread halved (c_i ~ N(0.01, 0.25)), for
-        # tasks where the paper's signal leaves every arm near 0. On drawer-open-v3 this one does too (0-1 of 30
-        # episodes per arm, docs/results/gateflow_metaworld.md).
+        # tasks where the paper's signal leaves every arm near 0. On drawer-open-v3 this one does too (0-3 of 30
+        # episodes per arm and training seed, docs/results/gateflow_metaworld.md).
         Condition("cosine_sine_half", "cosine+sine, std 0.25",
                   ("--env.perturbation.kind=cosine_sine", "--env.perturbation.std=0.25")),
         # GF-VLA runs only (a policy flag): refinements from the previous prediction re-noised to t = 0.5
