@@ -160,8 +160,9 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--train-steps", type=int, default=20)
     parser.add_argument("--chunk-calls", type=int, default=10)
-    parser.add_argument("--bases", nargs="+", default=["pi0", "pi05", "pi0fast", "oft"],
-                        choices=["pi0", "pi05", "pi0fast", "oft"])
+    parser.add_argument(
+        "--bases", nargs="+", default=["pi0", "pi05", "pi0fast", "oft"], choices=["pi0", "pi05", "pi0fast", "oft"]
+    )
     parser.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
@@ -192,8 +193,10 @@ def main() -> None:
         f"{paper_scale_estimate():.3f}x; inference 1.000x (the same computation).",
     ]
     if "oft" in args.bases:
-        lines.append(f"Estimate at OpenVLA-OFT's size (the same way): training step {oft_paper_scale_estimate():.3f}x "
-                     f"with LoRA, {oft_paper_scale_estimate(lora=False):.3f}x with full fine-tuning.")
+        lines.append(
+            f"Estimate at OpenVLA-OFT's size (the same way): training step {oft_paper_scale_estimate():.3f}x "
+            f"with LoRA, {oft_paper_scale_estimate(lora=False):.3f}x with full fine-tuning."
+        )
     publish(lines, args.output)
 
 

@@ -36,10 +36,17 @@ METHODS: dict[str, tuple[str, str, str]] = {
     "mvp": (*MVP, "a DINOv2 + SigLIP + Llama VLA with episodic memory and a DiT diffusion action head"),
     "vla_ext_pi0": ("pi0 baseline", "", "LeRobot's pi0 with configurable backbone sizes (the SWOL baseline)"),
     "vla_ext_pi05": ("pi0.5 baseline", "", "LeRobot's pi0.5 with configurable backbone sizes (the GF-VLA baseline)"),
-    "vla_ext_pi0fast": ("pi0-FAST baseline", "", "LeRobot's pi0-FAST with configurable backbone sizes and an offline "
-                        "FAST action tokenizer (a SWOL base)"),
-    "vla_ext_oft": ("OpenVLA-OFT baseline", "", "an OpenVLA-OFT-style VLA (DINOv2 + SigLIP into a Llama LM, parallel "
-                    "decoding, L1 action head, LoRA; a SWOL base)"),
+    "vla_ext_pi0fast": (
+        "pi0-FAST baseline",
+        "",
+        "LeRobot's pi0-FAST with configurable backbone sizes and an offline FAST action tokenizer (a SWOL base)",
+    ),
+    "vla_ext_oft": (
+        "OpenVLA-OFT baseline",
+        "",
+        "an OpenVLA-OFT-style VLA (DINOv2 + SigLIP into a Llama LM, parallel "
+        "decoding, L1 action head, LoRA; a SWOL base)",
+    ),
 }
 
 TEMPLATE = """---
@@ -123,11 +130,21 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
     )
     folder = repo_id or getattr(config, "repo_id", None) or "<this repo or folder>"
     return ModelCard.from_template(
-        data, template_str=TEMPLATE, policy_type=config.type, method=method, paper=paper, summary=summary,
-        distribution=DISTRIBUTION, install=INSTALL, base_model=base,
-        dataset=dataset_repo_id, command=command, converted=converted, converted_from=base_model,
+        data,
+        template_str=TEMPLATE,
+        policy_type=config.type,
+        method=method,
+        paper=paper,
+        summary=summary,
+        distribution=DISTRIBUTION,
+        install=INSTALL,
+        base_model=base,
+        dataset=dataset_repo_id,
+        command=command,
+        converted=converted,
+        converted_from=base_model,
         repo_or_folder=folder,
-    )  # fmt: skip  (not `card.validate()`: it asks the hub; tests/test_cards.py parses the card)
+    )  # not `card.validate()`: it asks the hub; tests/test_cards.py parses the card
 
 
 def write_card(folder: str | Path, config, **kwargs) -> Path:

@@ -19,9 +19,14 @@ TINY = {
     "vla_ext_pi0": TINY_PI05,
     "swol_pi0": TINY_SWOL,
     "swol_pi05": TINY_SWOL,
-    "swol_pi0fast": dict(paligemma_size="gemma_tiny", vision_variant="siglip_tiny", image_resolution=(32, 32),
-                         text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast", dtype="float32",
-                         swol_target_layer=1),  # fmt: skip
+    "swol_pi0fast": dict(
+        paligemma_size="gemma_tiny",
+        vision_variant="siglip_tiny",
+        image_resolution=(32, 32),
+        text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast",
+        dtype="float32",
+        swol_target_layer=1,
+    ),  # fmt: skip
 }
 
 
@@ -49,8 +54,13 @@ def test_config_parses_and_builds_its_policy(path, tmp_path):
                                             dit_heads=4, history_length=2, action_layout="xyz_gripper")  # fmt: skip
     if policy_config.type in ("vla_ext_oft", "swol_oft") and "/" in policy_config.language_model:  # hub backbones
         swol = {"swol_target_layer": 1} if policy_config.type == "swol_oft" else {}
-        tiny = dict(vision_backbones=("dinov2_tiny",), language_model="llama_mini", vision_image_size=None,
-                    tokenizer_name="lerobot_vla_ext/byte-tokenizer", vision_feature_layer=-1)
+        tiny = dict(
+            vision_backbones=("dinov2_tiny",),
+            language_model="llama_mini",
+            vision_image_size=None,
+            tokenizer_name="lerobot_vla_ext/byte-tokenizer",
+            vision_feature_layer=-1,
+        )
         policy_config = dataclasses.replace(policy_config, **tiny, **swol)
     if hasattr(policy_config, "pretrained_backbone_weights"):
         policy_config.pretrained_backbone_weights = None  # no hub download
@@ -122,8 +132,12 @@ def test_oft_paper_configs_are_table_6(name):
     # batch_size is per process: x 4 GPUs (accelerate launch --num_processes 4) = Table 6's 32 (8 per GPU)
     assert (cfg.steps, cfg.batch_size * 4, policy.optimizer_lr, policy.lora_rank) == (50_000, 32, 5e-4, 32)
     assert (policy.chunk_size, policy.vision_image_size, policy.use_proprio) == (10, 224, False)  # CALVIN's
-    assert policy.get_scheduler_preset().build(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0),
-                                               cfg.steps).lr_lambdas[0](cfg.steps - 1) == 1.0  # no decay by 50k
+    assert (
+        policy.get_scheduler_preset()
+        .build(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0), cfg.steps)
+        .lr_lambdas[0](cfg.steps - 1)
+        == 1.0
+    )  # no decay by 50k
     if name == "swol_oft_paper":
         assert (policy.swol_weight, policy.swol_predictor, policy.swol_predictor_hidden_dim) == (1e-4, "mlp", None)
         assert policy.swol_vlm_depth is None  # Llama-2 7B's depth is read when the model is built (no hub here)

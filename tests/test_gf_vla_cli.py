@@ -30,5 +30,3 @@ def test_train_gf_vla_then_eval_in_our_metaworld_env(metaworld_dataset, tmp_path
     assert wrong.returncode != 0
     expected = f"is (3, 64, 64) from the env, (3, {MW_HEIGHT}, {MW_WIDTH}) in training"
     assert expected in wrong.stderr, wrong.stderr[-2000:]
-
-

@@ -109,8 +109,21 @@ def test_the_guard_names_what_moved():
     assert "lerobot.nowhere:thing is gone" in problems[1]
 
 
-@pytest.mark.parametrize("policy_type", ["vla_ext_pi0", "vla_ext_pi05", "gf_vla", "swol_pi0", "swol_pi05", "mvp",
-                                         "vla_ext_pi0fast", "swol_pi0fast", "vla_ext_oft", "swol_oft"])
+@pytest.mark.parametrize(
+    "policy_type",
+    [
+        "vla_ext_pi0",
+        "vla_ext_pi05",
+        "gf_vla",
+        "swol_pi0",
+        "swol_pi05",
+        "mvp",
+        "vla_ext_pi0fast",
+        "swol_pi0fast",
+        "vla_ext_oft",
+        "swol_oft",
+    ],
+)
 def test_policy_init_annotates_its_config_class(policy_type):
     """LeRobot's factory tests read the `config` annotation of a policy's __init__ (issubclass checks)."""
     import typing

@@ -208,8 +208,13 @@ def _train_flags(dataset, output_dir, steps: int = 3) -> list[str]:
 def test_train_then_eval_through_the_real_clis(metaworld_dataset, tmp_path, policy_type):
     """Train and evaluate; from the trained base, `lerobot-vla-convert` writes a swol_oft checkpoint that trains."""
     swol = ["--policy.swol_target_layer=1"]
-    command = [str(BIN / "lerobot-train"), f"--policy.type={policy_type}", *TINY_FLAGS,
-               *(swol if policy_type == "swol_oft" else []), *_train_flags(metaworld_dataset, tmp_path / "train")]
+    command = [
+        str(BIN / "lerobot-train"),
+        f"--policy.type={policy_type}",
+        *TINY_FLAGS,
+        *(swol if policy_type == "swol_oft" else []),
+        *_train_flags(metaworld_dataset, tmp_path / "train"),
+    ]
     output = run_cli(command, cwd=tmp_path)
     assert "l1_loss:" in output and ("swol_loss:" in output) == (policy_type == "swol_oft")
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"

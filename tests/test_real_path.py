@@ -148,8 +148,15 @@ def test_convert_errors_are_one_line_without_a_traceback(tmp_path, pi_bases, met
     cases = [
         (["--policy.type=swol_pi0", *base, f"--convert_to={tmp_path / 'taken'}"], "never replaces a folder"),
         (["--policy.type=swol_pi0", *base], "`--convert_to` is not set"),
-        (["--policy.type=pi0", f"--policy.pretrained_path={pi_bases['pi0']}", *_dataset_flags(metaworld_dataset),
-          f"--convert_to={tmp_path / 'x'}"], "not one of lerobot_vla_ext's types"),
+        (
+            [
+                "--policy.type=pi0",
+                f"--policy.pretrained_path={pi_bases['pi0']}",
+                *_dataset_flags(metaworld_dataset),
+                f"--convert_to={tmp_path / 'x'}",
+            ],
+            "not one of lerobot_vla_ext's types",
+        ),
         # pi0.5's architecture from a pi0 checkpoint: the strict loading names what does not match
         (["--policy.type=swol_pi05", *base, f"--convert_to={tmp_path / 'x'}"], "does not match `swol_pi05`"),
     ]
@@ -290,5 +297,9 @@ def test_inference_refuses_observations_unlike_training():
     without = {k: v for k, v in batch.items() if k != "observation.images.front"}
     with pytest.raises(ConfigError, match=r"trained on \['observation.images.front'\] too"):
         policy.predict_action_chunk(without)
-    assert policy.predict_action_chunk(dict(batch, **{"observation.images.extra": bigger["observation.images.front"]}))\
-        .shape[0] == 2  # fmt: skip  (a key the checkpoint does not read is ignored)
+    assert (
+        policy.predict_action_chunk(
+            dict(batch, **{"observation.images.extra": bigger["observation.images.front"]})
+        ).shape[0]
+        == 2
+    )  # fmt: skip  (a key the checkpoint does not read is ignored)

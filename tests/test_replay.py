@@ -18,8 +18,10 @@ from lerobot_vla_ext.tools.replay import parse_episodes, replay
 def replay_setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("replay")
     dataset = make_synthetic_dataset(make_synthetic_config(root / "data", num_episodes=4))
-    return dataset, save_pi_checkpoint("vla_ext_pi05", dataset, root / "base"), save_pi_checkpoint(
-        "vla_ext_pi05", dataset, root / "other", seed=1
+    return (
+        dataset,
+        save_pi_checkpoint("vla_ext_pi05", dataset, root / "base"),
+        save_pi_checkpoint("vla_ext_pi05", dataset, root / "other", seed=1),
     )
 
 

@@ -296,4 +296,3 @@ def from_start_time(velocity, start_time: float):
     """`velocity(x, t)` seen by an integrator that runs from 1 to 0 (LeRobot's `euler_integrate`) as the field
     of the integration from s to 0: t' in [0, 1] maps to t = s t', so dx/dt' = s v(x, s t')."""
     return lambda x_t, t: start_time * velocity(x_t, start_time * t)
-

@@ -97,9 +97,7 @@ def episode_split(episode_index: Tensor, task_index: Tensor, test_fraction: floa
     return torch.from_numpy(np.isin(episodes, test_episodes))
 
 
-def instruction_split(
-    episode_index: Tensor, episodes: list[dict], held_out: int = 1
-) -> tuple[Tensor, Tensor]:
+def instruction_split(episode_index: Tensor, episodes: list[dict], held_out: int = 1) -> tuple[Tensor, Tensor]:
     """(test mask (N,), task labels (N,)) of frames, from a maker record's episodes ({"episode_index", "task",
     "instruction"}): test = episodes whose instruction is among each task's last `held_out` paraphrases."""
     by_episode = {e["episode_index"]: e for e in episodes}

@@ -29,8 +29,18 @@ from .configuration_vla_ext_pi05 import VLAExtPI05Config
 from .processor_vla_ext_pi0fast import FASTActionTokenizerProcessorStep  # noqa: F401  (registers its step)
 from .processor_vla_ext_pi05 import TextPromptProcessorStep  # noqa: F401  (registers its step)
 
-_TYPES = ("gf_vla", "mvp", "swol_pi0", "swol_pi05", "swol_pi0fast", "swol_oft", "vla_ext_pi0", "vla_ext_pi05",
-          "vla_ext_pi0fast", "vla_ext_oft")
+_TYPES = (
+    "gf_vla",
+    "mvp",
+    "swol_pi0",
+    "swol_pi05",
+    "swol_pi0fast",
+    "swol_oft",
+    "vla_ext_pi0",
+    "vla_ext_pi05",
+    "vla_ext_pi0fast",
+    "vla_ext_oft",
+)
 _POLICIES = {"GFVLAPolicy": "gf_vla", "MVPPolicy": "mvp", "SWOLPI0Policy": "swol_pi0", "SWOLPI05Policy": "swol_pi05",
              "VLAExtPI0Policy": "vla_ext_pi0", "VLAExtPI05Policy": "vla_ext_pi05",
              "VLAExtPI0FastPolicy": "vla_ext_pi0fast", "SWOLPI0FastPolicy": "swol_pi0fast",

@@ -143,8 +143,9 @@ class VLAExtOFTConfig(PreTrainedConfig):
                            weight_decay=self.optimizer_weight_decay, grad_clip_norm=clip)  # fmt: skip
 
     def get_scheduler_preset(self) -> StepDecaySchedulerConfig:
-        return StepDecaySchedulerConfig(num_warmup_steps=0, decay_after=self.scheduler_decay_after,
-                                        factor=self.scheduler_decay_factor)  # OFT has no warmup
+        return StepDecaySchedulerConfig(
+            num_warmup_steps=0, decay_after=self.scheduler_decay_after, factor=self.scheduler_decay_factor
+        )  # OFT has no warmup
 
     @property
     def observation_delta_indices(self) -> None:

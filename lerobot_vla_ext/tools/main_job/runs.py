@@ -102,8 +102,16 @@ LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf
 # evaluation costs ~10 s more than MetaWorld's).
 DEFAULT_RUNS = {
     "quick": (*CORE_RUNS, "libero_gf_vla"),
-    "full": ("pi05", "gf_vla", "gf_vla_fixed", "gf_vla_random", "swol_pi05", "cue_mvp_k8", "cue_mvp_k0",
-             "cue_mvp_k8_noso3"),
+    "full": (
+        "pi05",
+        "gf_vla",
+        "gf_vla_fixed",
+        "gf_vla_random",
+        "swol_pi05",
+        "cue_mvp_k8",
+        "cue_mvp_k0",
+        "cue_mvp_k8_noso3",
+    ),
 }
 CONDITIONS = {
     condition.name: condition
@@ -116,14 +124,21 @@ CONDITIONS = {
         # Not the paper's setting: cosine+sine with the coefficients' spread halved (c_i ~ N(0.01, 0.25)), for
         # tasks where the paper's signal leaves every arm near 0. On drawer-open-v3 this one does too (0-3 of 30
         # episodes per arm and training seed, docs/results/gateflow_metaworld.md).
-        Condition("cosine_sine_half", "cosine+sine, std 0.25",
-                  ("--env.perturbation.kind=cosine_sine", "--env.perturbation.std=0.25")),
+        Condition(
+            "cosine_sine_half",
+            "cosine+sine, std 0.25",
+            ("--env.perturbation.kind=cosine_sine", "--env.perturbation.std=0.25"),
+        ),
         # GF-VLA runs only (a policy flag): refinements from the previous prediction re-noised to t = 0.5
         # (`refinement_start_time`, issue 23) instead of from noise, on the same checkpoint.
-        Condition("clean_refine_t05", "no perturbation, refinements from t = 0.5",
-                  ("--policy.refinement_start_time=0.5",)),
-        Condition("cosine_sine_refine_t05", "cosine+sine, refinements from t = 0.5",
-                  ("--env.perturbation.kind=cosine_sine", "--policy.refinement_start_time=0.5")),
+        Condition(
+            "clean_refine_t05", "no perturbation, refinements from t = 0.5", ("--policy.refinement_start_time=0.5",)
+        ),
+        Condition(
+            "cosine_sine_refine_t05",
+            "cosine+sine, refinements from t = 0.5",
+            ("--env.perturbation.kind=cosine_sine", "--policy.refinement_start_time=0.5"),
+        ),
     ]
 }
 # The default evaluation: clean and every perturbation (the GF-VLA-only refinement conditions are asked for).
