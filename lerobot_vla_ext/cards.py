@@ -144,7 +144,7 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
         converted=converted,
         converted_from=base_model,
         repo_or_folder=folder,
-    )  # not `card.validate()`: it asks the hub; tests/test_cards.py parses the card
+    )  # not `card.validate()`: it asks the hub; tests/test_real_path.py parses the card
 
 
 def write_card(folder: str | Path, config, **kwargs) -> Path:
