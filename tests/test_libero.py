@@ -211,6 +211,56 @@ def test_expert_takes_only_one_step_in_or_on_goals():
     assert LiberoMakerConfig(root="x", suite="libero_spatial").repo_id == "local/libero_spatial"
 
 
+def test_maker_refuses_bad_scene_and_noise_options():
+    from lerobot_vla_ext.checks import ConfigError
+    from lerobot_vla_ext.data.libero import LiberoMakerConfig
+
+    with pytest.raises(ValueError, match=r"`init_states` must be one of \('fixed', 'sampled'\). Got 'random'"):
+        LiberoMakerConfig(root="x", init_states="random")
+    with pytest.raises(ConfigError, match="--action-noise"):
+        LiberoMakerConfig(root="x", action_noise=-0.1)
+    with pytest.raises(ValueError, match="exceeds LIBERO's 50 initial states per task.*--init_states sampled"):
+        LiberoMakerConfig(root="x", episodes_per_task=40)  # x 2 attempts: states 49 .. -30
+    assert LiberoMakerConfig(root="x", episodes_per_task=80, init_states="sampled").episodes_per_task == 80
+
+
+@pytest.mark.slow
+def test_sampled_scenes_are_seeded_and_noise_moves_the_arm_but_not_the_recorded_action(monkeypatch):
+    """--init_states sampled: the same seed gives the same placement, another seed another one. With
+    --action_noise the env steps with noisy translations (std as asked) while the recorded actions are the
+    expert's, and the grasp and release phases are not noised."""
+    from lerobot_vla_ext.data.libero import make_env, rollout
+
+    env = make_env("libero_object", 0, 32, 400, sampled=True)
+
+    def placement(seed):
+        env.reset(seed=seed)
+        return np.asarray(env._env.env.object_states_dict["alphabet_soup_1"].get_geom_state()["pos"]).copy()
+
+    first, again, other = placement(0), placement(0), placement(1)
+    np.testing.assert_array_equal(first, again)
+    assert np.abs(first - other).max() > 1e-4
+
+    executed, recorded = [], []
+    step = env.step
+    monkeypatch.setattr(env, "step", lambda action: executed.append(np.array(action)) or step(action))
+
+    class Frames:
+        def add_frame(self, frame):
+            recorded.append(frame["action"].copy())
+
+    success, length = rollout(env, None, 400, lambda observation: {}, Frames(), seed=0, action_noise=0.2)
+    env.close()
+    executed, recorded = np.array(executed), np.array(recorded)
+    assert success and len(executed) == len(recorded) == length
+    np.testing.assert_array_equal(executed[:, 3:], recorded[:, 3:])  # rotation and gripper untouched
+    noise = executed[:, :3] - recorded[:, :3]
+    moved = np.abs(noise).sum(1) > 0
+    assert 0 < moved.sum() < length  # noised while moving, not while the gripper closes or opens in place
+    unclipped = noise[moved][np.abs(executed[moved, :3]) < 1]
+    assert 0.15 < unclipped.std() < 0.25, unclipped.std()
+
+
 @pytest.fixture(scope="module")
 def libero_dataset(tmp_path_factory):
     from lerobot_vla_ext.data.libero import LiberoMakerConfig, make_libero_dataset

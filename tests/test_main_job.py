@@ -169,6 +169,36 @@ def test_libero_data_must_not_start_from_the_evaluations_initial_states(tmp_path
         job.make_dataset("libero_object")
 
 
+def test_libero_sampled_scenes_leave_every_fixed_state_to_the_evaluation(tmp_path):
+    """Data from sampled placements (--libero-init-states=sampled: episodes with no fixed initial state) passes the
+    check at 50 evaluation episodes; a dataset recorded before these options existed is reused as made with their
+    defaults, and one made with another noise is refused."""
+    from lerobot_vla_ext.data.writer import MAKER_RECORD
+    from lerobot_vla_ext.tools.main_job.job import MainJob
+    from lerobot_vla_ext.tools.main_job.suites import SUITES
+
+    libero = SUITES["libero_object"]
+    args = parse_args(["--libero-init-states=sampled", "--libero-action-noise=0.3", "--libero-eval-episodes=50"])
+    assert {k: libero.maker_options(args)[k] for k in ("init_states", "action_noise")} == {
+        "init_states": "sampled",
+        "action_noise": 0.3,
+    }
+    libero.check_record({"episodes": [{"task_id": 0, "init_state": None, "placement_seed": n} for n in range(80)]}, args)
+    with pytest.raises(SystemExit):
+        parse_args(["--libero-init-states=random"])
+
+    job = MainJob(parse_args(["--runs=libero_pi05", "--libero-tasks=0", f"--output-dir={tmp_path}"]))
+    root = job.dataset_root("libero_object")
+    (root / MAKER_RECORD).parent.mkdir(parents=True)
+    older = {k: v for k, v in libero.maker_options(job.args).items() if k not in ("init_states", "action_noise")}
+    record = {"episodes": [{"task_id": 0, "init_state": 49 - n} for n in range(10)]}
+    (root / MAKER_RECORD).write_text(json.dumps({"options": older, **record}))
+    assert job.make_dataset("libero_object")["episodes"] == record["episodes"]
+    job.args.libero_action_noise = 0.3
+    with pytest.raises(ValueError, match="was made with .*not .*'action_noise': 0.3"):
+        job.make_dataset("libero_object")
+
+
 @pytest.mark.slow
 def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     out = tmp_path / "main"

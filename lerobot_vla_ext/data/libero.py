@@ -25,13 +25,18 @@ uint8 files:
     task                       the task's language instruction
 
 Initial states: LIBERO ships 50 fixed initial states per task; `lerobot-eval` uses states 0, 1, 2, ... (one
-per episode). The maker takes them from the other end (49, 48, ...), so data and evaluation scenes are
-disjoint as long as attempts + evaluation episodes <= 50 per task (`--env.init_state_offset` evaluates on the
-data's own states instead, e.g. 40 for states 40-49). Resets are soft (no model rebuild).
+per episode). By default (`--init_states fixed`) the maker takes them from the other end (49, 48, ...), so data
+and evaluation scenes are disjoint as long as attempts + evaluation episodes <= 50 per task
+(`--env.init_state_offset` evaluates on the data's own states instead, e.g. 40 for states 40-49); resets are
+soft (no model rebuild). `--init_states sampled` draws a new scene per attempt instead, with LIBERO's own
+placement sampler over the task's BDDL regions (the sampler LIBERO's fixed states were drawn with), seeded by
+the attempt number: the data is then not capped at 50 episodes per task and all 50 fixed states stay held out
+for evaluation. Each of its resets rebuilds the model (LeRobot's LiberoEnv samples only on hard resets).
 
     lerobot-vla-data libero --root data/libero_object --episodes-per-task 10 --image-size 128
     lerobot-vla-data libero --suite libero_spatial --root data/libero_spatial --task-ids 0,1,2,3,5,7,8,9
     lerobot-vla-data libero --suite libero_goal --root data/libero_goal --task-ids 1,4,6,8
+    lerobot-vla-data libero --root data/libero_object_80 --task-ids 0 --episodes-per-task 80 --init-states sampled
 """
 
 from __future__ import annotations
@@ -62,6 +67,7 @@ CAMERAS = {"agentview_image": "image", "robot0_eye_in_hand_image": "image2"}  # 
 # pick-and-place tasks (1, 4, 6, 8: targets that are regions, e.g. the stove's cook region; pass --task-ids,
 # its other tasks are refused with their goal named or, when they need a drawer opened first, fail).
 EXPERT_SUITES = ("libero_object", "libero_spatial", "libero_goal")
+INIT_STATE_MODES = ("fixed", "sampled")  # LIBERO's shipped states 49, 48, ...; or new placements per attempt
 
 
 @dataclass(frozen=True)
@@ -184,6 +190,25 @@ class LiberoMakerConfig:
     max_attempts_per_episode: int = field(
         default=2, metadata={"help": "Give up on a task after episodes_per_task x this many attempts."}
     )
+    init_states: str = field(
+        default="fixed",
+        metadata={
+            "help": "Where each attempt's scene comes from: 'fixed', LIBERO's shipped initial states 49, 48, ... "
+            "(episodes per task x attempts <= 50, disjoint from lerobot-eval's 0, 1, ... while the two do not "
+            "meet); 'sampled', a new placement per attempt from LIBERO's sampler seeded by the attempt number "
+            "(no cap; every shipped state stays held out for evaluation; each reset rebuilds the model)."
+        },
+    )
+    action_noise: float = field(
+        default=0.0,
+        metadata={
+            "help": "Std of Gaussian noise added to the executed translation (dx, dy, dz, in action units: 1 is "
+            "5 cm per step) while the dataset records the expert's own action (noise injection, DART, Laskey "
+            "et al. 2017): the data then shows the expert correcting small drifts, which a cloned policy meets "
+            "in closed loop. Not in the grasp and release phases (the gripper closes or opens in place). "
+            "0 (default): the expert's actions are executed as recorded."
+        },
+    )
     keep_failures: bool = field(default=False, metadata={"help": "Also keep episodes the expert did not finish."})
     overwrite: bool = field(default=False, metadata={"help": "Replace an existing dataset at --root."})
 
@@ -194,13 +219,16 @@ class LiberoMakerConfig:
         self.repo_id = self.repo_id or f"local/{self.suite}"
         for name in ("episodes_per_task", "max_episode_steps", "max_attempts_per_episode"):
             check_number(f"--{name.replace('_', '-')}", getattr(self, name), 1, integer=True)
+        check_number("--action-noise", self.action_noise, 0.0)
         if self.image_size < 32:
             raise ValueError(f"`image_size` must be >= 32. Got {self.image_size}.")
-        if self.episodes_per_task * self.max_attempts_per_episode > INIT_STATES_PER_TASK:
+        if self.init_states not in INIT_STATE_MODES:
+            raise ValueError(f"`init_states` must be one of {INIT_STATE_MODES}. Got {self.init_states!r}.")
+        if self.init_states == "fixed" and self.episodes_per_task * self.max_attempts_per_episode > INIT_STATES_PER_TASK:
             raise ValueError(
                 f"`episodes_per_task` x `max_attempts_per_episode` = "
                 f"{self.episodes_per_task * self.max_attempts_per_episode} exceeds LIBERO's "
-                f"{INIT_STATES_PER_TASK} initial states per task."
+                f"{INIT_STATES_PER_TASK} initial states per task; lower one of them, or pass --init_states sampled."
             )
         if self.task_ids != "all":
             parts = [i.strip() for i in self.task_ids.split(",") if i.strip()]
@@ -219,8 +247,9 @@ def _features(size: int) -> dict:
     return features
 
 
-def make_env(suite_name: str, task_id: int, image_size: int, max_steps: int):
-    """LeRobot's LiberoEnv of one task, both cameras at `image_size`, soft resets from the fixed init states."""
+def make_env(suite_name: str, task_id: int, image_size: int, max_steps: int, sampled: bool = False):
+    """LeRobot's LiberoEnv of one task, both cameras at `image_size`: soft resets from the fixed init states, or
+    (`sampled`) hard resets that draw a new placement from the task's BDDL regions."""
     from lerobot.envs.libero import LiberoEnv, _get_suite
 
     return LiberoEnv(
@@ -232,9 +261,9 @@ def make_env(suite_name: str, task_id: int, image_size: int, max_steps: int):
         obs_type="pixels_agent_pos",
         observation_width=image_size,
         observation_height=image_size,
-        init_states=True,
+        init_states=not sampled,
         camera_name_mapping=CAMERAS,
-        hard_reset=False,
+        hard_reset=sampled,
     )
 
 
@@ -283,12 +312,20 @@ def make_libero_dataset(cfg: LiberoMakerConfig):
     with staged_dataset(cfg.root, cfg.overwrite, record, **create) as dataset:
         progress = tqdm(total=len(cfg.ids) * cfg.episodes_per_task, desc="libero episodes", unit="ep")
         for task_id in cfg.ids:
-            env = make_env(cfg.suite, task_id, cfg.image_size, cfg.max_episode_steps)
+            sampled = cfg.init_states == "sampled"
+            env = make_env(cfg.suite, task_id, cfg.image_size, cfg.max_episode_steps, sampled)
 
-            def attempt(n: int, env=env, task_id=task_id) -> tuple[dict, bool]:
-                init_state = INIT_STATES_PER_TASK - 1 - n  # disjoint from lerobot-eval's 0, 1, 2, ...
-                success, length = rollout(env, init_state, cfg.max_episode_steps, recorder, dataset)
-                return {"task_id": task_id, "init_state": init_state, "success": success, "length": length}, success
+            def attempt(n: int, env=env, task_id=task_id, sampled=sampled) -> tuple[dict, bool]:
+                noise = dict(action_noise=cfg.action_noise, noise_seed=n)
+                if sampled:  # a new scene from LIBERO's placement sampler, seeded by the attempt number
+                    start = {"init_state": None, "placement_seed": n}
+                    success, length = rollout(env, None, cfg.max_episode_steps, recorder, dataset, seed=n, **noise)
+                else:
+                    start = {"init_state": INIT_STATES_PER_TASK - 1 - n}  # disjoint from lerobot-eval's 0, 1, ...
+                    success, length = rollout(
+                        env, start["init_state"], cfg.max_episode_steps, recorder, dataset, **noise
+                    )
+                return {"task_id": task_id, **start, "success": success, "length": length}, success
 
             started = time.perf_counter()
             try:
@@ -319,17 +356,36 @@ def pick_and_place(libero_env) -> tuple[str, str, str]:
     return interest[0], interest[1], goal[0][0]
 
 
-def rollout(env, init_state: int, max_steps: int, recorder=None, dataset=None) -> tuple[bool, int]:
-    """One expert episode from LIBERO initial state `init_state`; frames go to `dataset` when given."""
-    env.init_state_id = init_state
-    observation, _ = env.reset(seed=init_state)
+def rollout(
+    env,
+    init_state: int | None,
+    max_steps: int,
+    recorder=None,
+    dataset=None,
+    seed: int | None = None,
+    action_noise: float = 0.0,
+    noise_seed: int = 0,
+) -> tuple[bool, int]:
+    """One expert episode from LIBERO initial state `init_state`, or (None, an env made with `sampled`) from the
+    placement LIBERO's sampler draws under `seed`; frames go to `dataset` when given. With `action_noise` > 0
+    the env steps with the expert's translation plus N(0, action_noise^2) noise (generator seeded by
+    `noise_seed`) outside the grasp and release phases, and the dataset records the expert's action."""
+    if init_state is not None:
+        env.init_state_id = init_state
+    observation, _ = env.reset(seed=init_state if seed is None else seed)
     libero_env = env._env.env  # noqa: SLF001  (LIBERO's BDDL env: the privileged state the expert reads)
     expert = PickPlaceExpert(libero_env, *pick_and_place(libero_env))
+    rng = np.random.default_rng(noise_seed)
     for step in range(max_steps):
+        moving = not expert.done and PHASES[expert.phase].tolerance is not None  # not grasp / release
         action = expert.action()
         if dataset is not None:
             dataset.add_frame({**recorder(observation), "action": action, "task": env.task_description})
-        observation, _, terminated, truncated, info = env.step(action)
+        executed = action
+        if action_noise > 0 and moving:
+            executed = action.copy()
+            executed[:3] = np.clip(action[:3] + rng.normal(0.0, action_noise, 3), -1.0, 1.0)
+        observation, _, terminated, truncated, info = env.step(executed)
         if info["is_success"]:
             return True, step + 1
         if terminated or truncated or expert.done:

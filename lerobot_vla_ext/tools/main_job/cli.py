@@ -92,6 +92,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "full: 2). The data takes LIBERO's initial states 49, 48, ... and the evaluation 0, 1, ...; episodes per "
         "task x attempts must stay <= 50, and the job refuses data whose states reach the evaluation's.",
     )
+    parser.add_argument(
+        "--libero-init-states",
+        choices=("fixed", "sampled"),
+        default="fixed",
+        help="Scenes of the LIBERO data (lerobot-vla-data libero --init_states): 'fixed', LIBERO's initial states "
+        "49, 48, ...; 'sampled', new placements from LIBERO's sampler, so the evaluation may use all 50 fixed "
+        "states (default: %(default)s).",
+    )
+    parser.add_argument(
+        "--libero-action-noise",
+        type=float,
+        default=0.0,
+        help="Noise std on the LIBERO expert's executed translation, the clean action recorded (lerobot-vla-data "
+        "libero --action_noise; default: %(default)s).",
+    )
     parser.add_argument("--libero-steps", type=int, help="Training steps of the LIBERO runs (full: 1000).")
     parser.add_argument(
         "--libero-eval-episodes", type=int, help="lerobot-eval episodes per LIBERO task and condition (full: 2)."

@@ -148,8 +148,8 @@ class MainJob:
         self.announce(f"dataset {dataset} -> {root}")
         wanted = suite.maker_options(self.args)
         if root.exists():
-            made_with = read_maker_record(root)["options"]
-            if any(made_with[key] != value for key, value in wanted.items()):
+            made_with = {**suite.maker_defaults(), **read_maker_record(root)["options"]}
+            if any(made_with.get(key) != value for key, value in wanted.items()):
                 raise ValueError(
                     f"{root} was made with {made_with}, not {wanted}. Use another --output-dir or delete {root}."
                 )

@@ -29,6 +29,10 @@ class Suite:
         """The maker's options, as its record stores them (a dataset is reused only if they match)."""
         raise NotImplementedError
 
+    def maker_defaults(self) -> dict:
+        """Defaults of maker options that older records may lack (a record without one was made with it)."""
+        return {}
+
     def make(self, root: Path, a: Namespace) -> None:
         raise NotImplementedError
 
@@ -85,17 +89,28 @@ class MetaworldSuite(Suite):
 class LiberoSuite(Suite):
     def maker_options(self, a):
         return {"task_ids": a.libero_tasks, "episodes_per_task": a.libero_episodes_per_task, "image_size": a.image_size,
-                "max_attempts_per_episode": a.libero_attempts_per_episode}  # fmt: skip
+                "max_attempts_per_episode": a.libero_attempts_per_episode, "init_states": a.libero_init_states,
+                "action_noise": a.libero_action_noise}  # fmt: skip
+
+    def maker_defaults(self):
+        from dataclasses import MISSING, fields
+
+        from lerobot_vla_ext.data.libero import LiberoMakerConfig
+
+        return {f.name: f.default for f in fields(LiberoMakerConfig) if f.default is not MISSING}
 
     def check_record(self, record, a):
-        """The evaluation's initial states (0 .. --libero-eval-episodes - 1) must be none the data started from."""
-        shared = sorted({e["init_state"] for e in record["episodes"] if e["init_state"] < a.libero_eval_episodes})
+        """The evaluation's initial states (0 .. --libero-eval-episodes - 1) must be none the data started from
+        (episodes of sampled scenes, init_state None, start from none of LIBERO's fixed states)."""
+        starts = [e["init_state"] for e in record["episodes"] if e.get("init_state") is not None]
+        shared = sorted({state for state in starts if state < a.libero_eval_episodes})
         if shared:
-            lowest = min(e["init_state"] for e in record["episodes"])
+            lowest = min(starts)
             raise ValueError(
                 f"--libero-eval-episodes {a.libero_eval_episodes} evaluates on LIBERO's initial states 0-"
                 f"{a.libero_eval_episodes - 1}, but the data's episodes start from {shared} of them. Use at most "
-                f"{lowest} evaluation episodes, or fewer --libero-episodes-per-task x --libero-attempts-per-episode."
+                f"{lowest} evaluation episodes, fewer --libero-episodes-per-task x --libero-attempts-per-episode, "
+                "or --libero-init-states=sampled."
             )
 
     def make(self, root, a):
