@@ -233,9 +233,10 @@ def test_sampled_scenes_are_seeded_and_noise_moves_the_arm_but_not_the_recorded_
 
     env = make_env("libero_object", 0, 32, 400, sampled=True)
 
-    def placement(seed):
+    def placement(seed):  # every object's position (the soup itself may keep its spot: its region is tiny)
         env.reset(seed=seed)
-        return np.asarray(env._env.env.object_states_dict["alphabet_soup_1"].get_geom_state()["pos"]).copy()
+        states = env._env.env.object_states_dict
+        return np.array([states[name].get_geom_state()["pos"] for name in sorted(states)])
 
     first, again, other = placement(0), placement(0), placement(1)
     np.testing.assert_array_equal(first, again)

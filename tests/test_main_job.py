@@ -183,7 +183,8 @@ def test_libero_sampled_scenes_leave_every_fixed_state_to_the_evaluation(tmp_pat
         "init_states": "sampled",
         "action_noise": 0.3,
     }
-    libero.check_record({"episodes": [{"task_id": 0, "init_state": None, "placement_seed": n} for n in range(80)]}, args)
+    sampled = [{"task_id": 0, "init_state": None, "placement_seed": n} for n in range(80)]
+    libero.check_record({"episodes": sampled}, args)
     with pytest.raises(SystemExit):
         parse_args(["--libero-init-states=random"])
 

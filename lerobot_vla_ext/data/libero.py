@@ -224,10 +224,10 @@ class LiberoMakerConfig:
             raise ValueError(f"`image_size` must be >= 32. Got {self.image_size}.")
         if self.init_states not in INIT_STATE_MODES:
             raise ValueError(f"`init_states` must be one of {INIT_STATE_MODES}. Got {self.init_states!r}.")
-        if self.init_states == "fixed" and self.episodes_per_task * self.max_attempts_per_episode > INIT_STATES_PER_TASK:
+        fixed_starts = self.episodes_per_task * self.max_attempts_per_episode
+        if self.init_states == "fixed" and fixed_starts > INIT_STATES_PER_TASK:
             raise ValueError(
-                f"`episodes_per_task` x `max_attempts_per_episode` = "
-                f"{self.episodes_per_task * self.max_attempts_per_episode} exceeds LIBERO's "
+                f"`episodes_per_task` x `max_attempts_per_episode` = {fixed_starts} exceeds LIBERO's "
                 f"{INIT_STATES_PER_TASK} initial states per task; lower one of them, or pass --init_states sampled."
             )
         if self.task_ids != "all":
