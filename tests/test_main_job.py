@@ -18,7 +18,7 @@ from scipy.stats import binomtest
 from lerobot_vla_ext.tools.main_job.cli import parse_args
 from lerobot_vla_ext.tools.main_job.metrics import launch_history, wandb_run_files
 from lerobot_vla_ext.tools.main_job.report import wilson_interval, write_report
-from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, LIBERO_RUNS, RUNS
+from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, GATEFLOW_RUNS, LIBERO_RUNS, RUNS
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 2), (1, 2), (3, 10), (10, 10), (17, 50)])
@@ -59,6 +59,9 @@ def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_pat
     assert {"--env.type=vla_ext_libero", "--env.task=libero_object", "--env.task_ids=[0,2]", "--env.episode_length=280",
             "--env.perturbation.kind=sine", "--eval.n_episodes=2"} <= set(flags)  # fmt: skip
     assert RUNS["libero_gf_vla_random"].flags == ("--policy.gate_mode=random",)
+    assert RUNS["libero_gf_vla_layer0"].flags == RUNS["gf_vla_layer0"].flags == ("--policy.gate_layer=0",)
+    # the LIBERO table has the MetaWorld table's five arms, in the same order
+    assert [RUNS[run].flags for run in LIBERO_RUNS] == [RUNS[run].flags for run in GATEFLOW_RUNS]
     assert job.steps(RUNS["libero_pi05"]) == 1000 and job.steps(RUNS["pi05"]) == 2000  # their own step counts
     assert "--eval.n_episodes=20" in job.eval_args(RUNS["pi05"], tmp_path / "ckpt", CONDITIONS["sine"])
 

@@ -76,6 +76,8 @@ RUNS = {
         mvp_run("mvp_k0", "MVP K=0 (no memory)", "metaworld", "--policy.history_length=0"),
         Run("libero_pi05", "PI05 (base)", "vla_ext_pi05_tiny_cpu.json", "libero_object"),
         Run("libero_gf_vla", "GF-VLA", "gf_vla_tiny_cpu.json", "libero_object", base="libero_pi05"),
+        Run("libero_gf_vla_layer0", "GF-VLA, gate at layer 0", "gf_vla_tiny_cpu.json", "libero_object",
+            ("--policy.gate_layer=0",), base="libero_pi05"),
         Run("libero_gf_vla_fixed", "GF-VLA, fixed gate 0.5", "gf_vla_tiny_cpu.json", "libero_object",
             ("--policy.gate_mode=fixed",), base="libero_pi05"),
         Run("libero_gf_vla_random", "GF-VLA, random gate", "gf_vla_tiny_cpu.json", "libero_object",
@@ -91,8 +93,9 @@ CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "c
 # GateFlow's Tables 2-3 at small scale on MetaWorld: the base, the transport gate at both readings of where H is
 # taken (gate_layer -1: entering the last VLM layer; 0: the token embeddings), and the two control gates
 GATEFLOW_RUNS = ("pi05", "gf_vla", "gf_vla_layer0", "gf_vla_fixed", "gf_vla_random")
-# GateFlow's Tables 1-2 at small scale: --runs=libero_pi05,libero_gf_vla,libero_gf_vla_fixed,libero_gf_vla_random
-LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_fixed", "libero_gf_vla_random")
+# GateFlow's Tables 2-3 at small scale on LIBERO-Object, the same five arms as GATEFLOW_RUNS
+# (examples/gateflow_libero.sh)
+LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_layer0", "libero_gf_vla_fixed", "libero_gf_vla_random")
 # The full mode: where the base learns. On one MetaWorld task the tiny PI05 succeeds after 2,000 steps, so GF-VLA
 # (transport, fixed and random gates) and SWOL are compared against a base that works; MVP's memory is compared on
 # the memory task, where memory is needed, with SO(3) augmentation (MVP's training) and without it (K = 8 without
