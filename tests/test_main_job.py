@@ -188,6 +188,8 @@ def test_libero_sampled_scenes_leave_every_fixed_state_to_the_evaluation(tmp_pat
     }
     sampled = [{"task_id": 0, "init_state": None, "placement_seed": n} for n in range(80)]
     libero.check_record({"episodes": sampled}, args)
+    assert "placement sampler, noise injection std 0.3" in libero.describe(args)
+    assert libero.describe(parse_args([])) == libero.description
     with pytest.raises(SystemExit):
         parse_args(["--libero-init-states=random"])
 

@@ -31,7 +31,8 @@ and evaluation scenes are disjoint as long as attempts + evaluation episodes <= 
 soft (no model rebuild). `--init_states sampled` draws a new scene per attempt instead, with LIBERO's own
 placement sampler over the task's BDDL regions (its scenes spread as the fixed states do:
 benchmarks/results/libero_scenes.md), seeded by the attempt number: the data is then not capped at 50 episodes
-per task and all 50 fixed states stay held out for evaluation. Each of its resets rebuilds the model (LeRobot's LiberoEnv samples only on hard resets).
+per task and all 50 fixed states stay held out for evaluation. Each of its resets rebuilds the model
+(LeRobot's LiberoEnv samples only on hard resets).
 
     lerobot-vla-data libero --root data/libero_object --episodes-per-task 10 --image-size 128
     lerobot-vla-data libero --suite libero_spatial --root data/libero_spatial --task-ids 0,1,2,3,5,7,8,9

@@ -316,7 +316,9 @@ class MainJob:
             "wall_s": invocation_s,
             "machine": machine_description(),
             "settings": settings | {"expert": expert},
-            "datasets": {d: {"title": SUITES[d].title, "description": SUITES[d].description} for d in self.datasets},
+            "datasets": {
+                d: {"title": SUITES[d].title, "description": SUITES[d].describe(self.args)} for d in self.datasets
+            },
             "runs": runs,
             "conditions": [{"name": c.name, "label": c.label, "flags": list(c.flags)} for c in self.conditions],
             "results": results,

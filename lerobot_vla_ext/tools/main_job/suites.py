@@ -29,6 +29,10 @@ class Suite:
         """The maker's options, as its record stores them (a dataset is reused only if they match)."""
         raise NotImplementedError
 
+    def describe(self, a: Namespace) -> str:
+        """The report's paragraph on how this job made and evaluates the data."""
+        return self.description
+
     def maker_defaults(self) -> dict:
         """Defaults of maker options that older records may lack (a record without one was made with it)."""
         return {}
@@ -91,6 +95,16 @@ class LiberoSuite(Suite):
         return {"task_ids": a.libero_tasks, "episodes_per_task": a.libero_episodes_per_task, "image_size": a.image_size,
                 "max_attempts_per_episode": a.libero_attempts_per_episode, "init_states": a.libero_init_states,
                 "action_noise": a.libero_action_noise}  # fmt: skip
+
+    def describe(self, a):
+        if a.libero_init_states == "fixed" and not a.libero_action_noise:
+            return self.description
+        scenes = "scenes drawn by LIBERO's placement sampler" if a.libero_init_states == "sampled" else (
+            "initial states 49, 48, ...")
+        noise = f", noise injection std {a.libero_action_noise:g}" if a.libero_action_noise else ""
+        return (f"Scripted-expert demonstrations made locally (`lerobot-vla-data libero`, {scenes}{noise}), evaluated "
+                "with `lerobot-eval --env.type=vla_ext_libero --env.task=libero_object` on LIBERO's initial states "
+                "0, 1, ... (disjoint from the data's).")  # fmt: skip
 
     def maker_defaults(self):
         from dataclasses import MISSING, fields
