@@ -99,11 +99,8 @@ class LiberoSuite(Suite):
     def describe(self, a):
         if a.libero_init_states == "fixed" and not a.libero_action_noise:
             return self.description
-        scenes = (
-            "scenes drawn by LIBERO's placement sampler"
-            if a.libero_init_states == "sampled"
-            else ("initial states 49, 48, ...")
-        )
+        sampled = a.libero_init_states == "sampled"
+        scenes = "scenes drawn by LIBERO's placement sampler" if sampled else "initial states 49, 48, ..."
         noise = f", noise injection std {a.libero_action_noise:g}" if a.libero_action_noise else ""
         return (f"Scripted-expert demonstrations made locally (`lerobot-vla-data libero`, {scenes}{noise}), evaluated "
                 "with `lerobot-eval --env.type=vla_ext_libero --env.task=libero_object` on LIBERO's initial states "
