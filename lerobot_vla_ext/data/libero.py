@@ -312,20 +312,18 @@ def make_libero_dataset(cfg: LiberoMakerConfig):
     create = dict(repo_id=cfg.repo_id, fps=20, features=_features(cfg.image_size), robot_type="panda")
     with staged_dataset(cfg.root, cfg.overwrite, record, **create) as dataset:
         progress = tqdm(total=len(cfg.ids) * cfg.episodes_per_task, desc="libero episodes", unit="ep")
+        sampled = cfg.init_states == "sampled"
         for task_id in cfg.ids:
-            sampled = cfg.init_states == "sampled"
             env = make_env(cfg.suite, task_id, cfg.image_size, cfg.max_episode_steps, sampled)
 
-            def attempt(n: int, env=env, task_id=task_id, sampled=sampled) -> tuple[dict, bool]:
-                noise = dict(action_noise=cfg.action_noise, noise_seed=n)
-                if sampled:  # a new scene from LIBERO's placement sampler, seeded by the attempt number
-                    start = {"init_state": None, "placement_seed": n}
-                    success, length = rollout(env, None, cfg.max_episode_steps, recorder, dataset, seed=n, **noise)
-                else:
-                    start = {"init_state": INIT_STATES_PER_TASK - 1 - n}  # disjoint from lerobot-eval's 0, 1, ...
-                    success, length = rollout(
-                        env, start["init_state"], cfg.max_episode_steps, recorder, dataset, **noise
-                    )
+            def attempt(n: int, env=env, task_id=task_id) -> tuple[dict, bool]:
+                last_state = INIT_STATES_PER_TASK - 1
+                # sampled: a new scene from LIBERO's placement sampler, seeded by the attempt number; fixed: states
+                # 49, 48, ..., disjoint from lerobot-eval's 0, 1, ...
+                start = {"init_state": None, "placement_seed": n} if sampled else {"init_state": last_state - n}
+                success, length = rollout(env, start["init_state"], cfg.max_episode_steps, recorder, dataset,
+                                          seed=start.get("placement_seed"), action_noise=cfg.action_noise,
+                                          noise_seed=n)  # fmt: skip
                 return {"task_id": task_id, **start, "success": success, "length": length}, success
 
             started = time.perf_counter()

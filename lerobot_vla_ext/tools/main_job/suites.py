@@ -90,6 +90,14 @@ class MetaworldSuite(Suite):
         return self.num_tasks(a) * a.episodes_per_task * self.expert_episode_s * 1.3
 
 
+LIBERO_FIXED_SCENES = "initial states 49, 48, ..."
+LIBERO_DESCRIPTION = (
+    "Scripted-expert demonstrations made locally (`lerobot-vla-data libero`, {data}), evaluated with `lerobot-eval "
+    "--env.type=vla_ext_libero --env.task=libero_object` on LIBERO's initial states 0, 1, ... (disjoint from the "
+    "data's)."
+)
+
+
 class LiberoSuite(Suite):
     def maker_options(self, a):
         return {"task_ids": a.libero_tasks, "episodes_per_task": a.libero_episodes_per_task, "image_size": a.image_size,
@@ -97,14 +105,10 @@ class LiberoSuite(Suite):
                 "action_noise": a.libero_action_noise}  # fmt: skip
 
     def describe(self, a):
-        if a.libero_init_states == "fixed" and not a.libero_action_noise:
-            return self.description
         sampled = a.libero_init_states == "sampled"
-        scenes = "scenes drawn by LIBERO's placement sampler" if sampled else "initial states 49, 48, ..."
+        scenes = "scenes drawn by LIBERO's placement sampler" if sampled else LIBERO_FIXED_SCENES
         noise = f", noise injection std {a.libero_action_noise:g}" if a.libero_action_noise else ""
-        return (f"Scripted-expert demonstrations made locally (`lerobot-vla-data libero`, {scenes}{noise}), evaluated "
-                "with `lerobot-eval --env.type=vla_ext_libero --env.task=libero_object` on LIBERO's initial states "
-                "0, 1, ... (disjoint from the data's).")  # fmt: skip
+        return LIBERO_DESCRIPTION.format(data=scenes + noise)
 
     def maker_defaults(self):
         from dataclasses import MISSING, fields
@@ -190,9 +194,7 @@ SUITES: dict[str, Suite] = {
         ),
         LiberoSuite(
             "libero_object", "LIBERO-Object",
-            "Scripted-expert demonstrations made locally (`lerobot-vla-data libero`, initial states 49, 48, ...), "
-            "evaluated with `lerobot-eval --env.type=vla_ext_libero --env.task=libero_object` on LIBERO's initial "
-            "states 0, 1, ... (disjoint from the data's).",
+            LIBERO_DESCRIPTION.format(data=LIBERO_FIXED_SCENES),
             eval_step_s=0.14, eval_reset_s=3.0, expert_episode_s=25.0, train_step_s=0.45,  # LIBERO rebuilds its model
         ),
         MemoryCueSuite(
