@@ -67,7 +67,7 @@ def real_size_rows(layers: list[int]) -> tuple[dict, float]:
         | {"observation.state": _state(8)},
         "output_features": {"action": _action(7)},
     }
-    config = make_policy_config("gf_vla", device="cpu", dtype="bfloat16", **features)  # fp32 needs > 20 GB here
+    config = make_policy_config("gf_vla", device="cpu", dtype=torch.bfloat16, **features)  # fp32 needs > 20 GB here
     torch.manual_seed(0)
     model = GFVLAPytorch(config).eval()
     images = [torch.rand(batch, 3, 224, 224) * 2 - 1 for _ in range(cameras)]  # SigLIP's [-1, 1]

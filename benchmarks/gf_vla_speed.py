@@ -55,7 +55,7 @@ def paper_scale_estimate(refinements: int = 2) -> dict[str, float]:
     """Matmul FLOPs per chunk prediction / training step at gemma_2b + gemma_300m + so400m, 2 cameras."""
     from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPytorch
 
-    config = make_policy_config("gf_vla", device="cpu", dtype="float32", **features(224))
+    config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, **features(224))
     with torch.device("meta"):
         model = GFVLAPytorch(config)
     pwe = model.paligemma_with_expert

@@ -112,7 +112,7 @@ def paper_scale_estimate() -> float:
     the forward of the vision tower and 9 VLM layers on o_{t+c}, and the predictor (3 x its forward)."""
     from lerobot_policy_vla_ext.modeling_vla_ext_pi0 import VLAExtPI0Pytorch
 
-    config = make_policy_config("swol_pi0", device="cpu", dtype="float32", chunk_size=10, n_action_steps=10)
+    config = make_policy_config("swol_pi0", device="cpu", dtype=torch.float32, chunk_size=10, n_action_steps=10)
     with torch.device("meta"):
         model = VLAExtPI0Pytorch(config)
     pwe = model.paligemma_with_expert

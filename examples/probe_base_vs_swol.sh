@@ -30,7 +30,7 @@ for TYPE in vla_ext_pi0 swol_pi0; do
   fi
   [ "$DONE" = "$STEPS" ] || lerobot-train --policy.type=$TYPE "${TINY[@]}" "${EXTRA[@]}" \
       --dataset.repo_id=local/probe_demo --dataset.root="$OUT/data" --steps="$STEPS" --batch_size=16 \
-      --num_workers=1 --seed=1000 --log_freq=200 --save_freq="$STEPS" --wandb.enable=false --output_dir="$OUT/$TYPE"
+      --num_workers=1 --seed=1000 --log_freq=200 --save_freq="$STEPS" --trackio.enable=false --output_dir="$OUT/$TYPE"
 done
 lerobot-vla-probe --policy.path="$OUT/vla_ext_pi0/checkpoints/last/pretrained_model" \
     --compare.path="$OUT/swol_pi0/checkpoints/last/pretrained_model" \

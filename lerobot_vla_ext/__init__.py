@@ -4,4 +4,4 @@ The core library (pure torch where possible). The LeRobot plugin module `lerobot
 LeRobot imports by itself, registers the policies, env types and processor steps built from it.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

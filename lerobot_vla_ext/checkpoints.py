@@ -1,39 +1,27 @@
-"""Which processors `lerobot-train` will run when a policy of ours starts from a checkpoint.
+"""Which processors run when a policy of ours starts from, or is evaluated from, a checkpoint.
 
-LeRobot 0.6.1's `lerobot-train` loads the pre/post-processors of `--policy.pretrained_path` (its
-`policy_preprocessor.json`) and never calls our `make_<type>_pre_post_processors` then. When that checkpoint
-is of another type (a `pi0` one under `--policy.type=swol_pi0`) or was made with other processor settings,
-what runs is not what our config asks for: no SWOL future-frame split (the first step raises), pi0.5's state
-prompt under `gf_vla`'s `discrete_state_input=false`. LeRobot gives no hook there, so our policies check at
-the one point they are called (`from_pretrained` with the dataset's metadata, i.e. training) and refuse with
-the `lerobot-vla-convert` command that writes a ready checkpoint of our type (weights of the base, our
-processors with the dataset's statistics).
+LeRobot 0.7 asks the type's processor module first (`make_<type>_pre_post_processors_from_pretrained`, called by
+`make_pre_post_processors(config, pretrained_path=...)` in lerobot-train, lerobot-eval and user code) and loads
+the checkpoint's saved `policy_preprocessor.json` / `policy_postprocessor.json` when that returns None. Our
+types' hooks (`pretrained_processors`) return None when the checkpoint's processors are ours for this config
+(same type, same `processor_fields`: evaluation, `--resume`, same-type fine-tuning), and otherwise build our
+factory's processors for the config: a base checkpoint of another type (a `pi05` one under
+`--policy.type=gf_vla`, `pi0` under `swol_pi0`) or ours with changed processor settings. They are built with
+the dataset's statistics when the caller passes them (lerobot-train does), else with the statistics the
+checkpoint's normalizer saved, and then go through LeRobot's own loading (`load_pretrained_policy_processors`)
+with the caller's overrides (device, rename map, the normalizer's features and stats), so they arrive exactly
+as a checkpoint of our type would load.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
-import shlex
-from collections.abc import Iterator
-from contextvars import ContextVar
 from pathlib import Path
 from typing import Any
 
 from lerobot_vla_ext.checks import ConfigError
 
 CONFIG_NAME = "config.json"  # LeRobot's `CONFIG_NAME` (pinned in tests/test_lerobot_surface.py)
-_CHECKING: ContextVar[bool] = ContextVar("vla_ext_checkpoint_check", default=True)
-
-
-@contextlib.contextmanager
-def converting() -> Iterator[None]:
-    """Within: no check (`lerobot-vla-convert` builds our processors itself)."""
-    token = _CHECKING.set(False)
-    try:
-        yield
-    finally:
-        _CHECKING.reset(token)
 
 
 def checkpoint_config(path: str | Path, revision: str | None = None) -> dict[str, Any] | None:
@@ -57,54 +45,104 @@ def keep_saved_backbone_configs(config, path: str | Path, revision: str | None =
     config.backbone_configs = {**(saved or {}), **config.backbone_configs}
 
 
-def convert_command(config, pretrained_path: str | Path) -> str:
-    """The command that writes a `config.type` checkpoint from `pretrained_path` (flags as in lerobot-train)."""
-    target = f"outputs/{Path(str(pretrained_path)).name or 'base'}_{config.type}"
-    return " ".join(
-        [
-            "lerobot-vla-convert",
-            f"--policy.type={config.type}",
-            f"--policy.pretrained_path={shlex.quote(str(pretrained_path))}",
-            "<the --policy.* and --dataset.* flags of your lerobot-train command>",
-            f"--convert_to={target}",
-        ]
-    )
+def processors_are_ours(config, saved: dict[str, Any]) -> bool:
+    """Whether a checkpoint saved with config.json `saved` holds the processors `config` asks for: same type, and
+    every field in `config.processor_fields` as saved."""
+    if saved.get("type") != config.type:
+        return False
+    fields = [name for name in type(config).processor_fields if name in saved]
+    return all(saved[name] == _jsonable(getattr(config, name)) for name in fields)
 
 
-def check_start_checkpoint(config, pretrained_path: str | Path, revision: str | None = None) -> None:
-    """Refuse a `pretrained_path` whose saved processors are not the ones `config` asks for (module docstring).
+def saved_normalizer_stats(
+    path: str | Path, revision: str | None, config_filename: str
+) -> dict[str, dict[str, Any]] | None:
+    """The statistics the checkpoint's normalizer step saved (LeRobot's `NormalizerProcessorStep.state_dict`:
+    flat `<feature>.<stat>` keys in the step's `state_file`), as a `dataset_stats` dict; None if it has none."""
+    from safetensors.torch import load_file
 
-    Same type: the fields in `config.processor_fields` must equal the checkpoint's. Another type: always
-    refused (its processors come from another factory). A checkpoint whose config cannot be read is left to
-    LeRobot's loading, which fails on it with its own message.
-    """
-    if not _CHECKING.get():
-        return
+    def fetch(name: str) -> Path | None:
+        local = Path(path)
+        if local.is_dir():
+            return local / name if (local / name).is_file() else None
+        try:
+            from huggingface_hub import hf_hub_download
+
+            return Path(hf_hub_download(str(path), name, revision=revision))
+        except Exception:
+            return None
+
+    pipeline = fetch(config_filename)
+    if pipeline is None:
+        return None
+    steps = json.loads(pipeline.read_text()).get("steps", [])
+    files = [step.get("state_file") for step in steps if step.get("registry_name") == "normalizer_processor"]
+    state = fetch(files[0]) if files and files[0] else None
+    if state is None:
+        return None
+    stats: dict[str, dict[str, Any]] = {}
+    for key, tensor in load_file(str(state)).items():
+        feature, stat = key.rsplit(".", 1)
+        stats.setdefault(feature, {})[stat] = tensor
+    return stats
+
+
+def pretrained_processors(
+    make_processors,
+    config,
+    pretrained_path: str | Path,
+    *,
+    revision: str | None = None,
+    dataset_stats: dict | None = None,
+    preprocessor_overrides: dict[str, Any] | None = None,
+    postprocessor_overrides: dict[str, Any] | None = None,
+    preprocessor_config_filename: str = "policy_preprocessor.json",
+    postprocessor_config_filename: str = "policy_postprocessor.json",
+    **_: Any,
+):
+    """Our types' `make_<type>_pre_post_processors_from_pretrained` (module docstring), `make_processors` being
+    the type's `make_<type>_pre_post_processors`. None: LeRobot loads the checkpoint's own processors."""
+    import tempfile
+
+    from lerobot.processor.factory import load_pretrained_policy_processors
+
     saved = checkpoint_config(pretrained_path, revision)
-    if saved is None:
-        return
-    then = f"then train with `lerobot-train --policy.path=<that folder> ...` (it holds {config.type}'s processors)."
-    saved_type = saved.get("type")
-    if saved_type != config.type:
+    if saved is None or processors_are_ours(config, saved):
+        return None
+    stats = dataset_stats
+    if stats is None:
+        stats = saved_normalizer_stats(pretrained_path, revision, preprocessor_config_filename)
+    if stats is None:
         raise ConfigError(
-            f"`--policy.pretrained_path={pretrained_path}` is a `{saved_type}` checkpoint: lerobot-train would run "
-            f"its processors (policy_preprocessor.json, {saved_type}'s), not {config.type}'s. Write a "
-            f"{config.type} checkpoint from it first: {convert_command(config, pretrained_path)}; {then}"
+            f"`--policy.pretrained_path={pretrained_path}` is a `{saved.get('type')}` checkpoint whose processors "
+            f"are not {config.type}'s, and neither the caller nor its {preprocessor_config_filename} gives the "
+            "normalization statistics to build them with: pass the dataset's (`dataset_stats`)."
         )
-    changed = {
-        name: (saved[name], _jsonable(getattr(config, name)))
-        for name in type(config).processor_fields
-        if name in saved and saved[name] != _jsonable(getattr(config, name))
-    }
-    if changed:
-        listed = ", ".join(f"`{name}` {old!r} -> {new!r}" for name, (old, new) in sorted(changed.items()))
-        raise ConfigError(
-            f"`--policy.pretrained_path={pretrained_path}` was saved with other processor settings ({listed}): "
-            f"lerobot-train would run its saved processors, built for the old values. Write a checkpoint with the "
-            f"new ones first: {convert_command(config, pretrained_path)}; {then}"
+    preprocessor, postprocessor = make_processors(config, dataset_stats=stats)
+    with tempfile.TemporaryDirectory(prefix="vla_ext_processors_") as folder:
+        preprocessor.save_pretrained(folder)
+        postprocessor.save_pretrained(folder)
+        return load_pretrained_policy_processors(
+            folder,
+            preprocessor_overrides=preprocessor_overrides,
+            postprocessor_overrides=postprocessor_overrides,
         )
 
 
 def _jsonable(value):
     """A config value as `config.json` holds it (tuples are lists there)."""
     return json.loads(json.dumps(value, default=str))
+
+
+def from_pretrained_hook(make_processors):
+    """`make_<type>_pre_post_processors_from_pretrained` for the type whose factory is `make_processors`: what
+    LeRobot 0.7's `make_pre_post_processors(config, pretrained_path=...)` calls first (`pretrained_processors`)."""
+
+    def hook(config, pretrained_path, **kwargs):
+        return pretrained_processors(make_processors, config, pretrained_path, **kwargs)
+
+    hook.__name__ = hook.__qualname__ = f"{make_processors.__name__}_from_pretrained"
+    hook.__module__ = make_processors.__module__
+    hook.__doc__ = f"LeRobot 0.7's processor hook for checkpoints, built on `{make_processors.__name__}` " \
+        "(lerobot_vla_ext.checkpoints.pretrained_processors)."
+    return hook

@@ -16,6 +16,7 @@ import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from lerobot_vla_ext.data import (  # noqa: E402
     MetaworldMakerConfig,
@@ -111,7 +112,7 @@ def train_cli(dataset, output_dir, policy_type: str, steps: int, *flags: str) ->
             "--num_workers=0",
             f"--save_freq={steps}",
             "--log_freq=1",
-            "--wandb.enable=false",
+            "--trackio.enable=false",
             f"--output_dir={output_dir}",
         ],
         cwd=output_dir.parent,
@@ -152,7 +153,7 @@ TINY_PI05 = dict(
     vision_variant="siglip_tiny",
     tokenizer_name="lerobot_vla_ext/byte-tokenizer",
     image_resolution=(PI_IMAGE, PI_IMAGE),
-    dtype="float32",
+    dtype=torch.float32,
     tokenizer_max_length=PI_TOKENS,
     chunk_size=PI_CHUNK,
     n_action_steps=PI_CHUNK,
@@ -163,8 +164,9 @@ TINY_GF_VLA = dict(TINY_PI05, transport_dim=16, num_projections=8)
 TINY_SWOL = dict(TINY_PI05, swol_target_layer=1)  # the paper's layer 9 of 18 does not exist in 2 layers
 # pi0-FAST has no action expert, and its text tokenizer needs room for the FAST tokens
 TINY_PI0FAST = dict(paligemma_size="gemma_tiny", vision_variant="siglip_tiny", image_resolution=(PI_IMAGE, PI_IMAGE),
-                    text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast", dtype="float32", tokenizer_max_length=64,
-                    max_action_tokens=40, max_decoding_steps=30, device="cpu", push_to_hub=False)  # fmt: skip
+                    text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast", dtype=torch.float32,
+                    tokenizer_max_length=64, max_action_tokens=40, max_decoding_steps=30, device="cpu",
+                    push_to_hub=False)  # fmt: skip
 
 
 def pi_features() -> dict:

@@ -25,6 +25,7 @@ import json
 from pathlib import Path
 from unittest import mock
 
+import torch
 from safetensors.torch import save_model
 
 PI_TINY_SIZES = dict(
@@ -33,7 +34,7 @@ PI_TINY_SIZES = dict(
     vision_variant="siglip_tiny",
     tokenizer_name="lerobot_vla_ext/byte-tokenizer",
     image_resolution=(32, 32),
-    dtype="float32",
+    dtype=torch.float32,
     tokenizer_max_length=64,
     chunk_size=5,
     n_action_steps=5,

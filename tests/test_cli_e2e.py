@@ -40,7 +40,7 @@ def tiny_act_checkpoint(metaworld_dataset, tmp_path_factory):
             "--num_workers=0",
             "--save_freq=2",
             "--log_freq=1",
-            "--wandb.enable=false",
+            "--trackio.enable=false",
             f"--output_dir={train_dir}",
         ],
         cwd=train_dir.parent,

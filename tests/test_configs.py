@@ -24,7 +24,7 @@ TINY = {
         vision_variant="siglip_tiny",
         image_resolution=(32, 32),
         text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast",
-        dtype="float32",
+        dtype=torch.float32,
         swol_target_layer=1,
     ),  # fmt: skip
 }
@@ -78,7 +78,7 @@ def test_gf_vla_libero_is_the_papers_setting():
     cfg = parse(next(p for p in CONFIGS if p.stem == "gf_vla_libero"))
     policy = cfg.policy
     assert (cfg.batch_size, cfg.steps, cfg.num_workers) == (256, 30_000, 2)
-    assert str(policy.pretrained_path) == "lerobot/pi05_base" and policy.dtype == "bfloat16"
+    assert str(policy.pretrained_path) == "lerobot/pi05_base" and policy.dtype == torch.bfloat16
     assert (policy.optimizer_lr, policy.scheduler_warmup_steps, policy.optimizer_grad_clip_norm) == (5e-5, 10_000, 1.0)
     assert (policy.chunk_size, policy.discrete_state_input) == (10, False)
     assert (policy.num_projections, policy.gamma, policy.temperature) == (32, 0.4, 1.0)

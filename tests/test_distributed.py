@@ -81,7 +81,7 @@ def test_two_process_lerobot_train_ends_with_equal_weights(metaworld_dataset, tm
             *flags, *DDP_POLICIES[policy_type],
             "--dataset.repo_id=local/metaworld", f"--dataset.root={metaworld_dataset.root}",
             "--steps=3", "--batch_size=2", "--num_workers=0", "--save_freq=3", "--log_freq=1",
-            "--wandb.enable=false", f"--output_dir={output_dir}",
+            "--trackio.enable=false", f"--output_dir={output_dir}",
         ],
         cwd=tmp_path,
     )  # fmt: skip

@@ -57,7 +57,7 @@ def test_defaults_are_table_4():
     config = GFVLAConfig()
     assert (config.num_projections, config.gamma, config.temperature) == (32, 0.4, 1.0)
     assert (config.refinement_iterations, config.refinement_warmup_steps) == (2, 1000)
-    assert (config.chunk_size, config.n_action_steps, config.dtype) == (10, 10, "bfloat16")
+    assert (config.chunk_size, config.n_action_steps, config.dtype) == (10, 10, torch.bfloat16)
     assert config.discrete_state_input is False
     assert (config.optimizer_lr, config.scheduler_warmup_steps, config.optimizer_grad_clip_norm) == (5e-5, 10_000, 1.0)
     assert (config.paligemma_variant, config.action_expert_variant, config.vision_variant) == (
@@ -93,7 +93,7 @@ def _lerobot_sizes() -> dict:
         vision_variant="siglip_so400m",
         tokenizer_name="google/paligemma-3b-pt-224",
         image_resolution=(224, 224),
-        dtype="float32",  # PI05Config's default
+        dtype=torch.float32,  # PI05Config's default
         chunk_size=50,
         n_action_steps=50,
     )
@@ -298,7 +298,7 @@ def test_gradient_checkpointing_gives_the_same_gradients():
 
 def test_bfloat16_model_trains_and_samples():
     torch.manual_seed(0)
-    gf = GFVLAPolicy(make_pi_config("gf_vla", dtype="bfloat16"))
+    gf = GFVLAPolicy(make_pi_config("gf_vla", dtype=torch.bfloat16))
     activate_enhancement(gf)
     batch = make_pi_batch()
     value = loss(gf, batch)

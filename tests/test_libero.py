@@ -347,7 +347,7 @@ def test_train_on_made_data_then_lerobot_eval_on_libero_with_a_perturbation(libe
              "--policy.dim_model=32", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
              "--policy.chunk_size=5", "--policy.n_action_steps=5", "--dataset.repo_id=local/libero_object",
              f"--dataset.root={libero_dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
-             "--save_freq=2", "--wandb.enable=false", f"--output_dir={output_dir}"], cwd=tmp_path)  # fmt: skip
+             "--save_freq=2", "--trackio.enable=false", f"--output_dir={output_dir}"], cwd=tmp_path)  # fmt: skip
     checkpoint = output_dir / "checkpoints" / "last" / "pretrained_model"
     output = run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=vla_ext_libero",
                       "--env.task=libero_object", "--env.task_ids=[0]", f"--env.observation_height={IMAGE}",

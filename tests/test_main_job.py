@@ -16,7 +16,7 @@ from conftest import BIN
 from scipy.stats import binomtest
 
 from lerobot_vla_ext.tools.main_job.cli import parse_args
-from lerobot_vla_ext.tools.main_job.metrics import launch_history, wandb_run_files
+from lerobot_vla_ext.tools.main_job.metrics import read_rows, store_dir
 from lerobot_vla_ext.tools.main_job.report import wilson_interval, write_report
 from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, GATEFLOW_RUNS, LIBERO_RUNS, RUNS
 
@@ -230,14 +230,15 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     assert maker_record.stat().st_mtime_ns == made_at
     assert json.loads(state.read_text())["step"] == 40
     summary = json.loads((out / "summary.json").read_text())
-    # The curve, from the wandb offline runs of both launches: the resumed launch logged every step it ran,
-    # from the checkpoint step on (resumed, not restarted), its records replacing the interrupted launch's;
-    # every step appears once. Records the killed launch had not yet handed to disk are missing (SIGKILL
-    # stops wandb's writer too): a gap before the resume step, never a wrong or doubled step.
+    # The curve, from the run's Trackio store: the resumed launch logged every step it ran, from the
+    # checkpoint step on (resumed, not restarted), its rows replacing the interrupted launch's; every step
+    # appears once. Rows the killed launch had not yet handed to disk are missing (SIGKILL stops Trackio's
+    # writer too): a gap before the resume step, never a wrong or doubled step.
     steps = [r["step"] for r in summary["curves"]["gf_vla"]]
     assert steps == sorted(set(steps)) and set(range(interrupted_at + 1, 41)) <= set(steps) and steps[-1] == 40
-    launches = [launch_history(path) for path in wandb_run_files(out / "train" / "gf_vla" / "output")]
-    assert len(launches) == 2 and launches[1][0]["step"] == interrupted_at + 1
+    logged = [step for step, metrics in read_rows(store_dir(out / "train" / "gf_vla")) if "train/loss" in metrics]
+    assert logged[-(40 - interrupted_at) :] == list(range(interrupted_at + 1, 41))  # the resumed launch, same store
+    assert all(logged.count(step) <= 1 for step in range(1, interrupted_at + 1))  # not restarted from step 1
     assert set(summary["results"]["gf_vla"]) == {"clean", "cosine"}
     assert summary["results"]["gf_vla"]["clean"]["episodes"] == 2
 
@@ -285,13 +286,13 @@ _OTHER_CONSOLE_FORMAT = (
 def test_training_curves_come_from_structured_metrics_whatever_the_console_prints(synthetic_dataset, tmp_path):
     from conftest import PI_TINY_FLAGS
 
-    from lerobot_vla_ext.tools.main_job.metrics import WANDB_FLAGS, read_training_metrics
+    from lerobot_vla_ext.tools.main_job.metrics import PROJECT, TRACKIO_FLAGS, read_training_metrics, trackio_env
 
     output_dir = tmp_path / "train"
     flags = ["--policy.type=gf_vla", *PI_TINY_FLAGS, "--dataset.repo_id=local/synthetic",
              f"--dataset.root={synthetic_dataset.root}", "--steps=3", "--batch_size=2", "--num_workers=0",
-             "--save_freq=3", "--log_freq=1", *WANDB_FLAGS, f"--output_dir={output_dir}"]  # fmt: skip
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}  # the flags' offline mode wins
+             "--save_freq=3", "--log_freq=1", *TRACKIO_FLAGS, f"--output_dir={output_dir}"]  # fmt: skip
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", **trackio_env(tmp_path)}  # the store: tmp_path / "trackio"
     done = subprocess.run([sys.executable, "-c", _OTHER_CONSOLE_FORMAT, *flags], env=env, capture_output=True,
                           text=True, timeout=300, cwd=tmp_path)  # fmt: skip
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
@@ -299,23 +300,21 @@ def test_training_curves_come_from_structured_metrics_whatever_the_console_print
     assert " step:" not in console
     printed = [float(v) for v in re.findall(r"iteration \d+ \| objective ([\d.e+-]+)", console)]
 
-    curve = read_training_metrics(output_dir)
+    curve = read_training_metrics(tmp_path / "trackio")
     assert [r["step"] for r in curve] == [1, 2, 3]
     assert [r["loss"] for r in curve] == pytest.approx(printed, rel=1e-6) and len(printed) == 3
     assert {"grad_norm", "lr", "gateflow/gate_mean", "gateflow/wasserstein"} <= set(curve[0])  # the policy's too
 
-    # A launch killed while wandb wrote: whatever byte the file ends at, the records before it are kept
-    # (a prefix of the curve) and nothing raises.
-    (source,) = wandb_run_files(output_dir)
-    cut = tmp_path / "cut" / "wandb" / source.parent.name / source.name
+    # A store cut short (a copy or a disk that ended mid-file): whatever byte the file ends at, what is read is
+    # a prefix of the curve and nothing raises; the whole file gives the whole curve.
+    source = tmp_path / "trackio" / f"{PROJECT}.db"
+    cut = tmp_path / "cut" / source.name
     cut.parent.mkdir(parents=True)
-    lengths = set()
-    for end in [*range(0, source.stat().st_size, 97), source.stat().st_size]:
+    for end in [*range(0, source.stat().st_size, 509), source.stat().st_size]:
         cut.write_bytes(source.read_bytes()[:end])
-        kept = read_training_metrics(tmp_path / "cut")
+        kept = read_training_metrics(cut.parent)
         assert kept == curve[: len(kept)]
-        lengths.add(len(kept))
-    assert lengths == {0, 1, 2, 3}
+    assert kept == curve
 
 
 def test_training_seeds_are_trials_of_one_arm_pooled_in_the_report(tmp_path):

@@ -63,7 +63,7 @@ def test_mvp_train_then_eval_on_the_memory_task(tmp_path):
     dataset = make_memory_cue_dataset(MemoryCueMakerConfig(root=tmp_path / "cue", episodes=6))
     output = run_cli(
         [str(BIN / "lerobot-train"), *MVP_TINY, "--dataset.repo_id=local/cue", f"--dataset.root={dataset.root}",
-         "--steps=3", "--batch_size=4", "--num_workers=0", "--save_freq=3", "--log_freq=1", "--wandb.enable=false",
+         "--steps=3", "--batch_size=4", "--num_workers=0", "--save_freq=3", "--log_freq=1", "--trackio.enable=false",
          f"--output_dir={tmp_path / 'train'}"],
         cwd=tmp_path,
     )  # fmt: skip

@@ -200,7 +200,7 @@ def test_swol_oft_trains_with_both_terms_and_infers_as_its_base(metaworld_datase
 def _train_flags(dataset, output_dir, steps: int = 3) -> list[str]:
     return ["--dataset.repo_id=local/metaworld", f"--dataset.root={dataset.root}", "--env.type=vla_ext_metaworld",
             f"--env.task={MW_TASK}", "--env_eval_freq=0", f"--steps={steps}", "--batch_size=2", "--num_workers=0",
-            f"--save_freq={steps}", "--log_freq=1", "--wandb.enable=false", f"--output_dir={output_dir}"]  # fmt: skip
+            f"--save_freq={steps}", "--log_freq=1", "--trackio.enable=false", f"--output_dir={output_dir}"]  # fmt: skip
 
 
 @pytest.mark.slow

@@ -109,7 +109,7 @@ def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset
     train = subprocess.run(
         [str(python), "-m", "lerobot.scripts.lerobot_train", f"--config_path={config}", "--dataset.repo_id=local/x",
          f"--dataset.root={synthetic_dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
-         "--policy.device=cpu", "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}", "--env_eval_freq=0"],
+         "--policy.device=cpu", "--trackio.enable=false", f"--output_dir={tmp_path / 'train'}", "--env_eval_freq=0"],
         capture_output=True, text=True, timeout=600, env={**os.environ, "HF_HUB_OFFLINE": "1"}, cwd=tmp_path,
     )  # fmt: skip
     assert train.returncode == 0, train.stderr[-3000:]

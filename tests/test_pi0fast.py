@@ -23,8 +23,8 @@ from lerobot_vla_ext.checks import ConfigError
 
 CHUNK = 5
 TINY = dict(paligemma_size="gemma_tiny", vision_variant="siglip_tiny", text_tokenizer_name="lerobot_vla_ext/"
-            "byte-tokenizer-fast", image_resolution=(32, 32), dtype="float32", chunk_size=CHUNK, n_action_steps=CHUNK,
-            tokenizer_max_length=64, max_action_tokens=40, max_decoding_steps=30, device="cpu",
+            "byte-tokenizer-fast", image_resolution=(32, 32), dtype=torch.float32, chunk_size=CHUNK,
+            n_action_steps=CHUNK, tokenizer_max_length=64, max_action_tokens=40, max_decoding_steps=30, device="cpu",
             push_to_hub=False)  # fmt: skip
 
 
@@ -46,8 +46,8 @@ def _shapes(module) -> dict:
 def test_default_sizes_build_lerobot_pi0fast_module_tree_on_meta():
     """Same parameter names, shapes and dtypes as LeRobot's PI0Fast (so pi0fast_base-style checkpoints load)."""
     with torch.device("meta"):
-        reference = _shapes(PI0FastPytorch(PI0FastConfig(dtype="float32")))
-        ours = _shapes(VLAExtPI0FastPytorch(VLAExtPI0FastConfig(dtype="float32")))
+        reference = _shapes(PI0FastPytorch(PI0FastConfig(dtype=torch.float32)))
+        ours = _shapes(VLAExtPI0FastPytorch(VLAExtPI0FastConfig(dtype=torch.float32)))
     assert ours == reference
 
 
@@ -124,7 +124,7 @@ def test_train_then_eval_through_the_real_clis(metaworld_dataset, fast_folder, t
         f"--policy.n_action_steps={CHUNK}", "--policy.max_action_tokens=40", "--policy.max_decoding_steps=30",
         "--dataset.repo_id=local/metaworld", f"--dataset.root={metaworld_dataset.root}", "--env.type=vla_ext_metaworld",
         f"--env.task={MW_TASK}", "--env_eval_freq=0", "--steps=3", "--batch_size=2", "--num_workers=0",
-        "--save_freq=3", "--log_freq=1", "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}",
+        "--save_freq=3", "--log_freq=1", "--trackio.enable=false", f"--output_dir={tmp_path / 'train'}",
     ]  # fmt: skip
     output = run_cli(command, cwd=tmp_path)
     assert "ce_loss:" in output and ("swol_loss:" in output) == (policy_type == "swol_pi0fast")

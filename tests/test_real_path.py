@@ -40,7 +40,7 @@ def _dataset_flags(dataset) -> list[str]:
 
 def _train_flags(output_dir, steps: int = 1) -> list[str]:
     return ["--env.type=vla_ext_metaworld", f"--env.task={MW_TASK}", "--env_eval_freq=0", f"--steps={steps}",
-            "--batch_size=2", "--num_workers=0", f"--save_freq={steps}", "--log_freq=1", "--wandb.enable=false",
+            "--batch_size=2", "--num_workers=0", f"--save_freq={steps}", "--log_freq=1", "--trackio.enable=false",
             f"--output_dir={output_dir}"]  # fmt: skip
 
 
@@ -210,7 +210,7 @@ def test_push_uses_our_card(tmp_path):
 
 # --- the papers' configs through the real CLIs, with only the hub names pointed at the fixtures and the sizes
 # shrunk. Also set, as the run's surroundings rather than its recipe: the dataset (a local one), --steps=2,
-# --batch_size=2, --num_workers=0, --wandb.enable=false (offline), --output_dir and --save_freq.
+# --batch_size=2, --num_workers=0, --trackio.enable=false (offline), --output_dir and --save_freq.
 PI_SIZES = ["--policy.paligemma_size=gemma_tiny", "--policy.action_expert_size=gemma_tiny_expert",
             "--policy.vision_variant=siglip_tiny", "--policy.image_resolution=[32,32]",
             "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer", "--policy.tokenizer_max_length=64"]  # fmt: skip
@@ -218,7 +218,7 @@ CONFIGS = Path(__file__).parents[1] / "configs"
 
 
 def _run_flags(output_dir) -> list[str]:
-    return ["--steps=2", "--batch_size=2", "--num_workers=0", "--wandb.enable=false", "--save_freq=2",
+    return ["--steps=2", "--batch_size=2", "--num_workers=0", "--trackio.enable=false", "--save_freq=2",
             "--log_freq=1", f"--output_dir={output_dir}"]  # fmt: skip
 
 

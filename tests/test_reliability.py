@@ -127,7 +127,7 @@ def test_swol_with_no_reachable_future_frame_fails_under_lerobot_train(tmp_path)
     result = _cli([str(BIN / "lerobot-train"), "--policy.type=swol_pi0", *PI_TINY_FLAGS, "--policy.swol_target_layer=1",
                    "--policy.chunk_size=20", "--policy.n_action_steps=5", "--dataset.repo_id=local/synthetic",
                    f"--dataset.root={dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
-                   "--wandb.enable=false", f"--output_dir={tmp_path / 'out'}"])  # fmt: skip
+                   "--trackio.enable=false", f"--output_dir={tmp_path / 'out'}"])  # fmt: skip
     assert result.returncode != 0
     assert "no sample has a frame at t + c" in result.stdout + result.stderr
 

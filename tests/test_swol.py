@@ -263,7 +263,7 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(base):
 @pytest.mark.parametrize("base", BASES)
 def test_bfloat16_base_trains_with_swol(base):
     torch.manual_seed(0)
-    policy = get_policy_class(f"swol_{base}")(make_pi_config(f"swol_{base}", dtype="bfloat16"))
+    policy = get_policy_class(f"swol_{base}")(make_pi_config(f"swol_{base}", dtype=torch.bfloat16))
     policy.train()
     loss, output = policy.forward(training_batch())
     loss.backward()

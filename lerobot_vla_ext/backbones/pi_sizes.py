@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from lerobot.policies.pi0.modeling_pi0 import PaliGemmaWithExpertModel as PI0PaliGemmaWithExpertModel
 from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPaliGemma
 from lerobot.policies.pi05.modeling_pi05 import GemmaConfig, PaliGemmaWithExpertModel, get_gemma_config
@@ -137,7 +138,7 @@ class ConfigurableSizesMixin:
         vision_variant: str = "siglip_so400m",
         vocab_size: int = PALIGEMMA_VOCAB_SIZE,
         use_adarms: tuple[bool, bool] = (False, True),
-        precision: str = "bfloat16",
+        precision: torch.dtype = torch.bfloat16,
         image_size: int = 224,
         freeze_vision_encoder: bool = False,
         train_expert_only: bool = False,
@@ -149,6 +150,7 @@ class ConfigurableSizesMixin:
         self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=vlm_hf)
         self.gemma_expert = PiGemmaForCausalLM(config=expert_hf_config(action_expert_config, vocab_size, use_adarms[1]))
         self.gemma_expert.model.embed_tokens = None
+        self.precision = precision  # read by LeRobot's vision autocast at inference (`_vision_autocast`)
         self.to_bfloat16_for_selected_params(precision)
         self._set_requires_grad()
 
@@ -168,7 +170,7 @@ class ConfigurablePI0FastPaliGemma(PI0FastPaliGemma):
 
     def __init__(self, vlm_config: GemmaConfig, vision_variant: str = "siglip_so400m",
                  vocab_size: int = PALIGEMMA_VOCAB_SIZE, use_adarms: tuple[bool, bool] = (False, True),
-                 precision: str = "bfloat16", image_size: int = 224):  # fmt: skip
+                 precision: torch.dtype = torch.bfloat16, image_size: int = 224):  # fmt: skip
         nn.Module.__init__(self)  # LeRobot's __init__ would build the hard-coded sizes
         config = paligemma_hf_config(vlm_config, vision_variant, vocab_size, image_size, use_adarms[0])
         self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=config)
@@ -230,7 +232,9 @@ def check_pi_config(config) -> None:
             f"`--policy.n_action_steps` ({config.n_action_steps}) cannot be greater than `--policy.chunk_size` "
             f"({config.chunk_size})."
         )
-    check_choice("--policy.dtype", config.dtype, ("bfloat16", "float32"))
+    dtypes = {torch.bfloat16: "bfloat16", torch.float32: "float32"}  # LeRobot 0.7 parses the flag into a torch.dtype
+    if config.dtype not in dtypes:
+        raise ConfigError(f"`--policy.dtype` must be one of {sorted(dtypes.values())}. Got {config.dtype!r}.")
     for name in ("optimizer_lr", "scheduler_decay_lr"):
         check_number(f"--policy.{name}", getattr(config, name), 0, low_open=name == "optimizer_lr")
     for name in ("scheduler_warmup_steps", "scheduler_decay_steps"):

@@ -14,9 +14,9 @@ Each phase ends when the gripper is within 1 cm of its target (2 cm for the lift
 carry) or after its step budget. The episode is kept when LIBERO's own success check passes.
 
 The rollouts run in LeRobot's `LiberoEnv` (what `lerobot-eval --env.type=libero` steps), and each frame is
-recorded as lerobot-eval hands it to a policy: `preprocess_observation` then LeRobot's `LiberoProcessorStep`
-(both cameras rotated by 180 degrees, the 8-D state eef pos + axis-angle + gripper qpos), images stored as
-uint8 files:
+recorded as lerobot-eval hands it to a policy: the LIBERO integration's `canonical_observation` (both cameras
+rotated by 180 degrees, the 8-D state eef pos + axis-angle + gripper qpos) then `prepare_canonical_observation`,
+images stored as uint8 files:
 
     observation.images.image   (H, W, 3)  agentview camera
     observation.images.image2  (H, W, 3)  wrist camera
@@ -251,7 +251,7 @@ def _features(size: int) -> dict:
 def make_env(suite_name: str, task_id: int, image_size: int, max_steps: int, sampled: bool = False):
     """LeRobot's LiberoEnv of one task, both cameras at `image_size`: soft resets from the fixed init states, or
     (`sampled`) hard resets that draw a new placement from the task's BDDL regions."""
-    from lerobot.envs.libero import LiberoEnv, _get_suite
+    from lerobot.sim.integrations.libero import LiberoEnv, _get_suite
 
     return LiberoEnv(
         task_suite=_get_suite(suite_name),
@@ -271,16 +271,12 @@ def make_env(suite_name: str, task_id: int, image_size: int, max_steps: int, sam
 class FrameRecorder:
     """An env observation as lerobot-eval gives it to a policy (LeRobot's own functions), as dataset values."""
 
-    def __init__(self):
-        from lerobot.processor.env_processor import LiberoProcessorStep
-
-        self.step = LiberoProcessorStep()
-
     def __call__(self, observation: dict) -> dict[str, np.ndarray]:
-        from lerobot.envs.utils import preprocess_observation
+        from lerobot.envs.utils import prepare_canonical_observation
+        from lerobot.sim.integrations.libero import canonical_observation
 
-        batched = _add_batch_dim(observation)
-        processed = self.step.observation(preprocess_observation(batched))
+        # LeRobot's LocalVectorEnv maps each sub-env's observation, then lerobot-eval converts the batch
+        processed = prepare_canonical_observation(_add_batch_dim(canonical_observation(observation)))
         frame = {}
         for name in CAMERAS.values():
             image = processed[f"observation.images.{name}"][0]  # (3, H, W) float in [0, 1]

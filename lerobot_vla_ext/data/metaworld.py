@@ -1,6 +1,6 @@
 """Scripted-expert MetaWorld demonstrations as a LeRobotDataset v3 folder.
 
-The experts are MetaWorld's hand-written policies (`lerobot.envs.metaworld.TASK_POLICY_MAPPING`), acting on
+The experts are MetaWorld's hand-written policies (`lerobot.sim.integrations.metaworld.TASK_POLICY_MAPPING`), acting on
 the simulator's 39-D state; the dataset records what a policy sees in `--env.type=vla_ext_metaworld` at
 the same resolution and camera (the rollouts run in that very gym env):
 
@@ -101,7 +101,7 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
     successful episodes within its attempt budget.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.metaworld import TASK_POLICY_MAPPING
+    from lerobot.sim.integrations.metaworld import TASK_POLICY_MAPPING
 
     from lerobot_vla_ext.envs.metaworld_gym import ResizedMetaworldEnv
 

@@ -16,3 +16,7 @@ __all__ = [
     "VlaExtMetaworldEnvConfig",
     "resolve_tasks",
 ]
+
+from lerobot_vla_ext.envs.common import register_gym_envs  # noqa: E402
+
+register_gym_envs()  # gym ids lerobot_policy_vla_ext/<name>-v0, which our env configs' sim_settings() name

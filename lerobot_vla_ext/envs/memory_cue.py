@@ -18,8 +18,8 @@ carry the turn regardless of memory.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -28,7 +28,12 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION
 
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
-from lerobot_vla_ext.envs.common import RobustnessFields, pixels_agent_pos_features_map, pixels_agent_pos_vector_env
+from lerobot_vla_ext.envs.common import (
+    RobustnessFields,
+    gym_sim_settings,
+    pixels_agent_pos_features_map,
+    with_robustness,
+)
 
 ENV_TYPE = "vla_ext_memory_cue"
 TASK = "reach the target the cue pointed to"
@@ -163,6 +168,17 @@ class VlaExtMemoryCueEnvConfig(RobustnessFields, EnvConfig):
         return {"image_size": self.observation_height, "cue_steps": self.cue_steps,
                 "max_episode_steps": self.episode_length, "obs_type": self.obs_type}  # fmt: skip
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        factories: list[Callable[[], gym.Env]] = [lambda: MemoryCueEnv(**self.gym_kwargs) for _ in range(n_envs)]
-        return {self.type: {0: pixels_agent_pos_vector_env(self, n_envs, use_async_envs)(factories)}}
+    def sim_settings(self) -> dict[str, Any]:
+        """LeRobot 0.7's env API: our gym id with this config's options and wrappers (`envs.common`)."""
+        gym_kwargs = {**self.gym_kwargs, "fps": self.fps, "robustness": self.robustness_options()}
+        return gym_sim_settings(self, "memory_cue", gym_kwargs, instruction=TASK,
+                                state_names=("x", "y", "pad.z", "pad.gripper"),
+                                action_names=("delta.x", "delta.y", "delta.z", "gripper.command"))  # fmt: skip
+
+
+def make_gym_env(robustness: dict | None = None, fps: float | None = None, **kwargs: Any) -> gym.Env:
+    """The entry point of our gym id: `MemoryCueEnv(**kwargs)` with the robustness wrappers `robustness` asks for."""
+    env = MemoryCueEnv(**kwargs)
+    state_keys = ("agent_pos",) if env.obs_type == "pixels_agent_pos" else ()
+    return with_robustness(env, robustness, layout="xyz_gripper", image_keys=("pixels",), state_keys=state_keys,
+                           fps=fps)  # fmt: skip

@@ -21,7 +21,6 @@ the non-stationary signal to the image and state (``--env.perturbation.modalitie
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,8 +29,13 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION
 
-from lerobot_vla_ext.checks import check_choice, check_number, require_extra
-from lerobot_vla_ext.envs.common import RobustnessFields, pixels_agent_pos_features_map, pixels_agent_pos_vector_env
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number, require_extra
+from lerobot_vla_ext.envs.common import (
+    RobustnessFields,
+    gym_sim_settings,
+    pixels_agent_pos_features_map,
+    with_robustness,
+)
 
 ENV_TYPE = "vla_ext_metaworld"
 CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
@@ -42,7 +46,7 @@ def _metaworld_tables() -> tuple[dict[str, str], dict[str, list[str]]]:
     """(task -> language description, group -> tasks) from LeRobot's MetaWorld tables (imports MuJoCo)."""
     require_extra("metaworld", "metaworld", "The vla_ext_metaworld env")
     import metaworld.env_dict
-    from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS
+    from lerobot.sim.integrations.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS
 
     groups = dict(DIFFICULTY_TO_TASKS)
     groups["MT10"] = list(metaworld.env_dict.MT10_V3)
@@ -87,11 +91,15 @@ def validate_render_options(camera_name: str, height: int, width: int, flags: tu
         check_number(f"{flag} (pixels)", value, MIN_IMAGE_SIZE, integer=True)
 
 
-def make_gym_env(task: str, **kwargs: Any) -> gym.Env:
-    """One MetaWorld gym env at the requested resolution (LeRobot's env class, rendered at that size)."""
+def make_gym_env(task: str, robustness: dict | None = None, fps: float | None = None, **kwargs: Any) -> gym.Env:
+    """One MetaWorld gym env at the requested resolution (LeRobot's env class, rendered at that size), with
+    the robustness wrappers `robustness` asks for (the entry point of our gym id, `envs.common`)."""
     from lerobot_vla_ext.envs.metaworld_gym import ResizedMetaworldEnv
 
-    return ResizedMetaworldEnv(task=task, **kwargs)
+    env = ResizedMetaworldEnv(task=task, **kwargs)
+    state_keys = ("agent_pos",) if kwargs.get("obs_type", "pixels_agent_pos") == "pixels_agent_pos" else ()
+    return with_robustness(env, robustness, layout="xyz_gripper", image_keys=("pixels",), state_keys=state_keys,
+                           fps=fps)  # fmt: skip
 
 
 @EnvConfig.register_subclass(ENV_TYPE)
@@ -99,8 +107,9 @@ def make_gym_env(task: str, **kwargs: Any) -> gym.Env:
 class VlaExtMetaworldEnvConfig(RobustnessFields, EnvConfig):
     """MetaWorld rendered at `observation_height` x `observation_width` from `camera_name`.
 
-    `task` is a task, a comma list or a group (see `resolve_tasks`); each task is evaluated as its own
-    vector env, as LeRobot's multi-task MetaWorld eval does.
+    `task` is one MetaWorld task (`push-v3`; LeRobot's `metaworld-` prefix is accepted). LeRobot 0.7 runs a
+    third-party env through its gym integration, one suite of one task per env config, so a comma list or a
+    group is refused when the envs are made: run one `lerobot-eval` per task.
     """
 
     task: str = "push-v3"
@@ -141,13 +150,23 @@ class VlaExtMetaworldEnvConfig(RobustnessFields, EnvConfig):
             "fast_render": self.fast_render,
         }
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """{self.type: {task_id: VectorEnv of n_envs copies of that task}}, one entry per resolved task."""
-        make_vector_env = pixels_agent_pos_vector_env(self, n_envs, use_async_envs)
-        envs: dict[int, gym.vector.VectorEnv] = {}
-        for task_id, task in enumerate(resolve_tasks(self.task)):
-            factories: list[Callable[[], gym.Env]] = [
-                lambda task=task: make_gym_env(task, **self.gym_kwargs) for _ in range(n_envs)
-            ]
-            envs[task_id] = make_vector_env(factories)
-        return {self.type: envs}
+    def sim_settings(self) -> dict[str, Any]:
+        """LeRobot 0.7's env API: our gym id for this task, at this resolution and camera, with the wrappers."""
+        tasks = resolve_tasks(self.task)
+        if len(tasks) != 1:
+            raise ConfigError(
+                f"`--env.task`={self.task!r} names {len(tasks)} MetaWorld tasks; `--env.type={ENV_TYPE}` runs one "
+                "task per lerobot-eval on LeRobot 0.7 (a plugin env is one gym suite): run one lerobot-eval per task."
+            )
+        from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
+
+        gym_kwargs = {"task": tasks[0], "fps": self.fps, **self.gym_kwargs, "robustness": self.robustness_options()}
+        return gym_sim_settings(
+            self,
+            "metaworld",
+            gym_kwargs,
+            instruction=TASK_DESCRIPTIONS[tasks[0]],
+            state_names=("eef.x", "eef.y", "eef.z", "gripper.opening"),
+            action_names=("eef.delta.x", "eef.delta.y", "eef.delta.z", "gripper.command"),
+            robot_type="sawyer",
+        )

@@ -8,7 +8,7 @@ require_extra("metaworld", "metaworld", "The vla_ext_metaworld env")
 import metaworld  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from lerobot.envs.metaworld import MetaworldEnv  # noqa: E402
+from lerobot.sim.integrations.metaworld import MetaworldEnv  # noqa: E402
 
 
 class ResizedMetaworldEnv(MetaworldEnv):

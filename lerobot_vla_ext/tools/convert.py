@@ -55,7 +55,6 @@ def convert(cfg: ConvertConfig) -> Path:
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     from lerobot_vla_ext.cards import run_command, write_card
-    from lerobot_vla_ext.checkpoints import converting
 
     resolve_policy(cfg)
     policy_cfg = cfg.policy
@@ -75,8 +74,7 @@ def convert(cfg: ConvertConfig) -> Path:
     root = local_dataset_root(cfg.dataset.root) if cfg.dataset.root else None
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root, revision=cfg.dataset.revision)
     base = str(policy_cfg.pretrained_path)
-    with converting():
-        policy = make_policy(policy_cfg, ds_meta=meta, rename_map=cfg.rename_map)
+    policy = make_policy(policy_cfg, ds_meta=meta, rename_map=cfg.rename_map)
     preprocessor, postprocessor = make_pre_post_processors(policy_cfg, dataset_stats=meta.stats)
 
     target.parent.mkdir(parents=True, exist_ok=True)

@@ -8,6 +8,7 @@ grad clip 1.0, bfloat16, no discrete state input. Batch 256 and 30k steps are `l
 
 from dataclasses import dataclass
 
+import torch
 from lerobot.configs import PreTrainedConfig
 
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
@@ -26,7 +27,7 @@ class GFVLAConfig(VLAExtPI05Config):
     # --- Table 4 values that are also pi0.5 fields -------------------------------------------------------
     chunk_size: int = 10  # "Action horizon 10"
     n_action_steps: int = 10
-    dtype: str = "bfloat16"  # "Training precision bfloat16"
+    dtype: torch.dtype | None = torch.bfloat16  # "Training precision bfloat16"
     discrete_state_input: bool = False  # "Discrete state input False"
     optimizer_lr: float = 5e-5  # peak; cosine decay to `scheduler_decay_lr` (not in the paper: pi0.5's 2.5e-6)
     scheduler_warmup_steps: int = 10_000

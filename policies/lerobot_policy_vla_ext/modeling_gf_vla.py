@@ -18,12 +18,13 @@ the other direction); nothing here depends on it.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.pi05.modeling_pi05 import ActionSelectKwargs, PI05Pytorch, compute_layer_complete
+from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch, compute_layer_complete
 from lerobot.policies.pi_gemma import layernorm_forward
+from lerobot.policies.pretrained import RTCActionSelectKwargs
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor
 from transformers import DynamicCache
@@ -50,16 +51,13 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
     prefix_transform: PrefixTransform | None = None
 
     def forward(self, attention_mask=None, position_ids=None, past_key_values=None, inputs_embeds=None,
-                use_cache=None, adarms_cond=None, **kwargs):  # fmt: skip
+                use_cache=None, adarms_cond=None, *, suppress_prefix_grads: bool = False, attention_fn=None,
+                norm_backend=None):  # fmt: skip
         joint = inputs_embeds is not None and inputs_embeds[0] is not None and inputs_embeds[1] is not None
         if self.prefix_transform is None or not joint:
             return super().forward(attention_mask, position_ids, past_key_values, inputs_embeds, use_cache, adarms_cond,
-                                   **kwargs)  # fmt: skip
-        if kwargs:
-            raise NotImplementedError(
-                f"GF-VLA's gated joint pass re-states LeRobot's layer loop and does not handle {sorted(kwargs)}; "
-                "this LeRobot version passes arguments GF-VLA does not know (see tests/test_lerobot_surface.py)."
-            )
+                                   suppress_prefix_grads=suppress_prefix_grads, attention_fn=attention_fn,
+                                   norm_backend=norm_backend)  # fmt: skip
         adarms_cond = [None, None] if adarms_cond is None else adarms_cond
         language_model, expert = self.paligemma.model.language_model, self.gemma_expert.model
         checkpointing = self.training and (getattr(expert, "gradient_checkpointing", False) or
@@ -67,11 +65,15 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
         # A prefix token is real iff it may attend to itself (make_att_2d_masks = causal blocks & pad x pad).
         prefix_len = inputs_embeds[0].shape[1]
         prefix_mask = attention_mask[:, 0].diagonal(dim1=-2, dim2=-1)[:, :prefix_len] == 0  # (B, T)
+        # LeRobot's per-layer options, as its own joint loop passes them (class attributes and call arguments)
+        options = {"fp32_attention": self.fp32_joint_attention, "knowledge_insulation": self.knowledge_insulation,
+                   "suppress_prefix_grads": suppress_prefix_grads, "attention_fn": attention_fn,
+                   "norm_backend": norm_backend}  # fmt: skip
         for index, layers in enumerate(zip(language_model.layers, expert.layers, strict=True)):
             if index == self.gate_layer:
                 inputs_embeds = [self.prefix_transform(inputs_embeds[0], prefix_mask), inputs_embeds[1]]  # H -> H^
             args = (inputs_embeds, attention_mask, position_ids, adarms_cond)
-            kwargs = {"layers": layers, "rotary_emb": language_model.rotary_emb}
+            kwargs = {"layers": layers, "rotary_emb": language_model.rotary_emb, **options}
             if checkpointing:
                 inputs_embeds = torch.utils.checkpoint.checkpoint(
                     compute_layer_complete, *args, use_reentrant=False, preserve_rng_state=False, **kwargs
@@ -79,8 +81,10 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
             else:
                 inputs_embeds = compute_layer_complete(*args, **kwargs)
         norms = (language_model.norm, expert.norm)
-        streams = zip(norms, inputs_embeds, adarms_cond, strict=True)
-        outputs = [layernorm_forward(norm, hidden, cond)[0] for norm, hidden, cond in streams]  # final norms
+        outputs = []
+        for i, (norm, hidden, cond) in enumerate(zip(norms, inputs_embeds, adarms_cond, strict=True)):  # final norms
+            with torch.no_grad() if i == 0 and suppress_prefix_grads else nullcontext():
+                outputs.append(layernorm_forward(norm, hidden, cond)[0])
         return outputs, None
 
 
@@ -206,21 +210,35 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         return target
 
     @torch.no_grad()
-    def sample_actions(self, images, img_masks, tokens, masks, noise=None, num_steps=None, **kwargs) -> Tensor:
-        """Algorithm 2: a_0 without enhancement, then `refinement_iterations` gated re-predictions."""
-        unknown = set(kwargs) - set(ActionSelectKwargs.__annotations__)
+    def sample_actions(self, images, img_masks, tokens, masks, states=None, state_masks=None, noise=None,
+                       num_steps=None, **kwargs) -> Tensor:  # fmt: skip
+        """Algorithm 2: a_0 without enhancement, then `refinement_iterations` gated re-predictions.
+
+        The signature is PI05Pytorch.sample_actions' (LeRobot 0.7): `states` / `state_masks` are pi0.5's
+        proprioceptive memory, embedded into the prefix as LeRobot does; `kwargs` are real-time chunking's.
+        """
+        unknown = set(kwargs) - set(RTCActionSelectKwargs.__annotations__)
         if unknown:  # a newer LeRobot passing inputs this re-stated sampler would silently drop
             raise NotImplementedError(
-                f"GF-VLA's sampler does not handle {sorted(unknown)}; it knows LeRobot 0.6.1's "
-                f"{sorted(ActionSelectKwargs.__annotations__)} (see tests/test_lerobot_surface.py)."
+                f"GF-VLA's sampler does not handle {sorted(unknown)}; it knows LeRobot 0.7's "
+                f"{sorted(RTCActionSelectKwargs.__annotations__)} (see tests/test_lerobot_surface.py)."
+            )
+        if self._rtc_enabled() and self.rtc_processor is not None and self.rtc_processor.rtc_config.mode == "trained":
+            raise NotImplementedError(
+                "`--policy.rtc_config.mode=trained` (training-time RTC's hard action prefix) is not supported by "
+                "GF-VLA's refinement sampler; use RTC's guided mode or turn RTC off."
             )
         config, pwe = self.config, self.paligemma_with_expert
         num_steps = config.num_inference_steps if num_steps is None else num_steps
         batch, device = tokens.shape[0], tokens.device
         if noise is None:
             noise = self.sample_noise((batch, config.chunk_size, config.max_action_dim), device)
+        else:
+            noise = noise.to(device=device, dtype=torch.float32)  # as LeRobot's sampler
         # 1. prefix embeddings, masks and positions, as PI05Pytorch.sample_actions builds them
-        prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(images, img_masks, tokens, masks)
+        prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(
+            images, img_masks, tokens, masks, states, state_masks
+        )
         mask_4d, position_ids = prefix_attention(prefix_pad_masks, prefix_att_masks)
         pwe.gemma_expert.model.config._attn_implementation = "eager"  # noqa: SLF001  (as LeRobot)
         language_model = pwe.paligemma.model.language_model
@@ -305,8 +323,10 @@ class GFVLAPolicy(VLAExtPI05Policy):
     def _own_prediction(self, batch: dict[str, Tensor]) -> Tensor:
         """a_0 of this batch (PI05's sampling, no enhancement) as a pseudo-target, (B, L, max_action_dim)."""
         images, img_masks = self._preprocess_images(batch)
+        states, state_masks = self._prepare_memory_states(batch)
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
-        return self.model._pseudo_target(PI05Pytorch.sample_actions(self.model, images, img_masks, tokens, masks))
+        actions = PI05Pytorch.sample_actions(self.model, images, img_masks, tokens, masks, states, state_masks)
+        return self.model._pseudo_target(actions)
 
     def update(self) -> None:
         """Called by lerobot-train after each optimizer step: advances the refinement warmup and the EMA."""
@@ -326,13 +346,13 @@ class GFVLAPolicy(VLAExtPI05Policy):
             self._ema_in_use = not mode
         return self
 
-    def _save_pretrained(self, save_directory, state_dict=None) -> None:
+    def _save_pretrained(self, save_directory) -> None:
         """The checkpoint always holds the trained weights under their names and the EMA under `model.ema.`."""
-        swapped = self._ema_in_use and state_dict is None
+        swapped = self._ema_in_use
         if swapped:
             self.model.ema.swap(self.model)
         try:
-            super()._save_pretrained(save_directory, state_dict)
+            super()._save_pretrained(save_directory)
         finally:
             if swapped:
                 self.model.ema.swap(self.model)

@@ -27,7 +27,7 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
     eager_attention,
 )
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import check_start_checkpoint, keep_saved_backbone_configs
+from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
 from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
@@ -144,10 +144,8 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
-        """PreTrainedPolicy's loading; for training (`dataset_meta` given) a checkpoint whose processors are not
-        the ones `config` asks for is refused with the command that converts it (lerobot_vla_ext.checkpoints)."""
-        if config is not None and kwargs.get("dataset_meta") is not None:
-            check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
+        """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs. (The processors of
+        a checkpoint with others than ours are rebuilt by `make_mvp_pre_post_processors_from_pretrained`.)"""
         if config is not None:
             keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
         policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)

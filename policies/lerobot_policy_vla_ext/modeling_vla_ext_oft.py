@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from lerobot_vla_ext.backbones.mvp_encoders import build_backbones
 from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import check_start_checkpoint, keep_saved_backbone_configs
+from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
 from lerobot_vla_ext.checks import require_extra
 from lerobot_vla_ext.observations import check_inference_batch
 
@@ -142,10 +142,7 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
-        """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs, and for training
-        a checkpoint with other processors is refused with the command that converts it (as `mvp`)."""
-        if config is not None and kwargs.get("dataset_meta") is not None:
-            check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
+        """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs (as `mvp`)."""
         if config is not None:
             keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)

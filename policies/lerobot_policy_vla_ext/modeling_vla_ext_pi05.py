@@ -31,6 +31,11 @@ class VLAExtPI05Pytorch(PI05Pytorch):
         expert = build_pi_backbone(self, config, rtc_processor, use_adarms=(False, True))
         self.time_mlp_in = nn.Linear(expert.width, expert.width)
         self.time_mlp_out = nn.Linear(expert.width, expert.width)
+        # pi0.5's proprioceptive memory (LeRobot 0.7's `use_proprioceptive_memory`) projects into the VLM's width
+        vlm_width = config.vlm_gemma.width
+        self.proprio_history_proj = (
+            nn.Linear(config.max_state_dim, vlm_width) if config.use_proprioceptive_memory else None
+        )
         finish_pi_model(self, config)
 
 

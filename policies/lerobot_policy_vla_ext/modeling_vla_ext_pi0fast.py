@@ -88,10 +88,10 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
         """LeRobot's detokenization with the horizon the tokens encode (`chunk_size`, module docstring)."""
         return super().detokenize_actions(tokens, self.config.chunk_size, action_dim)
 
-    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, torch.Tensor] | None = None) -> None:
+    def _save_pretrained(self, save_directory: Path) -> None:
         """LeRobot's files, plus the FAST tokenizer (`action_tokenizer/`) so the checkpoint carries what decodes
         its actions wherever it goes (another machine, the hub)."""
-        super()._save_pretrained(save_directory, state_dict=state_dict)
+        super()._save_pretrained(save_directory)
         self.action_tokenizer.save_pretrained(Path(save_directory) / ACTION_TOKENIZER_DIR)
 
     @classmethod

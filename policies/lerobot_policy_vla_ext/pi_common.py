@@ -18,7 +18,6 @@ from safetensors.torch import load_file
 from torch import nn
 
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import check_start_checkpoint
 from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
@@ -44,6 +43,8 @@ def build_pi_backbone(model: nn.Module, config, rtc_processor, use_adarms: tuple
         freeze_vision_encoder=config.freeze_vision_encoder,
         train_expert_only=config.train_expert_only,
     )
+    if hasattr(model, "fp32_joint_attention"):  # pi0.5's (LeRobot 0.7), passed down as PI05Pytorch.__init__ does
+        model.paligemma_with_expert.fp32_joint_attention = model.fp32_joint_attention
     model.action_in_proj = nn.Linear(config.max_action_dim, expert.width)
     model.action_out_proj = nn.Linear(expert.width, config.max_action_dim)
     return expert
@@ -55,7 +56,6 @@ def finish_pi_model(model: nn.Module, config) -> None:
 
     model.gradient_checkpointing_enabled = False
     if config.compile_model:
-        torch.set_float32_matmul_precision("high")
         model.sample_actions = torch.compile(model.sample_actions, mode=config.compile_mode)
         model.forward = torch.compile(model.forward, mode=config.compile_mode)
 
@@ -90,12 +90,10 @@ class ConfigurableSizesPolicy(CardMixin):
         """PreTrainedPolicy's loading (local folder or hub repo) with the strict `_load_as_safetensor` below.
 
         `pretrained_name_or_path` may hold a checkpoint of the base or of any of our subclasses; `config`
-        (e.g. from `--policy.type=gf_vla --policy.pretrained_path=...`) decides what is built. For training
-        (make_policy passes `dataset_meta`), a checkpoint whose processors are not ours is refused with the
-        command that converts it (lerobot_vla_ext.checkpoints).
+        (e.g. from `--policy.type=gf_vla --policy.pretrained_path=...`) decides what is built. Its processors,
+        when not ours, are rebuilt by our types' `make_<type>_pre_post_processors_from_pretrained`
+        (lerobot_vla_ext.checkpoints).
         """
-        if config is not None and kwargs.get("dataset_meta") is not None:
-            check_start_checkpoint(config, pretrained_name_or_path, kwargs.get("revision"))
         return PreTrainedPolicy.from_pretrained.__func__(cls, pretrained_name_or_path, config=config, **kwargs)
 
     def predict_action_chunk(self, batch, **kwargs):

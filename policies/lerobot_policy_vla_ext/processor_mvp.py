@@ -13,6 +13,7 @@ from lerobot.processor import (
 )
 
 from lerobot_vla_ext.backbones.tokenizers import make_llama_prompt_step
+from lerobot_vla_ext.checkpoints import from_pretrained_hook
 from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep
 
 from .configuration_mvp import MVPConfig
@@ -49,3 +50,6 @@ def make_mvp_pre_post_processors(
     ]
     output_steps: list[ProcessorStep] = [steps.unnormalize, steps.to_cpu]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+
+
+make_mvp_pre_post_processors_from_pretrained = from_pretrained_hook(make_mvp_pre_post_processors)

@@ -13,6 +13,7 @@ from lerobot.processor import (
 )
 
 from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
+from lerobot_vla_ext.checkpoints import from_pretrained_hook
 
 from .configuration_vla_ext_pi0 import VLAExtPI0Config
 from .pi_processors import pi_pipelines, relative_actions_step
@@ -41,3 +42,6 @@ def make_vla_ext_pi0_pre_post_processors(
         steps.normalize,
     ]
     return pi_pipelines(config, input_steps, steps, relative_step)
+
+
+make_vla_ext_pi0_pre_post_processors_from_pretrained = from_pretrained_hook(make_vla_ext_pi0_pre_post_processors)

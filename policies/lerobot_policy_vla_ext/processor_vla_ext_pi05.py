@@ -21,6 +21,7 @@ from lerobot.processor import (
 )
 
 from lerobot_vla_ext.backbones.tokenizers import make_tokenizer_step
+from lerobot_vla_ext.checkpoints import from_pretrained_hook
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 from .pi_processors import pi_pipelines, relative_actions_step
@@ -92,3 +93,6 @@ def make_vla_ext_pi05_pre_post_processors(
         steps.to_device,
     ]
     return pi_pipelines(config, input_steps, steps, relative_step)
+
+
+make_vla_ext_pi05_pre_post_processors_from_pretrained = from_pretrained_hook(make_vla_ext_pi05_pre_post_processors)

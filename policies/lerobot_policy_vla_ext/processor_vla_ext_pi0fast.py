@@ -19,6 +19,7 @@ from lerobot.processor import (
 
 from lerobot_vla_ext.backbones.fast_tokenizer import load_action_tokenizer
 from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, action_side_tokenizer, make_tokenizer_step
+from lerobot_vla_ext.checkpoints import from_pretrained_hook
 
 from .configuration_vla_ext_pi0fast import VLAExtPI0FastConfig
 from .pi_processors import pi_pipelines, relative_actions_step
@@ -86,3 +87,8 @@ def make_vla_ext_pi0fast_pre_post_processors(
         steps.to_device,
     ]
     return pi_pipelines(config, input_steps, steps, relative_step)
+
+
+make_vla_ext_pi0fast_pre_post_processors_from_pretrained = from_pretrained_hook(
+    make_vla_ext_pi0fast_pre_post_processors
+)

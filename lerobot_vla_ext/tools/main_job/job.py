@@ -25,7 +25,7 @@ from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.io import write_json_atomic
 from lerobot_vla_ext.tools.main_job import runner
 from lerobot_vla_ext.tools.main_job.eval_batch import ARGS, RESULT
-from lerobot_vla_ext.tools.main_job.metrics import WANDB_FLAGS, read_training_metrics
+from lerobot_vla_ext.tools.main_job.metrics import TRACKIO_FLAGS, read_training_metrics, store_dir
 from lerobot_vla_ext.tools.main_job.report import machine_description, write_report
 from lerobot_vla_ext.tools.main_job.runs import (
     CONDITIONS,
@@ -192,7 +192,7 @@ class MainJob:
             f"--steps={steps}",
             f"--save_freq={min(steps, a.save_freq or max(1, steps // 4))}",
             f"--seed={trial.seed}",
-            *WANDB_FLAGS,  # the report's curves come from these structured metrics (metrics.py)
+            *TRACKIO_FLAGS,  # the report's curves come from these structured metrics (metrics.py)
         ]
         env = self.one_thread() if self.jobs(a.train_jobs) > 1 else {}
         return runner.train(self.run_dir(trial), spec, flags, trial.name, env=env)
@@ -301,7 +301,7 @@ class MainJob:
             record = self.run_dir(trial) / "train_stage.json"
             wall = json.loads(record.read_text())["wall_s"] if record.exists() else None
             runs.append(self.run_entry(trial) | {"train_wall_s": wall})
-            curves[trial.name] = read_training_metrics(self.run_dir(trial) / "output")
+            curves[trial.name] = read_training_metrics(store_dir(self.run_dir(trial)))
         sources = dict.fromkeys(entry["source"] for entry in self.imported.values())
         imported = [{"source": source, "trials": [n for n, e in self.imported.items() if e["source"] == source],
                      "invocations": next(e["invocations"] for e in self.imported.values() if e["source"] == source)}

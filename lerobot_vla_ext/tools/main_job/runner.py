@@ -13,9 +13,10 @@ import time
 from pathlib import Path
 
 from lerobot_vla_ext.io import write_json_atomic
+from lerobot_vla_ext.tools.main_job.metrics import trackio_env
 
-# Off-screen rendering and no hub or wandb, unless the caller's environment says otherwise.
-ENV_DEFAULTS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+# Off-screen rendering and no hub, unless the caller's environment says otherwise.
+ENV_DEFAULTS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "HF_HUB_OFFLINE": "1"}
 # With --eval-jobs > 1, each evaluation process computes on one thread (torch / OpenMP, MKL, Mesa's llvmpipe
 # renderer) unless the caller's environment says otherwise: processes sharing cores with several threads
 # each fight over them (docs/main_job.md).
@@ -132,7 +133,7 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str,
     with open(log, "a") as handle:
         handle.write(START_MARKER.format(step=done, log_freq=log_freq) + "\n")
     started = time.monotonic()
-    run_logged(command, log, progress=f"train {name}", env=env)
+    run_logged(command, log, progress=f"train {name}", env={**(env or {}), **trackio_env(run_dir)})
     previous = json.loads(record.read_text())["wall_s"] if record.exists() else 0.0
     write_json_atomic(record, {"steps": steps, "wall_s": previous + time.monotonic() - started})
     newest = newest_checkpoint(train_dir / "checkpoints")
