@@ -143,6 +143,8 @@ def from_pretrained_hook(make_processors):
 
     hook.__name__ = hook.__qualname__ = f"{make_processors.__name__}_from_pretrained"
     hook.__module__ = make_processors.__module__
-    hook.__doc__ = f"LeRobot 0.7's processor hook for checkpoints, built on `{make_processors.__name__}` " \
+    hook.__doc__ = (
+        f"LeRobot 0.7's processor hook for checkpoints, built on `{make_processors.__name__}` "
         "(lerobot_vla_ext.checkpoints.pretrained_processors)."
+    )
     return hook

@@ -80,9 +80,33 @@ def pi_base_checkpoint(folder: Path, kind: str, dataset) -> Path:
     config._save_pretrained(folder)
     with mock.patch("lerobot.processor.tokenizer_processor.AutoTokenizer", _OfflineAutoTokenizer):
         preprocessor, postprocessor = lerobot_processors(config, dataset_stats=dataset.meta.stats)
-    preprocessor.save_pretrained(folder)
+    # The hub's pi0 / pi0.5 bases predate LeRobot 0.7's processor artifacts: their JSON names the tokenizer
+    # ("google/paligemma-3b-pt-224") instead of holding a copy of it under tokenizer/.
+    with mock.patch("lerobot.processor.tokenizer_processor.TokenizerProcessorStep.save_artifacts", lambda *_: {}):
+        preprocessor.save_pretrained(folder)
     postprocessor.save_pretrained(folder)
     assert json.loads((folder / "config.json").read_text())["type"] == kind
+    return folder
+
+
+def pi_ext_checkpoint(folder: Path, kind: str, dataset) -> Path:
+    """A checkpoint of our own `vla_ext_{kind}` (tiny sizes) for `dataset`: what `lerobot-train --policy.type=
+    vla_ext_{kind}` saves as `pretrained_model` (config.json, model.safetensors, our processors with the
+    dataset's statistics)."""
+    import lerobot_policy_vla_ext  # noqa: F401
+    from lerobot.configs import FeatureType
+    from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    features = dataset_to_policy_features(dataset.meta.features)
+    config = make_policy_config(
+        f"vla_ext_{kind}", **PI_TINY_SIZES,
+        input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
+        output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
+    )  # fmt: skip
+    get_policy_class(config.type)(config).save_pretrained(folder)
+    for pipeline in make_pre_post_processors(config, dataset_stats=dataset.meta.stats):
+        pipeline.save_pretrained(folder)
     return folder
 
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 from conftest import MW_HEIGHT, MW_TASK, MW_WIDTH
 from lerobot.envs.factory import make_env, make_env_config
-from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+from lerobot.envs.utils import env_to_policy_features, prepare_canonical_observation
 
 from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data.writer import read_maker_record
@@ -18,12 +18,12 @@ def _config(**overrides):
 
 def test_reset_and_step_match_dataset_features(metaworld_dataset):
     cfg = _config()
-    vec = make_env(cfg, n_envs=2)[METAWORLD_ENV_TYPE][0]
+    vec = make_env(cfg, n_envs=2)[MW_TASK][0]
     try:
         raw, _ = vec.reset(seed=[0, 1])
-        observation = preprocess_observation(raw)
+        observation = prepare_canonical_observation(raw)
         raw, reward, terminated, truncated, _ = vec.step(np.zeros((2, 4), dtype=np.float32))
-        stepped = preprocess_observation(raw)
+        stepped = prepare_canonical_observation(raw)
         assert list(vec.call("task_description")) == ["Reach a goal position"] * 2
     finally:
         vec.close()
@@ -42,9 +42,9 @@ def test_reset_and_step_match_dataset_features(metaworld_dataset):
 def test_first_frame_equals_the_dataset_frame_for_the_same_seed(metaworld_dataset):
     # The maker and the env are the same gym env: a recorded episode's first frame is what eval shows.
     seed = read_maker_record(metaworld_dataset.root)["episodes"][0]["seed"]
-    vec = make_env(_config(), n_envs=1)[METAWORLD_ENV_TYPE][0]
+    vec = make_env(_config(), n_envs=1)[MW_TASK][0]
     try:
-        observation = preprocess_observation(vec.reset(seed=[seed])[0])
+        observation = prepare_canonical_observation(vec.reset(seed=[seed])[0])
     finally:
         vec.close()
     frame = metaworld_dataset[0]
@@ -53,7 +53,7 @@ def test_first_frame_equals_the_dataset_frame_for_the_same_seed(metaworld_datase
 
 
 def test_episode_length_truncates():
-    vec = make_env(_config(episode_length=3), n_envs=1)[METAWORLD_ENV_TYPE][0]
+    vec = make_env(_config(episode_length=3), n_envs=1)[MW_TASK][0]
     try:
         vec.reset(seed=[0])
         truncations = [bool(vec.step(np.zeros((1, 4), dtype=np.float32))[3][0]) for _ in range(3)]
@@ -63,13 +63,25 @@ def test_episode_length_truncates():
     assert truncations == [False, False, True]
 
 
-def test_task_group_gives_one_vector_env_per_task():
-    envs = make_env(_config(task="reach-v3,push-v3"), n_envs=1)[METAWORLD_ENV_TYPE]
+def test_a_task_list_or_group_is_refused_naming_the_flag():
+    # LeRobot 0.7 runs a plugin env through its gym integration, one suite of one task: one lerobot-eval per task.
+    for task, count in (("reach-v3,push-v3", 2), ("easy", 28)):
+        message = rf"`--env.task`='{task}' names {count} MetaWorld tasks.*one lerobot-eval"
+        with pytest.raises(ConfigError, match=message):
+            make_env(_config(task=task), n_envs=1)
+
+
+def test_the_env_runs_as_lerobots_gym_sim_with_the_prompt_and_names():
+    vec = make_env(_config(task="metaworld-push-v3"), n_envs=1)["metaworld-push-v3"][0]  # LeRobot's prefix too
     try:
-        assert [list(env.call("task"))[0] for env in envs.values()] == ["reach-v3", "push-v3"]
+        vec.reset(seed=[0])
+        assert vec.call("task_description") == ("Push the puck to a goal",)
+        descriptor = vec.descriptor
     finally:
-        for env in envs.values():
-            env.close()
+        vec.close()
+    assert descriptor.sim_type == "gym" and descriptor.control_mode == "delta" and descriptor.fps == 80
+    assert descriptor.action_feature.names == ("eef.delta.x", "eef.delta.y", "eef.delta.z", "gripper.command")
+    assert descriptor.config["kwargs"]["gym_kwargs"]["task"] == "push-v3"
 
 
 @pytest.mark.parametrize(

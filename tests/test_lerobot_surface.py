@@ -12,58 +12,75 @@ import inspect
 import pytest
 from lerobot import __version__ as lerobot_version
 
-# LeRobot object (module:qualname) -> (sha256[:16] of its source at lerobot 0.6.1, what of ours depends on it)
+# LeRobot object (module:qualname) -> (sha256[:16] of its source at lerobot 0.7.1, what of ours depends on it).
+# Re-read against 0.7.1 for our 0.2.0 (the table of that move: docs/lerobot_0_7.md).
 PINNED = {
     "lerobot.policies.pi05.modeling_pi05:compute_layer_complete": (
-        "8dfa969645afc85a", "GateFlowPaliGemmaWithExpert.forward calls it per layer (modeling_gf_vla.py)"),
+        "f8e8cea54b8db802", "GateFlowPaliGemmaWithExpert.forward calls it per layer (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:PaliGemmaWithExpertModel.__init__": (
-        "852199ac93efe614", "ConfigurableSizesMixin.__init__ re-states it (lerobot_vla_ext/backbones/pi_sizes.py)"),
+        "850503bd72de9977", "ConfigurableSizesMixin.__init__ re-states it (lerobot_vla_ext/backbones/pi_sizes.py)"),
     "lerobot.policies.pi05.modeling_pi05:PaliGemmaWithExpertModel.forward": (
-        "239a2df423546e53", "GateFlowPaliGemmaWithExpert.forward re-states its joint layer loop (modeling_gf_vla.py)"),
+        "833edd58349ab944", "GateFlowPaliGemmaWithExpert.forward re-states its joint layer loop (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.__init__": (
-        "ef5b1f04b072e2ab", "VLAExtPI05Pytorch.__init__ re-states it (pi_common.build_pi_backbone)"),
+        "d09f0a2ab6a744dc", "VLAExtPI05Pytorch.__init__ re-states it (pi_common.build_pi_backbone)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.forward": (
-        "6793c1e46287a735", "GF-VLA's gate context runs inside it; SWOL reads its prefix stream (swol_common.py)"),
+        "9baeb7ec2b0e61cf", "GF-VLA's gate context runs inside it; SWOL reads its prefix stream (swol_common.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.sample_actions": (
-        "cbb7a06cf7de5ad3", "GFVLAPytorch.sample_actions re-states its prefix / KV building (modeling_gf_vla.py)"),
+        "e8faa17d547bb7c6", "GFVLAPytorch.sample_actions re-states its prefix / KV building (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.embed_prefix": (
-        "ec4c4d9178d10618", "GF-VLA's refinements and SWOL's auxiliary pass call it"),
+        "428b39aefd629315", "GF-VLA's refinements and SWOL's auxiliary pass call it"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.denoise_step": (
-        "122061ccab74e3a5", "GFVLAPytorch.sample_actions integrates with it (modeling_gf_vla.py)"),
+        "a693f6a05da72d76", "GFVLAPytorch.sample_actions integrates with it (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch._apply_checkpoint": (
         "92729f6322021e80", "GFVLAPytorch._apply_checkpoint wraps it (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Policy.__init__": (
-        "9d986351e39572dd", "ConfigurableSizesPolicy.__init__ re-states it (policies/.../pi_common.py)"),
+        "8ce7d527231ac234", "ConfigurableSizesPolicy.__init__ re-states it (policies/.../pi_common.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Policy.forward": (
-        "56b579ebf7ff66dd", "GFVLAPolicy.forward pads A* as it does; SWOLPolicy wraps it (swol_common.py)"),
+        "8adcedbc23d2f442", "GFVLAPolicy.forward pads A* as it does; SWOLPolicy wraps it (swol_common.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Policy.prepare_action": (
         "6489f0022263ccd6", "GFVLAPolicy.forward builds A* with it (modeling_gf_vla.py)"),
+    "lerobot.policies.pi05.modeling_pi05:PI05Policy._prepare_memory_states": (
+        "5676cb000eb95280", "GFVLAPolicy._own_prediction passes its states to the sampler (modeling_gf_vla.py)"),
     "lerobot.policies.pi05.modeling_pi05:get_gemma_config": (
         "878c40a8c3b55ed1", "gemma_config() takes LeRobot's variants from it (backbones/pi_sizes.py)"),
     "lerobot.policies.pi0.modeling_pi0:PaliGemmaWithExpertModel.__init__": (
-        "852199ac93efe614", "ConfigurableSizesMixin.__init__ re-states it for pi0 (backbones/pi_sizes.py)"),
+        "850503bd72de9977", "ConfigurableSizesMixin.__init__ re-states it for pi0 (backbones/pi_sizes.py)"),
     "lerobot.policies.pi0.modeling_pi0:PI0Pytorch.__init__": (
-        "0b84e6d2572a14c7", "VLAExtPI0Pytorch.__init__ re-states it (modeling_vla_ext_pi0.py)"),
+        "f76381fc3be99422", "VLAExtPI0Pytorch.__init__ re-states it (modeling_vla_ext_pi0.py)"),
     "lerobot.policies.pi0.modeling_pi0:PI0Pytorch.forward": (
-        "3a1411578c9dd527", "SWOL captures its prefix stream (swol_common.py)"),
+        "b364e7924fde410f", "SWOL captures its prefix stream (swol_common.py)"),
     "lerobot.policies.pi0.modeling_pi0:PI0Pytorch.embed_prefix": (
-        "655342275b5c770c", "SWOL's auxiliary pass calls it (swol_common.py)"),
+        "cbd016ee818e79a4", "SWOL's auxiliary pass calls it (swol_common.py)"),
     "lerobot.policies.pi0.modeling_pi0:PI0Policy.__init__": (
         "cf70f5278e633128", "ConfigurableSizesPolicy.__init__ re-states it (pi_common.py)"),
     "lerobot.policies.pi05.processor_pi05:make_pi05_pre_post_processors": (
-        "206e646a3dc3bf2c", "make_vla_ext_pi05_pre_post_processors re-states its steps (processor_vla_ext_pi05.py)"),
+        "7df590685f8c74be", "make_vla_ext_pi05_pre_post_processors re-states its steps (processor_vla_ext_pi05.py)"),
     "lerobot.policies.pi0.processor_pi0:make_pi0_pre_post_processors": (
-        "e1159361ce10c717", "make_vla_ext_pi0_pre_post_processors re-states its steps (processor_vla_ext_pi0.py)"),
+        "b0557d858e9d3be9", "make_vla_ext_pi0_pre_post_processors re-states its steps (processor_vla_ext_pi0.py)"),
     "lerobot.policies.pi05.configuration_pi05:PI05Config.__post_init__": (
-        "bb5984231d7fc27d", "check_pi_config re-states its checks (backbones/pi_sizes.py)"),
+        "787d315b5ae6abcc", "check_pi_config re-states its checks (backbones/pi_sizes.py)"),
     "lerobot.policies.pi0.configuration_pi0:PI0Config.__post_init__": (
-        "bb5984231d7fc27d", "check_pi_config re-states its checks (backbones/pi_sizes.py)"),
+        "138624358a9861ac", "check_pi_config re-states its checks (backbones/pi_sizes.py)"),
     "lerobot.policies.pretrained:PreTrainedPolicy.from_pretrained": (
-        "5bb028a47ae371f7", "ConfigurableSizesPolicy.from_pretrained calls it with a strict loader (pi_common.py)"),
+        "163c2dc71d4eb475", "ConfigurableSizesPolicy.from_pretrained calls it with a strict loader (pi_common.py)"),
+    "lerobot.policies.pretrained:PreTrainedPolicy._load_weight_files": (
+        "298c787d48f69aed", "ConfigurableSizesPolicy._load_as_safetensor is its single-file hook (pi_common.py)"),
     "lerobot.policies.pi_gemma:layernorm_forward": (
         "22289f03e05599a5", "GateFlowPaliGemmaWithExpert.forward applies the final norms with it (modeling_gf_vla.py)"),
-    "lerobot.envs.configs:_make_vec_env_cls": (
-        "5d87646d59aaaede", "our env configs build LeRobot's vector envs with it (lerobot_vla_ext/envs/)"),
+    "lerobot.policies.factory:_make_pretrained_processors_from_policy_config": (
+        "96815360f53428f3", "what our make_<type>_pre_post_processors_from_pretrained take (checkpoints.py)"),
+    "lerobot.processor.factory:load_pretrained_policy_processors": (
+        "43c3cde44ec2d6d7", "pretrained_processors loads our rebuilt processors through it (checkpoints.py)"),
+    "lerobot.processor.normalize_processor:NormalizerProcessorStep.state_dict": (
+        "cd0d2402bbbfed3e", "saved_normalizer_stats reads its flat <feature>.<stat> keys (checkpoints.py)"),
+    "lerobot.sim.integrations.gym:env_fns": (
+        "6f1d0118d325b9da", "our envs' sim_settings() name its kwargs (lerobot_vla_ext/envs/common.py)"),
+    "lerobot.sim.integrations.libero:canonical_observation": (
+        "1a5188273929e007", "the LIBERO maker records frames through it (lerobot_vla_ext/data/libero.py)"),
+    "lerobot.envs.utils:prepare_canonical_observation": (
+        "14eed5ef23e2a403", "the LIBERO maker records frames through it (lerobot_vla_ext/data/libero.py)"),
+    "lerobot.envs.configs:LiberoEnvConfig.sim_settings": (
+        "b3b017ac67028545", "VlaExtLiberoEnvConfig.sim_settings returns it (lerobot_vla_ext/envs/libero.py)"),
 }  # fmt: skip
 
 
@@ -172,5 +189,5 @@ def test_gf_vla_refuses_sampler_inputs_it_does_not_know():
     model = GFVLAPolicy(make_pi_config("gf_vla")).model
     images, image_masks = [torch.zeros(1, 3, 32, 32)], [torch.ones(1, dtype=torch.bool)]
     tokens, token_masks = torch.zeros(1, 4, dtype=torch.long), torch.ones(1, 4, dtype=torch.bool)
-    with pytest.raises(NotImplementedError, match=r"does not handle \['state_masks', 'states'\]"):
-        model.sample_actions(images, image_masks, tokens, token_masks, states=None, state_masks=None)
+    with pytest.raises(NotImplementedError, match=r"does not handle \['memory_tokens'\]"):
+        model.sample_actions(images, image_masks, tokens, token_masks, states=None, memory_tokens=None)

@@ -48,8 +48,8 @@ def test_siglip_dual_model_gives_its_vision_tower_with_the_checkpoints_weights(b
     assert isinstance(encoder.model, SiglipVisionModel) and encoder.out_dim == 48
     dual = SiglipModel.from_pretrained(str(backbones["siglip"]))
     ours = encoder.model.state_dict()
-    for key, value in dual.vision_model.state_dict().items():
-        assert torch.equal(ours[f"vision_model.{key}"], value), key
+    for key, value in dual.vision_model.state_dict().items():  # transformers 5.22's tower has no `vision_model.`
+        assert torch.equal(ours[key], value), key
     assert encoder(torch.rand(1, 3, 224, 224)).shape == (1, 16, 16, 48)
 
 

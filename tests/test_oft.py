@@ -71,7 +71,7 @@ def test_trains_only_the_adapters_and_new_heads_and_loads_bit_exact(metaworld_da
     assert trainable and all("lora_" in name or not name.startswith(("model.language_model.", "model.visual.encoders."))
                              for name in trainable)  # fmt: skip
     assert any(name.startswith("model.visual.encoders.0.") and "lora_" in name for name in trainable)  # DINOv2
-    assert not any("vision_model.head." in name for name in trainable)  # SigLIP's pooling head is never used
+    assert not any(".model.head." in name for name in trainable)  # SigLIP's pooling head is never used
     assert any(name.startswith("model.visual.mlp.") for name in trainable)  # the new projector trains in full
     frozen = policy.model.language_model.layers[0].mlp.up_proj.base_layer.weight
     assert not frozen.requires_grad
@@ -142,8 +142,8 @@ def test_hub_shaped_backbones_give_their_weights_and_a_checkpoint_builds_without
                      language_model=str(folders[2]), tokenizer_name=str(folders[2]), vision_image_size=224)  # fmt: skip
     reference = LlamaForCausalLM.from_pretrained(folders[2]).model.layers[0].self_attn.q_proj.weight
     assert torch.equal(policy.model.language_model.layers[0].self_attn.q_proj.base_layer.weight, reference)
-    dino = AutoModel.from_pretrained(folders[0]).encoder.layer[0].attention.attention.query.weight
-    ours = policy.model.visual.encoders[0].model.encoder.layer[0].attention.attention.query.base_layer.weight
+    dino = AutoModel.from_pretrained(folders[0]).encoder.layer[0].attention.q_proj.weight
+    ours = policy.model.visual.encoders[0].model.encoder.layer[0].attention.q_proj.base_layer.weight
     assert torch.equal(ours, dino)
     assert set(policy._fsdp_wrap_modules) <= {type(module).__name__ for module in policy.modules()}
     observation = _batch(policy, metaworld_dataset, count=2, with_action=False)

@@ -9,8 +9,7 @@ import pytest
 import torch
 from gymnasium import spaces
 from lerobot.envs.configs import EnvConfig
-from lerobot.envs.utils import preprocess_observation
-from lerobot.processor import LiberoProcessorStep, ProcessorStepRegistry, create_transition
+from lerobot.processor import ProcessorStepRegistry, create_transition
 from lerobot.processor.pipeline import TransitionKey
 from lerobot.utils.constants import OBS_IMAGE, OBS_STATE
 
@@ -19,7 +18,13 @@ from lerobot_vla_ext.envs import VlaExtLiberoEnvConfig, VlaExtMetaworldEnvConfig
 from lerobot_vla_ext.envs.wrappers import ActionFrameRotation, NonStationaryObservation
 from lerobot_vla_ext.methods import so3
 from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
-from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig, draw_coefficients, offset
+from lerobot_vla_ext.methods.perturbation import (
+    ActionRotationConfig,
+    EpisodeSignal,
+    PerturbationConfig,
+    draw_coefficients,
+    offset,
+)
 from lerobot_vla_ext.transforms.perturbation import PERTURBATION_STEP_NAME, NonStationaryPerturbationStep
 
 H, W = 6, 8
@@ -273,27 +278,45 @@ def test_flags_parse_for_both_env_types():
     assert any("`--env.perturbation.kind` must be one of" in message for message in causes), causes
 
 
+def _metaworld_env(**options):
+    from lerobot.envs.factory import make_env
+
+    config = VlaExtMetaworldEnvConfig(task="reach-v3", observation_height=16, observation_width=16, episode_length=10,
+                                      **options)  # fmt: skip
+    return make_env(config, n_envs=2)["reach-v3"][0]  # LeRobot 0.7's vector env of our gym env
+
+
 def test_metaworld_vector_env_is_perturbed_per_sub_env():
-    kwargs = dict(task="reach-v3", observation_height=16, observation_width=16, episode_length=10)
-    clean = VlaExtMetaworldEnvConfig(**kwargs).create_envs(n_envs=2)["vla_ext_metaworld"][0]
-    config = VlaExtMetaworldEnvConfig(
-        **kwargs,
-        perturbation=PerturbationConfig(kind="cosine", per_dim=True),
-        action_rotation=ActionRotationConfig(mode="z"),
-    )
-    noisy = config.create_envs(n_envs=2)["vla_ext_metaworld"][0]
+    perturbation = PerturbationConfig(kind="cosine", per_dim=True)
+    clean, noisy = _metaworld_env(), _metaworld_env(perturbation=perturbation)
     try:
         obs_clean, _ = clean.reset(seed=[3, 4])
         obs_noisy, _ = noisy.reset(seed=[3, 4])
-        wrappers = [env.env for env in noisy.envs]  # ActionFrameRotation(NonStationaryObservation(env))
-        for i, wrapper in enumerate(wrappers):
-            delta = offset(wrapper.coefficients["state"], 0.0, "cosine")
-            np.testing.assert_allclose(obs_noisy["agent_pos"][i], obs_clean["agent_pos"][i] + delta, rtol=1e-6)
-        assert not np.array_equal(obs_noisy["pixels"], obs_clean["pixels"])
-        assert not np.allclose(noisy.envs[0].rotation, noisy.envs[1].rotation)
     finally:
         clean.close()
         noisy.close()
+    for i, seed in enumerate((3, 4)):  # each sub-env's signal, drawn from its own reset seed
+        signal = EpisodeSignal(perturbation)
+        signal.reset({"image": 3, "state": 4}, seed=seed)
+        expected = obs_clean[OBS_STATE][i] + offset(signal.coefficients["state"], 0.0, "cosine")
+        np.testing.assert_allclose(obs_noisy[OBS_STATE][i], expected, rtol=1e-6)
+    assert not np.array_equal(obs_noisy[OBS_IMAGE], obs_clean[OBS_IMAGE])
+
+
+def test_metaworld_vector_env_rotates_each_sub_envs_actions_its_own_way():
+    clean, rotated = _metaworld_env(), _metaworld_env(action_rotation=ActionRotationConfig(mode="z"))
+    push = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32), (2, 1))
+    try:
+        moves = []
+        for env in (clean, rotated):
+            start = env.reset(seed=[3, 4])[0][OBS_STATE][:, :2]
+            moves.append(env.step(push)[0][OBS_STATE][:, :2] - start)  # the hand's xy displacement
+    finally:
+        clean.close()
+        rotated.close()
+    headings = np.arctan2(moves[1][:, 1], moves[1][:, 0])
+    assert not np.allclose(moves[0], moves[1], atol=1e-4)  # the env executed R^T a, not a
+    assert abs(headings[0] - headings[1]) > 1e-3  # one rotation per sub-env
 
 
 def _libero_like_obs(rotvec):
@@ -326,22 +349,27 @@ class FakeLiberoEnv(FakeEnv):
 
 
 def test_libero_state_the_policy_sees_is_state_plus_offset():
-    config = VlaExtLiberoEnvConfig(perturbation=PerturbationConfig(kind="cosine_sine", per_dim=True, std=0.2))
-    vec = config.wrapped_env_cls(use_async_envs=False, n_envs=2)([FakeLiberoEnv, FakeLiberoEnv])
-    obs, _ = vec.reset(seed=0)
-    clean = gym.vector.SyncVectorEnv([FakeLiberoEnv, FakeLiberoEnv]).reset(seed=0)[0]
+    """The wrapper's quaternion reading: the 8-D state LeRobot 0.7's LIBERO integration builds from the perturbed
+    observation (`canonical_observation`: eef pos, axis-angle of the quaternion, gripper qpos) is state + delta."""
+    from lerobot.envs.utils import prepare_canonical_observation
+    from lerobot.sim.integrations.libero import canonical_observation
 
-    def policy_state(raw):
-        transition = create_transition(observation=preprocess_observation(raw))
-        return LiberoProcessorStep()(transition)[TransitionKey.OBSERVATION]
+    config = PerturbationConfig(kind="cosine_sine", per_dim=True, std=0.2)
+    state_keys = ("robot_state/eef/pos", "robot_state/eef/quat", "robot_state/gripper/qpos")
+    envs = [NonStationaryObservation(FakeLiberoEnv(), config, ("pixels",), state_keys, index=i) for i in range(2)]
+    raw = [env.reset(seed=i)[0] for i, env in enumerate(envs)]
+    clean = [FakeLiberoEnv().reset(seed=i)[0] for i in range(2)]
 
-    noisy_obs, clean_obs = policy_state(obs), policy_state(clean)
-    for i, env in enumerate(vec.envs):
+    def policy_view(observation):
+        return prepare_canonical_observation({k: v[None] for k, v in canonical_observation(observation).items()})
+
+    for env, noisy, plain in zip(envs, raw, clean, strict=True):
+        noisy_obs, clean_obs = policy_view(noisy), policy_view(plain)
         delta = torch.as_tensor(offset(env.coefficients["state"], 0.0, "cosine_sine"), dtype=torch.float32)
         assert delta.shape == (8,)
-        torch.testing.assert_close(noisy_obs[OBS_STATE][i], clean_obs[OBS_STATE][i] + delta, atol=1e-5, rtol=0)
-    for camera in ("observation.images.image", "observation.images.image2"):
-        assert not torch.equal(noisy_obs[camera], clean_obs[camera])
+        torch.testing.assert_close(noisy_obs[OBS_STATE][0], clean_obs[OBS_STATE][0] + delta, atol=1e-5, rtol=0)
+        for camera in ("observation.images.image", "observation.images.image2"):
+            assert not torch.equal(noisy_obs[camera], clean_obs[camera])
     # The rotation matrix stays consistent with the perturbed quaternion.
-    eef = obs["robot_state"]["eef"]
-    np.testing.assert_allclose(eef["mat"][0], so3.quat_to_matrix(torch.as_tensor(eef["quat"][0])).numpy(), atol=1e-6)
+    eef = raw[0]["robot_state"]["eef"]
+    np.testing.assert_allclose(eef["mat"], so3.quat_to_matrix(torch.as_tensor(eef["quat"])).numpy(), atol=1e-6)

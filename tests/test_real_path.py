@@ -1,10 +1,10 @@
 """The real path: our types from LeRobot-shaped pi0 / pi0.5 base checkpoints (tests/hub_fixtures.py) through the
 real lerobot-train, lerobot-vla-convert, and the hub cards.
 
-Before lerobot-vla-convert and the start check, `lerobot-train --policy.type=swol_pi0
---policy.pretrained_path=<pi0>` ran pi0's saved processors (no future-frame split) and SWOL's forward raised on
-the first step; `gf_vla` from pi0.5 kept pi0.5's state prompt. Both now stop before training with the
-command to run, and the converted checkpoint trains with our processors.
+On LeRobot 0.6.1, `lerobot-train --policy.type=swol_pi0 --policy.pretrained_path=<pi0>` ran pi0's saved
+processors (no future-frame split) and SWOL's forward raised on the first step; `gf_vla` from pi0.5 kept
+pi0.5's state prompt. LeRobot 0.7 asks our `make_<type>_pre_post_processors_from_pretrained` first
+(lerobot_vla_ext.checkpoints): the same command now trains with our processors and the dataset's statistics.
 """
 
 from __future__ import annotations
@@ -16,17 +16,20 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 from conftest import BIN, MW_TASK, PI_TINY_FLAGS, make_pi_config
-from hub_fixtures import pi_base_checkpoint
+from hub_fixtures import pi_base_checkpoint, pi_ext_checkpoint
 
 from lerobot_vla_ext.cards import METHODS, base_model_of, render_card
+from lerobot_vla_ext.checkpoints import saved_normalizer_stats
 
 
 @pytest.fixture(scope="module")
 def pi_bases(metaworld_dataset, tmp_path_factory):
     root = tmp_path_factory.mktemp("hub")
-    return {kind: pi_base_checkpoint(root / f"{kind}_base", kind, metaworld_dataset) for kind in ("pi0", "pi05")}
+    bases = {kind: pi_base_checkpoint(root / f"{kind}_base", kind, metaworld_dataset) for kind in ("pi0", "pi05")}
+    return bases | {"vla_ext_pi05": pi_ext_checkpoint(root / "vla_ext_pi05", "pi05", metaworld_dataset)}
 
 
 def _cli(command: list[str], cwd) -> subprocess.CompletedProcess:
@@ -51,7 +54,7 @@ def _steps(folder) -> list[str]:
 def test_hub_shaped_base_checkpoints_are_what_lerobot_writes(pi_bases):
     from safetensors import safe_open
 
-    for kind, folder in pi_bases.items():
+    for kind, folder in ((kind, pi_bases[kind]) for kind in ("pi0", "pi05")):
         assert sorted(p.name for p in folder.iterdir() if p.suffix == ".json") == [
             "config.json", "policy_postprocessor.json", "policy_preprocessor.json"
         ]  # fmt: skip
@@ -74,54 +77,69 @@ STARTS = [
      "tokenizer_processor"),
     ("gf_vla", "pi05", ["--policy.transport_dim=16"], "lerobot_vla_ext_text_prompt",
      "pi05_prepare_state_tokenizer_processor_step"),
+    ("gf_vla", "vla_ext_pi05", ["--policy.transport_dim=16"], "lerobot_vla_ext_text_prompt",
+     "pi05_prepare_state_tokenizer_processor_step"),  # our own pi0.5 checkpoint (discrete state prompt) -> GF-VLA
 ]  # fmt: skip
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("policy_type", "kind", "flags", "ours", "theirs"), STARTS, ids=[s[0] for s in STARTS])
-def test_start_from_a_base_checkpoint_refuses_then_converts_and_trains(
+@pytest.mark.parametrize(("policy_type", "kind", "flags", "ours", "theirs"), STARTS,
+                         ids=[f"{s[0]}-from-{s[1]}" for s in STARTS])  # fmt: skip
+def test_start_from_a_base_checkpoint_trains_with_our_processors(
     policy_type, kind, flags, ours, theirs, pi_bases, metaworld_dataset, tmp_path
 ):
     base = pi_bases[kind]
     policy = [f"--policy.type={policy_type}", f"--policy.pretrained_path={base}", *PI_TINY_FLAGS, *flags]
-    direct = _cli([str(BIN / "lerobot-train"), *policy, *_dataset_flags(metaworld_dataset),
-                   *_train_flags(tmp_path / "direct")], cwd=tmp_path)  # fmt: skip
-    assert direct.returncode != 0
-    assert f"is a `{kind}` checkpoint" in direct.stderr and f"lerobot-vla-convert --policy.type={policy_type}" in (
-        direct.stderr
-    ), direct.stderr[-3000:]
-    assert not (tmp_path / "direct" / "checkpoints").exists()  # stopped before training
-
-    converted = tmp_path / "converted"
-    made = _cli([str(BIN / "lerobot-vla-convert"), *policy, *_dataset_flags(metaworld_dataset),
-                 f"--convert_to={converted}"], cwd=tmp_path)  # fmt: skip
-    assert made.returncode == 0, made.stderr[-3000:]
-    assert json.loads((converted / "config.json").read_text())["type"] == policy_type
-    steps = _steps(converted)
-    assert ours in steps and theirs not in steps, steps
-    new = re.search(r"Initialized (\d+) tensors new to the checkpoint: (.*)", made.stdout + made.stderr)
-    assert new, made.stderr[-3000:]
+    trained = _cli([str(BIN / "lerobot-train"), *policy, *_dataset_flags(metaworld_dataset),
+                    *_train_flags(tmp_path / "train", steps=2)], cwd=tmp_path)  # fmt: skip
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    output = trained.stdout + trained.stderr
+    assert ("gateflow/wasserstein:" if policy_type == "gf_vla" else "swol_loss:") in output  # the method ran
+    new = re.search(r"Initialized (\d+) tensors new to the checkpoint: (.*)", output)
+    assert new, output[-3000:]
     if policy_type == "gf_vla":
         assert "model.gateflow.directions" in new.group(2) and "model.ema.updates" in new.group(2)
     else:
         assert "model.swol_predictor" in new.group(2)
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    steps = _steps(checkpoint)  # the processors that ran, saved: ours, not the base's
+    assert ours in steps and theirs not in steps, steps
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == policy_type
+    stats = saved_normalizer_stats(checkpoint, None, "policy_preprocessor.json")  # the dataset's, not the base's
+    expected = metaworld_dataset.meta.stats["observation.state"]["mean"]
+    assert torch.allclose(stats["observation.state"]["mean"], torch.as_tensor(expected, dtype=torch.float32))
+
+    if policy_type == "gf_vla" and kind == "pi05":  # same type, another processor setting: rebuilt for it
+        changed = _cli(
+            [
+                str(BIN / "lerobot-train"),
+                f"--policy.path={checkpoint}",
+                "--policy.discrete_state_input=true",
+                *_dataset_flags(metaworld_dataset),
+                *_train_flags(tmp_path / "changed"),
+            ],
+            cwd=tmp_path,
+        )
+        assert changed.returncode == 0, changed.stderr[-2000:]
+        again = _steps(tmp_path / "changed" / "checkpoints" / "last" / "pretrained_model")
+        assert "pi05_prepare_state_tokenizer_processor_step" in again and "lerobot_vla_ext_text_prompt" not in again
+
+
+@pytest.mark.slow
+def test_convert_writes_a_ready_checkpoint_of_our_type(pi_bases, metaworld_dataset, tmp_path):
+    """lerobot-vla-convert stays for a folder of our type without training (to inspect, push or evaluate an
+    untrained initialization): the base's weights, our processors with the dataset's statistics, the card."""
+    policy = ["--policy.type=swol_pi0", f"--policy.pretrained_path={pi_bases['pi0']}", *PI_TINY_FLAGS,
+              "--policy.swol_target_layer=1"]  # fmt: skip
+    converted = tmp_path / "converted"
+    made = _cli([str(BIN / "lerobot-vla-convert"), *policy, *_dataset_flags(metaworld_dataset),
+                 f"--convert_to={converted}"], cwd=tmp_path)  # fmt: skip
+    assert made.returncode == 0, made.stderr[-3000:]
+    assert json.loads((converted / "config.json").read_text())["type"] == "swol_pi0"
+    steps = _steps(converted)
+    assert "lerobot_vla_ext_swol_split_future" in steps
     card = (converted / "README.md").read_text()
     assert "Not trained yet" in card and "lerobot-vla-convert" in card
-
-    trained = _cli([str(BIN / "lerobot-train"), f"--policy.path={converted}", *_dataset_flags(metaworld_dataset),
-                    *_train_flags(tmp_path / "train", steps=2)], cwd=tmp_path)  # fmt: skip
-    assert trained.returncode == 0, trained.stderr[-3000:]
-    output = trained.stdout + trained.stderr
-    assert ("gateflow/wasserstein:" if policy_type == "gf_vla" else "swol_loss:") in output
-    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
-    assert _steps(checkpoint) == steps  # the processors that ran, saved again: ours
-
-    if policy_type == "gf_vla":  # same type, another processor setting: refused with the field named
-        flags = [f"--policy.path={checkpoint}", "--policy.discrete_state_input=true"]
-        changed = _cli([str(BIN / "lerobot-train"), *flags, *_dataset_flags(metaworld_dataset),
-                        *_train_flags(tmp_path / "changed")], cwd=tmp_path)  # fmt: skip
-        assert changed.returncode != 0, changed.stdout[-2000:]
-        assert "`discrete_state_input` False -> True" in changed.stderr, changed.stderr[-2000:]
 
 
 @pytest.fixture
@@ -230,21 +248,16 @@ PI_PAPER_CONFIGS = [
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("name", "kind", "sizes", "logged"), PI_PAPER_CONFIGS, ids=[c[0] for c in PI_PAPER_CONFIGS])
-def test_pi_paper_config_converts_then_trains(name, kind, sizes, logged, pi_bases, metaworld_dataset, tmp_path):
+def test_pi_paper_config_trains_from_the_base(name, kind, sizes, logged, pi_bases, metaworld_dataset, tmp_path):
     config = [f"--config_path={CONFIGS / name}", f"--policy.pretrained_path={pi_bases[kind]}", *PI_SIZES, *sizes]
     data = _dataset_flags(metaworld_dataset)
-    refused = _cli([str(BIN / "lerobot-train"), *config, *data, *_run_flags(tmp_path / "direct")], cwd=tmp_path)
-    assert refused.returncode != 0 and "lerobot-vla-convert" in refused.stderr, refused.stderr[-2000:]
-    made = _cli([str(BIN / "lerobot-vla-convert"), *config, *data, f"--convert_to={tmp_path / 'init'}"], cwd=tmp_path)
-    assert made.returncode == 0, made.stderr[-3000:]
-    trained = _cli([str(BIN / "lerobot-train"), f"--config_path={CONFIGS / name}", f"--policy.path={tmp_path / 'init'}",
-                    *PI_SIZES, *sizes, *data, *_run_flags(tmp_path / "train")], cwd=tmp_path)  # fmt: skip
+    trained = _cli([str(BIN / "lerobot-train"), *config, *data, *_run_flags(tmp_path / "train")], cwd=tmp_path)
     assert trained.returncode == 0, trained.stderr[-3000:]
     assert logged in trained.stdout + trained.stderr
     saved = json.loads((tmp_path / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     paper = json.loads((CONFIGS / name).read_text())["policy"]
     for key in ("optimizer_lr", "scheduler_warmup_steps", "scheduler_decay_steps", "chunk_size", "dtype"):
-        assert saved[key] == paper[key], key  # the recipe survived the conversion and the flags
+        assert saved[key] == paper[key], key  # the recipe survived the flags
 
 
 @pytest.mark.slow

@@ -22,10 +22,13 @@ from lerobot_vla_ext.checks import ConfigError
 def test_lerobot_sizes_give_lerobot_configs_field_by_field():
     with torch.device("meta"):
         reference = PaliGemmaWithExpertModel(
-            get_gemma_config("gemma_2b"), get_gemma_config("gemma_300m"), use_adarms=[False, True], precision="float32"
+            get_gemma_config("gemma_2b"),
+            get_gemma_config("gemma_300m"),
+            use_adarms=[False, True],
+            precision=torch.float32,
         )
         ours = ConfigurablePaliGemmaWithExpert(
-            gemma_config("gemma_2b"), gemma_config("gemma_300m"), precision="float32"
+            gemma_config("gemma_2b"), gemma_config("gemma_300m"), precision=torch.float32
         )
     assert ours.paligemma.config.to_dict() == reference.paligemma.config.to_dict()
     assert ours.gemma_expert.config.to_dict() == reference.gemma_expert.config.to_dict()
@@ -33,7 +36,7 @@ def test_lerobot_sizes_give_lerobot_configs_field_by_field():
 
 def test_tiny_vision_tower_sizes():
     model = ConfigurablePaliGemmaWithExpert(
-        gemma_config("gemma_tiny"), gemma_config("gemma_tiny_expert"), "siglip_tiny", 260, precision="float32",
+        gemma_config("gemma_tiny"), gemma_config("gemma_tiny_expert"), "siglip_tiny", 260, precision=torch.float32,
         image_size=PI_IMAGE,
     )  # fmt: skip
     features = model.embed_image(torch.zeros(2, 3, PI_IMAGE, PI_IMAGE))

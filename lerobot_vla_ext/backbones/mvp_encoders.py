@@ -6,8 +6,8 @@ not the pi family's "siglip_tiny" tower size; "cnn", "cnn_tiny"), built from a t
 weights (tests, CPU runs, offline).
 
 - A dual model (SigLIP's `SiglipModel`, text and vision, as `google/siglip-so400m-patch14-224` is on the hub)
-  gives its vision tower: the model is built from the config's `vision_config` (SiglipVisionModel, whose
-  parameter names are the checkpoint's `vision_model.*`; the text tower is not loaded).
+  gives its vision tower: the model is built from the config's `vision_config` (SiglipVisionModel; transformers
+  maps the checkpoint's `vision_model.*` weights onto it; the text tower is not loaded).
 - Tokens before the patches (DINOv2's CLS, DINOv2-with-registers' CLS and registers; SigLIP has none) are
   dropped by count: the sequence length minus the (image size / config's `patch_size`)^2 patches.
 - `image_size` (CogACT: 224 px for both, a 16 x 16 grid at patch 14) resizes the input; DINOv2 interpolates

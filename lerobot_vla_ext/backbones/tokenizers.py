@@ -112,6 +112,11 @@ class OfflineTokenizerProcessorStep(TokenizerProcessorStep):
     def get_config(self) -> dict:
         return {**super().get_config(), "tokenizer_name": self.tokenizer_name}
 
+    def save_artifacts(self, save_directory) -> dict[str, str]:
+        """Nothing to save: the name rebuilds the tokenizer in code (LeRobot 0.7 saves a hub tokenizer's files with
+        the pipeline and points `tokenizer_name` at them; ours keeps its name)."""
+        return {}
+
 
 PAD_FALLBACKS = ("unk_token", "eos_token")
 

@@ -62,7 +62,8 @@ class L1RegressionHead(nn.Module):
         return self.fc_out(self.norm_out(hidden))
 
 
-UNUSED_HEADS = ("vision_model.head.",)  # SigLIP's attention-pooling head (SiglipVisionModel)
+# SigLIP's attention-pooling head in a SiglipVisionModel: `head.` (transformers 5.22), `vision_model.head.` before
+UNUSED_HEADS = ("head.", "vision_model.head.")
 
 
 def add_lora(module: nn.Module, rank: int, alpha: float, dropout: float) -> None:

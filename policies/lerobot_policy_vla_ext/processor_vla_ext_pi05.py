@@ -74,7 +74,10 @@ def make_vla_ext_pi05_pre_post_processors(
     relative_step = relative_actions_step(config)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     prompt_step = (
-        Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim)  # needs the normalized state
+        Pi05PrepareStateTokenizerProcessorStep(  # needs the normalized state
+            max_state_dim=config.max_state_dim,
+            include_state_in_prompt=not config.use_proprioceptive_memory,  # as LeRobot 0.7: MEM projects it instead
+        )
         if config.discrete_state_input
         else TextPromptProcessorStep()
     )
