@@ -1,6 +1,7 @@
 """gf_vla: GateFlow inside PI05 (zero-init equality, gradients, gate modes, refinement, loading, errors)."""
 
 import logging
+import zlib
 
 import pytest
 import torch
@@ -271,16 +272,33 @@ def test_bad_config_values_name_the_field(overrides, message):
         make_pi_config("gf_vla", **overrides)
 
 
+def deterministic_weights(policy) -> None:
+    """Every parameter from a generator seeded by its name (vision-tower names as transformers >= 5.6 spells
+    them): the same weights whatever order or scheme the library initializes with."""
+    with torch.no_grad():
+        for name, parameter in policy.named_parameters():
+            key = name.replace("vision_tower.vision_model.", "vision_tower.")
+            generator = torch.Generator().manual_seed(zlib.crc32(key.encode()))
+            parameter.copy_(0.05 * torch.randn(parameter.shape, generator=generator).to(parameter.dtype))
+
+
 def test_pinned_loss():
-    """Regression pin: a refactor that changes GF-VLA's computation changes this number. (2.140991 until
-    `gate_input_norm` became a field: that value is still the raw-H reading's, `none`.)"""
+    """Regression pin of GF-VLA's computation, loss and sampled chunk, on weights that do not depend on how the
+    library initializes. These numbers were measured equal to the last digit on LeRobot 0.6.1 (transformers 5.5.4,
+    our 0.1.0) and LeRobot 0.7.1 (transformers 5.22.2, our 0.2.0). The earlier pins, 2.140991 / 2.148657, were
+    of the freshly initialized model: transformers 5.22 initializes 52 of the tiny PaliGemma's tensors otherwise
+    (its language model, projector and lm_head), which alone moves them to 2.595732 / 2.593131; with 0.6.1's
+    initial weights loaded, 0.7.1 gives 2.140991 again (docs/lerobot_0_7.md)."""
     values = {}
     for norm in ("none", "input_norm"):
         _, gf = make_pair(gate_input_norm=norm)
-        activate_enhancement(gf)
+        deterministic_weights(gf)
         values[norm] = loss(gf, make_pi_batch()).item()
-    assert values["none"] == pytest.approx(2.140991, rel=1e-5), values
-    assert values["input_norm"] == pytest.approx(2.148657, rel=1e-5), values
+        values[f"{norm} chunk sum"] = chunk(gf, make_pi_batch()).double().sum().item()
+    assert values["none"] == pytest.approx(1.977793, rel=1e-5), values
+    assert values["input_norm"] == pytest.approx(1.977863, rel=1e-5), values
+    assert values["none chunk sum"] == pytest.approx(1.952954, rel=1e-4), values
+    assert values["input_norm chunk sum"] == pytest.approx(1.944816, rel=1e-4), values
 
 
 def test_gradient_checkpointing_gives_the_same_gradients():
@@ -331,6 +349,29 @@ def test_ema_averages_after_each_update_evaluates_with_them_and_round_trips(tmp_
     torch.testing.assert_close(loaded.model.action_out_proj.weight.detach(), trained)
     with pytest.raises(RuntimeError, match="call train\\(\\) before update"):
         loaded.eval().update()
+
+
+def test_an_eval_train_pair_leaves_a_bfloat16_models_average_and_weights_bit_exact():
+    """The float32 averages are never written through bfloat16 weights (an eval/train swap pair used to round
+    them), and train() restores the trained bfloat16 weights exactly."""
+    torch.manual_seed(0)
+    gf = GFVLAPolicy(make_pi_config("gf_vla", dtype=torch.bfloat16, ema_decay=0.999))
+    name = "paligemma_with_expert.gemma_expert.model.layers.0.mlp.up_proj.weight"
+    weight = dict(gf.model.named_parameters())[name]
+    assert weight.dtype == torch.bfloat16
+    gf.train()
+    gf.update()
+    with torch.no_grad():
+        weight.add_(0.01)
+    gf.update()  # an average no bfloat16 number holds
+    average = getattr(gf.model.ema, "avg__" + name.replace(".", "__"))
+    before, trained = average.clone(), weight.detach().clone()
+    assert average.dtype == torch.float32 and not torch.equal(average, average.bfloat16().float())
+    for _ in range(2):
+        gf.eval()
+        torch.testing.assert_close(weight.detach(), before.bfloat16(), rtol=0, atol=0)  # evaluates with the EMA
+        gf.train()
+    assert torch.equal(average, before) and torch.equal(weight.detach(), trained)
 
 
 def test_without_an_update_the_ema_changes_nothing():

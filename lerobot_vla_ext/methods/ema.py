@@ -4,8 +4,9 @@
 
 The averages are buffers of `WeightEMA`, so they are saved and loaded with the checkpoint; the first update
 starts them from the current weights (a checkpoint without them, e.g. a pi0.5 base, starts its EMA from its
-own weights). `swap(model)` exchanges the model's weights with the averages in place (no copy of the model):
-evaluate between two swaps.
+own weights). `swap(model)` puts the averages into the model and keeps the trained weights aside (a copy in
+their own dtype); the next `swap(model)` puts them back. Evaluate between two swaps. The float32 averages are
+never written back through the weights' dtype (a bfloat16 model would round them).
 
 Usage:
     ema = WeightEMA(model, decay=0.999)
@@ -30,6 +31,7 @@ class WeightEMA(nn.Module):
             if name in self.names:  # float32 whatever the weights' dtype: bfloat16 cannot hold 0.1 % steps
                 self.register_buffer(_key(name), torch.zeros_like(parameter, dtype=torch.float32))
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+        self._trained: dict[str, torch.Tensor] | None = None  # the trained weights while the averages are in
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
@@ -48,15 +50,24 @@ class WeightEMA(nn.Module):
         """Whether the averages hold anything (at least one update, here or in the loaded checkpoint)."""
         return int(self.updates) > 0
 
+    @property
+    def swapped_in(self) -> bool:
+        """Whether the model holds the averages (between two `swap` calls)."""
+        return self._trained is not None
+
     @torch.no_grad()
     def swap(self, model: nn.Module) -> None:
-        """Exchange the model's weights and the averages (twice = unchanged)."""
+        """Averages into the model (the trained weights kept aside), or the trained weights back (twice =
+        unchanged, bit for bit, in any dtype; the averages are not touched)."""
         parameters = dict(model.named_parameters())
-        for name in self.names:
-            average, parameter = getattr(self, _key(name)), parameters[name]
-            saved = parameter.detach().to(torch.float32, copy=True)
-            parameter.copy_(average)
-            average.copy_(saved)
+        if self._trained is None:
+            self._trained = {name: parameters[name].detach().clone() for name in self.names}
+            for name in self.names:
+                parameters[name].copy_(getattr(self, _key(name)))
+        else:
+            for name in self.names:
+                parameters[name].copy_(self._trained[name])
+            self._trained = None
 
 
 def _key(name: str) -> str:
