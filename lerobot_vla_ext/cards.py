@@ -1,8 +1,8 @@
 """Hub model cards for our policy types: method and paper, `base_model`, the install line, the command.
 
 LeRobot's card says "This is a gf_vla policy" and names no base model for types it does not know. Ours
-(`render_card`, used by every policy of ours through `generate_model_card`, which `--policy.push_to_hub` calls,
-and by `lerobot-vla-convert`) says what a reader needs to load the checkpoint: that the
+(`render_card`, written as README.md by every policy of ours at each save (`CardMixin`) and by
+`lerobot-vla-convert`) says what a reader needs to load the checkpoint: that the
 `lerobot_policy_vla_ext` package must be installed and imported, which method and paper, what it was
 fine-tuned from. `base_model` is a hub repo id only: a local folder is followed to the base it records in its
 own card (what `lerobot-vla-convert` writes), so a run trained from a converted checkpoint still names
@@ -158,13 +158,16 @@ def run_command() -> str:
 
 
 class CardMixin:
-    """`generate_model_card` (what LeRobot's `push_model_to_hub` calls) with our card; placed before
-    LeRobot's policy class in the bases."""
+    """Our card as `README.md` beside every save of the policy (lerobot-train's `pretrained_model/` at each
+    checkpoint, `save_pretrained`, the folder `push_to_hub` uploads); placed before LeRobot's policy class in
+    the bases. LeRobot 0.7 no longer calls a policy's `generate_model_card`: `publish_trained_model` renders
+    its own card with the free `generate_model_card(model_cfg, ...)` and uploads it after the model, so on the
+    hub LeRobot's card replaces this one (docs/lerobot_0_7.md)."""
 
-    def generate_model_card(self, dataset_repo_id: str, model_type: str, license: str | None,
-                            tags: list[str] | None, cfg=None, dataset_meta=None) -> ModelCard:  # fmt: skip
-        return render_card(
-            self.config, base_model=self.config.pretrained_path, dataset_repo_id=dataset_repo_id,
-            command=run_command() if cfg is not None else None, license=license, tags=tags,
-            repo_id=getattr(self.config, "repo_id", None),
-        )  # fmt: skip
+    def _save_pretrained(self, save_directory) -> None:
+        from lerobot.distributed import is_main_process
+
+        super()._save_pretrained(save_directory)
+        if is_main_process():  # the rank that wrote the files (LeRobot gates its own writes the same way)
+            write_card(save_directory, self.config, base_model=self.config.pretrained_path, command=run_command(),
+                       repo_id=getattr(self.config, "repo_id", None))  # fmt: skip

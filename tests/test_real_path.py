@@ -105,6 +105,7 @@ def test_start_from_a_base_checkpoint_trains_with_our_processors(
     steps = _steps(checkpoint)  # the processors that ran, saved: ours, not the base's
     assert ours in steps and theirs not in steps, steps
     assert json.loads((checkpoint / "config.json").read_text())["type"] == policy_type
+    assert METHODS[policy_type][0] in (checkpoint / "README.md").read_text()  # our card, at every checkpoint
     stats = saved_normalizer_stats(checkpoint, None, "policy_preprocessor.json")  # the dataset's, not the base's
     expected = metaworld_dataset.meta.stats["observation.state"]["mean"]
     assert torch.allclose(stats["observation.state"]["mean"], torch.as_tensor(expected, dtype=torch.float32))
@@ -216,14 +217,15 @@ def test_card_base_model_follows_a_converted_folder(tmp_path):
     assert base_model_of("lerobot/pi0_base") == "lerobot/pi0_base"
 
 
-def test_push_uses_our_card(tmp_path):
-    """What `push_model_to_hub` calls: our card, with the command line and the base followed."""
+def test_every_save_writes_our_card_beside_the_model(tmp_path):
+    """A local checkpoint has our card (README.md) too, not only a pushed one: method, base, command."""
     from lerobot.policies.factory import get_policy_class
 
     config = make_pi_config("gf_vla", pretrained_path="lerobot/pi05_base")
-    policy = get_policy_class("gf_vla")(config)
-    card = str(policy.generate_model_card("me/data", "gf_vla", None, ["x"], cfg=object()))
-    assert "base_model: lerobot/pi05_base" in card and "GateFlow" in card and "- x" in card
+    get_policy_class("gf_vla")(config).save_pretrained(tmp_path)
+    card = (tmp_path / "README.md").read_text()
+    assert "base_model: lerobot/pi05_base" in card and "GateFlow" in card and "import lerobot_policy_vla_ext" in card
+    assert (tmp_path / "config.json").is_file() and (tmp_path / "model.safetensors").is_file()
 
 
 # --- the papers' configs through the real CLIs, with only the hub names pointed at the fixtures and the sizes
