@@ -148,3 +148,17 @@ def test_same_support_fast_path_equals_the_general_quantile_path(scope):
     torch.testing.assert_close(fast, general, rtol=1e-6, atol=1e-7)
     fast.sum().backward()
     assert torch.isfinite(x.grad).all() and (x.grad[~mask] == 0).all()  # pads get no gradient
+
+
+def test_gate_and_enhancement_stay_float32_under_bfloat16_autocast():
+    """`--accelerator.mixed_precision=bf16` runs the model under autocast: GateFlow's projections, sliced-W
+    einsums and sort still compute in float32 (bit for bit the result without autocast)."""
+    torch.manual_seed(0)
+    block = GateFlow(model_dim=16, action_dim=3, transport_dim=8, temperature=2.0, resample_directions=False)
+    hidden, actions = _points(2, 6, 16, seed=1).float(), _points(2, 4, 3, seed=2).float()
+    plain, reference = block(hidden, actions, gamma=0.4)
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        mixed, telemetry = block(hidden, actions, gamma=0.4)
+    assert mixed.dtype == torch.float32
+    assert telemetry["gateflow/wasserstein"].item() == reference["gateflow/wasserstein"].item()
+    assert torch.equal(mixed, plain)

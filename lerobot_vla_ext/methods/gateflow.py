@@ -239,7 +239,14 @@ class GateFlow(nn.Module):
         `random_gate` fix the call's random draws (see `draw_directions` / `draw_random_gate`; drawn here when
         None), so a recomputation (gradient checkpointing) repeats the same call. Telemetry: W, g
         mean/min/max and the mean norm of the enhancement gamma * E(.) per token (detached).
+
+        Autocast is off inside (`--accelerator.mixed_precision=bf16` would otherwise run the projections and the
+        sliced-W einsums in bfloat16, and sort bfloat16 values): give float32 inputs for a float32 W.
         """
+        with torch.autocast(device_type=hidden.device.type, enabled=False):  # float32 under mixed precision too
+            return self._forward(hidden, actions, hidden_mask, action_mask, gamma, directions, random_gate, observed)
+
+    def _forward(self, hidden, actions, hidden_mask, action_mask, gamma, directions, random_gate, observed):
         batch = hidden.shape[0]
         observed = hidden if observed is None else observed
         x = None if self.gate_mode == "off" else self.p_obs(observed)  # X = P_obs(H), (B, T, d); unused when off
