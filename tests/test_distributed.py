@@ -85,7 +85,7 @@ def test_two_process_lerobot_train_ends_with_equal_weights(metaworld_dataset, tm
         ],
         cwd=tmp_path,
     )  # fmt: skip
-    assert "Effective batch size: 2 x 2 = 4" in output
+    assert "Effective batch size: 2 x 2 dp workers x 1 grad accum = 4" in output
     infos = [json.loads((dump / f"rank{rank}.json").read_text()) for rank in range(2)]
     assert [(info["rank"], info["world_size"], info["backend"]) for info in infos] == [(0, 2, "gloo"), (1, 2, "gloo")]
     weights = [load_file(dump / f"rank{rank}.safetensors") for rank in range(2)]
