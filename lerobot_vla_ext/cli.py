@@ -20,11 +20,16 @@ EXPECTED = (ConfigError, ValueError, RuntimeError, OSError)  # FileExistsError, 
 
 class LeRobotArgumentParser(argparse.ArgumentParser):
     """argparse spelled as LeRobot's CLIs spell flags: `--output_dir`, `--num_samples`; each hyphenated spelling
-    (`--output-dir`) stays as an alias, so older commands keep working. Subcommand parsers inherit it.
+    (`--output-dir`) stays as an alias, so older commands keep working. No abbreviations (`--output` for
+    `--output_dir`), as LeRobot 0.7's own CLIs (draccus 0.11). Subcommand parsers inherit it.
 
     `add_config_path()` gives the command LeRobot's `--config_path`: a JSON file of its flags, nested as
     LeRobot's configs are ({"policy": {"path": ...}, "output_dir": ...}) or dotted ({"policy.path": ...});
     flags on the command line override the file, and a key that is no flag of the command is an error."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)  # as LeRobot 0.7's draccus 0.11: `--output` is not `--output_dir`
+        super().__init__(*args, **kwargs)
 
     def add_argument(self, *names, **kwargs):
         spelled = []

@@ -45,6 +45,10 @@ def test_our_clis_spell_flags_as_lerobot_and_keep_the_hyphenated_aliases():
     assert parser.parse_args(["--no-fast_render"]).fast_render is False
     assert parser.parse_args(["make", "--num_episodes", "3"]).num_episodes == 3
     assert "--output_dir OUTPUT_DIR" in parser.format_usage()
+    parser.add_argument("--seed", type=int)
+    assert parser.parse_args(["--seed", "1"]).seed == 1
+    with pytest.raises(SystemExit):  # no abbreviations, as LeRobot 0.7's CLIs (draccus 0.11)
+        parser.parse_args(["--se", "1"])
 
 
 def test_config_path_gives_the_flags_and_the_command_line_overrides_them(tmp_path, capsys):
