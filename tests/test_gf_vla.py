@@ -120,6 +120,25 @@ def test_zero_initialized_gf_vla_is_exactly_pi05():
         assert torch.equal(gf.select_action(batch), expected)
 
 
+@pytest.mark.parametrize("options", [{"rtc_training_max_delay": 2}, {"use_proprioceptive_memory": True}],
+                         ids=["training-time RTC", "proprioceptive memory"])  # fmt: skip
+def test_zero_initialized_gf_vla_is_exactly_pi05_with_pi05s_new_inputs(options):
+    """LeRobot 0.7's pi0.5 inputs: the clean action prefix of training-time RTC (`prefix_mask`) and MEM's state
+    tokens (`states` / `state_masks`, in the prefix the gate reads) give GF-VLA PI05's loss and actions."""
+    torch.manual_seed(0)
+    base = VLAExtPI05Policy(make_pi_config("vla_ext_pi05", **options))
+    gf = GFVLAPolicy(make_pi_config("gf_vla", **options))
+    gf.load_state_dict(base.state_dict(), strict=False)
+    gf.model.train_steps.fill_(10_000)
+    batch = make_pi_batch()
+    assert torch.equal(loss(base, batch), loss(gf, batch))
+    assert torch.equal(chunk(base, batch), chunk(gf, batch))
+    if options.get("use_proprioceptive_memory"):  # the state reaches the prefix: another state, another chunk
+        other = dict(batch, **{"observation.state": batch["observation.state"] + 0.5})
+        base.reset(), gf.reset()
+        assert not torch.equal(chunk(gf, other), chunk(gf, batch))
+
+
 def test_gradients_reach_e_p_obs_and_p_act():
     _, gf = make_pair()
     activate_enhancement(gf)
