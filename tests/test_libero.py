@@ -4,12 +4,14 @@ expert, the made dataset against the env, and lerobot-eval with a perturbation o
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 
 import numpy as np
 import pytest
 from conftest import BIN, run_cli
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.tools import libero_setup
 
 # scripts/test.sh installs the `libero` extra and runs `lerobot-vla-libero setup`; without them these tests
@@ -141,9 +143,10 @@ def test_lerobot_libero_env_builds_and_steps_offline(suite):
     config = VlaExtLiberoEnvConfig(task=suite, task_ids=[0], observation_height=IMAGE, observation_width=IMAGE)
     vector_env = make_env(config, n_envs=1, use_async_envs=False)[suite][0]
     try:
-        observation, _ = vector_env.reset(seed=0)
-        assert observation["pixels"]["image"].shape == (1, IMAGE, IMAGE, 3)
-        assert observation["pixels"]["image2"].shape == (1, IMAGE, IMAGE, 3)
+        observation, _ = vector_env.reset(seed=0)  # LeRobot 0.7: observations under LeRobot's keys
+        assert observation["observation.images.image"].shape == (1, IMAGE, IMAGE, 3)
+        assert observation["observation.images.image2"].shape == (1, IMAGE, IMAGE, 3)
+        assert observation["observation.state"].shape == (1, 8)
         _, _, _, _, info = vector_env.step(np.zeros((1, 7), dtype=np.float32))
         assert not info["is_success"][0]
     finally:
@@ -272,12 +275,15 @@ def libero_dataset(tmp_path_factory):
 
 @pytest.mark.slow
 def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
-    from lerobot.envs.utils import preprocess_observation
-    from lerobot.processor.env_processor import LiberoProcessorStep
+    """The maker records a frame as LeRobot 0.7's lerobot-eval hands it to a policy: its vector env's LIBERO
+    observation mapping, then the rollout's `prepare_canonical_observation`."""
+    from lerobot.envs.factory import make_env as make_vector_env
+    from lerobot.envs.utils import prepare_canonical_observation
 
-    from lerobot_vla_ext.data.libero import INIT_STATES_PER_TASK, make_env
+    from lerobot_vla_ext.data.libero import INIT_STATES_PER_TASK, FrameRecorder, make_env
+    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
 
-    # The keys and shapes of HuggingFaceVLA/libero, which LeRobot's LIBERO env + LiberoProcessorStep produce.
+    # The keys and shapes of HuggingFaceVLA/libero, which LeRobot's LIBERO env produces.
     features = libero_dataset.meta.features
     image = (IMAGE, IMAGE, 3)
     for key, shape in [("observation.images.image", image), ("observation.images.image2", image),
@@ -286,47 +292,51 @@ def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
     frame = libero_dataset[0]
     assert frame["task"] == "pick up the alphabet soup and place it in the basket"
 
-    env = make_env("libero_object", 0, IMAGE, 400)  # the first frame again, processed as lerobot-eval does
-    env.init_state_id = INIT_STATES_PER_TASK - 1
-    observation, _ = env.reset(seed=INIT_STATES_PER_TASK - 1)
-    env.close()
+    def recorded(state: int) -> dict:  # the maker's env and recorder at one of LIBERO's fixed states
+        env = make_env("libero_object", 0, IMAGE, 400)
+        env.init_state_id = state
+        observation, _ = env.reset(seed=state)
+        env.close()
+        return FrameRecorder()(observation)
 
-    def batch(value):  # what a 1-env vector env returns
-        return {k: batch(v) for k, v in value.items()} if isinstance(value, dict) else np.asarray(value)[None]
-
-    batched = batch(observation)
-    processed = LiberoProcessorStep().observation(preprocess_observation(batched))
+    # 1. What lerobot-eval feeds at state 0 (LeRobot's own env, mapping and rollout conversion) is what the
+    #    maker records at state 0.
+    config = VlaExtLiberoEnvConfig(
+        task="libero_object", task_ids=[0], observation_height=IMAGE, observation_width=IMAGE
+    )
+    vector_env = make_vector_env(config, n_envs=1, use_async_envs=False)["libero_object"][0]
+    try:
+        evaluated = prepare_canonical_observation(vector_env.reset(seed=0)[0])
+    finally:
+        vector_env.close()
+    ours = recorded(0)
     for camera in ("image", "image2"):
         key = f"observation.images.{camera}"
-        np.testing.assert_allclose(frame[key].numpy(), processed[key][0].numpy(), atol=1 / 255 + 1e-6)
-    np.testing.assert_allclose(frame["observation.state"].numpy(), processed["observation.state"][0].numpy(), atol=1e-5)
+        np.testing.assert_allclose(ours[key] / 255.0, evaluated[key][0].permute(1, 2, 0).numpy(), atol=1 / 255 + 1e-6)
+    np.testing.assert_allclose(ours["observation.state"], evaluated["observation.state"][0].numpy(), atol=1e-5)
+    # 2. The dataset's first frame (the maker's state 49) is that recording, as written and read back.
+    first = recorded(INIT_STATES_PER_TASK - 1)
+    for camera in ("image", "image2"):
+        key = f"observation.images.{camera}"
+        np.testing.assert_allclose(frame[key].permute(1, 2, 0).numpy(), first[key] / 255.0, atol=1 / 255 + 1e-6)
+    np.testing.assert_allclose(frame["observation.state"].numpy(), first["observation.state"], atol=1e-5)
 
 
 @pytest.mark.slow
-def test_init_state_offset_starts_evaluation_episodes_from_the_datas_initial_states(libero_dataset):
-    """--env.init_state_offset=48 with 2 sub-envs: episodes start from states 48 and 49 (then 50 and 51, i.e. 0
-    and 1), so sub-env 1's first frame is the dataset's first frame (the maker's state 49)."""
+def test_options_lerobot_07s_libero_cannot_apply_are_refused_by_name():
+    """On LeRobot 0.7 the LIBERO integration builds its sub-envs with no wrapper hook: our perturbation, action
+    rotation and initial-state offset are refused when the envs are made, each named (docs/lerobot_0_7.md)."""
     from lerobot.envs.factory import make_env as make_vector_env
-    from lerobot.envs.utils import preprocess_observation
-    from lerobot.processor.env_processor import LiberoProcessorStep
 
     from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+    from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
-    config = VlaExtLiberoEnvConfig(task="libero_object", task_ids=[0], observation_height=IMAGE,
-                                   observation_width=IMAGE, init_state_offset=48)  # fmt: skip
-    vector_env = make_vector_env(config, n_envs=2, use_async_envs=False)["libero_object"][0]
-    try:
-        assert [env.unwrapped.init_state_id for env in vector_env.envs] == [48, 49]
-        observation, _ = vector_env.reset(seed=0)
-        assert [env.unwrapped.init_state_id for env in vector_env.envs] == [50, 51]  # LeRobot's stride, n_envs
-    finally:
-        vector_env.close()
-    processed = LiberoProcessorStep().observation(preprocess_observation(observation))
-    frame = libero_dataset[0]
-    for camera in ("image", "image2"):
-        key = f"observation.images.{camera}"
-        np.testing.assert_allclose(frame[key].numpy(), processed[key][1].numpy(), atol=1 / 255 + 1e-6)
-        assert np.abs(frame[key].numpy() - processed[key][0].numpy()).max() > 0.1  # state 48 is another scene
+    base = dict(task="libero_object", task_ids=[0], observation_height=IMAGE, observation_width=IMAGE)
+    for options, flag in (({"perturbation": PerturbationConfig(kind="cosine")}, "--env.perturbation.kind='cosine'"),
+                          ({"action_rotation": ActionRotationConfig(mode="z")}, "--env.action_rotation.mode='z'"),
+                          ({"init_state_offset": 48}, "--env.init_state_offset=48")):  # fmt: skip
+        with pytest.raises(ConfigError, match=re.escape(flag) + r".*cannot apply this on LeRobot 0.7"):
+            make_vector_env(VlaExtLiberoEnvConfig(**base, **options), n_envs=1, use_async_envs=False)
 
 
 def test_init_state_offset_outside_libero_s_states_is_refused():
@@ -340,7 +350,7 @@ def test_init_state_offset_outside_libero_s_states_is_refused():
 
 
 @pytest.mark.slow
-def test_train_on_made_data_then_lerobot_eval_on_libero_with_a_perturbation(libero_dataset, tmp_path):
+def test_train_on_made_data_then_lerobot_eval_on_libero(libero_dataset, tmp_path):
     output_dir = tmp_path / "train"
     run_cli([str(BIN / "lerobot-train"), "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
              "--policy.pretrained_backbone_weights=null",
@@ -351,8 +361,7 @@ def test_train_on_made_data_then_lerobot_eval_on_libero_with_a_perturbation(libe
     checkpoint = output_dir / "checkpoints" / "last" / "pretrained_model"
     output = run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=vla_ext_libero",
                       "--env.task=libero_object", "--env.task_ids=[0]", f"--env.observation_height={IMAGE}",
-                      f"--env.observation_width={IMAGE}", "--env.episode_length=5", "--env.perturbation.kind=cosine",
+                      f"--env.observation_width={IMAGE}", "--env.episode_length=5",
                       "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
                       f"--output_dir={tmp_path / 'eval'}"], cwd=tmp_path)  # fmt: skip
     assert (tmp_path / "eval" / "eval_info.json").exists(), output[-2000:]
-    assert "'perturbation': {" in output and "'kind': 'cosine'" in output

@@ -64,4 +64,4 @@ class VlaExtLiberoEnvConfig(RobustnessFields, LiberoEnvConfig):
                 f"{', '.join(unsupported)}: `--env.type={ENV_TYPE}` cannot apply this on LeRobot 0.7, whose LIBERO "
                 "integration builds its sub-envs without a wrapper hook; leave it at its default (off / 0)."
             )
-        return super().sim_settings()
+        return super().sim_settings() | {"type": "libero"}  # LeRobot's integration (its `type` would be ours)

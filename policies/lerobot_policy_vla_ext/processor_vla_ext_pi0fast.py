@@ -54,6 +54,13 @@ class FASTActionTokenizerProcessorStep(ActionTokenizerProcessorStep):
         return {**super().get_config(), "fast_skip_tokens": self.fast_skip_tokens,
                 "paligemma_tokenizer_name": self.paligemma_tokenizer_name}  # fmt: skip
 
+    def save_artifacts(self, save_directory) -> dict[str, str]:
+        """LeRobot 0.7's portable pipeline: the FAST tokenizer's files saved with it (`action_tokenizer/`, the
+        folder the policy writes its own copy to as well), loaded first if no action has arrived yet."""
+        if self.action_tokenizer is None:
+            self.action_tokenizer = load_action_tokenizer(self.action_tokenizer_name)
+        return super().save_artifacts(save_directory)
+
 
 def make_vla_ext_pi0fast_pre_post_processors(
     config: VLAExtPI0FastConfig,
