@@ -15,6 +15,7 @@ import pytest
 from conftest import BIN
 from scipy.stats import binomtest
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.tools.main_job.cli import parse_args
 from lerobot_vla_ext.tools.main_job.metrics import read_rows, store_dir
 from lerobot_vla_ext.tools.main_job.report import wilson_interval, write_report
@@ -53,11 +54,14 @@ def test_report_tables_and_plots(tmp_path):
 def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_path):
     from lerobot_vla_ext.tools.main_job.job import MainJob
 
-    job = MainJob(parse_args(["--runs=" + ",".join(LIBERO_RUNS), "--libero-tasks=0,2", f"--output-dir={tmp_path}"]))
+    runs = "--runs=" + ",".join(LIBERO_RUNS)
+    with pytest.raises(ConfigError, match=r"\['cosine', 'sine', 'cosine_sine', 'rotation'\] perturb the env"):
+        MainJob(parse_args([runs, "--libero-tasks=0,2", f"--output-dir={tmp_path}"]))  # LeRobot 0.7's LIBERO
+    job = MainJob(parse_args([runs, "--libero-tasks=0,2", "--conditions=clean", f"--output-dir={tmp_path}"]))
     assert job.datasets == ["libero_object"] and job.expected_seconds() > 0
-    flags = job.eval_args(RUNS["libero_gf_vla_random"], tmp_path / "ckpt", CONDITIONS["sine"])
+    flags = job.eval_args(RUNS["libero_gf_vla_random"], tmp_path / "ckpt", CONDITIONS["clean"])
     assert {"--env.type=vla_ext_libero", "--env.task=libero_object", "--env.task_ids=[0,2]", "--env.episode_length=280",
-            "--env.perturbation.kind=sine", "--eval.n_episodes=2"} <= set(flags)  # fmt: skip
+            "--eval.n_episodes=2"} <= set(flags)  # fmt: skip
     assert RUNS["libero_gf_vla_random"].flags == ("--policy.gate_mode=random",)
     assert RUNS["libero_gf_vla_layer0"].flags == RUNS["gf_vla_layer0"].flags == ("--policy.gate_layer=0",)
     # the LIBERO table has the MetaWorld table's five arms, in the same order
@@ -74,9 +78,9 @@ def test_full_mode_compares_where_the_base_learns_and_libero_is_checked_first(tm
     assert full.tasks == "button-press-v3" and (full.train_jobs, full.eval_jobs) == (2, 2)
     assert set(full.runs) == {"pi05", "gf_vla", "gf_vla_fixed", "gf_vla_random", "swol_pi05", "cue_mvp_k8",
                               "cue_mvp_k0", "cue_mvp_k8_noso3"}  # fmt: skip
-    assert [r for r in quick.runs if RUNS[r].dataset == "libero_object"] == ["libero_gf_vla"]
+    assert [r for r in quick.runs if RUNS[r].dataset == "libero_object"] == []  # LeRobot 0.7: no LIBERO conditions
     monkeypatch.setattr(libero_setup, "check", lambda: ["not installed: hf-libero"])
-    job = MainJob(parse_args(["--runs=pi05,libero_gf_vla", f"--output-dir={tmp_path / 'out'}"]))
+    job = MainJob(parse_args(["--runs=pi05,libero_gf_vla", "--conditions=clean", f"--output-dir={tmp_path / 'out'}"]))
     with pytest.raises(RuntimeError, match=r"\['libero_gf_vla'\] need LIBERO.*not installed: hf-libero.*setup"):
         job()
     assert not (tmp_path / "out").exists()  # nothing started
@@ -161,8 +165,9 @@ def test_libero_data_must_not_start_from_the_evaluations_initial_states(tmp_path
     with pytest.raises(SystemExit):
         parse_args(["--libero-attempts-per-episode=0"])
     # The job checks a reused dataset too (here one made for 40 episodes with one attempt each).
-    job = MainJob(parse_args(["--runs=libero_pi05", "--libero-tasks=0,2", "--libero-episodes-per-task=40",
-                              "--libero-attempts-per-episode=1", f"--output-dir={tmp_path}"]))  # fmt: skip
+    job = MainJob(parse_args(["--runs=libero_pi05", "--conditions=clean", "--libero-tasks=0,2",
+                              "--libero-episodes-per-task=40", "--libero-attempts-per-episode=1",
+                              f"--output-dir={tmp_path}"]))  # fmt: skip
     root = job.dataset_root("libero_object")
     (root / MAKER_RECORD).parent.mkdir(parents=True)
     (root / MAKER_RECORD).write_text(json.dumps({"options": libero.maker_options(job.args), **record}))
@@ -193,7 +198,9 @@ def test_libero_sampled_scenes_leave_every_fixed_state_to_the_evaluation(tmp_pat
     with pytest.raises(SystemExit):
         parse_args(["--libero-init-states=random"])
 
-    job = MainJob(parse_args(["--runs=libero_pi05", "--libero-tasks=0", f"--output-dir={tmp_path}"]))
+    job = MainJob(
+        parse_args(["--runs=libero_pi05", "--conditions=clean", "--libero-tasks=0", f"--output-dir={tmp_path}"])
+    )
     root = job.dataset_root("libero_object")
     (root / MAKER_RECORD).parent.mkdir(parents=True)
     older = {k: v for k, v in libero.maker_options(job.args).items() if k not in ("init_states", "action_noise")}
@@ -539,7 +546,7 @@ def test_larger_cameras_than_the_presets_resolution_are_pointed_out(tmp_path):
 
     def notes(*flags):
         runs = "--runs=pi05,libero_pi05,cue_mvp_k8"
-        return MainJob(parse_args([runs, *flags, f"--output-dir={tmp_path}"])).resolution_notes()
+        return MainJob(parse_args([runs, "--conditions=clean", *flags, f"--output-dir={tmp_path}"])).resolution_notes()
 
     assert notes() == []  # 64 px cameras, 64 px presets; the memory-cue cameras are fixed
     wide = notes("--image-size=128")

@@ -21,6 +21,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.io import write_json_atomic
 from lerobot_vla_ext.tools.main_job import runner
@@ -56,6 +57,13 @@ class MainJob:
             for seed in seeds
         ]
         self.conditions = [CONDITIONS[name] for name in args.conditions]
+        env_conditions = [c.name for c in self.conditions if any(flag.startswith("--env.") for flag in c.flags)]
+        libero = [run.name for run in self.runs if run.dataset == "libero_object"]
+        if libero and env_conditions:
+            raise ConfigError(
+                f"`--conditions` {env_conditions} perturb the env, which LeRobot 0.7's LIBERO cannot do "
+                f"(lerobot_vla_ext/envs/libero.py): run {libero} with --conditions=clean (or policy-only conditions)."
+            )
         self.datasets = list(dict.fromkeys(run.dataset for run in self.runs))
         self.started = time.monotonic()
         self.fitting = threading.Lock()

@@ -101,10 +101,11 @@ LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_layer0", "libero_g
 # the memory task, where memory is needed, with SO(3) augmentation (MVP's training) and without it (K = 8 without
 # SO(3) is the run in which memory shows: 80 % against 18 % with it, docs/results/mvp_memory.md). LIBERO is not
 # in it: at the steps a 2-core CPU allows, every LIBERO arm scored 0 (docs/results/gf_vla_libero_small), a table
-# that ranks nothing. The quick mode checks every stage, LIBERO's with one run (each LIBERO env build and
-# evaluation costs ~10 s more than MetaWorld's).
+# that ranks nothing. The quick mode checks every stage of these runs; LIBERO's are left out since LeRobot 0.7:
+# its LIBERO integration cannot apply the perturbation conditions (lerobot_vla_ext/envs/libero.py), so a LIBERO run
+# is evaluated with `--conditions=clean` alone (tests/test_libero.py drives LIBERO's train and eval CLIs).
 DEFAULT_RUNS = {
-    "quick": (*CORE_RUNS, "libero_gf_vla"),
+    "quick": CORE_RUNS,
     "full": (
         "pi05",
         "gf_vla",
