@@ -98,19 +98,19 @@ def with_robustness(
     env: gym.Env,
     robustness: dict[str, dict[str, Any]] | None,
     *,
-    layout: str,
-    image_keys: Sequence[str],
-    state_keys: Sequence[str],
+    obs_type: str,
     fps: float | None,
 ) -> gym.Env:
-    """`env` wrapped with the active robustness wrappers of `robustness` (`RobustnessFields.robustness_options`)."""
+    """A "pixels" (+ "agent_pos") env with 4-D xyz + gripper actions, wrapped with the active robustness wrappers
+    of `robustness` (`RobustnessFields.robustness_options`)."""
     from lerobot_vla_ext.envs.wrappers import ActionFrameRotation, NonStationaryObservation
 
     robustness = robustness or {}
     perturbation = PerturbationConfig(**robustness.get("perturbation", {}))
     rotation = ActionRotationConfig(**robustness.get("action_rotation", {}))
     if perturbation.active:
-        env = NonStationaryObservation(env, perturbation, image_keys, state_keys, fps=fps)
+        state_keys = ("agent_pos",) if obs_type == "pixels_agent_pos" else ()
+        env = NonStationaryObservation(env, perturbation, ("pixels",), state_keys, fps=fps)
     if rotation.active:
-        env = ActionFrameRotation(env, rotation, ACTION_LAYOUTS[layout])
+        env = ActionFrameRotation(env, rotation, ACTION_LAYOUTS["xyz_gripper"])
     return env

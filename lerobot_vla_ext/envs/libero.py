@@ -26,8 +26,6 @@ from lerobot_vla_ext.checks import ConfigError, check_number
 from lerobot_vla_ext.envs.common import RobustnessFields
 
 ENV_TYPE = "vla_ext_libero"
-# Raw LIBERO observation paths LeRobot's LIBERO integration concatenates into observation.state.
-STATE_KEYS = ("robot_state/eef/pos", "robot_state/eef/quat", "robot_state/gripper/qpos")
 INIT_STATES_PER_TASK = 50  # LIBERO's fixed initial states of each task (its benchmark's init files)
 
 

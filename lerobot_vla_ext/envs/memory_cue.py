@@ -179,6 +179,4 @@ class VlaExtMemoryCueEnvConfig(RobustnessFields, EnvConfig):
 def make_gym_env(robustness: dict | None = None, fps: float | None = None, **kwargs: Any) -> gym.Env:
     """The entry point of our gym id: `MemoryCueEnv(**kwargs)` with the robustness wrappers `robustness` asks for."""
     env = MemoryCueEnv(**kwargs)
-    state_keys = ("agent_pos",) if env.obs_type == "pixels_agent_pos" else ()
-    return with_robustness(env, robustness, layout="xyz_gripper", image_keys=("pixels",), state_keys=state_keys,
-                           fps=fps)  # fmt: skip
+    return with_robustness(env, robustness, obs_type=env.obs_type, fps=fps)

@@ -97,9 +97,7 @@ def make_gym_env(task: str, robustness: dict | None = None, fps: float | None = 
     from lerobot_vla_ext.envs.metaworld_gym import ResizedMetaworldEnv
 
     env = ResizedMetaworldEnv(task=task, **kwargs)
-    state_keys = ("agent_pos",) if kwargs.get("obs_type", "pixels_agent_pos") == "pixels_agent_pos" else ()
-    return with_robustness(env, robustness, layout="xyz_gripper", image_keys=("pixels",), state_keys=state_keys,
-                           fps=fps)  # fmt: skip
+    return with_robustness(env, robustness, obs_type=env.obs_type, fps=fps)
 
 
 @EnvConfig.register_subclass(ENV_TYPE)

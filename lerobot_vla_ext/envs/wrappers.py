@@ -3,12 +3,13 @@
 `NonStationaryObservation` adds the signal of `lerobot_vla_ext.methods.perturbation` (one `EpisodeSignal`
 per sub-env, redrawn at every reset, autoresets included) to images (as floats in [0, 1], then clipped) and
 to the proprioceptive state; `ActionFrameRotation` makes the env execute R_test^T a. ``lerobot-eval`` reaches
-both through ``--env.perturbation.*`` / ``--env.action_rotation.*`` (`wrap_env_factories`).
+both through ``--env.perturbation.*`` / ``--env.action_rotation.*`` (our gym envs' entry points,
+`lerobot_vla_ext.envs.common.with_robustness`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -188,38 +189,3 @@ class ActionFrameRotation(gym.ActionWrapper):
         a = torch.as_tensor(np.asarray(action, dtype=np.float64))[None]  # (1, A)
         r_t = torch.as_tensor(self.rotation.T)[None]  # R_test^T, (1, 3, 3)
         return rotate_actions(a, r_t, self.layout)[0].numpy().astype(np.asarray(action).dtype)
-
-
-def wrap_env_factories(
-    env_cls: Callable[..., gym.vector.VectorEnv],
-    perturbation: PerturbationConfig,
-    action_rotation: ActionRotationConfig,
-    *,
-    layout: ActionLayout,
-    image_keys: Sequence[str],
-    state_keys: Sequence[str],
-    fps: float | None,
-) -> Callable[..., gym.vector.VectorEnv]:
-    """An `env_cls` (list of env factories -> vector env) that wraps each sub-env with the active wrappers.
-
-    This is how env configs add the wrappers without copying their env-building code: LeRobot's
-    ``create_*_envs`` helpers take `env_cls` and call it with the factories they build.
-    """
-    if not perturbation.active and not action_rotation.active:
-        return env_cls
-
-    def wrap(factory: Callable[[], gym.Env], index: int) -> Callable[[], gym.Env]:
-        def make() -> gym.Env:
-            env = factory()
-            if perturbation.active:
-                env = NonStationaryObservation(env, perturbation, image_keys, state_keys, fps=fps, index=index)
-            if action_rotation.active:
-                env = ActionFrameRotation(env, action_rotation, layout, index=index)
-            return env
-
-        return make
-
-    def wrapped_env_cls(factories: Sequence[Callable[[], gym.Env]], *args, **kwargs) -> gym.vector.VectorEnv:
-        return env_cls([wrap(f, i) for i, f in enumerate(factories)], *args, **kwargs)
-
-    return wrapped_env_cls

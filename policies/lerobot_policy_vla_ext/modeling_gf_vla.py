@@ -302,7 +302,6 @@ class GFVLAPolicy(VLAExtPI05Policy):
 
     def __init__(self, config: GFVLAConfig, **kwargs):
         super().__init__(config, **kwargs)
-        self._ema_in_use = False
         if config.ema_decay is not None:
             self.model.ema = WeightEMA(self.model, config.ema_decay)
 
@@ -333,7 +332,7 @@ class GFVLAPolicy(VLAExtPI05Policy):
         self.model.train_steps += 1
         ema = getattr(self.model, "ema", None)
         if ema is not None:
-            if self._ema_in_use:
+            if ema.swapped_in:
                 raise RuntimeError("GF-VLA's EMA weights are swapped in (eval mode): call train() before update().")
             ema.update(self.model)
 
@@ -341,14 +340,14 @@ class GFVLAPolicy(VLAExtPI05Policy):
         """Training mode uses the trained weights, evaluation mode the EMA (once it holds an update)."""
         super().train(mode)
         ema = getattr(getattr(self, "model", None), "ema", None)
-        if ema is not None and ema.ready and self._ema_in_use == mode:  # eval without EMA, or train with it
+        if ema is not None and ema.ready and ema.swapped_in == mode:  # eval without EMA, or train with it
             ema.swap(self.model)
-            self._ema_in_use = not mode
         return self
 
     def _save_pretrained(self, save_directory) -> None:
         """The checkpoint always holds the trained weights under their names and the EMA under `model.ema.`."""
-        swapped = self._ema_in_use
+        ema = getattr(self.model, "ema", None)
+        swapped = ema is not None and ema.swapped_in
         if swapped:
             self.model.ema.swap(self.model)
         try:
