@@ -11,7 +11,7 @@ this CPU has no bf16 matmul units (a bf16 matmul runs at well under 1 % of the f
   rest padding, which LeRobot computes too), chunk 10 and N = 2
   refinements (configs/gf_vla_libero.json), 10 Euler steps, batch 1. PI05 is LeRobot's `sample_actions` run
   on the same model object (no gate, no refinement), so both hold the very same weights. The weight EMA
-  (`ema_decay`) is off: it is a second copy of the weights (11 GB here) and inference runs one set either way.
+  (LeRobot's `--ema`, a trainer-side float32 copy of the weights) is not part of the policy, so neither arm has it.
 - `gf_train`: GF-VLA vs PI05 training step at the same size and batch, forward + backward with gradient
   checkpointing (configs/gf_vla_libero.json), the gate at full gamma (after the warmup); memory as `swol`.
 - `swol`: SWOL-on-pi0 vs pi0 training step at pi0's size (same backbones, chunk 10, target layer 9 of 18,
@@ -159,7 +159,7 @@ def part_gf(args) -> dict:
 
     torch.manual_seed(0)
     config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, tokenizer_name=BYTE_TOKENIZER,
-                                chunk_size=10, n_action_steps=10, ema_decay=None, **pi_features())  # fmt: skip
+                                chunk_size=10, n_action_steps=10, **pi_features())  # fmt: skip
     policy = GFVLAPolicy(config).eval()
     policy.model.train_steps.fill_(config.refinement_warmup_steps)
     torch.nn.init.normal_(policy.model.gateflow.enhance[-1].weight, std=0.02)  # E != 0: the enhancement is real
@@ -204,7 +204,7 @@ def part_gf_train(args) -> dict:
 
     torch.manual_seed(0)
     config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, tokenizer_name=BYTE_TOKENIZER,
-                                chunk_size=10, n_action_steps=10, ema_decay=None, gradient_checkpointing=True,
+                                chunk_size=10, n_action_steps=10, gradient_checkpointing=True,
                                 **pi_features())  # fmt: skip
     policy = GFVLAPolicy(config).train()
     policy.model.train_steps.fill_(config.refinement_warmup_steps)  # gamma fully warmed up

@@ -74,7 +74,7 @@ def test_config_parses_and_builds_its_policy(path, tmp_path):
 
 
 def test_gf_vla_libero_is_the_papers_setting():
-    """Table 4 of the GateFlow paper (EMA aside: LeRobot 0.6.1's trainer has none)."""
+    """Table 4 of the GateFlow paper, its EMA 0.999 through LeRobot's `--ema`."""
     cfg = parse(next(p for p in CONFIGS if p.stem == "gf_vla_libero"))
     policy = cfg.policy
     assert (cfg.batch_size, cfg.steps, cfg.num_workers) == (256, 30_000, 2)
@@ -83,6 +83,7 @@ def test_gf_vla_libero_is_the_papers_setting():
     assert (policy.chunk_size, policy.discrete_state_input) == (10, False)
     assert (policy.num_projections, policy.gamma, policy.temperature) == (32, 0.4, 1.0)
     assert (policy.refinement_iterations, policy.refinement_warmup_steps) == (2, 1000)
+    assert (cfg.ema.type, cfg.ema.decay, cfg.ema.update_after_step) == ("constant", 0.999, 0)
     assert cfg.env.type == "libero"
 
 

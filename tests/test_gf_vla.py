@@ -30,7 +30,7 @@ def make_pair(seed: int = 0, **gf_overrides) -> tuple[VLAExtPI05Policy, GFVLAPol
     base = VLAExtPI05Policy(make_pi_config("vla_ext_pi05"))
     gf = GFVLAPolicy(make_pi_config("gf_vla", **gf_overrides))
     missing, unexpected = gf.load_state_dict(base.state_dict(), strict=False)
-    assert {key for key in missing if not key.startswith("model.ema.")} == GATEFLOW_KEYS and not unexpected
+    assert set(missing) == GATEFLOW_KEYS and not unexpected
     gf.model.train_steps.fill_(10_000)  # past the warmup: full gamma
     return base, gf
 
@@ -250,9 +250,8 @@ def test_pi05_checkpoint_loads_into_gf_vla_and_logs_the_new_keys(tmp_path, caplo
     with caplog.at_level(logging.INFO):
         gf = GFVLAPolicy.from_pretrained(tmp_path, config=make_pi_config("gf_vla"))
     message = next(r.getMessage() for r in caplog.records if "new to the checkpoint" in r.getMessage())
-    ema = [key for key in gf.state_dict() if key.startswith("model.ema.")]  # Table 4's EMA, new as well
-    assert message.startswith(f"Initialized {len(GATEFLOW_KEYS) + len(ema)} tensors")
-    assert all(key in message for key in [*GATEFLOW_KEYS, "model.ema.updates"])
+    assert message.startswith(f"Initialized {len(GATEFLOW_KEYS)} tensors")
+    assert all(key in message for key in GATEFLOW_KEYS)
     batch = make_pi_batch()
     assert torch.equal(chunk(gf, batch), chunk(base, batch))  # it acts exactly like the pi0.5 it came from
 
@@ -344,63 +343,19 @@ def test_bfloat16_model_trains_and_samples():
     assert torch.isfinite(chunk(gf, batch)).all()
 
 
-def test_ema_averages_after_each_update_evaluates_with_them_and_round_trips(tmp_path):
-    """Table 4's EMA 0.999: theta_ema <- d theta_ema + (1 - d) theta after each optimizer step (`update()`);
-    eval() swaps the averages in, train() restores the trained weights; the checkpoint holds both."""
-    _, gf = make_pair(ema_decay=0.5)
-    weight = gf.model.action_out_proj.weight
-    gf.train()
-    start = weight.detach().clone()
-    gf.update()  # the first update starts the average at the weights
-    with torch.no_grad():
-        weight.add_(1.0)
-    gf.update()  # 0.5 * start + 0.5 * (start + 1)
-    trained = weight.detach().clone()
-    gf.eval()
-    torch.testing.assert_close(weight.detach(), start + 0.5)
-    gf.train()
-    torch.testing.assert_close(weight.detach(), trained)
-    gf.eval()
-    gf.save_pretrained(tmp_path)  # in eval mode: still the trained weights under their own names
-    loaded = GFVLAPolicy.from_pretrained(tmp_path, config=make_pi_config("gf_vla", ema_decay=0.5))
-    torch.testing.assert_close(loaded.model.action_out_proj.weight.detach(), start + 0.5)  # eval: the EMA
-    loaded.train()
-    torch.testing.assert_close(loaded.model.action_out_proj.weight.detach(), trained)
-    with pytest.raises(RuntimeError, match="call train\\(\\) before update"):
-        loaded.eval().update()
-
-
-def test_an_eval_train_pair_leaves_a_bfloat16_models_average_and_weights_bit_exact():
-    """The float32 averages are never written through bfloat16 weights (an eval/train swap pair used to round
-    them), and train() restores the trained bfloat16 weights exactly."""
-    torch.manual_seed(0)
-    gf = GFVLAPolicy(make_pi_config("gf_vla", dtype=torch.bfloat16, ema_decay=0.999))
-    name = "paligemma_with_expert.gemma_expert.model.layers.0.mlp.up_proj.weight"
-    weight = dict(gf.model.named_parameters())[name]
-    assert weight.dtype == torch.bfloat16
+def test_table_4s_ema_is_lerobots_and_the_retired_policy_field_names_its_replacement():
+    """EMA 0.999 is LeRobot's `--ema` (test_configs: the paper config sets it); 0.1.0's `--policy.ema_decay` is
+    refused with the flags that replace it, and the policy has no EMA of its own to swap in at eval."""
+    with pytest.raises(ConfigError, match=r"--policy.ema_decay=0.999 is retired.*--ema.type=constant --ema.decay="):
+        make_pi_config("gf_vla", ema_decay=0.999)
+    _, gf = make_pair()
+    before = {k: v.clone() for k, v in gf.state_dict().items()}
     gf.train()
     gf.update()
-    with torch.no_grad():
-        weight.add_(0.01)
-    gf.update()  # an average no bfloat16 number holds
-    average = getattr(gf.model.ema, "avg__" + name.replace(".", "__"))
-    before, trained = average.clone(), weight.detach().clone()
-    assert average.dtype == torch.float32 and not torch.equal(average, average.bfloat16().float())
-    for _ in range(2):
-        gf.eval()
-        torch.testing.assert_close(weight.detach(), before.bfloat16(), rtol=0, atol=0)  # evaluates with the EMA
-        gf.train()
-    assert torch.equal(average, before) and torch.equal(weight.detach(), trained)
-
-
-def test_without_an_update_the_ema_changes_nothing():
-    """A fresh policy, or one loaded from a pi0.5 checkpoint, evaluates with its own weights until the first
-    update (the EMA of a checkpoint without one starts from that checkpoint's weights)."""
-    _, gf = make_pair()
-    before = gf.model.action_out_proj.weight.detach().clone()
     gf.eval()
-    torch.testing.assert_close(gf.model.action_out_proj.weight.detach(), before)
-    assert make_pi_config("gf_vla").ema_decay == 0.999  # Table 4
+    after = gf.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if k != "model.train_steps")
+    assert int(after["model.train_steps"]) == int(before["model.train_steps"]) + 1
 
 
 def test_each_refinement_gates_with_the_previous_prediction(monkeypatch):

@@ -215,8 +215,16 @@ def test_libero_sampled_scenes_leave_every_fixed_state_to_the_evaluation(tmp_pat
 @pytest.mark.slow
 def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     out = tmp_path / "main"
-    command = [str(BIN / "lerobot-vla-main"), "--quick", "--runs=gf_vla", "--conditions=clean,cosine",
-               "--steps=40", "--save-freq=2", f"--output-dir={out}"]  # fmt: skip
+    command = [
+        str(BIN / "lerobot-vla-main"),
+        "--quick",
+        "--runs=gf_vla",
+        "--conditions=clean,cosine",
+        "--steps=40",
+        "--save-freq=2",
+        f"--output-dir={out}",
+        "--train-flags=--ema.type=constant --ema.decay=0.9",
+    ]  # fmt: skip  (Table 4's EMA, LeRobot's)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     state = out / "train" / "gf_vla" / "output" / "checkpoints" / "last" / "training_state" / "training_step.json"
     first = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
@@ -253,7 +261,8 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     finished_at = [path.stat().st_mtime_ns for path in results]
     third = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert third.returncode == 0, third.stdout[-3000:]
-    assert "reusing" in third.stdout.split("eval gf_vla")[0].split("train gf_vla")[1]  # the checkpoint
+    reused = third.stdout.split("eval gf_vla")[0].split("train gf_vla")[1]
+    assert "reusing" in reused and "checkpoints/000040/pretrained_model_ema" in reused  # the averaged weights
     assert "lerobot_vla_ext.tools.main_job.eval_batch" not in third.stdout  # nothing left to evaluate
     assert [path.stat().st_mtime_ns for path in results] == finished_at
 

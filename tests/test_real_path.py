@@ -20,6 +20,7 @@ import torch
 import yaml
 from conftest import BIN, MW_TASK, PI_TINY_FLAGS, make_pi_config
 from hub_fixtures import pi_base_checkpoint, pi_ext_checkpoint
+from safetensors import safe_open
 
 from lerobot_vla_ext.cards import METHODS, base_model_of, render_card
 from lerobot_vla_ext.checkpoints import saved_normalizer_stats
@@ -52,7 +53,6 @@ def _steps(folder) -> list[str]:
 
 
 def test_hub_shaped_base_checkpoints_are_what_lerobot_writes(pi_bases):
-    from safetensors import safe_open
 
     for kind, folder in ((kind, pi_bases[kind]) for kind in ("pi0", "pi05")):
         assert sorted(p.name for p in folder.iterdir() if p.suffix == ".json") == [
@@ -77,8 +77,9 @@ STARTS = [
      "tokenizer_processor"),
     ("gf_vla", "pi05", ["--policy.transport_dim=16"], "lerobot_vla_ext_text_prompt",
      "pi05_prepare_state_tokenizer_processor_step"),
-    ("gf_vla", "vla_ext_pi05", ["--policy.transport_dim=16"], "lerobot_vla_ext_text_prompt",
-     "pi05_prepare_state_tokenizer_processor_step"),  # our own pi0.5 checkpoint (discrete state prompt) -> GF-VLA
+    ("gf_vla", "vla_ext_pi05", ["--policy.transport_dim=16", "--ema.type=constant", "--ema.decay=0.5"],
+     "lerobot_vla_ext_text_prompt", "pi05_prepare_state_tokenizer_processor_step"),  # our own pi0.5 checkpoint
+    # (discrete state prompt) -> GF-VLA, with Table 4's weight EMA from LeRobot's --ema
 ]  # fmt: skip
 
 
@@ -98,7 +99,7 @@ def test_start_from_a_base_checkpoint_trains_with_our_processors(
     new = re.search(r"Initialized (\d+) tensors new to the checkpoint: (.*)", output)
     assert new, output[-3000:]
     if policy_type == "gf_vla":
-        assert "model.gateflow.directions" in new.group(2) and "model.ema.updates" in new.group(2)
+        assert "model.gateflow.directions" in new.group(2) and "model.train_steps" in new.group(2)
     else:
         assert "model.swol_predictor" in new.group(2)
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
@@ -109,6 +110,18 @@ def test_start_from_a_base_checkpoint_trains_with_our_processors(
     stats = saved_normalizer_stats(checkpoint, None, "policy_preprocessor.json")  # the dataset's, not the base's
     expected = metaworld_dataset.meta.stats["observation.state"]["mean"]
     assert torch.allclose(stats["observation.state"]["mean"], torch.as_tensor(expected, dtype=torch.float32))
+
+    if "--ema.type=constant" in flags:  # LeRobot's EMA: the averaged weights beside the trained ones, ours too
+        averaged = checkpoint.parent / "pretrained_model_ema"
+        assert ours in _steps(averaged) and METHODS[policy_type][0] in (averaged / "README.md").read_text()
+        with (
+            safe_open(str(checkpoint / "model.safetensors"), "pt") as a,
+            safe_open(str(averaged / "model.safetensors"), "pt") as b,
+        ):
+            name = "model.gateflow.p_obs.weight"  # trained both steps: 0.5 * w1 + 0.5 * w2 != w2
+            assert a.keys() == b.keys() and not torch.equal(a.get_tensor(name), b.get_tensor(name))
+            frozen = "model.gateflow.directions"  # a buffer, not averaged
+            assert torch.equal(a.get_tensor(frozen), b.get_tensor(frozen))
 
     if policy_type == "gf_vla" and kind == "pi05":  # same type, another processor setting: rebuilt for it
         changed = _cli(

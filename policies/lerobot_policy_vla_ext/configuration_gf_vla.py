@@ -33,9 +33,12 @@ class GFVLAConfig(VLAExtPI05Config):
     scheduler_warmup_steps: int = 10_000
     scheduler_decay_steps: int = 30_000
     optimizer_grad_clip_norm: float = 1.0
-    # "EMA decay 0.999": LeRobot 0.6.1's trainer has no weight EMA, so the policy keeps one (float32, updated in
-    # `update()` after each optimizer step, saved under `model.ema.`) and evaluates with it. null = no EMA.
-    ema_decay: float | None = 0.999
+    # "EMA decay 0.999" is LeRobot's weight EMA, a training flag: `--ema.type=constant --ema.decay=0.999`
+    # (set by configs/gf_vla_libero.json). lerobot-train then writes `pretrained_model_ema/` beside each
+    # `pretrained_model/`, evaluates with the averages during training and pushes them to the hub's `main`.
+    # Retired field of 0.1.0 (LeRobot 0.6.1 had no EMA): only null is accepted, so that 0.1.0 configs
+    # saved with null still load; a value is refused with the flags that replace it.
+    ema_decay: float | None = None
 
     # --- GateFlow ------------------------------------------------------------------------------------------
     # Where H is taken: the prefix residual stream entering VLM decoder layer `gate_layer` (0 = the token
@@ -119,7 +122,11 @@ class GFVLAConfig(VLAExtPI05Config):
         check_number("--policy.temperature", self.temperature, 0, low_open=True)  # tau
         check_number("--policy.gamma", self.gamma, 0)  # the enhancement strength; 0 = no enhancement
         if self.ema_decay is not None:
-            check_number("--policy.ema_decay (or null)", self.ema_decay, 0, 1, low_open=True, high_open=True)
+            raise ConfigError(
+                f"--policy.ema_decay={self.ema_decay} is retired (lerobot_policy_vla_ext 0.2.0): LeRobot 0.7 "
+                f"averages the weights, pass --ema.type=constant --ema.decay={self.ema_decay} instead (a 0.1.0 "
+                f'checkpoint: set "ema_decay": null in its config.json; its EMA tensors model.ema.* are not read).'
+            )
         check_number("--policy.refinement_start_time (1 = from noise)", self.refinement_start_time, 0, 1,
                      low_open=True)  # fmt: skip
         for name in ("refinement_iterations", "refinement_warmup_steps"):

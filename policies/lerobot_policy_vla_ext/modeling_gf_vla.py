@@ -31,7 +31,6 @@ from transformers import DynamicCache
 
 from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
-from lerobot_vla_ext.methods.ema import WeightEMA
 from lerobot_vla_ext.methods.gateflow import GateFlow, from_start_time, renoise, start_steps, warmup_gamma
 
 from .configuration_gf_vla import GFVLAConfig
@@ -291,19 +290,13 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
 
 
 class GFVLAPolicy(VLAExtPI05Policy):
-    """LeRobot policy `gf_vla`: PI05Policy with `GFVLAPytorch`, warmup counting, GateFlow telemetry and the
-    weight EMA of Table 4 (`ema_decay`): updated after every optimizer step, saved in the checkpoint, and the
-    weights the policy evaluates with (swapped in by `eval()`, out by `train()`)."""
+    """LeRobot policy `gf_vla`: PI05Policy with `GFVLAPytorch`, warmup counting and GateFlow telemetry. Table
+    4's weight EMA is LeRobot's (`--ema.type=constant --ema.decay=0.999`, see `GFVLAConfig.ema_decay`)."""
 
     config_class = GFVLAConfig
     name = "gf_vla"
     model_class = GFVLAPytorch
-    new_parameter_prefixes = ("model.gateflow.", "model.train_steps", "model.ema.")
-
-    def __init__(self, config: GFVLAConfig, **kwargs):
-        super().__init__(config, **kwargs)
-        if config.ema_decay is not None:
-            self.model.ema = WeightEMA(self.model, config.ema_decay)
+    new_parameter_prefixes = ("model.gateflow.", "model.train_steps")
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """PI05's loss with the prefix gated by A*; the output dict adds W, g mean/min/max, the enhancement
@@ -328,30 +321,5 @@ class GFVLAPolicy(VLAExtPI05Policy):
         return self.model._pseudo_target(actions)
 
     def update(self) -> None:
-        """Called by lerobot-train after each optimizer step: advances the refinement warmup and the EMA."""
+        """Called by lerobot-train after each optimizer step: advances the refinement warmup."""
         self.model.train_steps += 1
-        ema = getattr(self.model, "ema", None)
-        if ema is not None:
-            if ema.swapped_in:
-                raise RuntimeError("GF-VLA's EMA weights are swapped in (eval mode): call train() before update().")
-            ema.update(self.model)
-
-    def train(self, mode: bool = True):
-        """Training mode uses the trained weights, evaluation mode the EMA (once it holds an update)."""
-        super().train(mode)
-        ema = getattr(getattr(self, "model", None), "ema", None)
-        if ema is not None and ema.ready and ema.swapped_in == mode:  # eval without EMA, or train with it
-            ema.swap(self.model)
-        return self
-
-    def _save_pretrained(self, save_directory) -> None:
-        """The checkpoint always holds the trained weights under their names and the EMA under `model.ema.`."""
-        ema = getattr(self.model, "ema", None)
-        swapped = ema is not None and ema.swapped_in
-        if swapped:
-            self.model.ema.swap(self.model)
-        try:
-            super()._save_pretrained(save_directory)
-        finally:
-            if swapped:
-                self.model.ema.swap(self.model)

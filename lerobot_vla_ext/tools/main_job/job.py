@@ -183,7 +183,8 @@ class MainJob:
         return SUITES[run.dataset].eval_episodes(self.args)
 
     def train(self, trial: Trial) -> Path:
-        """lerobot-train of `trial` (resumed when it has a checkpoint); its last checkpoint's pretrained_model.
+        """lerobot-train of `trial` (resumed when it has a checkpoint); the model its last checkpoint is
+        evaluated with (runner.evaluated_model).
         With --train-jobs > 1 each lerobot-train computes on one thread (runner.ONE_THREAD)."""
         a, run, steps = self.args, trial.run, self.steps(trial.run)
         self.announce(f"train {trial.name} ({run.label}, seed {trial.seed}), {steps} steps")

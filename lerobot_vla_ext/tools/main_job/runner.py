@@ -102,11 +102,18 @@ def newest_checkpoint(checkpoints: Path) -> tuple[int, Path] | None:
     return step, folder
 
 
+def evaluated_model(checkpoint: Path) -> Path:
+    """The model a checkpoint is evaluated with: `pretrained_model_ema` when it was trained with LeRobot's
+    `--ema` (the averaged weights, as lerobot-train evaluates and pushes them), else `pretrained_model`."""
+    averaged = checkpoint / "pretrained_model_ema"
+    return averaged if (averaged / "model.safetensors").is_file() else checkpoint / "pretrained_model"
+
+
 def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str, str] | None = None) -> Path:
     """lerobot-train in `run_dir` with `flags` (fresh) or resumed from its last checkpoint (`env` added to its
-    environment); returns the last checkpoint's pretrained_model. `spec` records the settings: a run is
-    continued or reused only for the same spec (steps included), and a folder that never reached a checkpoint
-    is started again."""
+    environment); returns the last checkpoint's model to evaluate (`evaluated_model`). `spec` records the
+    settings: a run is continued or reused only for the same spec (steps included), and a folder that never
+    reached a checkpoint is started again."""
     train_dir, steps = run_dir / "output", spec["steps"]
     log, record, spec_path = run_dir / "train.log", run_dir / "train_stage.json", run_dir / "run_spec.json"
     newest = newest_checkpoint(train_dir / "checkpoints")
@@ -117,8 +124,8 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str,
             f"--output-dir or delete {run_dir}."
         )
     if done >= steps:
-        print(f"    reusing {checkpoint / 'pretrained_model'}", flush=True)
-        return checkpoint / "pretrained_model"
+        print(f"    reusing {evaluated_model(checkpoint)}", flush=True)
+        return evaluated_model(checkpoint)
     log_freq = max(1, steps // 50)
     if done:
         print(f"    resuming from step {done} (lerobot-train --resume=true)", flush=True)
@@ -139,4 +146,4 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str,
     newest = newest_checkpoint(train_dir / "checkpoints")
     if newest is None or newest[0] < steps:
         raise RuntimeError(f"lerobot-train ended without a complete checkpoint at step {steps} in {train_dir}.")
-    return newest[1] / "pretrained_model"
+    return evaluated_model(newest[1])
