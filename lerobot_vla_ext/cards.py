@@ -123,7 +123,7 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
         license=license or "apache-2.0",
         library_name="lerobot",
         pipeline_tag="robotics",
-        tags=sorted(set(tags or []) | {"robotics", "lerobot", "lerobot_vla_ext", config.type}),
+        tags=sorted(set(tags or []) | set(config.tags or hub_tags(config.type)) | {"robotics", "lerobot", config.type}),
         model_name=config.type,
         datasets=dataset_repo_id,
         base_model=base,
@@ -157,12 +157,30 @@ def run_command() -> str:
     return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
 
 
+METHOD_TAGS = {"gf_vla": ["gateflow", "arxiv:2512.01715"], "swol_pi0": ["swol"], "swol_pi05": ["swol"],
+               "swol_pi0fast": ["swol"], "swol_oft": ["swol"], "mvp": ["mvp", "memory"]}  # fmt: skip
+
+
+def hub_tags(policy_type: str) -> list[str]:
+    """The tags our types carry on the hub: the plugin, the method, and the arXiv page where one exists (the
+    hub links `arxiv:` tags to the paper; GateFlow's later version is DiG-Flow, arXiv 2512.01715)."""
+    return ["lerobot_vla_ext", *METHOD_TAGS.get(policy_type, ["baseline"])]
+
+
 class CardMixin:
     """Our card as `README.md` beside every save of the policy (lerobot-train's `pretrained_model/` at each
     checkpoint, `save_pretrained`, the folder `push_to_hub` uploads); placed before LeRobot's policy class in
     the bases. LeRobot 0.7 no longer calls a policy's `generate_model_card`: `publish_trained_model` renders
     its own card with the free `generate_model_card(model_cfg, ...)` and uploads it after the model, so on the
-    hub LeRobot's card replaces this one (docs/lerobot_0_7.md)."""
+    hub LeRobot's card replaces this one (docs/lerobot_0_7.md). What reaches that card from us is the config:
+    `--policy.tags` (left unset, our `hub_tags`: plugin, method, paper), `--policy.license` and the base model
+    (`pretrained_path` when it is a hub repo)."""
+
+    @staticmethod
+    def tag_for_the_hub(config) -> None:
+        """Called by our policies' `__init__`: unset `--policy.tags` become `hub_tags` (given ones stay)."""
+        if config.tags is None:
+            config.tags = hub_tags(config.type)
 
     def _save_pretrained(self, save_directory) -> None:
         from lerobot.distributed import is_main_process

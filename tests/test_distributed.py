@@ -64,7 +64,7 @@ ACCELERATE_2_CPU = ["--multi_gpu", "--num_processes=2", "--num_machines=1", "--m
                     "--dynamo_backend=no"]  # fmt: skip
 DDP_POLICIES = {
     "gf_vla": ["--policy.gate_across_ranks=true", "--policy.refinement_warmup_steps=0"],
-    "swol_pi0": ["--policy.swol_target_layer=1"],
+    "swol_pi05": ["--policy.swol_target_layer=1"],
     "mvp": [],
 }
 

@@ -241,6 +241,25 @@ def test_every_save_writes_our_card_beside_the_model(tmp_path):
     assert (tmp_path / "config.json").is_file() and (tmp_path / "model.safetensors").is_file()
 
 
+def test_lerobots_hub_card_carries_our_tags_and_leaves_a_users_own(monkeypatch):
+    """On the hub the card is LeRobot's (`publish_trained_model` renders it with `generate_model_card` and
+    uploads it last); our policies fill unset `--policy.tags` with the plugin, method and paper tags."""
+    from huggingface_hub.repocard import RepoCard
+    from lerobot.common.train_utils import generate_model_card
+    from lerobot.policies.factory import get_policy_class
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # LeRobot asks the hub for the base's license unless offline
+    monkeypatch.setattr(RepoCard, "validate", lambda self, repo_type=None: None)  # the hub's YAML check (online)
+    config = make_pi_config("gf_vla")
+    get_policy_class("gf_vla")(config)
+    data = yaml.safe_load(str(generate_model_card(config)).split("---\n", 2)[1])
+    assert {"lerobot_vla_ext", "gateflow", "arxiv:2512.01715", "gf_vla", "lerobot"} <= set(data["tags"])
+    mine = make_pi_config("swol_pi0", tags=["mine"])
+    get_policy_class("swol_pi0")(mine)
+    assert mine.tags == ["mine"]
+    assert "swol" not in yaml.safe_load(str(generate_model_card(mine)).split("---\n", 2)[1])["tags"]
+
+
 # --- the papers' configs through the real CLIs, with only the hub names pointed at the fixtures and the sizes
 # shrunk. Also set, as the run's surroundings rather than its recipe: the dataset (a local one), --steps=2,
 # --batch_size=2, --num_workers=0, --trackio.enable=false (offline), --output_dir and --save_freq.

@@ -124,6 +124,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
 
     def __init__(self, config: MVPConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
+        self.tag_for_the_hub(config)
         config.validate_features()
         if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
             longest = max(int(n) for n in dataset_meta.episodes["length"])

@@ -135,6 +135,7 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
 
     def __init__(self, config: VLAExtOFTConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
+        self.tag_for_the_hub(config)
         config.validate_features()
         self.config = config
         self.model = OFTModel(config)

@@ -64,8 +64,8 @@ class ConfigurableSizesPolicy(CardMixin):
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
     model_class: ClassVar[type[nn.Module]]
-    # FSDP wrap units (read by LeRobot releases after 0.6.1 for `--parallelism.dp_shard`): the PaliGemma /
-    # expert decoder layers (LeRobot's PiGemma layer class) and the SigLIP encoder layers.
+    # FSDP wrap units (LeRobot 0.7 reads them for `--parallelism.dp_shard`; on GPUs only, docs/lerobot_0_7.md):
+    # the PaliGemma / expert decoder layers (LeRobot's PiGemma layer class) and the SigLIP encoder layers.
     _fsdp_wrap_modules: ClassVar[list[str]] = ["_PiGemmaDecoderLayerBase", "SiglipEncoderLayer"]
     # State-dict key prefixes of tensors a base checkpoint lacks; loading initializes them fresh.
     new_parameter_prefixes: ClassVar[tuple[str, ...]] = ()
@@ -73,6 +73,7 @@ class ConfigurableSizesPolicy(CardMixin):
     def __init__(self, config, **kwargs):
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)  # LeRobot's __init__ would build its own model class
+        self.tag_for_the_hub(config)
         config.validate_features()
         self.config = config
         self.init_rtc_processor()
