@@ -1,5 +1,6 @@
-"""Mixed precision: `--accelerator.mixed_precision=bf16` trains every type, and the methods' own arithmetic
-(GateFlow's sliced W and sort, tests/test_gateflow.py; SWOL's loss, here) stays float32 under autocast."""
+"""Mixed precision and compilation: `--accelerator.mixed_precision=bf16` trains every type, the methods' own
+arithmetic (GateFlow's sliced W and sort, tests/test_gateflow.py; SWOL's loss, here) stays float32 under
+autocast, and pi0.5's `--policy.compile_model` trains GF-VLA."""
 
 from __future__ import annotations
 
@@ -82,3 +83,26 @@ def test_bf16_mixed_precision_trains_every_type(metaworld_dataset, tmp_path):
             assert step["autocast"] and step["autocast_dtype"] == "torch.bfloat16", (name, step)
             assert isinstance(step["loss"], float) and math.isfinite(step["loss"]), (name, step)
             assert method is None or math.isfinite(step["metrics"][method]), (name, step)
+
+
+@pytest.mark.slow
+def test_compiled_gf_vla_trains_with_and_without_gradient_checkpointing(metaworld_dataset, tmp_path):
+    """`--policy.compile_model=true` (pi0.5's torch.compile of the model's forward and sampler, inductor on this
+    CPU) trains GF-VLA with and without gradient checkpointing, the gate in the compiled forward. The mode is
+    `default`: pi0.5's default `max-autotune` benchmarks kernel variants, which on a CPU takes far longer."""
+    common = ["--policy.type=gf_vla", *PI_TINY_FLAGS, "--dataset.repo_id=local/metaworld",
+              f"--dataset.root={metaworld_dataset.root}", "--steps=2", "--batch_size=2", "--num_workers=0",
+              "--save_freq=2", "--log_freq=1", "--trackio.enable=false", "--policy.compile_model=true",
+              "--policy.compile_mode=default"]  # fmt: skip
+    runs = {f"checkpointing={gc}": [*common, f"--policy.gradient_checkpointing={gc}", f"--output_dir={tmp_path / gc}"]
+            for gc in ("false", "true")}  # fmt: skip
+    (tmp_path / "runs.json").write_text(json.dumps(runs))
+    done = subprocess.run([sys.executable, str(HELPERS / "train_each.py"), str(tmp_path / "out.json"),
+                           str(tmp_path / "runs.json")], capture_output=True, text=True, timeout=1500)  # fmt: skip
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
+    results = json.loads((tmp_path / "out.json").read_text())
+    for name, steps in results.items():
+        assert len(steps) == 2 and all(math.isfinite(s["loss"]) for s in steps), (name, steps)
+        assert all(math.isfinite(s["metrics"]["gateflow/wasserstein"]) for s in steps), (name, steps)
+    saved = json.loads((tmp_path / "true" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert saved["compile_model"] and saved["gradient_checkpointing"]

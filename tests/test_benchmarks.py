@@ -1,0 +1,44 @@
+"""The GPU script's path, walked on this CPU at tiny sizes (the measurement itself needs a CUDA GPU)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).parents[1] / "benchmarks" / "gpu_types.py"
+
+
+@pytest.mark.slow
+def test_gpu_script_measures_every_type_and_its_ratio_to_the_base(tmp_path):
+    out = tmp_path / "gpu.json"
+    command = [sys.executable, str(SCRIPT), "--size=tiny", "--device=cpu", "--steps=1", "--calls=1", "--batch-size=2",
+               f"--output={out}"]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert list(report["types"]) == ["vla_ext_pi0", "swol_pi0", "vla_ext_pi05", "gf_vla", "swol_pi05",
+                                     "vla_ext_pi0fast", "swol_pi0fast", "vla_ext_oft", "swol_oft", "mvp"]  # fmt: skip
+    for name, result in report["types"].items():
+        assert result["trainable"] > 0 and math.isfinite(result["train_step_s"]) and result["chunk_s"] > 0, name
+    for name in ("gf_vla", "swol_pi05", "swol_pi0", "swol_pi0fast", "swol_oft"):
+        result = report["types"][name]
+        assert result["train_step_ratio"] > 0 and result["chunk_ratio"] > 0, name
+    assert "train_step_ratio" not in report["types"]["vla_ext_pi05"]
+
+
+def test_gpu_script_refuses_a_missing_gpu_and_unknown_types(tmp_path):
+    import torch
+
+    bad = subprocess.run([sys.executable, str(SCRIPT), "--types=gf_vla,pi9", f"--output={tmp_path / 'x.json'}",
+                          "--device=cpu"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert bad.returncode == 2 and "--types: unknown ['pi9']" in bad.stderr
+    if not torch.cuda.is_available():
+        none = subprocess.run([sys.executable, str(SCRIPT), f"--output={tmp_path / 'x.json'}"], capture_output=True,
+                              text=True, timeout=120)  # fmt: skip
+        assert none.returncode == 2 and "--device=cuda: no CUDA device here" in none.stderr
+    assert not (tmp_path / "x.json").exists()
