@@ -52,10 +52,10 @@ CHUNK = {"paper": 10, "tiny": 4}
 IMAGE = {"paper": 224, "tiny": 32}
 
 
-def type_options(policy_type: str, size: str, fast_tokenizer: Path) -> dict:
+def type_options(policy_type: str, size: str, fast_tokenizer: Path, device: str = "cpu") -> dict:
     """The config fields of `policy_type` at `size` (beyond the features, which come from the dataset)."""
     chunk = CHUNK[size]
-    common = dict(device="cpu", push_to_hub=False, chunk_size=chunk, n_action_steps=chunk)
+    common = dict(device=device, push_to_hub=False, chunk_size=chunk, n_action_steps=chunk)
     swol = dict(swol_target_layer=1) if size == "tiny" and policy_type.startswith("swol_") else {}
     if policy_type in ("vla_ext_pi0", "swol_pi0", "vla_ext_pi05", "gf_vla", "swol_pi05"):
         sizes = (
@@ -121,7 +121,7 @@ def measure(policy_type: str, args, dataset, fast_tokenizer: Path) -> dict:
     if device.type == "cuda":
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
-    config = make_policy_config(policy_type, **type_options(policy_type, args.size, fast_tokenizer))
+    config = make_policy_config(policy_type, **type_options(policy_type, args.size, fast_tokenizer, device.type))
     started = time.perf_counter()
     torch.manual_seed(0)
     with torch.device(device):  # random weights initialised where they live (a 7B model on a CPU takes minutes)
@@ -129,7 +129,6 @@ def measure(policy_type: str, args, dataset, fast_tokenizer: Path) -> dict:
     if not hasattr(config, "dtype"):  # OFT / MVP: bf16 weights (the pi types cast themselves, by `dtype`)
         policy.to(torch.bfloat16)
     policy.to(device)
-    config.device = device.type
     synchronize(device)
     build_s = time.perf_counter() - started
     preprocessor, _ = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
