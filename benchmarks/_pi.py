@@ -15,7 +15,7 @@ PRESETS = {
     "small": dict(paligemma_size="gemma_small", action_expert_size="gemma_small_expert",
                   vision_variant="siglip_small", image_resolution=(64, 64)),
 }  # fmt: skip
-COMMON = dict(tokenizer_name=BYTE_TOKENIZER, tokenizer_max_length=48, dtype=torch.float32, device="cpu",
+COMMON = dict(text_tokenizer_name=BYTE_TOKENIZER, tokenizer_max_length=48, dtype=torch.float32, device="cpu",
               chunk_size=10, n_action_steps=10, num_inference_steps=10)  # fmt: skip
 STATE, ACTION, TOKENS = 8, 7, 48
 FAST_TOKENS = 48  # pi0-FAST's max_action_tokens here: "Action: " + ~30 FAST tokens + "|" + eos, padded

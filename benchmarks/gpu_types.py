@@ -64,7 +64,7 @@ def type_options(policy_type: str, size: str, fast_tokenizer: Path, device: str 
             else {}
         )  # fmt: skip  (paper: LeRobot's gemma_2b + gemma_300m, SigLIP so400m)
         res = IMAGE[size]
-        return dict(common, **sizes, **swol, tokenizer_name=BYTE_TOKENIZER, image_resolution=(res, res),
+        return dict(common, **sizes, **swol, text_tokenizer_name=BYTE_TOKENIZER, image_resolution=(res, res),
                     dtype=torch.bfloat16, gradient_checkpointing=size == "paper", num_inference_steps=10)  # fmt: skip
     if policy_type in ("vla_ext_pi0fast", "swol_pi0fast"):
         sizes = dict(paligemma_size="gemma_tiny", vision_variant="siglip_tiny") if size == "tiny" else {}

@@ -158,7 +158,7 @@ def part_gf(args) -> dict:
     from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
     torch.manual_seed(0)
-    config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, tokenizer_name=BYTE_TOKENIZER,
+    config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, text_tokenizer_name=BYTE_TOKENIZER,
                                 chunk_size=10, n_action_steps=10, **pi_features())  # fmt: skip
     policy = GFVLAPolicy(config).eval()
     policy.model.train_steps.fill_(config.refinement_warmup_steps)
@@ -203,7 +203,7 @@ def part_gf_train(args) -> dict:
     from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
     torch.manual_seed(0)
-    config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, tokenizer_name=BYTE_TOKENIZER,
+    config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, text_tokenizer_name=BYTE_TOKENIZER,
                                 chunk_size=10, n_action_steps=10, gradient_checkpointing=True,
                                 **pi_features())  # fmt: skip
     policy = GFVLAPolicy(config).train()
@@ -242,7 +242,7 @@ def part_swol(args) -> dict:
     from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
     torch.manual_seed(0)
-    config = make_policy_config("swol_pi0", device="cpu", dtype=torch.float32, tokenizer_name=BYTE_TOKENIZER,
+    config = make_policy_config("swol_pi0", device="cpu", dtype=torch.float32, text_tokenizer_name=BYTE_TOKENIZER,
                                 chunk_size=10, n_action_steps=10, gradient_checkpointing=True,
                                 **pi_features())  # fmt: skip
     policy = get_policy_class("swol_pi0")(config).train()

@@ -47,7 +47,7 @@ def pi0fast_options(preset: dict) -> dict:
     fitted = FASTActionTokenizer.fit(np.sin(2 * np.pi * (t * 0.5 + phases)), normalization="QUANTILES")
     folder = fitted.save_pretrained(Path(tempfile.mkdtemp()) / "fast")
     sizes = {k: v for k, v in preset.items() if k != "action_expert_size"}
-    common = {k: v for k, v in COMMON.items() if k not in ("tokenizer_name", "num_inference_steps")}
+    common = {k: v for k, v in COMMON.items() if k not in ("text_tokenizer_name", "num_inference_steps")}
     return dict(**sizes, **common, text_tokenizer_name=BYTE_TOKENIZER_FAST, action_tokenizer_name=str(folder),
                 max_action_tokens=FAST_TOKENS, max_decoding_steps=FAST_TOKENS)  # fmt: skip
 
@@ -57,7 +57,7 @@ OFT_LMS = {"tiny": "llama_mini", "small": "llama_small"}
 
 def oft_options(name: str) -> dict:
     return dict(vision_backbones=("dinov2_tiny", "siglip_vision_tiny"), language_model=OFT_LMS[name],
-                tokenizer_name=COMMON["tokenizer_name"], tokenizer_max_length=COMMON["tokenizer_max_length"],
+                tokenizer_name=COMMON["text_tokenizer_name"], tokenizer_max_length=COMMON["tokenizer_max_length"],
                 vision_image_size=PRESETS[name]["image_resolution"][0], vision_feature_layer=-1, lora_rank=4,
                 chunk_size=COMMON["chunk_size"], n_action_steps=COMMON["chunk_size"], device="cpu")  # fmt: skip
 

@@ -9,7 +9,7 @@ OUT=${1:-outputs/probe_demo}
 STEPS=${2:-2000}
 source "$(dirname "$0")/../scripts/setup.sh"
 TINY=(--policy.paligemma_size=gemma_tiny --policy.action_expert_size=gemma_tiny_expert
-      --policy.vision_variant=siglip_tiny --policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer
+      --policy.vision_variant=siglip_tiny --policy.text_tokenizer_name=lerobot_vla_ext/byte-tokenizer
       --policy.image_resolution=[32,32] --policy.dtype=float32 --policy.tokenizer_max_length=48
       --policy.chunk_size=10 --policy.n_action_steps=10 --policy.device=cpu --policy.push_to_hub=false
       --policy.optimizer_lr=3e-4 --policy.scheduler_warmup_steps=100 --policy.scheduler_decay_steps="$STEPS")

@@ -17,6 +17,7 @@ from torch import nn
 from lerobot_vla_ext.backbones.pi_sizes import count_parameters
 from lerobot_vla_ext.checks import ConfigError
 
+PALIGEMMA, BYTE = "google/paligemma-3b-pt-224", "lerobot_vla_ext/byte-tokenizer"
 GATEFLOW_KEYS = {
     "model.train_steps",
     "model.gateflow.directions",
@@ -92,7 +93,7 @@ def _lerobot_sizes() -> dict:
         paligemma_size=None,  # LeRobot's sizes of those variants
         action_expert_size=None,
         vision_variant="siglip_so400m",
-        tokenizer_name="google/paligemma-3b-pt-224",
+        text_tokenizer_name="google/paligemma-3b-pt-224",
         image_resolution=(224, 224),
         dtype=torch.float32,  # PI05Config's default
         chunk_size=50,
@@ -282,7 +283,11 @@ def test_checkpoints_that_do_not_match_raise(tmp_path):
         (dict(vision_variant="siglip_huge"), r"`--policy.vision_variant` must be one of"),
         (dict(image_resolution=(32, 48)), r"`--policy.image_resolution` must be square"),
         (dict(n_action_steps=PI_CHUNK + 1), r"`--policy.n_action_steps` \(6\) cannot be greater than `--policy.ch"),
-        (dict(tokenizer_name="lerobot_vla_ext/words"), r"`--policy.tokenizer_name` must be one of \['lerobot_vla"),
+        (dict(text_tokenizer_name="lerobot_vla_ext/words"), r"`--policy.text_tokenizer_name` must be one of \['lerob"),
+        (
+            dict(tokenizer_name="lerobot_vla_ext/byte-tokenizer", text_tokenizer_name="x/y"),
+            r"--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer and --policy.text_tokenizer_name=x/y name two",
+        ),
     ],
 )
 def test_bad_config_values_name_the_field(overrides, message):
@@ -341,6 +346,16 @@ def test_bfloat16_model_trains_and_samples():
     value.backward()
     assert torch.isfinite(value) and gf.model.gateflow.p_obs.weight.grad is not None
     assert torch.isfinite(chunk(gf, batch)).all()
+
+
+def test_0_1_0s_tokenizer_name_is_read_as_lerobots_text_tokenizer_name(caplog):
+    """LeRobot 0.7's pi0 / pi0.5 have `text_tokenizer_name`; our 0.1.0 called it `tokenizer_name`. An old value
+    is moved there with a warning (the saved config has the LeRobot field only); two names are refused above."""
+    with caplog.at_level(logging.WARNING):
+        config = make_pi_config("gf_vla", text_tokenizer_name=PALIGEMMA, tokenizer_name=BYTE)
+    assert (config.text_tokenizer_name, config.tokenizer_name) == ("lerobot_vla_ext/byte-tokenizer", None)
+    assert "read as LeRobot's --policy.text_tokenizer_name" in caplog.text
+    assert GFVLAPolicy(config).model.paligemma_with_expert.paligemma.config.text_config.vocab_size == 260
 
 
 def test_table_4s_ema_is_lerobots_and_the_retired_policy_field_names_its_replacement():

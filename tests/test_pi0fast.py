@@ -113,9 +113,9 @@ def test_bad_settings_name_the_flag_and_the_fix(fast_folder, metaworld_dataset):
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", ["vla_ext_pi0fast", "swol_pi0fast"])
 def test_train_then_eval_through_the_real_clis(metaworld_dataset, fast_folder, tmp_path, policy_type):
-    flags = [f for f in PI_TINY_FLAGS if not f.startswith(("--policy.action_expert_size", "--policy.tokenizer_name",
-                                                             "--policy.num_inference_steps", "--policy.chunk_size",
-                                                             "--policy.n_action_steps"))]  # fmt: skip
+    dropped = ("--policy.action_expert_size", "--policy.text_tokenizer_name", "--policy.num_inference_steps",
+               "--policy.chunk_size", "--policy.n_action_steps")  # fmt: skip
+    flags = [f for f in PI_TINY_FLAGS if not f.startswith(dropped)]
     command = [
         str(BIN / "lerobot-train"), f"--policy.type={policy_type}", *flags,
         *(["--policy.swol_target_layer=1"] if policy_type == "swol_pi0fast" else []),

@@ -39,7 +39,7 @@ def _runs(tmp_path: Path, dataset, fast_tokenizer: Path) -> dict[str, list[str]]
     from test_pi0fast import CHUNK as FAST_CHUNK
 
     swol = ["--policy.swol_target_layer=1"]
-    fast = [f for f in PI_TINY_FLAGS if not f.startswith(("--policy.action_expert_size", "--policy.tokenizer_name",
+    fast = [f for f in PI_TINY_FLAGS if not f.startswith(("--policy.action_expert_size", "--policy.text_tokenizer_name",
                                                            "--policy.num_inference_steps", "--policy.chunk_size",
                                                            "--policy.n_action_steps"))]  # fmt: skip
     fast += ["--policy.text_tokenizer_name=lerobot_vla_ext/byte-tokenizer-fast", f"--policy.chunk_size={FAST_CHUNK}",

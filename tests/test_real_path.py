@@ -265,7 +265,8 @@ def test_lerobots_hub_card_carries_our_tags_and_leaves_a_users_own(monkeypatch):
 # --batch_size=2, --num_workers=0, --trackio.enable=false (offline), --output_dir and --save_freq.
 PI_SIZES = ["--policy.paligemma_size=gemma_tiny", "--policy.action_expert_size=gemma_tiny_expert",
             "--policy.vision_variant=siglip_tiny", "--policy.image_resolution=[32,32]",
-            "--policy.tokenizer_name=lerobot_vla_ext/byte-tokenizer", "--policy.tokenizer_max_length=64"]  # fmt: skip
+            "--policy.text_tokenizer_name=lerobot_vla_ext/byte-tokenizer",
+            "--policy.tokenizer_max_length=64"]  # fmt: skip
 CONFIGS = Path(__file__).parents[1] / "configs"
 
 

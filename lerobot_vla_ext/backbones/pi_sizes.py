@@ -17,6 +17,7 @@ this module owns only that config building:
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import torch
@@ -29,6 +30,8 @@ from transformers.models.auto import CONFIG_MAPPING
 
 from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, PALIGEMMA_VOCAB_SIZE, check_tokenizer_name
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
+
+logger = logging.getLogger(__name__)
 
 LEROBOT_GEMMA_VARIANTS = ("gemma_2b", "gemma_300m")
 
@@ -191,9 +194,12 @@ class PiSizeFields:
     action_expert_size: str | None = None
     # SigLIP tower: "siglip_so400m" (LeRobot's) or "siglip_tiny" / "siglip_small" (8 px patches).
     vision_variant: str = "siglip_so400m"
-    # Hub tokenizer name (LeRobot's PaliGemma tokenizer) or "lerobot_vla_ext/byte-tokenizer" (offline, 260
-    # tokens; the language embedding then has 260 rows instead of PaliGemma's 257,152).
-    tokenizer_name: str = PALIGEMMA_TOKENIZER
+    # The prompt's tokenizer is LeRobot's `text_tokenizer_name` (its PaliGemma tokenizer by default), or
+    # "lerobot_vla_ext/byte-tokenizer" (offline, 260 tokens; the language embedding then has 260 rows instead
+    # of PaliGemma's 257,152). `tokenizer_name` is its name in our 0.1.0 (LeRobot 0.6.1 had no such field), kept
+    # so that 0.1.0 configs load: a value is moved to `text_tokenizer_name` with a warning, and refused when
+    # `text_tokenizer_name` names another tokenizer. Saved configs carry `text_tokenizer_name` only.
+    tokenizer_name: str | None = None
 
     @property
     def vlm_size(self) -> str:
@@ -213,7 +219,7 @@ class PiSizeFields:
         return gemma_config(self.expert_size)
 
     def sizes_description(self) -> str:
-        return f"{self.vlm_size} + {self.expert_size}, {self.vision_variant}, tokenizer {self.tokenizer_name}"
+        return f"{self.vlm_size} + {self.expert_size}, {self.vision_variant}, tokenizer {self.text_tokenizer_name}"
 
 
 def check_pi_config(config) -> None:
@@ -240,7 +246,17 @@ def check_pi_config(config) -> None:
     for name in ("scheduler_warmup_steps", "scheduler_decay_steps"):
         check_number(f"--policy.{name}", getattr(config, name), 0, integer=True)
     check_architecture(config.vlm_size, config.expert_size, config.vision_variant)
-    check_tokenizer_name(config.tokenizer_name)
+    if config.tokenizer_name is not None:
+        if config.text_tokenizer_name not in (PALIGEMMA_TOKENIZER, config.tokenizer_name):
+            raise ConfigError(
+                f"--policy.tokenizer_name={config.tokenizer_name} and --policy.text_tokenizer_name="
+                f"{config.text_tokenizer_name} name two tokenizers: tokenizer_name is 0.1.0's name of LeRobot's "
+                "text_tokenizer_name; give --policy.text_tokenizer_name only."
+            )
+        logger.warning("--policy.tokenizer_name=%s is read as LeRobot's --policy.text_tokenizer_name (its name "
+                       "since LeRobot 0.7); pass that flag instead.", config.tokenizer_name)  # fmt: skip
+        config.text_tokenizer_name, config.tokenizer_name = config.tokenizer_name, None
+    check_tokenizer_name(config.text_tokenizer_name, "--policy.text_tokenizer_name")
     if len(config.image_resolution) != 2 or config.image_resolution[0] != config.image_resolution[1]:
         raise ConfigError(
             f"`--policy.image_resolution` must be square [n, n] (PaliGemma). Got {config.image_resolution}."

@@ -28,10 +28,10 @@ PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 BYTE_TOKENIZER = "lerobot_vla_ext/byte-tokenizer"
 
 
-def check_tokenizer_name(tokenizer_name: str) -> None:
+def check_tokenizer_name(tokenizer_name: str, flag: str = "--policy.tokenizer_name") -> None:
     """Names under "lerobot_vla_ext/" are the project's offline tokenizers; any other name is a hub tokenizer."""
     if tokenizer_name.startswith("lerobot_vla_ext/"):
-        check_choice("--policy.tokenizer_name", tokenizer_name, OFFLINE_TOKENIZERS)
+        check_choice(flag, tokenizer_name, OFFLINE_TOKENIZERS)
 
 
 BYTE_TOKENIZER_FAST = "lerobot_vla_ext/byte-tokenizer-fast"

@@ -21,7 +21,7 @@ class VLAExtPI0Config(PiSizeFields, ScheduleFields, PI0Config):
     # What the saved processors depend on (beyond features, stats and norm map, which lerobot-train passes
     # anew): starting from a checkpoint whose values differ is refused (lerobot_vla_ext.checkpoints).
     processor_fields: ClassVar[tuple[str, ...]] = (
-        "tokenizer_name", "tokenizer_max_length", "use_relative_actions", "relative_exclude_joints",
+        "text_tokenizer_name", "tokenizer_max_length", "use_relative_actions", "relative_exclude_joints",
     )  # fmt: skip
 
     def __post_init__(self):

@@ -22,7 +22,7 @@ from lerobot_vla_ext.schedules import ScheduleFields
 class VLAExtPI05Config(PiSizeFields, ScheduleFields, PI05Config):
     # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
     processor_fields: ClassVar[tuple[str, ...]] = (
-        "tokenizer_name", "tokenizer_max_length", "use_relative_actions", "relative_exclude_joints",
+        "text_tokenizer_name", "tokenizer_max_length", "use_relative_actions", "relative_exclude_joints",
         "discrete_state_input", "max_state_dim",
     )  # fmt: skip
 

@@ -23,7 +23,7 @@ from .pi_common import ConfigurableSizesPolicy, build_pi_backbone, finish_pi_mod
 
 class VLAExtPI05Pytorch(PI05Pytorch):
     """PI05Pytorch with sizes from the config (`paligemma_size`, `action_expert_size`, `vision_variant`,
-    `tokenizer_name`); the attributes set here are exactly those of `PI05Pytorch.__init__`."""
+    `text_tokenizer_name`); the attributes set here are exactly those of `PI05Pytorch.__init__`."""
 
     paligemma_with_expert_class: ClassVar[type[ConfigurablePaliGemmaWithExpert]] = ConfigurablePaliGemmaWithExpert
 

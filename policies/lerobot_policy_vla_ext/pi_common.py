@@ -36,7 +36,7 @@ def build_pi_backbone(model: nn.Module, config, rtc_processor, use_adarms: tuple
         config.vlm_gemma,
         expert,
         vision_variant=config.vision_variant,
-        vocab_size=tokenizer_vocab_size(config.tokenizer_name),
+        vocab_size=tokenizer_vocab_size(config.text_tokenizer_name),
         use_adarms=use_adarms,
         precision=config.dtype,
         image_size=config.image_resolution[0],

@@ -1,5 +1,5 @@
 """Pre/post-processing for `vla_ext_pi0`: LeRobot's PI0 pipeline, step for step, with the tokenizer step built
-from `config.tokenizer_name` (our offline byte tokenizer, or LeRobot's hub tokenizer)."""
+from `config.text_tokenizer_name` (our offline byte tokenizer, or LeRobot's hub tokenizer)."""
 
 from typing import Any
 
@@ -35,7 +35,10 @@ def make_vla_ext_pi0_pre_post_processors(
         steps.add_batch_dim,
         Pi0NewLineProcessor(),
         make_tokenizer_step(
-            config.tokenizer_name, max_length=config.tokenizer_max_length, padding_side="right", padding="max_length"
+            config.text_tokenizer_name,
+            max_length=config.tokenizer_max_length,
+            padding_side="right",
+            padding="max_length",
         ),
         steps.to_device,
         relative_step,

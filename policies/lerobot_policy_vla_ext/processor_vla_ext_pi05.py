@@ -1,6 +1,6 @@
 """Pre/post-processing for `vla_ext_pi05` (and its subclasses): LeRobot's PI05 pipeline, step for step.
 
-Two differences, both from config fields: the tokenizer step is built from `config.tokenizer_name` (our
+Two differences, both from config fields: the tokenizer step is built from `config.text_tokenizer_name` (our
 offline byte tokenizer, or LeRobot's hub tokenizer), and `discrete_state_input=False` writes openpi's
 state-free prompt.
 """
@@ -88,7 +88,7 @@ def make_vla_ext_pi05_pre_post_processors(
         steps.normalize,
         prompt_step,
         make_tokenizer_step(
-            config.tokenizer_name,
+            config.text_tokenizer_name,
             max_length=config.tokenizer_max_length,
             padding_side="right",
             padding="max_length",

@@ -226,7 +226,7 @@ def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt:
         new.append(
             SWOLFuturePromptStep(
                 prompt_format=future_prompt,
-                tokenizer_name=tokenizer_name or config.tokenizer_name,
+                tokenizer_name=tokenizer_name or config.text_tokenizer_name,
                 max_length=config.tokenizer_max_length,
                 max_state_dim=config.max_state_dim,
             )
