@@ -244,12 +244,12 @@ def resolve_comparison(args) -> dict[str, Path]:
     return {role: resolve_checkpoint(path, flag) for role, (flag, path) in given.items()}
 
 
-def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=None):
+def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=None, keys: tuple[str, ...] | None = None):
     """The LeRobotDataset of `--dataset.repo_id` / `--dataset.root` as LeRobot's CLIs take them: a local folder
     is checked first (`local_dataset_root`, so a broken one is never fetched from the hub in its place);
     without a root, LeRobot reads $HF_LEROBOT_HOME/<repo_id> or downloads the repo. With `policy_config`, the
-    frames carry the policy's delta timestamps (history, future frames). `dataset.root` is the folder it was
-    read from."""
+    frames carry the policy's delta timestamps (history, future frames; `keys`: only those features').
+    `dataset.root` is the folder it was read from."""
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
@@ -258,4 +258,6 @@ def open_dataset(repo_id: str | None, root: str | Path | None, policy_config=Non
         repo_id = repo_id or f"local/{root.name}"
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     deltas = None if policy_config is None else resolve_delta_timestamps(policy_config, meta)
+    if deltas is not None and keys is not None:
+        deltas = {key: value for key, value in deltas.items() if key in keys} or None
     return LeRobotDataset(repo_id, root=meta.root, delta_timestamps=deltas)

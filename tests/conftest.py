@@ -197,10 +197,14 @@ def make_pi_config(policy_type: str = "gf_vla", **overrides):
 def save_pi_checkpoint(policy_type: str, dataset, path: Path, seed: int = 0) -> Path:
     """An untrained tiny checkpoint of `policy_type` for `dataset` (features and normalization stats from it),
     saved as training saves one: a pretrained_model folder with the policy and its processors."""
+    return save_checkpoint(make_pi_config(policy_type, input_features={}, output_features={}), dataset, path, seed)
+
+
+def save_checkpoint(config, dataset, path: Path, seed: int = 0) -> Path:
+    """`config` (features left empty: they come from `dataset`) as an untrained pretrained_model folder."""
     import torch
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    config = make_pi_config(policy_type, input_features={}, output_features={})
     torch.manual_seed(seed)
     policy = make_policy(config, ds_meta=dataset.meta)
     pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)

@@ -65,6 +65,7 @@ def sample_batches(policy_path: str | Path, dataset_root: str | Path | None, rep
                    batch_size: int = 10):  # fmt: skip
     """Preprocessed batches of `num_samples` frames spread over the dataset (a local folder `dataset_root`, or
     the repo `repo_id` without one), each with its whole history."""
+    import lerobot_policy_vla_ext  # noqa: F401  (registers our types before LeRobot reads the config)
     from lerobot.configs import PreTrainedConfig
 
     kind = PreTrainedConfig.from_pretrained(policy_path).type

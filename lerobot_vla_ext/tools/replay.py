@@ -6,7 +6,9 @@
 Each frame of the chosen episodes goes through the checkpoint's saved preprocessor as evaluation sees it (no
 SO(3) augmentation). The policy predicts its action chunk from that frame alone (`predict_action_chunk`, state
 reset per batch, seeded), the saved postprocessor unnormalizes it, and it is compared with the dataset's next
-`chunk_size` actions; steps past the episode's end (LeRobot's padding) are left out. Per action dimension:
+`chunk_size` actions; steps past the episode's end (LeRobot's padding) are left out. A memory policy (`mvp`)
+starts each batch with an empty memory, so its replay measures the chunk it predicts at an episode's first
+step from the frame it is given (its history masked), not with the memory a rollout builds. Per action dimension:
 the mean |error| of the first action and of the whole chunk, the mean signed error (a bias), and the data's
 mean |action| for scale.
 
@@ -117,7 +119,9 @@ def _main(argv: list[str] | None) -> int:
         config, policy, preprocessor, postprocessor = load_checkpoint(path, args.device)
         if not config.action_delta_indices:
             raise ValueError(f"{path}: `{config.type}` predicts no action chunk (its action_delta_indices are empty).")
-        dataset = open_dataset(args.repo_id, args.dataset_root, policy_config=config)
+        # The frame alone, as the policy sees one at evaluation (no history, no future frame), and the
+        # next chunk_size actions to compare with.
+        dataset = open_dataset(args.repo_id, args.dataset_root, policy_config=config, keys=("action",))
         episodes = parse_episodes(args.episodes, dataset.meta.total_episodes)
         frames = list(range(len(dataset)))
         if episodes is not None:

@@ -298,6 +298,9 @@ class GFVLAPolicy(VLAExtPI05Policy):
     model_class = GFVLAPytorch
     new_parameter_prefixes = ("model.gateflow.", "model.train_steps")
 
+    def __init__(self, config: GFVLAConfig, **kwargs):  # the annotation LeRobot's factory reads
+        super().__init__(config, **kwargs)
+
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """PI05's loss with the prefix gated by A*; the output dict adds W, g mean/min/max, the enhancement
         norm and gamma."""
