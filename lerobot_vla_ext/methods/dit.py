@@ -1,4 +1,4 @@
-"""DiT action head of CogACT / MVP (paper 003_33b091b8aeb1cc26, eqs. 10-11), with diffusers' schedulers.
+"""DiT action head of CogACT / MVP (paper: OpenReview Yz2DnYBJXd, eqs. 10-11), with diffusers' schedulers.
 
     training (eq. 11):  L = E || eps - eps_theta(a~^tau, tau, f_t) ||^2
                         with a~^tau = sqrt(alpha^tau) a^0 + sqrt(1 - alpha^tau) eps

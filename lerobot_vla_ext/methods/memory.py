@@ -1,4 +1,4 @@
-"""MVP's episodic memory (paper 003_33b091b8aeb1cc26, eqs. 7-9; appendix A.3).
+"""MVP's episodic memory (paper: OpenReview Yz2DnYBJXd, eqs. 7-9; appendix A.3).
 
     f_t = LLM(l, AP(f_o,t-K), f_a,t-K, AP(f_o,t-K+1), f_a,t-K+1, ..., AP(f_o,t-1), f_a,t-1, f_o,t, c)    eq. 9
 

@@ -1,4 +1,4 @@
-"""SWOL: hidden-space world modeling (paper 001_ad14953ba7fa3688, Sec. 3.2, eq. 4; Tables 3, 8-11).
+"""SWOL: hidden-space world modeling (paper: OpenReview qR2TjMZ10B, Sec. 3.2, eq. 4; Tables 3, 8-11).
 
     Z^L_P   = perception (prefix) tokens at layer L of the VLM, current observation o_t (with gradient)
     Z^l_P'  = the same tokens at layer l for the observation o_{t+c}, c = chunk length (auxiliary pass,

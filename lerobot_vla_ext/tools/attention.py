@@ -1,4 +1,4 @@
-"""MVP's attention analysis (paper 003_33b091b8aeb1cc26, appendix A.4, Fig. 5) and `lerobot-vla-attention`.
+"""MVP's attention analysis (paper: OpenReview Yz2DnYBJXd, appendix A.4, Fig. 5) and `lerobot-vla-attention`.
 
 The share of the cognition token's attention (the query whose last hidden state is f_t) on the current frame,
 the past frames, the past actions and the language, averaged over heads, over the LM's layers (`layers="all"`,

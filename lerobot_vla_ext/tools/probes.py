@@ -1,4 +1,4 @@
-"""Layer-wise representation probes (SWOL paper 001_ad14953ba7fa3688, Sec. 2.2, appendix C.1-C.2).
+"""Layer-wise representation probes (SWOL paper, OpenReview qR2TjMZ10B, Sec. 2.2, appendix C.1-C.2).
 
 How well do a VLA's perception-token features generalize at each layer?
 

@@ -1,4 +1,4 @@
-"""`gf_vla`: GateFlow (paper 000_433f20573090148b, Sec. 4.3, Algorithms 1-2) on LeRobot's pi0.5.
+"""`gf_vla`: GateFlow (paper: OpenReview qOSy2PX4xS, Sec. 4.3, Algorithms 1-2) on LeRobot's pi0.5.
 
 Defaults are the paper's Table 4 (LIBERO): K = 32 projections, gamma = 0.4, tau = 1.0, 2 refinement
 iterations, 1,000 refinement warmup steps, action horizon 10, peak lr 5e-5 with cosine decay and 10k warmup,

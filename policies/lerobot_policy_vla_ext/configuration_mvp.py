@@ -1,4 +1,4 @@
-"""`mvp`: the memory-based VLA of paper 003_33b091b8aeb1cc26 (CogACT-style, with episodic memory).
+"""`mvp`: the memory-based VLA of the MVP paper (OpenReview Yz2DnYBJXd; CogACT-style, with episodic memory).
 
 Defaults are the paper's (Sec. 3.3, Table 7 pretraining column) and CogACT's (DiT-B head, DDIM 10 steps,
 CFG 1.5, 8 repeated diffusion steps, chunk 16, q01/q99 action normalization): DINOv2 + SigLIP vision, a

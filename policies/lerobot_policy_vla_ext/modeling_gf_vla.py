@@ -1,4 +1,4 @@
-"""`gf_vla`: GateFlow inside LeRobot's pi0.5 (paper 000_433f20573090148b, Algorithms 1 and 2).
+"""`gf_vla`: GateFlow inside LeRobot's pi0.5 (paper: OpenReview qOSy2PX4xS, Algorithms 1 and 2).
 
 H is the prefix (image + language) residual stream entering VLM layer `gate_layer` (config docs);
 GateFlow (lerobot_vla_ext/methods/gateflow.py) replaces it by H^ = H + gamma * E(X * g).
