@@ -162,3 +162,39 @@ def test_gate_and_enhancement_stay_float32_under_bfloat16_autocast():
     assert mixed.dtype == torch.float32
     assert telemetry["gateflow/wasserstein"].item() == reference["gateflow/wasserstein"].item()
     assert torch.equal(mixed, plain)
+
+
+def test_the_authors_batch_mean_action_side_is_one_vector_for_the_whole_batch():
+    """`batch_mean` (Being-H's MPG on a packed batch): the chunks are averaged over the batch, so which sample
+    holds which chunk does not change a sample's W; Algorithm 1's per-sample mean does (per-sample gates; a
+    batch-scope W sorts all points together, where both are invariant)."""
+    torch.manual_seed(0)
+    x, actions = torch.randn(3, 6, 8), torch.randn(3, 5, 4)
+    swapped = actions[[2, 0, 1]]
+    for pooling, invariant in (("batch_mean", True), ("mean", False)):
+        torch.manual_seed(1)
+        gateflow = GateFlow(model_dim=8, action_dim=4, transport_dim=8, action_pooling=pooling, gate_scope="sample")
+        directions = gateflow.draw_directions()
+        w = gateflow.transport_distance(x, actions, None, None, directions)
+        w_swapped = gateflow.transport_distance(x, swapped, None, None, directions)
+        assert torch.allclose(w, w_swapped, atol=1e-6) == invariant, pooling
+
+
+def test_the_authors_layer_norm_makes_w_independent_of_the_tokens_scale():
+    torch.manual_seed(0)
+    x, actions = torch.randn(2, 6, 8), torch.randn(2, 5, 4)
+    for norm, invariant in (("layer_norm", True), ("none", False)):
+        torch.manual_seed(1)
+        gateflow = GateFlow(model_dim=8, action_dim=4, transport_dim=8, transport_norm=norm)
+        directions = gateflow.draw_directions()
+        w, w_scaled = (gateflow.transport_distance(s * x, actions, None, None, directions) for s in (1.0, 10.0))
+        assert torch.allclose(w, w_scaled, rtol=1e-4) == invariant, norm
+
+
+def test_e_initialization_and_depth():
+    zero, default = GateFlow(model_dim=8, action_dim=4), GateFlow(model_dim=8, action_dim=4, enhance_init="default")
+    assert not zero.enhance[-1].weight.any() and default.enhance[-1].weight.abs().sum() > 0
+    one = GateFlow(model_dim=8, action_dim=4, transport_dim=16, enhance_layers=1)
+    assert len(one.enhance) == 1 and one.enhance[0].weight.shape == (8, 16)  # transport width -> model width
+    with pytest.raises(ValueError, match="`enhance_layers` must be one of"):
+        GateFlow(model_dim=8, action_dim=4, enhance_layers=3)

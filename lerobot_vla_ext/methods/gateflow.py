@@ -1,4 +1,4 @@
-"""GateFlow: transport-guided gating (paper 000, Sec. 4.3, eqs. 6-8, Algorithms 1-2 of appendix B.1).
+"""GateFlow: transport-guided gating (OpenReview qOSy2PX4xS, Sec. 4.3, eqs. 6-8, Algorithms 1-2 of appendix B.1).
 
     X    = P_obs(H)                                     Alg. 1 line 1   observation tokens -> transport space
     Y*   = P_act(A*)                                    Alg. 1 line 2   action chunk -> transport space
@@ -8,7 +8,12 @@
 
 The action side is either Algorithm 1's mean-pooled chunk broadcast to every observation token
 (``action_pooling="mean"``), or the chunk's L action embeddings as an empirical distribution
-(``"tokens"``, DiG-Flow's reading). The gate is one number per batch (``gate_scope="batch"``, the paper:
+(``"tokens"``, DiG-Flow's reading), or the authors' code's (Being-H's `MPGEnhancement`, which receives the
+whole batch's tokens as one sequence): the chunk embeddings averaged over the batch, then over the chunk, one
+vector broadcast to every token (``"batch_mean"``). ``transport_norm="layer_norm"`` measures W between
+LayerNorm-ed (no affine) X and Y, as the authors' code does; the enhancement still reads X itself. The
+enhancement's gate factor is a constant for autograd under ``stop_gradient`` (the authors' default: then W
+trains nothing, and P_act nothing at all). The gate is one number per batch (``gate_scope="batch"``, the paper:
 the point sets are all B x T tokens of the batch) or one per sample (``"sample"``). Padding tokens are left
 out of both sets (zero weight). With equal set sizes, W_2^2 of two 1-D empirical measures is the mean squared
 difference of the sorted values (line 12); `wasserstein_1d` handles any sizes and weights through their
@@ -27,9 +32,11 @@ from torch import nn
 from lerobot_vla_ext.methods.distributed import broadcast_from_rank0, gather_point_sets, is_distributed
 
 GATE_MODES = ("transport", "fixed", "random", "off")  # Table 2's ablations: fixed g = 0.5, random g ~ U(0, 1)
-ACTION_POOLINGS = ("mean", "tokens")
+ACTION_POOLINGS = ("mean", "tokens", "batch_mean")
 GATE_SCOPES = ("batch", "sample")
 ENHANCE_INPUTS = ("projected", "hidden")
+TRANSPORT_NORMS = ("none", "layer_norm")
+ENHANCE_INITS = ("zero", "default")
 
 
 def sample_directions(
@@ -103,6 +110,11 @@ def sliced_wasserstein(
     return wasserstein_1d(x_proj, y_proj, x_w, y_w).mean(0)  # average over K -> () or (B,)
 
 
+def _layer_norm(x: torch.Tensor) -> torch.Tensor:
+    """LayerNorm over the last dim without affine parameters (the authors' code's scale-free W)."""
+    return nn.functional.layer_norm(x, x.shape[-1:])
+
+
 def _same_support_w2(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Algorithm 1 line 12 when both sets have the same real positions: equal sizes, equal weights.
 
@@ -131,6 +143,10 @@ class GateFlow(nn.Module):
             "pre-sampled and reused"; stored as a buffer, so saved with the weights).
         gather_ranks: in training under an initialized multi-rank process group, compute a batch-scope gate
             over the points of all ranks (module docstring); per rank otherwise.
+        stop_gradient: the gate enters the enhancement as a constant (no gradient through W).
+        enhance_init: "zero" (E's last layer starts at zero: H^ = H, the base model, until it learns) or
+            "default" (PyTorch's initialization). enhance_layers: 2 (Linear, GELU, Linear) or 1 (one Linear).
+        transport_norm: "none" or "layer_norm" (W between LayerNorm-ed X and Y).
     """
 
     def __init__(
@@ -147,6 +163,10 @@ class GateFlow(nn.Module):
         resample_directions: bool = True,
         enhancement_hidden_dim: int | None = None,
         gather_ranks: bool = False,
+        stop_gradient: bool = False,
+        enhance_init: str = "zero",
+        enhance_layers: int = 2,
+        transport_norm: str = "none",
     ):
         super().__init__()
         for name, value, valid in [
@@ -154,6 +174,9 @@ class GateFlow(nn.Module):
             ("action_pooling", action_pooling, ACTION_POOLINGS),
             ("gate_scope", gate_scope, GATE_SCOPES),
             ("enhance_input", enhance_input, ENHANCE_INPUTS),
+            ("enhance_init", enhance_init, ENHANCE_INITS),
+            ("transport_norm", transport_norm, TRANSPORT_NORMS),
+            ("enhance_layers", enhance_layers, (1, 2)),
         ]:
             if value not in valid:
                 raise ValueError(f"`{name}` must be one of {valid}. Got {value!r}.")
@@ -170,13 +193,18 @@ class GateFlow(nn.Module):
         self.num_projections, self.temperature = num_projections, temperature
         self.gate_mode, self.action_pooling, self.gate_scope = gate_mode, action_pooling, gate_scope
         self.enhance_input, self.resample_directions = enhance_input, resample_directions
+        self.stop_gradient, self.transport_norm = stop_gradient, transport_norm
         self.p_obs = nn.Linear(model_dim, transport_dim)  # P_obs
         self.p_act = nn.Linear(action_dim, transport_dim)  # P_act
         enhance_in = transport_dim if enhance_input == "projected" else model_dim
         hidden = enhancement_hidden_dim or enhance_in
-        self.enhance = nn.Sequential(nn.Linear(enhance_in, hidden), nn.GELU(), nn.Linear(hidden, model_dim))  # E
-        nn.init.zeros_(self.enhance[-1].weight)  # E starts at zero: H^ = H, the base model exactly
-        nn.init.zeros_(self.enhance[-1].bias)
+        if enhance_layers == 2:
+            self.enhance = nn.Sequential(nn.Linear(enhance_in, hidden), nn.GELU(), nn.Linear(hidden, model_dim))  # E
+        else:
+            self.enhance = nn.Sequential(nn.Linear(enhance_in, model_dim))  # E, one layer (the authors' code)
+        if enhance_init == "zero":
+            nn.init.zeros_(self.enhance[-1].weight)  # E starts at zero: H^ = H, the base model exactly
+            nn.init.zeros_(self.enhance[-1].bias)
         self.register_buffer("directions", sample_directions(num_projections, transport_dim), persistent=True)
 
     def draw_directions(self, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -205,10 +233,17 @@ class GateFlow(nn.Module):
     ) -> torch.Tensor:
         """W between X (B, T, d) and the action side built from actions (B, L, A); () or (B,)."""
         y = self.p_act(actions)  # Y = P_act(A), (B, L, d)
-        if self.action_pooling == "mean":  # Alg. 1 lines 3-4: mean over the chunk, broadcast to the T tokens
+        if self.action_pooling == "batch_mean":  # the authors' code: the batch's chunks averaged step by step
+            steps = torch.ones(y.shape[:2], dtype=y.dtype, device=y.device) if action_mask is None else action_mask
+            steps = steps.to(y.dtype)[..., None]
+            y = ((y * steps).sum(0) / steps.sum(0).clamp_min(1))[None]  # (1, L, d)
+            action_mask = None if action_mask is None else action_mask.any(0, keepdim=True)
+        if self.transport_norm == "layer_norm":
+            x, y = _layer_norm(x), _layer_norm(y)
+        if self.action_pooling in ("mean", "batch_mean"):  # Alg. 1 lines 3-4: mean over the chunk, broadcast
             weights = _uniform_weights(action_mask) if action_mask is not None else None
             pooled = y.mean(1) if weights is None else torch.einsum("bl,bld->bd", weights, y)
-            y, action_mask = pooled[:, None].expand_as(x), x_mask
+            y, action_mask = pooled[:, None].expand(x.shape[0], x.shape[1], -1), x_mask
         if self._gathering:
             if x_mask is None:
                 x_mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
@@ -263,6 +298,7 @@ class GateFlow(nn.Module):
             enhancement = torch.zeros_like(hidden)
         else:
             gate_b = gate.reshape(-1, 1, 1) if gate.ndim else gate  # (B, 1, 1) or ()
+            gate_b = gate_b.detach() if self.stop_gradient else gate_b
             source = x if self.enhance_input == "projected" else observed
             enhancement = gamma * self.enhance(source * gate_b.to(source.dtype))  # gamma * E(X * g)
         if hidden_mask is not None:

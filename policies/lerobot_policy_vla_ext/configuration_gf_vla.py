@@ -4,6 +4,13 @@ Defaults are the paper's Table 4 (LIBERO): K = 32 projections, gamma = 0.4, tau 
 iterations, 1,000 refinement warmup steps, action horizon 10, peak lr 5e-5 with cosine decay and 10k warmup,
 grad clip 1.0, bfloat16, no discrete state input. Batch 256 and 30k steps are `lerobot-train` flags
 (`--batch_size`, `--steps`); configs/gf_vla_libero.json sets them.
+
+The GateFlow authors' own implementation of the gate ("MPG", in their Being-H0.5 code base, github
+BeingBeyond/Being-H, `BeingH/model/layers.py` and `beingvla.py`) differs from the paper's text in places a
+reproduction has to choose between; each is a field here, the paper's text the default (the paper silent:
+said per field): `gate_placement`, `gate_action_target`, `gate_stop_gradient`, `enhance_init`,
+`enhance_layers`, `transport_norm`, `action_pooling="batch_mean"`, and the values gamma 0.1, tau 2.0, one
+refinement. configs/gf_vla_authors_reading.json (GPU) and gf_vla_authors_tiny_cpu.json set the code's values.
 """
 
 from dataclasses import dataclass
@@ -12,11 +19,20 @@ import torch
 from lerobot.configs import PreTrainedConfig
 
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
-from lerobot_vla_ext.methods.gateflow import ACTION_POOLINGS, ENHANCE_INPUTS, GATE_MODES, GATE_SCOPES
+from lerobot_vla_ext.methods.gateflow import (
+    ACTION_POOLINGS,
+    ENHANCE_INITS,
+    ENHANCE_INPUTS,
+    GATE_MODES,
+    GATE_SCOPES,
+    TRANSPORT_NORMS,
+)
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 
 REFINEMENT_NOISE = ("same", "fresh")
+GATE_PLACEMENTS = ("prefix", "suffix")
+GATE_ACTION_TARGETS = ("actions", "action_encoder")
 GATE_INPUT_NORMS = ("none", "input_norm", "rms")
 WARMUP_SCHEDULES = ("linear", "step")
 
@@ -41,6 +57,31 @@ class GFVLAConfig(VLAExtPI05Config):
     ema_decay: float | None = None
 
     # --- GateFlow ------------------------------------------------------------------------------------------
+    # Which tokens are H: "prefix" (the paper: the observation features "between the VLM backbone and the
+    # action head", the prefix stream entering layer `gate_layer` below) or "suffix" (the authors' code: the
+    # tokens the action expert reads, in its width; in pi0.5 these are the chunk's action tokens
+    # `action_in_proj(x_t)`, its state being in the prompt or absent, where the authors' model also gates a
+    # state token). Under "suffix", `gate_layer` and `gate_input_norm` do not apply (the code reads the tokens
+    # as they are), and each denoising step of a refinement is gated.
+    gate_placement: str = "prefix"
+    # The action side A: "actions" (the paper's Algorithm 1: the normalized ground-truth chunk A*, padded to
+    # max_action_dim) or "action_encoder" (the authors' code: the model's own action encoder of the clean
+    # chunk at t = 0; pi0.5's is `action_in_proj`, which takes no time: its time enters through adaRMS, so
+    # "at t = 0" is the clean chunk itself). In refinement the pseudo-target a_{n-1} goes through the same.
+    gate_action_target: str = "actions"
+    # True: the gate enters the enhancement as a constant (no gradient through W; the authors' code's default,
+    # "prevents gate collapse"; P_act then trains on nothing). False: the paper's eq. 7-8 as written, W and
+    # the gate are differentiated.
+    gate_stop_gradient: bool = False
+    # E's initialization: "zero" (its last layer; the paper is silent, zero makes a fresh GF-VLA exactly the
+    # pi0.5 it starts from, and that exactness is tested) or "default" (PyTorch's, the authors' code).
+    enhance_init: str = "zero"
+    # E's depth: 2 (Linear, GELU, Linear: the paper's "E" read as a small MLP, silent on its shape) or 1 (one
+    # Linear, the authors' code).
+    enhance_layers: int = 2
+    # W between "none" (the projections themselves: Algorithm 1) or "layer_norm" (X and Y LayerNorm-ed without
+    # affine parameters first: the authors' code, "scale-invariant", W ~ 1 for which tau = 2 is calibrated).
+    transport_norm: str = "none"
     # Where H is taken: the prefix residual stream entering VLM decoder layer `gate_layer` (0 = the token
     # embeddings entering the first layer; negative counts from the end, -1 = entering the last layer). H^
     # replaces it, so layers gate_layer.. (and the action expert, which attends to their keys/values) see
@@ -58,7 +99,9 @@ class GFVLAConfig(VLAExtPI05Config):
     gamma: float = 0.4  # enhancement strength
     temperature: float = 1.0  # tau in g = exp(-W / tau)
     gate_mode: str = "transport"  # transport | fixed (g = 0.5) | random (g ~ U(0, 1)) | off (Table 2)
-    action_pooling: str = "mean"  # mean: Alg. 1 lines 3-4 | tokens: the chunk as a distribution (DiG-Flow)
+    # mean: Alg. 1 lines 3-4 | tokens: the chunk as a distribution (DiG-Flow) | batch_mean: the authors' code,
+    # the chunks averaged over the batch, then over the chunk, one vector broadcast to every token
+    action_pooling: str = "mean"
     gate_scope: str = "batch"  # batch: one W over all B x T tokens (paper) | sample: one W per sample
     # E's input: "projected" = X * g (Alg. 1 line 15, E maps the transport width back to the model width) |
     # "hidden" = H * g (eq. 8 read literally).
@@ -110,6 +153,11 @@ class GFVLAConfig(VLAExtPI05Config):
             ("refinement_warmup_schedule", WARMUP_SCHEDULES),
             ("gate_input_norm", GATE_INPUT_NORMS),
             ("refinement_warmup_mode", ("gamma", "refinement")),
+            ("gate_placement", GATE_PLACEMENTS),
+            ("gate_action_target", GATE_ACTION_TARGETS),
+            ("enhance_init", ENHANCE_INITS),
+            ("enhance_layers", (1, 2)),
+            ("transport_norm", TRANSPORT_NORMS),
         ]:
             check_choice(f"--policy.{name}", getattr(self, name), valid)
         if self.gate_across_ranks and self.gate_scope != "batch":

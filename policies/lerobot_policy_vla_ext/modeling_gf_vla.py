@@ -1,6 +1,7 @@
 """`gf_vla`: GateFlow inside LeRobot's pi0.5 (paper: OpenReview qOSy2PX4xS, Algorithms 1 and 2).
 
-H is the prefix (image + language) residual stream entering VLM layer `gate_layer` (config docs);
+H is the prefix (image + language) residual stream entering VLM layer `gate_layer` (config docs), or, with
+`gate_placement="suffix"` (the authors' code), the action expert's input tokens `action_in_proj(x_t)`;
 GateFlow (lerobot_vla_ext/methods/gateflow.py) replaces it by H^ = H + gamma * E(X * g).
 
 Training (Algorithm 1): the joint prefix + suffix layer loop of `PaliGemmaWithExpertModel.forward` is
@@ -11,8 +12,9 @@ padded ground-truth chunk; padded chunk steps (`action_is_pad`) are left out of 
 Inference (Algorithm 2): a_0 is sampled from the unenhanced prefix; then for n = 1..N, H^(n) gates with
 a_{n-1} as pseudo-target, only the VLM layers from `gate_layer` up are recomputed on H^(n) (the key/value
 cache of the layers below is computed once per observation), and a_n is integrated again with LeRobot's
-`denoise_step` over the new cache. Flow time is LeRobot's: t = 1 is noise, t = 0 the actions (the paper writes
-the other direction); nothing here depends on it.
+`denoise_step` over the new cache. Under the suffix placement the prefix cache is the base's throughout and
+every denoising step of refinement n gates its suffix tokens with a_{n-1}. Flow time is LeRobot's: t = 1 is
+noise, t = 0 the actions (the paper writes the other direction); nothing here depends on it.
 """
 
 from __future__ import annotations
@@ -112,9 +114,10 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
     def __init__(self, config: GFVLAConfig, rtc_processor=None, **kwargs):
         super().__init__(config, rtc_processor=rtc_processor, **kwargs)
         self.paligemma_with_expert.gate_layer = config.resolved_gate_layer
+        expert_width = config.expert_gemma.width  # the suffix tokens' and the action encoder's width
         self.gateflow = GateFlow(
-            model_dim=config.vlm_gemma.width,
-            action_dim=config.max_action_dim,
+            model_dim=config.vlm_gemma.width if config.gate_placement == "prefix" else expert_width,
+            action_dim=config.max_action_dim if config.gate_action_target == "actions" else expert_width,
             transport_dim=config.transport_dim,
             num_projections=config.num_projections,
             temperature=config.temperature,
@@ -124,7 +127,12 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             enhance_input=config.enhance_input,
             resample_directions=config.resample_directions,
             gather_ranks=config.gate_across_ranks,
+            stop_gradient=config.gate_stop_gradient,
+            enhance_init=config.enhance_init,
+            enhance_layers=config.enhance_layers,
+            transport_norm=config.transport_norm,
         )
+        self.suffix_transform: PrefixTransform | None = None  # installed by `installed(...)` (suffix placement)
         self.register_buffer("train_steps", torch.zeros((), dtype=torch.long))  # optimizer steps, for the warmup
         self.refinement_telemetry: list[dict[str, Tensor]] = []  # of the last sample_actions, one per refinement
 
@@ -142,12 +150,40 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
     def _gate(self, hidden: Tensor, actions: Tensor, hidden_mask: Tensor, action_mask: Tensor | None,
               gamma: float, draws: dict) -> tuple[Tensor, dict]:  # fmt: skip
         """GateFlow in float32 on H of any dtype; H^ in H's dtype (bfloat16 models keep bfloat16 streams)."""
-        observed = self._gate_input(hidden).float()
+        prefix = self.config.gate_placement == "prefix"
+        observed = (self._gate_input(hidden) if prefix else hidden).float()
         enhanced, telemetry = self.gateflow(
-            hidden.float(), actions.float(), hidden_mask, action_mask, gamma=gamma, observed=observed, **draws
-        )
+            hidden.float(), self._action_side(actions).float(), hidden_mask, action_mask, gamma=gamma,
+            observed=observed, **draws,
+        )  # fmt: skip
         telemetry["gateflow/hidden_norm"] = observed.detach().norm(dim=-1).mean()  # what W sees, in norm
         return enhanced.to(hidden.dtype), telemetry
+
+    def _action_side(self, actions: Tensor) -> Tensor:
+        """What P_act reads (`gate_action_target`): the chunk itself, or the model's own action encoder of it."""
+        if self.config.gate_action_target == "actions":
+            return actions
+        return self.action_in_proj(actions.to(self.action_in_proj.weight.dtype))
+
+    def embed_suffix(self, noisy_actions, timestep):
+        """PI05's suffix embedding; its action tokens gated inside an installed suffix transform."""
+        embs, pad_masks, att_masks, adarms_cond = super().embed_suffix(noisy_actions, timestep)
+        if self.suffix_transform is not None:
+            embs = self.suffix_transform(embs, pad_masks)
+        return embs, pad_masks, att_masks, adarms_cond
+
+    @contextmanager
+    def installed(self, transform: PrefixTransform | None) -> Iterator[None]:
+        """`transform` where `gate_placement` puts the gate (the prefix at `gate_layer`, or the suffix tokens)."""
+        if self.config.gate_placement == "prefix":
+            with installed_transform(self.paligemma_with_expert, transform):
+                yield
+            return
+        previous, self.suffix_transform = self.suffix_transform, transform
+        try:
+            yield
+        finally:
+            self.suffix_transform = previous
 
     def _gate_input(self, hidden: Tensor) -> Tensor:
         """H as GateFlow observes it (`gate_input_norm`): raw, the gated layer's own input RMSNorm, or RMS-scaled."""
@@ -169,7 +205,7 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
 
     @contextmanager
     def gate_context(self, actions: Tensor, action_mask: Tensor | None) -> Iterator[dict[str, Tensor]]:
-        """Gate the prefix stream of every joint training pass inside the block by A* (Algorithm 1).
+        """Gate the stream `gate_placement` names in every joint training pass inside the block by A* (Algorithm 1).
 
         actions: (B, L, max_action_dim) the normalized, padded ground-truth chunk A*; action_mask: (B, L) True
         for real chunk steps (None: all). Yields the telemetry dict, filled by the pass (W, g, enhancement norm,
@@ -187,7 +223,7 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             telemetry.update(values)
             return enhanced
 
-        with installed_transform(self.paligemma_with_expert, transform):
+        with self.installed(transform):
             yield telemetry
 
     def _apply_checkpoint(self, func, *args, **kwargs):
@@ -275,9 +311,25 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             return full
 
         # 3. a_0 from the unenhanced prefix, then N refinements (none when the gate is off: H^ = H)
-        actions = integrate(cache_for(hidden), noise)
+        base_cache = cache_for(hidden)
+        actions = integrate(base_cache, noise)
         self.refinement_telemetry = []
         iterations = 0 if config.gate_mode == "off" else config.refinement_iterations
+        if config.gate_placement == "suffix":  # the prefix stays the base's; each step's suffix is gated
+            for _ in range(iterations):
+                target, draws, telemetry = self._pseudo_target(actions), self._draws(batch, device), {}
+
+                def transform(tokens: Tensor, mask: Tensor, target=target, draws=draws, telemetry=telemetry):
+                    enhanced, values = self._gate(tokens, target, mask, None, config.gamma, draws)
+                    telemetry.update(values)  # the last denoising step's
+                    return enhanced
+
+                x_1 = noise if config.refinement_noise == "same" else self.sample_noise(noise.shape, device)
+                start = config.refinement_start_time
+                with self.installed(transform):
+                    actions = integrate(base_cache, x_1 if start == 1.0 else renoise(actions, x_1, start), start)
+                self.refinement_telemetry.append(telemetry)
+            return actions
         for _ in range(iterations):
             enhanced, telemetry = self._gate(
                 hidden, self._pseudo_target(actions), prefix_pad_masks, None, config.gamma, self._draws(batch, device)

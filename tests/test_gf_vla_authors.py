@@ -1,0 +1,176 @@
+"""GF-VLA as the GateFlow authors' code computes the gate (Being-H's MPG) next to the paper's reading: where the
+gate reads, what the action side is, where the stop-gradient acts, and gamma 0 = PI05 in every placement."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import PI_CHUNK, make_pi_batch, make_pi_config
+from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
+from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
+from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+
+from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.methods.gateflow import GateFlow
+
+CONFIGS = Path(__file__).parents[1] / "configs"
+AUTHORS = json.loads((CONFIGS / "gf_vla_authors_tiny_cpu.json").read_text())["policy"]
+AUTHORS_FIELDS = {k: AUTHORS[k] for k in ("gate_placement", "gate_action_target", "gate_stop_gradient",
+                                          "enhance_init", "enhance_layers", "transport_norm", "action_pooling",
+                                          "gamma", "temperature", "refinement_iterations")}  # fmt: skip
+READINGS = {"paper": {}, "suffix": {"gate_placement": "suffix"}, "authors": AUTHORS_FIELDS}
+
+
+def pair(seed: int = 0, **overrides) -> tuple[VLAExtPI05Policy, GFVLAPolicy]:
+    torch.manual_seed(seed)
+    base = VLAExtPI05Policy(make_pi_config("vla_ext_pi05"))
+    gf = GFVLAPolicy(make_pi_config("gf_vla", **overrides))
+    missing, unexpected = gf.load_state_dict(base.state_dict(), strict=False)
+    assert all(k.startswith(("model.gateflow.", "model.train_steps")) for k in missing) and not unexpected
+    gf.model.train_steps.fill_(10_000)  # past the warmup: full gamma
+    return base, gf
+
+
+def loss(policy, batch, seed: int = 7) -> torch.Tensor:
+    policy.train()
+    torch.manual_seed(seed)
+    return policy.forward(batch)[0]
+
+
+def chunk(policy, batch, seed: int = 7) -> torch.Tensor:
+    policy.eval()
+    torch.manual_seed(seed)
+    noise = torch.randn(batch["action"].shape[0], PI_CHUNK, policy.config.max_action_dim)
+    return policy.predict_action_chunk(batch, noise=noise)
+
+
+def spy_gateflow(monkeypatch) -> list[dict]:
+    calls = []
+    forward = GateFlow.forward
+
+    def recording(self, hidden, actions, *args, **kwargs):
+        calls.append({"hidden": hidden.detach().clone(), "actions": actions.detach().clone()})
+        return forward(self, hidden, actions, *args, **kwargs)
+
+    monkeypatch.setattr(GateFlow, "forward", recording)
+    return calls
+
+
+def test_the_presets_set_the_authors_codes_values():
+    gpu = json.loads((CONFIGS / "gf_vla_authors_reading.json").read_text())
+    assert gpu["policy"]["pretrained_path"] == "lerobot/pi05_base" and gpu["ema"]["decay"] == 0.999
+    for policy in (gpu["policy"], AUTHORS):
+        assert (policy["gate_placement"], policy["gate_action_target"], policy["gate_stop_gradient"]) == (
+            "suffix", "action_encoder", True)  # fmt: skip
+        shape = (policy["enhance_init"], policy["enhance_layers"], policy["transport_norm"])
+        assert shape == ("default", 1, "layer_norm")
+        assert (policy["gamma"], policy["temperature"], policy["refinement_iterations"]) == (0.1, 2.0, 1)
+    assert (gpu["policy"]["transport_dim"], AUTHORS["transport_dim"]) == (1024, 64)  # the gated tokens' widths
+    paper = make_pi_config("gf_vla")
+    assert (paper.gate_placement, paper.gate_action_target, paper.gate_stop_gradient) == ("prefix", "actions", False)
+    assert (paper.enhance_init, paper.enhance_layers, paper.transport_norm) == ("zero", 2, "none")
+
+
+@pytest.mark.parametrize("reading", sorted(READINGS))
+def test_gamma_0_is_pi05_bit_for_bit_in_every_placement(reading):
+    """gamma 0 adds gamma * E(.) = 0 whatever E's initialization: PI05's loss and actions, refinements too."""
+    base, gf = pair(**{**READINGS[reading], "gamma": 0.0})
+    batch = make_pi_batch()
+    assert torch.equal(loss(base, batch), loss(gf, batch))
+    assert torch.equal(chunk(base, batch), chunk(gf, batch))
+    assert len(gf.model.refinement_telemetry) == gf.config.refinement_iterations > 0
+
+
+def test_the_gate_reads_the_tokens_its_placement_names(monkeypatch):
+    """prefix: the prefix stream entering layer `gate_layer` (the VLM's width); suffix: the expert's input
+    tokens, exactly PI05's `embed_suffix` of the pass (the expert's width)."""
+    calls = spy_gateflow(monkeypatch)
+    suffixes, prefixes = [], []
+    embed_suffix, embed_prefix = PI05Pytorch.embed_suffix, PI05Pytorch.embed_prefix
+    monkeypatch.setattr(PI05Pytorch, "embed_suffix", lambda self, *a: suffixes.append(embed_suffix(self, *a)) or
+                        suffixes[-1])  # fmt: skip
+    monkeypatch.setattr(PI05Pytorch, "embed_prefix", lambda self, *a: prefixes.append(embed_prefix(self, *a)) or
+                        prefixes[-1])  # fmt: skip
+    batch = make_pi_batch()
+
+    _, gf = pair(gate_placement="suffix")
+    loss(gf, batch)
+    assert len(calls) == 1 and calls[0]["hidden"].shape[-1] == gf.config.expert_gemma.width
+    assert torch.equal(calls[0]["hidden"], suffixes[-1][0].float())
+
+    calls.clear()
+    _, gf = pair(gate_placement="prefix", gate_layer=1)
+    loss(gf, batch)
+    embs, pad, att = prefixes[-1]
+    mask_4d, positions = prefix_attention(pad, att)
+    language_model = gf.model.paligemma_with_expert.paligemma.model.language_model
+    with torch.no_grad():
+        entering = run_vlm_layers(language_model, embs, 0, 1, mask_4d, positions, None)
+    assert calls[0]["hidden"].shape[-1] == gf.config.vlm_gemma.width
+    real = pad.bool()  # padded prompt tokens attend to nothing: their values are the kernels' business
+    torch.testing.assert_close(calls[0]["hidden"][real], entering.float()[real], rtol=1e-5, atol=1e-5)
+
+
+def test_the_action_encoder_target_is_the_models_own_encoder_of_the_clean_chunk(monkeypatch):
+    calls = spy_gateflow(monkeypatch)
+    batch = make_pi_batch()
+    _, gf = pair(gate_action_target="action_encoder")
+    loss(gf, batch)
+    with torch.no_grad():
+        expected = gf.model.action_in_proj(gf.prepare_action(batch))  # A*, normalized and padded, encoded
+    assert torch.equal(calls[0]["actions"], expected.float())
+    _, paper = pair()
+    calls.clear()
+    loss(paper, batch)
+    assert torch.equal(calls[0]["actions"], paper.prepare_action(batch).float())  # the chunk itself
+
+
+def test_the_stop_gradient_stops_the_gradient_through_the_gate_and_nowhere_else():
+    """Same forward values either way, so the loss and E's gradient are the same; what differs is the
+    gradient through W: P_act (reached only through W) gets none under the stop-gradient."""
+    batch = make_pi_batch()
+    grads = {}
+    for stop in (False, True):
+        _, gf = pair(**{**AUTHORS_FIELDS, "gate_stop_gradient": stop})
+        value = loss(gf, batch)
+        value.backward()
+        gateflow = gf.model.gateflow
+        grads[stop] = {"loss": value.detach(), "E": gateflow.enhance[0].weight.grad.clone(),
+                       "P_obs": gateflow.p_obs.weight.grad.clone(), "P_act": gateflow.p_act.weight.grad}  # fmt: skip
+    assert torch.equal(grads[True]["loss"], grads[False]["loss"])
+    torch.testing.assert_close(grads[True]["E"], grads[False]["E"], rtol=1e-6, atol=1e-9)
+    assert grads[True]["P_act"] is None or not grads[True]["P_act"].any()
+    assert grads[False]["P_act"].abs().sum() > 0
+    assert grads[True]["P_obs"].abs().sum() > 0  # through the enhancement E(P_obs(H) * g)
+    assert not torch.allclose(grads[True]["P_obs"], grads[False]["P_obs"])  # less the path through W
+
+
+def test_the_authors_reading_refines_on_the_suffix_over_the_base_prefix_cache(monkeypatch):
+    """Each refinement gates every denoising step's suffix with a_{n-1}; the prefix is never gated."""
+    calls = spy_gateflow(monkeypatch)
+    base, gf = pair(**AUTHORS_FIELDS)
+    batch = make_pi_batch()
+    refined = chunk(gf, batch)
+    steps = gf.config.num_inference_steps
+    assert len(calls) == steps * gf.config.refinement_iterations  # a_0 ungated, then every step of refinement 1
+    assert all(c["hidden"].shape[1] == PI_CHUNK for c in calls)  # the chunk's action tokens
+    assert not torch.allclose(refined, chunk(base, batch), atol=1e-4)  # E is not zero: the gate acts
+
+
+@pytest.mark.slow
+def test_the_authors_cpu_preset_trains_and_evaluates_through_lerobots_clis(metaworld_dataset, tmp_path):
+    from conftest import BIN, eval_metaworld_cli, run_cli
+
+    output = run_cli([str(BIN / "lerobot-train"), f"--config_path={CONFIGS / 'gf_vla_authors_tiny_cpu.json'}",
+                      "--dataset.repo_id=local/metaworld", f"--dataset.root={metaworld_dataset.root}", "--steps=2",
+                      "--batch_size=2", "--num_workers=0", "--save_freq=2", "--log_freq=1",
+                      f"--output_dir={tmp_path / 'train'}"], cwd=tmp_path)  # fmt: skip
+    assert "gateflow/wasserstein:" in output and "gateflow/gate_mean:" in output
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert {k: saved[k] for k in AUTHORS_FIELDS} == AUTHORS_FIELDS
+    info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
+    assert info["overall"]["n_episodes"] == 2
