@@ -26,6 +26,7 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
     build_backbones,
     eager_attention,
 )
+from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
 from lerobot_vla_ext.methods.action_layout import covering_affine
@@ -125,6 +126,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
     def __init__(self, config: MVPConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
         self.tag_for_the_hub(config)
+        before_build(config)
         config.validate_features()
         if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
             longest = max(int(n) for n in dataset_meta.episodes["length"])
@@ -142,6 +144,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
             self.model.set_action_stats(self._dataset_action_stats)
         self.to(config.device)
         self.reset()
+        after_build(config, self)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):

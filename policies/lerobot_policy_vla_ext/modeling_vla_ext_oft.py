@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from lerobot_vla_ext.backbones.mvp_encoders import build_backbones
 from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
+from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
 from lerobot_vla_ext.checks import require_extra
@@ -136,11 +137,13 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
     def __init__(self, config: VLAExtOFTConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
         self.tag_for_the_hub(config)
+        before_build(config)
         config.validate_features()
         self.config = config
         self.model = OFTModel(config)
         self.to(config.device)
         self.reset()
+        after_build(config, self)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):

@@ -17,6 +17,7 @@ from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file
 from torch import nn
 
+from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.observations import check_inference_batch
 
@@ -74,6 +75,7 @@ class ConfigurableSizesPolicy(CardMixin):
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)  # LeRobot's __init__ would build its own model class
         self.tag_for_the_hub(config)
+        before_build(config)
         config.validate_features()
         self.config = config
         self.init_rtc_processor()
@@ -82,6 +84,7 @@ class ConfigurableSizesPolicy(CardMixin):
             self.model.gradient_checkpointing_enable()
         self.model.to(config.device)
         self.reset()
+        after_build(config, self)
 
     def build_model(self, config) -> nn.Module:
         return self.model_class(config, rtc_processor=self.rtc_processor)
