@@ -20,7 +20,11 @@ from huggingface_hub import ModelCard, ModelCardData
 from lerobot_vla_ext.io import write_text_atomic
 
 DISTRIBUTION = "lerobot_policy_vla_ext"
-INSTALL = f"pip install {DISTRIBUTION}"  # from a clone: pip install -e .
+# Not on PyPI yet: the card says how to install from a source checkout or a built wheel.
+INSTALL = (
+    f"# {DISTRIBUTION} is not on PyPI yet: install a checkout, or its wheel\n"
+    f"# ({DISTRIBUTION}-<version>-py3-none-any.whl)\npip install -e <a checkout of {DISTRIBUTION}>"
+)
 
 GATEFLOW = ("GateFlow (GF-VLA)", "GateFlow: Mitigating Shortcut Learning in VLA Models via Gated Flow Matching")
 SWOL = ("SWOL (hidden-space world modeling)", "On the Representation Degradation in Vision-Language-Action Models")

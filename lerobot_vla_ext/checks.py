@@ -67,5 +67,24 @@ def require_extra(import_name: str, extra: str, feature: str) -> None:
     except (ImportError, ValueError):  # a broken or blocked install
         found = False
     if not found:
-        raise ImportError(f"{feature} needs `{import_name}`, which is not installed: "
-                          f"pip install '{DISTRIBUTION}[{extra}]' (or '{DISTRIBUTION}[all]').")  # fmt: skip
+        raise ImportError(f"{feature} needs `{import_name}`, which is not installed: {install_command(extra)} "
+                          f"(or the extra 'all').")  # fmt: skip
+
+
+def install_command(extra: str) -> str:
+    """A pip command that installs our `extra` from where this copy came from (the package is not on PyPI yet):
+    the checkout of an editable install, or the wheel it was installed from; else the generic form."""
+    import json
+    from importlib import metadata
+
+    url = ""  # every copy on the path (a checkout's own egg-info has no install record)
+    for distribution in metadata.distributions(name=DISTRIBUTION):
+        try:
+            url = url or json.loads(distribution.read_text("direct_url.json") or "{}").get("url", "")
+        except ValueError:
+            continue
+    if url.startswith("file://"):
+        source = url.removeprefix("file://")
+        editable = "" if source.endswith(".whl") else "-e "
+        return f"pip install {editable}'{source}[{extra}]'"
+    return f"pip install '<{DISTRIBUTION} checkout or wheel>[{extra}]' ({DISTRIBUTION}[{extra}] once on PyPI)"

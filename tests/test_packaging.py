@@ -134,7 +134,7 @@ def test_the_sdist_holds_what_its_tests_need(tmp_path):
 
 
 def test_the_core_works_without_the_extras_and_names_the_one_to_install():
-    """With MetaWorld, diffusers and matplotlib hidden (as in `pip install lerobot_policy_vla_ext` alone): the
+    """With MetaWorld, diffusers and matplotlib hidden (as in an install without extras): the
     plugin imports and registers every type, and what needs an extra says which one."""
     code = """
 import sys
@@ -149,7 +149,7 @@ for load, extra in ((lambda: __import__("lerobot_policy_vla_ext.modeling_mvp"), 
     try:
         load()
     except ImportError as error:
-        assert f"pip install 'lerobot_policy_vla_ext[{extra}]'" in str(error), error
+        assert f"[{extra}]'" in str(error) and "pip install " in str(error), error  # from where we came
     else:
         raise AssertionError(extra)
 print("ok")

@@ -215,7 +215,7 @@ def test_cards_name_method_install_and_base(policy_type):
     assert policy_type in data["tags"] and data["license"] == "apache-2.0"
     method, paper, _ = METHODS[policy_type]
     assert method in body and (not paper or paper in body)
-    assert "pip install lerobot_policy_vla_ext" in body and "import lerobot_policy_vla_ext" in body
+    assert "pip install -e <a checkout of lerobot_policy_vla_ext>" in body and "import lerobot_policy_vla_ext" in body
     assert "Fine-tuned from [lerobot/pi05_base]" in body and "lerobot-train --policy.type=x" in body
 
 
