@@ -44,3 +44,15 @@ def test_the_build_logs_its_size_and_device(caplog):
     with caplog.at_level(logging.INFO):
         after_build(config, nn.Linear(1000, 1000))
     assert "gf_vla: 1,001,000 parameters (0.00 B) on cpu" in caplog.text
+
+
+def test_loading_our_checkpoint_prints_no_patch_embedding_notes(tmp_path, caplog):
+    """LeRobot's key fixer warns about the patch embedding of every pi checkpoint; our loader drops that line
+    (and only it: a key that does not fit is still refused by the strict loader)."""
+    from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+
+    VLAExtPI05Policy(make_pi_config("vla_ext_pi05")).save_pretrained(tmp_path)
+    with caplog.at_level(logging.WARNING):
+        VLAExtPI05Policy.from_pretrained(tmp_path)
+        logging.warning("Vision embedding key might need handling: elsewhere")  # outside the loader: kept
+    assert caplog.text.count("Vision embedding key might need handling") == 1

@@ -2,6 +2,7 @@
 
 import importlib.metadata
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -70,16 +71,17 @@ def _build(kind: str, out: Path) -> Path:
     return out / result.stdout.strip().splitlines()[-1]
 
 
-@pytest.mark.slow
-def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset):
-    """The wheel in a fresh venv (every command run outside the checkout): configs as package data, the console
-    scripts, LeRobot's plugin discovery and a packaged config through lerobot-train. The fresh venv gets its
-    dependencies from this environment's site-packages (a path in a .pth file, which does not run this
-    environment's editable-install hook), so only the wheel provides our two packages; installing torch and
-    LeRobot again would test pip, not us."""
+@pytest.fixture(scope="module")
+def wheel_venv(tmp_path_factory) -> tuple[Path, str]:
+    """The wheel in a fresh venv: (venv, its site-packages). The venv gets its dependencies from this
+    environment's site-packages (a path in a .pth file, which does not run this environment's editable-install
+    hook), so only the wheel provides our two packages; installing torch and LeRobot again would test pip, not
+    us. LeRobot's console scripts are written for the venv's python, as pip writes them when it installs
+    LeRobot there."""
     import sysconfig
     import zipfile
 
+    tmp_path = tmp_path_factory.mktemp("wheel")
     wheel = _build("wheel", tmp_path / "dist")
     names = zipfile.ZipFile(wheel).namelist()
     assert "lerobot_vla_ext/configs/gf_vla_libero.json" in names and any(n.endswith("/licenses/LICENSE") for n in names)
@@ -91,6 +93,19 @@ def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset
     (Path(site) / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index",
                     "-q", str(wheel)], check=True, timeout=600)  # fmt: skip
+    for script, module in (("lerobot-train", "lerobot_train"), ("lerobot-eval", "lerobot_eval")):
+        shim = venv / "bin" / script
+        shim.write_text(f"#!{python}\nimport sys\nfrom lerobot.scripts.{module} import main\nsys.exit(main())\n")
+        shim.chmod(0o755)
+    return venv, site
+
+
+@pytest.mark.slow
+def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset, wheel_venv):
+    """The wheel in a fresh venv (every command run outside the checkout): configs as package data, the console
+    scripts, LeRobot's plugin discovery and a packaged config through lerobot-train."""
+    venv, site = wheel_venv
+    python = venv / "bin" / "python"
     where = subprocess.run([str(python), "-c", "import lerobot_vla_ext, lerobot_policy_vla_ext as p; "
                             "print(lerobot_vla_ext.__file__); print(p.__file__)"],
                            capture_output=True, text=True, check=True, cwd=tmp_path).stdout.split()  # fmt: skip
@@ -113,6 +128,38 @@ def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset
         capture_output=True, text=True, timeout=600, env={**os.environ, "HF_HUB_OFFLINE": "1"}, cwd=tmp_path,
     )  # fmt: skip
     assert train.returncode == 0, train.stderr[-3000:]
+
+
+def readme_block(start: str, language: str) -> str:
+    """The first ```language block of the README after the line starting with `start`."""
+    text = (ROOT / "README.md").read_text()
+    after = text[text.index(start) :]
+    return after.split(f"```{language}\n", 1)[1].split("```", 1)[0]
+
+
+@pytest.mark.slow
+def test_the_readme_quickstart_runs_verbatim_from_the_wheel(tmp_path, wheel_venv):
+    """The README's quickstart in a fresh venv with the wheel installed (its first two lines, making a venv and
+    installing, are what the `wheel_venv` fixture did): every other line runs as written, in a bash shell, to an
+    evaluated checkpoint; then the README's Python example acts with that checkpoint."""
+    venv, _ = wheel_venv
+    lines = readme_block("<!-- quickstart:start", "bash").replace("\\\n", " ").splitlines()
+    assert lines[0].startswith("python3.12 -m venv") and lines[1].startswith("pip install -e")
+    script = "set -euo pipefail\n" + "\n".join(lines[2:]) + "\n"
+    env = {**os.environ, "PATH": f"{venv / 'bin'}:{os.environ['PATH']}", "HF_HUB_OFFLINE": "1"}
+    env.pop("VIRTUAL_ENV", None)
+    done = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1500)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    info = json.loads((tmp_path / "outputs" / "quick_eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2 and list((tmp_path / "outputs" / "quick_eval" / "videos").rglob("*.mp4"))
+    checkpoint = tmp_path / "outputs" / "quick" / "checkpoints" / "000020" / "pretrained_model"
+    assert {"config.json", "model.safetensors", "README.md", "policy_preprocessor.json"} <= {
+        f.name for f in checkpoint.iterdir()
+    }
+    example = readme_block("### From Python: one action from a checkpoint", "python") + "print(tuple(action.shape))\n"
+    acted = subprocess.run([str(venv / "bin" / "python"), "-c", example], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert acted.returncode == 0 and acted.stdout.strip().endswith("(1, 4)"), acted.stderr[-3000:]
 
 
 def test_the_sdist_holds_what_its_tests_need(tmp_path):

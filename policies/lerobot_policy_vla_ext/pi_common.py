@@ -10,6 +10,7 @@ GateFlow's or SWOL's predictor), which are logged as newly initialized.
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from typing import ClassVar
 
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -61,6 +62,25 @@ def finish_pi_model(model: nn.Module, config) -> None:
         model.forward = torch.compile(model.forward, mode=config.compile_mode)
 
 
+class _PatchEmbeddingNote(logging.Filter):
+    """LeRobot's key fixer warns "Vision embedding key might need handling" for the patch embedding of every
+    pi checkpoint, whose keys it then loads unchanged: a line per load that says nothing (the strict loader
+    below refuses any key that does not fit)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Vision embedding key might need handling")
+
+
+@contextmanager
+def _without_patch_embedding_notes():
+    root, note = logging.getLogger(), _PatchEmbeddingNote()
+    root.addFilter(note)
+    try:
+        yield
+    finally:
+        root.removeFilter(note)
+
+
 class ConfigurableSizesPolicy(CardMixin):
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
@@ -108,7 +128,8 @@ class ConfigurableSizesPolicy(CardMixin):
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         state_dict = load_file(model_file, device=str(map_location) if map_location else "cpu")
-        state_dict = model._fix_pytorch_state_dict_keys(state_dict, model.config)  # openpi / older LeRobot names
+        with _without_patch_embedding_notes():  # openpi / older LeRobot names
+            state_dict = model._fix_pytorch_state_dict_keys(state_dict, model.config)
         state_dict = {key if key.startswith("model.") else f"model.{key}": value for key, value in state_dict.items()}
         missing, unexpected = model.load_state_dict(state_dict, strict=False)
         new = [key for key in missing if cls.new_parameter_prefixes and key.startswith(cls.new_parameter_prefixes)]
