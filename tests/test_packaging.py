@@ -95,7 +95,10 @@ def wheel_venv(tmp_path_factory) -> tuple[Path, str]:
                     "-q", str(wheel)], check=True, timeout=600)  # fmt: skip
     for script, module in (("lerobot-train", "lerobot_train"), ("lerobot-eval", "lerobot_eval")):
         shim = venv / "bin" / script
-        shim.write_text(f"#!{python}\nimport sys\nfrom lerobot.scripts.{module} import main\nsys.exit(main())\n")
+        shim.write_text(
+            f"#!{python}\nimport sys\nfrom lerobot.scripts.{module} import main\n"
+            "if __name__ == '__main__':\n    sys.exit(main())\n"
+        )  # as pip writes them (spawned workers)
         shim.chmod(0o755)
     return venv, site
 

@@ -361,3 +361,29 @@ def test_a_full_disk_ends_the_maker_in_one_line_and_leaves_nothing(tmp_path, mon
     assert code == 2 and "No space left on device" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1, err
     assert not root.exists() and not list(tmp_path.glob(".data.*"))
+
+
+def test_a_finished_run_whose_training_state_was_deleted_is_reused_not_retrained(tmp_path, monkeypatch):
+    """Users delete `training_state/` to save disk: the final model is finished work, evaluated as it is."""
+    import shutil
+
+    run_dir, spec = _finished_run(tmp_path)
+    checkpoints = run_dir / "output" / "checkpoints"
+    for step in ("000002", "000004"):
+        shutil.rmtree(checkpoints / step / "training_state")
+    monkeypatch.setattr(runner, "run_logged", lambda *a, **k: pytest.fail("retrained a finished run"))
+    model = runner.train(run_dir, spec, [], "run")
+    assert model == checkpoints / "000004" / "pretrained_model" and (model / "model.safetensors").is_file()
+
+
+def test_models_without_a_resumable_state_before_the_final_step_are_never_deleted(tmp_path, monkeypatch):
+    import shutil
+
+    run_dir, spec = _finished_run(tmp_path, steps=4)
+    checkpoints = run_dir / "output" / "checkpoints"
+    for step in ("000002", "000004"):
+        shutil.rmtree(checkpoints / step / "training_state")
+    monkeypatch.setattr(runner, "run_logged", lambda *a, **k: pytest.fail("trained over the models"))
+    with pytest.raises(RuntimeError, match=r"holds trained models \(steps \[2, 4\]\).*nothing was deleted"):
+        _resume(run_dir, spec, 8)  # more steps asked: the models cannot be resumed
+    assert all((checkpoints / s / "pretrained_model" / "model.safetensors").is_file() for s in ("000002", "000004"))

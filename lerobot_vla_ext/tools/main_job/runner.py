@@ -102,6 +102,20 @@ def newest_checkpoint(checkpoints: Path) -> tuple[int, Path] | None:
     return step, folder
 
 
+MODEL_FILES = ("pretrained_model/config.json", "pretrained_model/model.safetensors",
+               "pretrained_model/train_config.json")  # fmt: skip
+
+
+def trained_models(checkpoints: Path) -> dict[int, Path]:
+    """{step: checkpoint folder} of every checkpoint whose `pretrained_model` is complete, training state or
+    not (a user may delete `training_state/` to save disk: the model itself is still finished work)."""
+    found = {}
+    for folder in checkpoints.glob("*"):
+        if folder.name.isdigit() and folder.is_dir() and all((folder / f).is_file() for f in MODEL_FILES):
+            found[int(folder.name)] = folder
+    return found
+
+
 def evaluated_model(checkpoint: Path) -> Path:
     """The model a checkpoint is evaluated with: `pretrained_model_ema` when it was trained with LeRobot's
     `--ema` (the averaged weights, as lerobot-train evaluates and pushes them), else `pretrained_model`."""
@@ -126,13 +140,25 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str,
     if done >= steps:
         print(f"    reusing {evaluated_model(checkpoint)}", flush=True)
         return evaluated_model(checkpoint)
+    models = trained_models(train_dir / "checkpoints")
+    if steps in models and spec_path.is_file() and json.loads(spec_path.read_text()) == spec:
+        # finished (its final model is complete) though its training state is gone: nothing to resume, nothing
+        # to train again
+        print(f"    reusing {evaluated_model(models[steps])} (its training_state/ is gone)", flush=True)
+        return evaluated_model(models[steps])
     log_freq = max(1, steps // 50)
     if done:
         print(f"    resuming from step {done} (lerobot-train --resume=true)", flush=True)
         config = checkpoint / "pretrained_model" / "train_config.json"
         command = [console_script("lerobot-train"), f"--config_path={config}", "--resume=true"]
     else:
-        if train_dir.exists():  # started but no complete checkpoint: nothing to resume (train.log is kept)
+        if models:  # trained models without the state a resume needs: never deleted
+            raise RuntimeError(
+                f"{train_dir} holds trained models (steps {sorted(models)}) but no checkpoint lerobot-train can "
+                f"resume (training_state/ missing) and none at the final step {steps}; nothing was deleted. Move "
+                f"or delete {train_dir} to train this run again."
+            )
+        if train_dir.exists():  # started but no model saved: nothing to resume (train.log is kept)
             shutil.rmtree(train_dir)
         write_json_atomic(spec_path, spec)
         command = [console_script("lerobot-train"), *flags, f"--log_freq={log_freq}", f"--output_dir={train_dir}"]
