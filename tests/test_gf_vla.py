@@ -283,6 +283,7 @@ def test_checkpoints_that_do_not_match_raise(tmp_path):
         (dict(vision_variant="siglip_huge"), r"`--policy.vision_variant` must be one of"),
         (dict(image_resolution=(32, 48)), r"`--policy.image_resolution` must be square"),
         (dict(n_action_steps=PI_CHUNK + 1), r"`--policy.n_action_steps` \(6\) cannot be greater than `--policy.ch"),
+        (dict(optimizer_grad_clip_norm=float("nan")), r"`--policy.optimizer_grad_clip_norm \(0 = no clipping\)`"),
         (dict(text_tokenizer_name="lerobot_vla_ext/words"), r"`--policy.text_tokenizer_name` must be one of \['lerob"),
         (
             dict(tokenizer_name="lerobot_vla_ext/byte-tokenizer", text_tokenizer_name="x/y"),
@@ -346,6 +347,13 @@ def test_bfloat16_model_trains_and_samples():
     value.backward()
     assert torch.isfinite(value) and gf.model.gateflow.p_obs.weight.grad is not None
     assert torch.isfinite(chunk(gf, batch)).all()
+
+
+def test_a_gamma_far_above_the_papers_is_named_once(caplog):
+    with caplog.at_level(logging.WARNING):
+        make_pi_config("gf_vla", gamma=1e9)
+        make_pi_config("gf_vla", gamma=0.4)
+    assert caplog.text.count("--policy.gamma=1000000000.0 is above 1") == 1 and "gamma=0.4" not in caplog.text
 
 
 def test_0_1_0s_tokenizer_name_is_read_as_lerobots_text_tokenizer_name(caplog):

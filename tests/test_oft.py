@@ -231,3 +231,9 @@ def test_train_then_eval_through_the_real_clis(metaworld_dataset, tmp_path, poli
         trained = run_cli([str(BIN / "lerobot-train"), f"--policy.path={converted}",
                            *_train_flags(metaworld_dataset, tmp_path / "swol", steps=1)], cwd=tmp_path)  # fmt: skip
         assert "swol_loss:" in trained
+
+
+def test_a_lora_rank_above_the_narrowest_adapted_width_is_refused(metaworld_dataset):
+    """--policy.lora_rank=100000 used to die in the allocator; now one line names the flag and the bound."""
+    with pytest.raises(ConfigError, match=r"--policy.lora_rank=100000 exceeds the narrowest adapted layer's width"):
+        _policy(metaworld_dataset.meta, lora_rank=100000)

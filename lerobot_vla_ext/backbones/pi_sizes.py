@@ -241,6 +241,7 @@ def check_pi_config(config) -> None:
     dtypes = {torch.bfloat16: "bfloat16", torch.float32: "float32"}  # LeRobot 0.7 parses the flag into a torch.dtype
     if config.dtype not in dtypes:
         raise ConfigError(f"`--policy.dtype` must be one of {sorted(dtypes.values())}. Got {config.dtype!r}.")
+    check_number("--policy.optimizer_grad_clip_norm (0 = no clipping)", config.optimizer_grad_clip_norm, 0)
     for name in ("optimizer_lr", "scheduler_decay_lr"):
         check_number(f"--policy.{name}", getattr(config, name), 0, low_open=name == "optimizer_lr")
     for name in ("scheduler_warmup_steps", "scheduler_decay_steps"):

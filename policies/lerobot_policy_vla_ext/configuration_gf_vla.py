@@ -13,6 +13,7 @@ said per field): `gate_placement`, `gate_action_target`, `gate_stop_gradient`, `
 refinement. configs/gf_vla_authors_reading.json (GPU) and gf_vla_authors_tiny_cpu.json set the code's values.
 """
 
+import logging
 from dataclasses import dataclass
 
 import torch
@@ -29,6 +30,8 @@ from lerobot_vla_ext.methods.gateflow import (
 )
 
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
+
+logger = logging.getLogger(__name__)
 
 REFINEMENT_NOISE = ("same", "fresh")
 GATE_PLACEMENTS = ("prefix", "suffix")
@@ -169,6 +172,9 @@ class GFVLAConfig(VLAExtPI05Config):
             check_number(f"--policy.{name}", getattr(self, name), 1, integer=True)
         check_number("--policy.temperature", self.temperature, 0, low_open=True)  # tau
         check_number("--policy.gamma", self.gamma, 0)  # the enhancement strength; 0 = no enhancement
+        if self.gamma > 1.0:  # can be meant (an ablation), but far outside what either source uses
+            logger.warning("--policy.gamma=%s is above 1: the paper uses 0.4 and its authors' code 0.1; the "
+                           "enhancement then outweighs the stream it is added to.", self.gamma)  # fmt: skip
         if self.ema_decay is not None:
             raise ConfigError(
                 f"--policy.ema_decay={self.ema_decay} is retired (lerobot_policy_vla_ext 0.2.0): LeRobot 0.7 "

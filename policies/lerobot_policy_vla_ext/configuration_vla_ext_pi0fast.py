@@ -85,6 +85,7 @@ class VLAExtPI0FastConfig(ScheduleFields, PI0FastConfig):
             raise ConfigError(f"`--policy.fast_skip_tokens` {self.fast_skip_tokens} leaves no reserved token of "
                               f"{BYTE_TOKENIZER_FAST!r} ({FAST_RESERVED_TOKENS}) for FAST tokens.")  # fmt: skip
         check_number("--policy.temperature", self.temperature, 0)
+        check_number("--policy.optimizer_grad_clip_norm (0 = no clipping)", self.optimizer_grad_clip_norm, 0)
         if len(self.image_resolution) != 2 or self.image_resolution[0] != self.image_resolution[1]:
             raise ConfigError(f"`--policy.image_resolution` must be square [n, n]. Got {self.image_resolution}.")
         self.check_schedule()

@@ -27,7 +27,7 @@ from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
-from lerobot_vla_ext.checks import require_extra
+from lerobot_vla_ext.checks import ConfigError, require_extra
 from lerobot_vla_ext.observations import check_inference_batch
 
 from .configuration_vla_ext_oft import VLAExtOFTConfig
@@ -75,6 +75,12 @@ def add_lora(module: nn.Module, rank: int, alpha: float, dropout: float) -> None
 
     targets = [name for name, child in module.named_modules()
                if isinstance(child, nn.Linear) and not name.startswith(UNUSED_HEADS)]  # fmt: skip
+    narrowest = min(min(module.get_submodule(t).in_features, module.get_submodule(t).out_features) for t in targets)
+    if rank > narrowest:  # a rank above a layer's width is no low-rank adapter (and its A and B are huge)
+        raise ConfigError(
+            f"--policy.lora_rank={rank} exceeds the narrowest adapted layer's width ({narrowest}, "
+            f"{type(module).__name__}); use a rank in [1, {narrowest}], or 0 for full fine-tuning."
+        )
     lora = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=dropout, target_modules=targets,
                       init_lora_weights="gaussian")  # fmt: skip
     inject_adapter_in_model(lora, module)
