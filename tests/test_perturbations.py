@@ -198,7 +198,10 @@ def test_action_rotation_checks_the_layout():
         (lambda: PerturbationConfig(std=-1.0), "`--env.perturbation.std` must be a finite number >= 0"),
         (lambda: ActionRotationConfig(mode="yaw"), "`--env.action_rotation.mode` must be one of"),
         (lambda: ActionRotationConfig(max_angle_deg=270), r"`--env.action_rotation.max_angle_deg` .* \[0, 180\]"),
-        (lambda: NonStationaryObservation(FakeEnv(), PerturbationConfig(time_unit="second")), "needs the env's"),
+        (
+            lambda: NonStationaryObservation(FakeEnv(), PerturbationConfig(kind="sine", time_unit="second")),
+            "needs the env's",
+        ),
         (lambda: NonStationaryPerturbationStep(time_unit="second"), "needs `fps`"),
     ],
 )
@@ -373,3 +376,18 @@ def test_libero_state_the_policy_sees_is_state_plus_offset():
     # The rotation matrix stays consistent with the perturbed quaternion.
     eef = raw[0]["robot_state"]["eef"]
     np.testing.assert_allclose(eef["mat"], so3.quat_to_matrix(torch.as_tensor(eef["quat"])).numpy(), atol=1e-6)
+
+
+def test_perturbation_settings_without_a_kind_are_refused_not_ignored():
+    """--env.perturbation.std=2.0 --env.perturbation.per_dim=true without a kind used to apply nothing silently."""
+    from lerobot_vla_ext.checks import ConfigError
+    from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
+
+    with pytest.raises(ConfigError, match=r"--env.perturbation.std=2.0, --env.perturbation.per_dim=True set with "
+                                          r"--env.perturbation.kind=none: nothing would be applied"):  # fmt: skip
+        PerturbationConfig(std=2.0, per_dim=True)
+    with pytest.raises(ConfigError, match=r"--env.action_rotation.max_angle_deg=90.0 set with "
+                                          r"--env.action_rotation.mode=off"):  # fmt: skip
+        ActionRotationConfig(max_angle_deg=90.0)
+    assert not PerturbationConfig().active and PerturbationConfig(kind="sine", std=2.0).active
+    assert not ActionRotationConfig().active

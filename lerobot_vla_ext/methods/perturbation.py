@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lerobot_vla_ext.checks import check_choice, check_number
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.methods import so3
 
 KINDS = ("none", "cosine", "sine", "cosine_sine")
@@ -65,10 +65,29 @@ class PerturbationConfig:
             check_choice("--env.perturbation.modalities items", modality, MODALITIES)
         check_choice("--env.perturbation.time_unit", self.time_unit, TIME_UNITS)
         check_number("--env.perturbation.seed", self.seed, 0, integer=True)
+        if self.kind == "none":
+            refuse_settings_without_switch(self, "--env.perturbation", "kind", KINDS[1:])
 
     @property
     def active(self) -> bool:
         return self.kind != "none" and bool(self.modalities)
+
+
+def refuse_settings_without_switch(config, prefix: str, switch: str, choices) -> None:
+    """A field set away from its default while `switch` leaves the feature off would change nothing: refused,
+    naming the fields and the switch (e.g. --env.perturbation.std=2.0 without --env.perturbation.kind)."""
+    from dataclasses import MISSING, fields
+
+    changed = []
+    for item in fields(config):
+        default = item.default if item.default is not MISSING else item.default_factory()
+        if item.name != switch and getattr(config, item.name) != default:
+            changed.append(f"{prefix}.{item.name}={getattr(config, item.name)}")
+    if changed:
+        raise ConfigError(
+            f"{', '.join(changed)} set with {prefix}.{switch}={getattr(config, switch)}: nothing would be applied; add "
+            f"{prefix}.{switch}=<one of {', '.join(choices)}>, or leave these at their defaults."
+        )
 
 
 @dataclass
@@ -87,6 +106,9 @@ class ActionRotationConfig:
         check_choice("--env.action_rotation.mode", self.mode, so3.AXIS_MODES)
         check_number("--env.action_rotation.max_angle_deg", self.max_angle_deg, 0, 180)
         check_number("--env.action_rotation.seed", self.seed, 0, integer=True)
+        if self.mode == "off":
+            rotating = [mode for mode in so3.AXIS_MODES if mode != "off"]
+            refuse_settings_without_switch(self, "--env.action_rotation", "mode", rotating)
 
     @property
     def active(self) -> bool:
