@@ -270,6 +270,17 @@ def test_checkpoints_that_do_not_match_raise(tmp_path):
         VLAExtPI05Policy.from_pretrained(tmp_path)
 
 
+def test_a_gf_vla_checkpoint_missing_its_gate_is_refused_not_reinitialized(tmp_path):
+    """Only a start from a base type may add GateFlow's tensors; a gf_vla checkpoint without them (10 missing)
+    used to evaluate with a fresh gate and one INFO line."""
+    _, gf = make_pair()
+    gf.save_pretrained(tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    save_file({k: v for k, v in weights.items() if not k.startswith("model.gateflow.")}, tmp_path / "model.safetensors")
+    with pytest.raises(ValueError, match=r"does not match `gf_vla`.*9 missing keys \['model.gateflow."):
+        GFVLAPolicy.from_pretrained(tmp_path)
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [

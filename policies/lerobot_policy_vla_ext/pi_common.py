@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from contextlib import contextmanager
+from pathlib import Path
 from typing import ClassVar
 
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -20,6 +21,7 @@ from torch import nn
 
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
+from lerobot_vla_ext.checkpoints import checkpoint_config
 from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
@@ -133,6 +135,9 @@ class ConfigurableSizesPolicy(CardMixin):
         state_dict = {key if key.startswith("model.") else f"model.{key}": value for key, value in state_dict.items()}
         missing, unexpected = model.load_state_dict(state_dict, strict=False)
         new = [key for key in missing if cls.new_parameter_prefixes and key.startswith(cls.new_parameter_prefixes)]
+        saved = checkpoint_config(Path(model_file).parent) or {}
+        if saved.get("type") == cls.name:  # a checkpoint of this very type: its own tensors must all be there
+            new = []
         absent = sorted(set(missing) - set(new))
         if absent or unexpected:
             raise ValueError(
