@@ -88,3 +88,17 @@ def install_command(extra: str) -> str:
         editable = "" if source.endswith(".whl") else "-e "
         return f"pip install {editable}'{source}[{extra}]'"
     return f"pip install '<{DISTRIBUTION} checkout or wheel>[{extra}]' ({DISTRIBUTION}[{extra}] once on PyPI)"
+
+
+def check_chunk_fits_episodes(config, dataset_meta) -> None:
+    """Refuse a `chunk_size` longer than every episode of the training dataset: every target chunk would run
+    past its episode's end, so most of each target is padding (LeRobot's `action_is_pad`)."""
+    chunk = getattr(config, "chunk_size", None)
+    if dataset_meta is None or not chunk or getattr(dataset_meta, "episodes", None) is None:
+        return
+    longest = max(int(length) for length in dataset_meta.episodes["length"])
+    if chunk > longest:
+        raise ConfigError(
+            f"--policy.chunk_size={chunk} is longer than every episode of the dataset (the longest has {longest} "
+            f"frames): each target chunk would be mostly padding; use a chunk_size of at most {longest}."
+        )

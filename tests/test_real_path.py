@@ -303,7 +303,7 @@ def test_mvp_paper_configs_pretrain_then_finetune_on_the_paper_backbones(tmp_pat
     from lerobot_vla_ext.data import make_synthetic_dataset
 
     dataset = make_synthetic_dataset(make_synthetic_config(tmp_path / "data", action_layout="xyz_rpy_gripper",
-                                                           num_episodes=2, min_length=12, max_length=14))  # fmt: skip
+                                                           num_episodes=2, min_length=16, max_length=18))  # fmt: skip
     hub = tmp_path / "hub"
     names = [str(dinov2_with_registers(hub / "dinov2")), str(siglip(hub / "siglip")), str(llama(hub / "llama"))]
     backbones = [f'--policy.vision_backbones=["{names[0]}","{names[1]}"]', f"--policy.language_model={names[2]}",

@@ -387,3 +387,19 @@ def test_models_without_a_resumable_state_before_the_final_step_are_never_delete
     with pytest.raises(RuntimeError, match=r"holds trained models \(steps \[2, 4\]\).*nothing was deleted"):
         _resume(run_dir, spec, 8)  # more steps asked: the models cannot be resumed
     assert all((checkpoints / s / "pretrained_model" / "model.safetensors").is_file() for s in ("000002", "000004"))
+
+
+@pytest.mark.parametrize("policy_type", ["vla_ext_pi05", "gf_vla"])
+def test_a_chunk_longer_than_every_episode_is_refused(synthetic_dataset, policy_type):
+    """--policy.chunk_size=500 on short episodes used to train on targets of almost nothing but padding."""
+    from conftest import make_pi_config
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_vla_ext.checks import ConfigError
+
+    longest = max(int(n) for n in synthetic_dataset.meta.episodes["length"])
+    config = make_pi_config(policy_type, chunk_size=500, n_action_steps=10, input_features={}, output_features={})
+    with pytest.raises(ConfigError, match=rf"--policy.chunk_size=500 is longer than every episode .*{longest} frames"):
+        make_policy(config, ds_meta=synthetic_dataset.meta)
+    fits = make_pi_config(policy_type, chunk_size=longest, n_action_steps=1, input_features={}, output_features={})
+    make_policy(fits, ds_meta=synthetic_dataset.meta)

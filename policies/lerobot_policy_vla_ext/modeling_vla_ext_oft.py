@@ -27,7 +27,7 @@ from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
-from lerobot_vla_ext.checks import ConfigError, require_extra
+from lerobot_vla_ext.checks import ConfigError, check_chunk_fits_episodes, require_extra
 from lerobot_vla_ext.observations import check_inference_batch
 
 from .configuration_vla_ext_oft import VLAExtOFTConfig
@@ -144,6 +144,7 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
         super().__init__(config)
         self.tag_for_the_hub(config)
         before_build(config)
+        check_chunk_fits_episodes(config, dataset_meta)
         config.validate_features()
         self.config = config
         self.model = OFTModel(config)

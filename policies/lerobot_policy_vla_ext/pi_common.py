@@ -22,6 +22,7 @@ from torch import nn
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config
+from lerobot_vla_ext.checks import check_chunk_fits_episodes
 from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
@@ -98,6 +99,7 @@ class ConfigurableSizesPolicy(CardMixin):
         PreTrainedPolicy.__init__(self, config)  # LeRobot's __init__ would build its own model class
         self.tag_for_the_hub(config)
         before_build(config)
+        check_chunk_fits_episodes(config, kwargs.get("dataset_meta"))
         config.validate_features()
         self.config = config
         self.init_rtc_processor()
