@@ -392,6 +392,19 @@ def test_table_4s_ema_is_lerobots_and_the_retired_policy_field_names_its_replace
     assert int(after["model.train_steps"]) == int(before["model.train_steps"]) + 1
 
 
+def test_a_0_1_0_checkpoint_with_its_own_ema_loads_without_it(tmp_path, caplog):
+    """0.1.0 saved its weight EMA under `model.ema.`; 0.2.0 skips those tensors, saying so, and loads the rest."""
+    _, gf = make_pair()
+    gf.save_pretrained(tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    ema = {"model.ema.updates": torch.tensor(3), "model.ema.avg__action_out_proj__weight": torch.zeros(2, 2)}
+    save_file({**weights, **ema}, tmp_path / "model.safetensors")
+    with caplog.at_level(logging.WARNING):
+        loaded = GFVLAPolicy.from_pretrained(tmp_path)
+    assert "2 tensors of an earlier lerobot_policy_vla_ext are not read" in caplog.text and "--ema.type" in caplog.text
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in gf.state_dict().items())
+
+
 def test_each_refinement_gates_with_the_previous_prediction(monkeypatch):
     """Algorithm 2: refinement n's pseudo-target is a_{n-1} (padded dims zeroed), not a_0 and not noise."""
     import lerobot_policy_vla_ext.modeling_gf_vla as modeling

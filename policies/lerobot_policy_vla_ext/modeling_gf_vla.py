@@ -349,6 +349,8 @@ class GFVLAPolicy(VLAExtPI05Policy):
     name = "gf_vla"
     model_class = GFVLAPytorch
     new_parameter_prefixes = ("model.gateflow.", "model.train_steps")
+    retired_prefixes = ("model.ema.",)  # 0.1.0's own weight EMA
+    retired_note = "0.1.0's weight EMA; LeRobot's --ema.type=constant --ema.decay=0.999 replaces it"
 
     def __init__(self, config: GFVLAConfig, **kwargs):  # the annotation LeRobot's factory reads
         super().__init__(config, **kwargs)

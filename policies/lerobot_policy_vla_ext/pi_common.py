@@ -93,6 +93,9 @@ class ConfigurableSizesPolicy(CardMixin):
     _fsdp_wrap_modules: ClassVar[list[str]] = ["_PiGemmaDecoderLayerBase", "SiglipEncoderLayer"]
     # State-dict key prefixes of tensors a base checkpoint lacks; loading initializes them fresh.
     new_parameter_prefixes: ClassVar[tuple[str, ...]] = ()
+    # Prefixes of tensors an earlier release saved that this one does not have (skipped with a warning).
+    retired_prefixes: ClassVar[tuple[str, ...]] = ()
+    retired_note: ClassVar[str] = ""
 
     def __init__(self, config, **kwargs):
         require_package("transformers", extra="pi")
@@ -135,6 +138,11 @@ class ConfigurableSizesPolicy(CardMixin):
         with _without_patch_embedding_notes():  # openpi / older LeRobot names
             state_dict = model._fix_pytorch_state_dict_keys(state_dict, model.config)
         state_dict = {key if key.startswith("model.") else f"model.{key}": value for key, value in state_dict.items()}
+        retired = sorted(key for key in state_dict if cls.retired_prefixes and key.startswith(cls.retired_prefixes))
+        if retired:  # tensors an earlier release of ours saved and this one no longer has
+            logger.warning("%s: %d tensors of an earlier lerobot_policy_vla_ext are not read (%s...): %s", model_file,
+                           len(retired), retired[0], cls.retired_note)  # fmt: skip
+            state_dict = {key: value for key, value in state_dict.items() if key not in retired}
         missing, unexpected = model.load_state_dict(state_dict, strict=False)
         new = [key for key in missing if cls.new_parameter_prefixes and key.startswith(cls.new_parameter_prefixes)]
         saved = checkpoint_config(Path(model_file).parent) or {}
