@@ -102,6 +102,10 @@ def test_bad_settings_name_the_flag_and_the_fix(fast_folder, metaworld_dataset):
     with pytest.raises(ConfigError, match="fitted on chunks of 5 actions, but `--policy.chunk_size` is 8"):
         eight = {**TINY, "chunk_size": 8, "n_action_steps": 8}
         make_policy(VLAExtPI0FastConfig(**eight, action_tokenizer_name=str(fast_folder)), ds_meta=meta)
+    wider = FASTActionTokenizer.fit(smooth_chunks(50, CHUNK, dim=7), normalization="QUANTILES")
+    folder = wider.save_pretrained(fast_folder.parent / "seven_dims")
+    with pytest.raises(ConfigError, match="was fitted on 7-D actions, but the dataset's actions are 4-D"):
+        make_policy(VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(folder)), ds_meta=meta)
     other = FASTActionTokenizer.fit(smooth_chunks(50, CHUNK), normalization="MEAN_STD")
     folder = other.save_pretrained(fast_folder.parent / "mean_std")
     with pytest.raises(ConfigError, match="fitted on MEAN_STD-normalized actions.*QUANTILES"):

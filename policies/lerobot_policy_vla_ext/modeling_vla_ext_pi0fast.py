@@ -73,6 +73,13 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
                 f"The FAST tokenizer {config.action_tokenizer_name} was fitted on chunks of {fitted} actions, but "
                 f"`--policy.chunk_size` is {config.chunk_size}: refit it with --chunk_size={config.chunk_size}."
             )
+        action = config.output_features.get("action")
+        dims = self.action_tokenizer.action_dim
+        if dims is not None and action is not None and dims != action.shape[0]:
+            raise ConfigError(
+                f"The FAST tokenizer {config.action_tokenizer_name} was fitted on {dims}-D actions, but the dataset's "
+                f"actions are {action.shape[0]}-D: refit it on this dataset (lerobot-vla-fast-tokenizer)."
+            )
         mode = config.normalization_mapping["ACTION"]
         mode = getattr(mode, "value", mode)
         if self.action_tokenizer.normalization not in (None, mode):
