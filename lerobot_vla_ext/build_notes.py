@@ -20,9 +20,8 @@ CPU_PRESETS = {
 
 def paper_size(config) -> str | None:
     """A description of `config`'s size when it is a multi-billion-parameter one, else None."""
-    if hasattr(config, "vlm_size") or hasattr(config, "paligemma_size"):  # the pi family
-        vlm = getattr(config, "vlm_size", None) or config.paligemma_size or config.paligemma_variant
-        return f"PaliGemma {vlm} (about 3 B parameters)" if vlm == "gemma_2b" else None
+    if hasattr(config, "vlm_size"):  # the pi family (pi0, pi0.5, pi0-FAST)
+        return "PaliGemma gemma_2b (about 3 B parameters)" if config.vlm_size == "gemma_2b" else None
     language_model = getattr(config, "language_model", None)
     if language_model is None:
         return None

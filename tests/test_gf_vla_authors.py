@@ -12,6 +12,7 @@ from conftest import PI_CHUNK, make_pi_batch, make_pi_config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
 from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+from test_gf_vla import chunk, loss  # the same seeded training loss and refined chunk
 
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
 from lerobot_vla_ext.methods.gateflow import GateFlow
@@ -32,19 +33,6 @@ def pair(seed: int = 0, **overrides) -> tuple[VLAExtPI05Policy, GFVLAPolicy]:
     assert all(k.startswith(("model.gateflow.", "model.train_steps")) for k in missing) and not unexpected
     gf.model.train_steps.fill_(10_000)  # past the warmup: full gamma
     return base, gf
-
-
-def loss(policy, batch, seed: int = 7) -> torch.Tensor:
-    policy.train()
-    torch.manual_seed(seed)
-    return policy.forward(batch)[0]
-
-
-def chunk(policy, batch, seed: int = 7) -> torch.Tensor:
-    policy.eval()
-    torch.manual_seed(seed)
-    noise = torch.randn(batch["action"].shape[0], PI_CHUNK, policy.config.max_action_dim)
-    return policy.predict_action_chunk(batch, noise=noise)
 
 
 def spy_gateflow(monkeypatch) -> list[dict]:
