@@ -17,9 +17,11 @@ from pathlib import Path
 
 from huggingface_hub import ModelCard, ModelCardData
 
-from lerobot_vla_ext.io import write_text_atomic
+from lerobot_vla_ext.checks import is_path_like
+from lerobot_vla_ext.io import sha256_file, write_text_atomic
 
 DISTRIBUTION = "lerobot_policy_vla_ext"
+MODEL_SHA256 = "model_sha256"  # the card's metadata key for its model.safetensors' sha256
 # Not on PyPI yet: the card says how to install from a source checkout or a built wheel.
 INSTALL = (
     f"# {DISTRIBUTION} is not on PyPI yet: install a checkout, or its wheel\n"
@@ -111,14 +113,16 @@ def base_model_of(pretrained_path) -> str | None:
             return base if isinstance(base, str) else None
         return None
     text = str(pretrained_path)
-    return text if text.count("/") == 1 and not text.startswith((".", "/", "~")) else None
+    return text if text.count("/") == 1 and not is_path_like(text) else None
 
 
 def render_card(config, *, base_model: str | None = None, dataset_repo_id: str | None = None,
                 command: str | None = None, license: str | None = None, tags: list[str] | None = None,
-                repo_id: str | None = None, converted: bool = False) -> ModelCard:  # fmt: skip
+                repo_id: str | None = None, converted: bool = False,
+                model_sha256: str | None = None) -> ModelCard:  # fmt: skip
     """Our card for `config.type` (its `base_model` resolved by `base_model_of`); `converted`: written by
-    lerobot-vla-convert, not trained yet."""
+    lerobot-vla-convert, not trained yet; `model_sha256`: the sha256 of the model.safetensors beside it
+    (`recorded_model_sha256` reads it back, and loading checks it)."""
     if config.type not in METHODS:
         raise ValueError(f"No card for policy type {config.type!r}; known: {sorted(METHODS)}.")
     method, paper, summary = METHODS[config.type]
@@ -131,6 +135,7 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
         model_name=config.type,
         datasets=dataset_repo_id,
         base_model=base,
+        **({MODEL_SHA256: model_sha256} if model_sha256 else {}),
     )
     folder = repo_id or getattr(config, "repo_id", None) or "<this repo or folder>"
     return ModelCard.from_template(
@@ -152,8 +157,25 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
 
 
 def write_card(folder: str | Path, config, **kwargs) -> Path:
-    """`render_card(config, **kwargs)` as `folder/README.md`, written atomically."""
+    """`render_card(config, **kwargs)` as `folder/README.md`, written atomically, with the sha256 of the
+    folder's model.safetensors when it has one."""
+    weights = Path(folder) / "model.safetensors"
+    if weights.is_file():
+        kwargs.setdefault("model_sha256", sha256_file(weights))
     return write_text_atomic(Path(folder) / "README.md", str(render_card(config, **kwargs)))
+
+
+def recorded_model_sha256(folder: str | Path) -> str | None:
+    """The `model_sha256` our card in `folder` recorded for its model.safetensors (None: no card of ours, or
+    one written before 0.2.0)."""
+    card = Path(folder) / "README.md"
+    if not card.is_file():
+        return None
+    try:
+        value = ModelCard.load(card).data.to_dict().get(MODEL_SHA256)
+    except Exception:  # not a card with front matter: nothing recorded
+        return None
+    return value if isinstance(value, str) else None
 
 
 def run_command() -> str:

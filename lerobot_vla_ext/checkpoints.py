@@ -16,10 +16,12 @@ as a checkpoint of our type would load.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from lerobot_vla_ext.checks import ConfigError
+from lerobot_vla_ext.checks import ConfigError, hub_errors, hub_failure, local_or_repo_id
 
 CONFIG_NAME = "config.json"  # LeRobot's `CONFIG_NAME` (pinned in tests/test_lerobot_surface.py)
 
@@ -36,6 +38,44 @@ def checkpoint_config(path: str | Path, revision: str | None = None) -> dict[str
         return json.loads(Path(hf_hub_download(str(path), CONFIG_NAME, revision=revision)).read_text())
     except Exception:  # offline or absent: LeRobot's own loading reports it next, in its words
         return None
+
+
+@contextmanager
+def reading_checkpoint(name: str | Path, flag: str = "--policy.pretrained_path") -> Iterator[None]:
+    """Around a policy class's `from_pretrained(name)`: what goes wrong becomes one ConfigError naming `flag` or
+    the file, before or instead of a traceback. A path-like `name` that does not exist is "no such folder"
+    before any hub lookup (`local_or_repo_id`); a hub repo that cannot be read says whether the hub is off or
+    unreachable; a truncated or corrupt model.safetensors is named as such."""
+    from safetensors import SafetensorError
+
+    local = local_or_repo_id(name, flag)
+    if isinstance(local, Path):
+        check_weights_unchanged(local)
+    try:
+        yield
+    except SafetensorError as error:
+        where = local / "model.safetensors" if isinstance(local, Path) else f"model.safetensors of {name}"
+        raise ConfigError(f"{where} is not a readable safetensors file ({error}): the checkpoint is truncated or "
+                          "corrupt; copy or download it again.") from None  # fmt: skip
+    except hub_errors() as error:
+        raise hub_failure(flag, str(name), error) from None
+    except FileNotFoundError as error:
+        if isinstance(local, Path):
+            raise ConfigError(f"`{flag}` {name}: {error}") from None
+        raise hub_failure(flag, str(name), error) from None
+
+
+def check_weights_unchanged(folder: Path) -> None:
+    """Raise ConfigError when `folder`'s model.safetensors is not the file our card there recorded (its
+    `model_sha256`): edited or damaged since it was written. Checkpoints without that record are not checked."""
+    from lerobot_vla_ext.cards import recorded_model_sha256
+    from lerobot_vla_ext.io import sha256_file
+
+    weights = folder / "model.safetensors"
+    recorded = recorded_model_sha256(folder) if weights.is_file() else None
+    if recorded and sha256_file(weights) != recorded:
+        raise ConfigError(f"{weights} was edited since it was written: its sha256 is not the one its README.md "
+                          f"recorded ({recorded[:12]}...). Copy the checkpoint again.")  # fmt: skip
 
 
 def keep_saved_backbone_configs(config, path: str | Path, revision: str | None = None) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from numbers import Integral, Real
+from pathlib import Path
 
 
 class ConfigError(Exception):
@@ -102,3 +103,50 @@ def check_chunk_fits_episodes(config, dataset_meta) -> None:
             f"--policy.chunk_size={chunk} is longer than every episode of the dataset (the longest has {longest} "
             f"frames): each target chunk would be mostly padding; use a chunk_size of at most {longest}."
         )
+
+
+def is_path_like(name: str | Path) -> bool:
+    """Whether `name` reads as a local path, never a hub repo id: it starts with `.`, `/` or `~`, holds a
+    backslash or more than one `/`, or its first part is a folder here (`outputs/model` while ./outputs exists).
+    A hub repo id is `owner/name` (or a bare legacy name) whose owner is no local folder."""
+    text = str(name)  # LeRobot's `pretrained_path` is a Path even for a repo id: the text decides
+    if text.startswith((".", "/", "~")) or "\\" in text or text.count("/") > 1:
+        return True
+    return "/" in text and Path(text.split("/", 1)[0]).expanduser().is_dir()
+
+
+def local_or_repo_id(name: str | Path, flag: str) -> Path | str:
+    """`name` as a local Path when it exists, else as a hub repo id; a path-like name (`is_path_like`) that does
+    not exist raises ConfigError "no such folder" before any hub lookup: a typo such as `outputs/model` is never
+    downloaded from the hub."""
+    path = Path(name).expanduser()
+    if path.exists():
+        return path
+    if is_path_like(name):
+        raise ConfigError(f"`{flag}` {name}: no such folder here (a path is never looked up on the hub; a hub repo "
+                          "id reads owner/name, with no local folder named owner).")  # fmt: skip
+    return str(name)
+
+
+def hub_errors() -> tuple[type[BaseException], ...]:
+    """What reading a hub repo raises when it is offline, unreachable or missing (httpx's connection errors
+    included: huggingface_hub lets them through)."""
+    import httpx
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
+
+    return (LocalEntryNotFoundError, HfHubHTTPError, OfflineModeIsEnabled, httpx.TransportError)
+
+
+def hub_failure(flag: str, name: str, error: BaseException) -> ConfigError:
+    """The one-line error for a hub repo (`name`, given with `flag`) that could not be read: offline (HF_HUB_OFFLINE
+    or no connection) or missing."""
+    from huggingface_hub import constants
+
+    cause = type(error).__name__
+    if constants.HF_HUB_OFFLINE:
+        why = "the hub is off (HF_HUB_OFFLINE=1) and it is not in the hub cache"
+    elif "Connect" in cause or "Timeout" in cause or "Offline" in cause:
+        why = f"the hub cannot be reached ({cause}): offline? Give a local folder, or retry online"
+    else:
+        why = f"{cause}: {' '.join(str(error).split())[:200]}"
+    return ConfigError(f"`{flag}` {name}: not a local folder, and the hub repo could not be read ({why}).")

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from lerobot_vla_ext.checks import ConfigError
+from lerobot_vla_ext.checks import ConfigError, hub_errors, hub_failure, local_or_repo_id
 
 EXPECTED = (ConfigError, ValueError, RuntimeError, OSError)  # FileExistsError, PermissionError, ... are OSErrors
 
@@ -171,6 +171,27 @@ def run_cli(prog: str, body: Callable[[], int]) -> int:
         return 2
 
 
+def install_one_line_errors() -> None:
+    """Under LeRobot's own console scripts (lerobot-train, lerobot-eval, ...; the plugin is imported there),
+    an uncaught `ConfigError` of ours, the errors naming a flag, a value and what is valid, prints as the one
+    line `<script>: error: <message>` instead of a traceback that buries it. Every other exception keeps
+    LeRobot's traceback; VLA_EXT_DEBUG=1 keeps it for ours too. Python sessions are left alone."""
+    script = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
+    if not script.startswith("lerobot-") or getattr(sys.excepthook, "vla_ext", False):
+        return
+    previous = sys.excepthook
+
+    def hook(kind, error, traceback):
+        if issubclass(kind, ConfigError) and not os.environ.get("VLA_EXT_DEBUG"):
+            message = " ".join(str(error).split())
+            print(f"{script}: error: {message}  (VLA_EXT_DEBUG=1 shows the traceback)", file=sys.stderr)
+        else:
+            previous(kind, error, traceback)
+
+    hook.vla_ext = True
+    sys.excepthook = hook
+
+
 def local_dataset_root(root: str | Path, flag: str = "--dataset.root") -> Path:
     """`root` when it holds a LeRobot dataset whose metadata reads; otherwise an error naming what is wrong.
     LeRobot falls back to the hub for a local folder it cannot read (and reports OfflineModeIsEnabled);
@@ -196,11 +217,11 @@ def local_dataset_root(root: str | Path, flag: str = "--dataset.root") -> Path:
 def check_checkpoint_flag(path: str, flag: str = "--policy.path") -> bool:
     """Without reading the hub: True for a local checkpoint folder (with config.json), False for what reads as a
     hub repo id (owner/name); an error naming `flag` for a local path that holds no checkpoint."""
-    local = Path(path).expanduser()
+    local = local_or_repo_id(path, flag)
+    if isinstance(local, str):
+        return False
     if (local / "config.json").is_file():
         return True
-    if path.count("/") == 1 and not path.startswith((".", "/", "~")) and not local.exists():
-        return False
     raise FileNotFoundError(f"`{flag}` {path} holds no config.json: give a checkpoint's pretrained_model folder or "
                             "a hub repo id (owner/name).")  # fmt: skip
 
@@ -212,13 +233,11 @@ def resolve_checkpoint(path: str, flag: str = "--policy.path", revision: str | N
     if check_checkpoint_flag(path, flag):
         return Path(path).expanduser()
     from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
     try:
         folder = Path(snapshot_download(path, repo_type="model", revision=revision))
-    except (LocalEntryNotFoundError, HfHubHTTPError) as error:
-        raise FileNotFoundError(f"`{flag}` {path}: the hub repo could not be read ({type(error).__name__}; with "
-                                "HF_HUB_OFFLINE=1 only repos already in the hub cache are).") from None  # fmt: skip
+    except hub_errors() as error:
+        raise hub_failure(flag, path, error) from None
     if not (folder / "config.json").is_file():
         raise FileNotFoundError(f"`{flag}` {path}: the hub repo holds no config.json, so it is not a checkpoint.")
     return folder

@@ -1,16 +1,21 @@
-"""Atomic file writes: every file we write appears complete or not at all, so a crash never leaves half a file.
+"""Atomic writes: every file or folder we write appears complete or not at all, and two writers never mix.
 
-`atomic_path` is the one mechanism: a uniquely named temporary file in the destination's folder (two writers
-never share it), written by the caller, flushed to disk (fsync) and renamed over the destination; on error the
+`atomic_path` writes a file: a uniquely named temporary file in the destination's folder (two writers never
+share it), written by the caller, flushed to disk (fsync) and renamed over the destination; on error the
 temporary file is removed. The folder is fsynced after the rename so the new name survives a power loss.
+
+`staged_folder` writes a folder the same way (a hidden staging folder beside it, renamed into place), under
+`exclusive`: a lock file `.<name>.lock` beside the destination holding its owner's pid, so a second writer
+of the same destination fails at once, naming the first, and a killed writer's lock is taken over.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -40,6 +45,96 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     _fsync_folder(path.parent)
 
 
+@contextmanager
+def exclusive(target: str | Path, owner: str, flag: str) -> Iterator[None]:
+    """Hold `<parent>/.<name>.lock` while `owner` (a program's name) writes `target`; another holder fails at once
+    with a FileExistsError naming its pid and `flag` (the option that chose `target`). The lock appears with its
+    owner's pid already in it (a hard link of a written file); a lock whose process is gone is taken over."""
+    target = Path(target).expanduser().absolute()
+    target.parent.mkdir(parents=True, exist_ok=True)
+    lock = target.parent / f".{target.name}.lock"
+    mine = target.parent / f".{target.name}.lock.{os.getpid()}"
+    mine.write_text(str(os.getpid()))
+    try:
+        for _ in range(2):
+            try:
+                os.link(mine, lock)
+                break
+            except FileExistsError:
+                try:
+                    holder = int(lock.read_text())
+                except (OSError, ValueError):
+                    holder = 0
+                if holder and _alive(holder):
+                    raise FileExistsError(
+                        f"Another {owner} (pid {holder}) is writing {target}; wait for it or choose another {flag}."
+                    ) from None
+                lock.unlink(missing_ok=True)  # stale: its writer was killed
+        else:
+            raise FileExistsError(f"Could not take {lock}; remove it if no {owner} is running.")
+    finally:
+        mine.unlink(missing_ok=True)
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by another user
+        return True
+    return True
+
+
+@contextmanager
+def staged_folder(
+    target: str | Path,
+    owner: str,
+    flag: str,
+    overwrite: bool | None = False,
+    replaceable: Callable[[Path], None] | None = None,
+) -> Iterator[Path]:
+    """Yield a not-yet-existing folder to write in; it is renamed to `target` when the block succeeds.
+
+    Under `exclusive(target, owner, flag)`. Before any work, raises FileExistsError when `target` exists and
+    `overwrite` is False (`--overwrite` is offered) or None (the program never replaces a folder), or when
+    `replaceable(target)` raises. Staging folders of killed writers (`.<name>.*.partial`) are removed. On an
+    exception the staging folder is deleted and `target` is left as it was; a replaced folder is deleted only
+    once the new one is in place.
+    """
+    target = Path(target).expanduser().absolute()
+    if target.exists() and not overwrite:
+        fix = "pass --overwrite to replace it, or" if overwrite is False else f"{owner} never replaces a folder:"
+        raise FileExistsError(f"{flag} {target} already exists; {fix} choose another {flag}.")
+    with exclusive(target, owner, flag):
+        if target.exists() or target.is_symlink():
+            if replaceable is not None:
+                replaceable(target)
+        for stale in target.parent.glob(f".{target.name}.*.partial"):  # no other writer holds the lock
+            shutil.rmtree(stale, ignore_errors=True)
+        staging_parent = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+        try:
+            staged = staging_parent / target.name
+            yield staged
+            if not staged.is_dir():
+                raise RuntimeError(f"{owner} wrote nothing to {staged}.")
+            if target.exists() or target.is_symlink():
+                if not overwrite:
+                    raise FileExistsError(f"{flag} {target} appeared while {owner} was writing it; nothing replaced.")
+                if replaceable is not None:
+                    replaceable(target)  # nothing else took its place meanwhile
+                # Folders cannot be atomically replaced: move the old one aside first, delete it after.
+                os.replace(target, staging_parent / "replaced")
+            os.replace(staged, target)
+            _fsync_folder(target.parent)
+        finally:
+            shutil.rmtree(staging_parent, ignore_errors=True)
+
+
 def _fsync_folder(folder: Path) -> None:
     descriptor = os.open(folder, os.O_RDONLY)
     try:
@@ -58,6 +153,17 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def write_json_atomic(path: str | Path, data: Any) -> Path:
     """`data` as indented JSON (non-JSON values through `str`), written atomically."""
     return write_text_atomic(path, json.dumps(data, indent=2, default=str) + "\n")
+
+
+def sha256_file(path: str | Path) -> str:
+    """The sha256 of a file's content, read in 1 MiB blocks (about 1 s per GB)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(2**20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 FULL_HASH_BYTES = 64 * 2**20  # files up to 64 MiB are hashed whole; larger ones by size, both ends and mtime

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 # Before anything imports MuJoCo or the hub client: off-screen rendering, and no hub access.
@@ -41,6 +42,27 @@ def run_cli(command: list[str], cwd: Path) -> str:
 MW_TASK = "reach-v3"
 MW_HEIGHT, MW_WIDTH = 32, 48
 MW_EPISODES = 2
+
+
+HOLDER = """import sys, time
+from lerobot_vla_ext.io import exclusive
+with exclusive(sys.argv[1], sys.argv[2], "--flag"):
+    print("held", flush=True)
+    time.sleep(300)
+"""
+
+
+@contextlib.contextmanager
+def writer_running(target: Path, owner: str):
+    """Another process writing `target` as `owner` does (holding `lerobot_vla_ext.io.exclusive` on it); yields its
+    pid, and kills it afterwards."""
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(target), owner], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        yield holder.pid
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def make_synthetic_config(root: Path, **overrides) -> SyntheticMakerConfig:

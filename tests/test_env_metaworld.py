@@ -99,5 +99,5 @@ def test_bad_config_is_rejected(overrides, match):
 
 
 def test_unknown_task_is_rejected_when_envs_are_made():
-    with pytest.raises(ValueError, match="Unknown MetaWorld task or group 'pusj-v3'"):
+    with pytest.raises(ConfigError, match="Unknown MetaWorld task or group 'pusj-v3' in `--env.task`"):
         make_env(_config(task="pusj-v3"), n_envs=1)

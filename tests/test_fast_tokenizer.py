@@ -109,3 +109,31 @@ def test_fit_cli_on_a_made_dataset(metaworld_dataset, tmp_path):
     assert loaded.normalization == "QUANTILES" and (loaded.time_horizon, loaded.action_dim) == (5, 4)
     with pytest.raises(SystemExit):
         main([*args, "--chunk_size=0"])
+
+
+def test_fit_cli_never_replaces_a_folder_silently(metaworld_dataset, tmp_path, capsys):
+    from conftest import writer_running
+
+    from lerobot_vla_ext.tools.fast_tokenizer_cli import main
+
+    out = tmp_path / "fast"
+    args = [f"--dataset.root={metaworld_dataset.root}", "--chunk_size=5", "--vocab_size=512", f"--output_dir={out}"]
+    out.mkdir()
+    (out / "tokenizer.json").write_text("the user's")
+    with pytest.raises(SystemExit) as refused:  # an existing folder, without --overwrite
+        main(args)
+    assert refused.value.code == 2 and "already exists; pass --overwrite" in capsys.readouterr().err
+    assert main([*args, "--overwrite"]) == 2  # not a tokenizer folder of ours: kept even with --overwrite
+    assert "Refusing to replace --output_dir" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["tokenizer.json"]
+    assert (out / "tokenizer.json").read_text() == "the user's"
+    (out / "tokenizer.json").unlink()
+    out.rmdir()
+    with writer_running(out, "lerobot-vla-fast-tokenizer") as pid:  # a fit into the same folder is running
+        assert main(args) == 2
+    assert f"Another lerobot-vla-fast-tokenizer (pid {pid}) is writing" in capsys.readouterr().err
+    assert not out.exists()
+    assert main(args) == 0
+    assert main([*args, "--overwrite", "--scale=20"]) == 0  # ours: replaced, as a whole
+    assert FASTActionTokenizer.from_pretrained(out).scale == 20.0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fast"]  # no staging folder or lock left

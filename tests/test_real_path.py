@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from conftest import BIN, MW_TASK, PI_TINY_FLAGS, make_pi_config
+from conftest import BIN, MW_TASK, PI_TINY_FLAGS, make_pi_config, writer_running
 from hub_fixtures import pi_base_checkpoint, pi_ext_checkpoint
 from safetensors import safe_open
 
@@ -192,12 +192,16 @@ def test_convert_errors_are_one_line_without_a_traceback(tmp_path, pi_bases, met
         # pi0.5's architecture from a pi0 checkpoint: the strict loading names what does not match
         (["--policy.type=swol_pi05", *base, f"--convert_to={tmp_path / 'x'}"], "does not match `swol_pi05`"),
     ]
-    for argv, message in cases:
-        assert main(argv) == 2
-        err = capsys.readouterr().err.strip()  # LeRobot's own warnings may come before the error line
-        errors = [line for line in err.splitlines() if line.startswith("lerobot-vla-convert: error:")]
-        assert "Traceback" not in err and len(errors) == 1 and message in errors[0], err
+    with writer_running(tmp_path / "busy", "lerobot-vla-convert") as pid:  # another convert into that folder
+        cases.append((["--policy.type=swol_pi0", *base, f"--convert_to={tmp_path / 'busy'}"],
+                      f"Another lerobot-vla-convert (pid {pid}) is writing"))  # fmt: skip
+        for argv, message in cases:
+            assert main(argv) == 2
+            err = capsys.readouterr().err.strip()  # LeRobot's own warnings may come before the error line
+            errors = [line for line in err.splitlines() if line.startswith("lerobot-vla-convert: error:")]
+            assert "Traceback" not in err and len(errors) == 1 and message in errors[0], err
     assert not (tmp_path / "x").exists() and list((tmp_path / "taken").iterdir()) == []
+    assert not (tmp_path / "busy").exists() and not list(tmp_path.glob(".*.partial"))  # nothing staged is left
 
 
 @pytest.mark.parametrize("policy_type", sorted(METHODS))

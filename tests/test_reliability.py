@@ -17,7 +17,7 @@ from pathlib import Path
 import draccus
 import lerobot_policy_vla_ext  # noqa: F401  (registers the types)
 import pytest
-from conftest import BIN, MVP_TINY, PI_TINY_FLAGS, make_synthetic_config
+from conftest import BIN, MVP_TINY, PI_TINY_FLAGS, make_synthetic_config, writer_running
 from lerobot.configs import PreTrainedConfig
 
 from lerobot_vla_ext.checks import ConfigError
@@ -233,6 +233,36 @@ def test_a_second_maker_on_the_same_root_fails_clearly(tmp_path):
         holder.wait()
     make_synthetic_dataset(make_synthetic_config(root))  # the dead holder's lock is taken over
     assert not (tmp_path / ".data.lock").exists()
+
+
+def test_a_second_main_job_on_one_output_dir_stops_at_once(tmp_path):
+    out = tmp_path / "main"
+    with writer_running(out, "lerobot-vla-main") as pid:
+        done = subprocess.run([str(BIN / "lerobot-vla-main"), "--quick", f"--output-dir={out}"], env=ENV,
+                              capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert f"lerobot-vla-main: error: Another lerobot-vla-main (pid {pid}) is writing {out}" in done.stderr
+    assert not out.exists()
+
+
+def test_the_main_job_launches_lerobot_train_under_a_lock_on_its_output_dir(tmp_path, monkeypatch):
+    """LeRobot's own check that --output_dir is new races; the main job never starts a second lerobot-train on
+    a folder one of ours is training in."""
+    from lerobot_vla_ext.io import exclusive
+
+    launched = []
+
+    def fake_lerobot_train(command, log_path, progress="", env=None):
+        out = Path(next(arg for arg in command if arg.startswith("--output_dir=")).split("=", 1)[1])
+        with pytest.raises(FileExistsError, match=rf"Another lerobot-train \(pid {os.getpid()}\) is writing"):
+            with exclusive(out, "lerobot-train", "--output_dir"):
+                pass
+        launched.append(out)
+
+    monkeypatch.setattr(runner, "run_logged", fake_lerobot_train)
+    with pytest.raises(RuntimeError, match="ended without a complete checkpoint"):
+        runner.train(tmp_path / "run", {"steps": 2}, ["--steps=2"], "run")
+    assert launched == [tmp_path / "run" / "output"] and not (tmp_path / "run" / ".output.lock").exists()
 
 
 @pytest.mark.slow

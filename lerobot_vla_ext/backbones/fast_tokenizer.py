@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from scipy.fft import dct, idct
 
-from lerobot_vla_ext.checks import ConfigError, check_number
+from lerobot_vla_ext.checks import ConfigError, check_number, hub_errors, hub_failure, local_or_repo_id
 from lerobot_vla_ext.io import write_text_atomic
 
 CONFIG_NAME = "fast_tokenizer_config.json"
@@ -165,17 +165,23 @@ class FASTActionTokenizer:
         return folder
 
     @classmethod
-    def from_pretrained(cls, name_or_path: str | Path) -> FASTActionTokenizer:
+    def from_pretrained(
+        cls, name_or_path: str | Path, flag: str = "--policy.action_tokenizer_name"
+    ) -> FASTActionTokenizer:
         """A tokenizer saved by `save_pretrained`: a local folder, or a hub repo id holding those files
-        (downloaded into the hub cache, or read from it with HF_HUB_OFFLINE=1). Plain files only: nothing
-        executable is loaded."""
+        (downloaded into the hub cache, or read from it with HF_HUB_OFFLINE=1); a path-like name that does not
+        exist is refused before any hub lookup (errors name `flag`). Plain files only: nothing executable is
+        loaded."""
         from transformers import PreTrainedTokenizerFast
 
-        folder = Path(name_or_path).expanduser()
-        if not folder.is_dir():
+        folder = local_or_repo_id(name_or_path, flag)
+        if isinstance(folder, str):
             from huggingface_hub import snapshot_download
 
-            folder = Path(snapshot_download(str(name_or_path), allow_patterns=["*.json"]))
+            try:
+                folder = Path(snapshot_download(folder, allow_patterns=["*.json"]))
+            except hub_errors() as error:
+                raise hub_failure(flag, str(name_or_path), error) from None
         config_file = folder / CONFIG_NAME
         if not config_file.is_file():
             raise FileNotFoundError(f"{name_or_path}: no {CONFIG_NAME}, so it is not a FAST tokenizer of ours.")

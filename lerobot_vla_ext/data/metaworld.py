@@ -75,7 +75,7 @@ class MetaworldMakerConfig:
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
-        self.task_names = resolve_tasks(self.tasks)
+        self.task_names = resolve_tasks(self.tasks, "--tasks")
         validate_render_options(
             self.camera_name, self.image_height, self.image_width, ("--camera-name", "--image-height", "--image-width")
         )

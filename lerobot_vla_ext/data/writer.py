@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from lerobot_vla_ext.io import write_json_atomic
+from lerobot_vla_ext.io import staged_folder, write_json_atomic
 
 MAKER_RECORD = Path("meta") / "vla_ext_maker.json"
 
@@ -40,79 +37,19 @@ def check_replaceable(root: Path) -> None:
 
 
 @contextmanager
-def _exclusive(root: Path) -> Iterator[None]:
-    """Hold `<parent>/.<name>.lock` while a maker writes `root`: a second maker on the same root fails at once.
-    The lock appears with its owner's pid in it (hard link of a written file); a lock whose process is gone
-    (a killed maker) is taken over."""
-    lock = root.parent / f".{root.name}.lock"
-    mine = root.parent / f".{root.name}.lock.{os.getpid()}"
-    mine.write_text(str(os.getpid()))
-    try:
-        for _ in range(2):
-            try:
-                os.link(mine, lock)
-                break
-            except FileExistsError:
-                try:
-                    owner = int(lock.read_text())
-                except (OSError, ValueError):
-                    owner = 0
-                if owner and _alive(owner):
-                    raise FileExistsError(
-                        f"Another maker (pid {owner}) is writing {root}; wait for it or use another --root."
-                    ) from None
-                lock.unlink(missing_ok=True)  # stale: its maker was killed
-        else:
-            raise FileExistsError(f"Could not take {lock}; remove it if no maker is running.")
-    finally:
-        mine.unlink(missing_ok=True)
-    try:
-        yield
-    finally:
-        lock.unlink(missing_ok=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-@contextmanager
 def staged_dataset_root(root: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a not-yet-existing folder to build the dataset in; move it to `root` on success.
 
     Raises FileExistsError before any work when `root` exists and `overwrite` is False, or when what is at
-    `root` is not a dataset of ours (`check_replaceable`), or when another maker is writing `root`. Staging
-    folders of killed makers (`.<name>.*.partial`) are removed. On an exception the staging folder is deleted
-    and `root` is left as it was.
+    `root` is not a dataset of ours (`check_replaceable`), or when another maker is writing `root`
+    (`lerobot_vla_ext.io.staged_folder`). On an exception the staging folder is deleted and `root` is left as
+    it was.
     """
     root = Path(root).expanduser().resolve()
     if root.exists() and not overwrite:
         raise FileExistsError(f"Dataset folder {root} already exists. Pass overwrite=True (--overwrite) to replace it.")
-    if root.exists() or root.is_symlink():
-        check_replaceable(root)
-    root.parent.mkdir(parents=True, exist_ok=True)
-    with _exclusive(root):
-        for stale in root.parent.glob(f".{root.name}.*.partial"):  # no other maker holds the lock: all stale
-            shutil.rmtree(stale, ignore_errors=True)
-        staging_parent = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
-        try:
-            staged = staging_parent / root.name
-            yield staged
-            if not staged.is_dir():
-                raise RuntimeError(f"The dataset maker wrote nothing to {staged}.")
-            if root.exists():
-                check_replaceable(root)  # nothing else took its place meanwhile
-                # Directories cannot be atomically replaced: move the old one aside first, delete it after.
-                os.replace(root, staging_parent / "replaced")
-            os.replace(staged, root)
-        finally:
-            shutil.rmtree(staging_parent, ignore_errors=True)
+    with staged_folder(root, "maker", "--root", overwrite=overwrite, replaceable=check_replaceable) as staged:
+        yield staged
 
 
 @contextmanager

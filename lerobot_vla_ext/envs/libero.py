@@ -62,4 +62,25 @@ class VlaExtLiberoEnvConfig(RobustnessFields, LiberoEnvConfig):
                 f"{', '.join(unsupported)}: `--env.type={ENV_TYPE}` cannot apply this on LeRobot 0.7, whose LIBERO "
                 "integration builds its sub-envs without a wrapper hook; leave it at its default (off / 0)."
             )
+        check_suites(self.task, self.task_ids)
         return super().sim_settings() | {"type": "libero"}  # LeRobot's integration (its `type` would be ours)
+
+
+def check_suites(task: str, task_ids: list[int] | None) -> None:
+    """`--env.task` (a comma list of LIBERO suites) and `--env.task_ids` checked against the installed LIBERO
+    before any env is built: a ConfigError naming the flag, the value and what is valid (LeRobot's integration
+    checks the same, as a traceback from inside its env factory)."""
+    from lerobot_vla_ext.checks import require_extra
+
+    require_extra("libero", "libero", "`--env.type=vla_ext_libero`")
+    from libero.libero import benchmark
+
+    suites = benchmark.get_benchmark_dict()
+    names = [name.strip() for name in str(task).split(",") if name.strip()]
+    unknown = [name for name in names if name not in suites]
+    if unknown or not names:
+        raise ConfigError(f"`--env.task`={task!r}: unknown LIBERO suite {unknown or names}; valid: {sorted(suites)}.")
+    for name in names:
+        count = suites[name]().n_tasks
+        if bad := sorted(t for t in task_ids or () if not 0 <= int(t) < count):
+            raise ConfigError(f"`--env.task_ids`={task_ids}: {bad} out of range for {name} (tasks 0-{count - 1}).")

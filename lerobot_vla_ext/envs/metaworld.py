@@ -54,12 +54,12 @@ def _metaworld_tables() -> tuple[dict[str, str], dict[str, list[str]]]:
     return TASK_DESCRIPTIONS, groups
 
 
-def resolve_tasks(spec: str) -> list[str]:
+def resolve_tasks(spec: str, flag: str = "--env.task") -> list[str]:
     """Expand a task spec into MetaWorld task names, in order, without duplicates.
 
     ``spec`` is a comma list whose items are task names (``push-v3``; LeRobot's ``metaworld-`` prefix is
     accepted) or groups: ``MT10``, ``MT50`` and LeRobot's difficulty groups (``easy``, ``medium``, ``hard``,
-    ``very_hard``). Unknown items raise ``ValueError`` listing what is valid.
+    ``very_hard``). Unknown items raise ``ConfigError`` naming ``flag`` and listing what is valid.
     """
     descriptions, groups = _metaworld_tables()
     tasks: list[str] = []
@@ -72,12 +72,12 @@ def resolve_tasks(spec: str) -> list[str]:
         elif name in descriptions:
             tasks.append(name)
         else:
-            raise ValueError(
-                f"Unknown MetaWorld task or group {item!r} in `task`={spec!r}. Valid groups: "
+            raise ConfigError(
+                f"Unknown MetaWorld task or group {item!r} in `{flag}`={spec!r}. Valid groups: "
                 f"{sorted(groups)}; valid tasks: {sorted(descriptions)}."
             )
     if not tasks:
-        raise ValueError(f"`task`={spec!r} names no MetaWorld task. Give a task such as 'push-v3' or a group.")
+        raise ConfigError(f"`{flag}`={spec!r} names no MetaWorld task. Give a task such as 'push-v3' or a group.")
     return list(dict.fromkeys(tasks))
 
 

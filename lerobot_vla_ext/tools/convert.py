@@ -19,9 +19,7 @@ all at once (a staging folder renamed into place):
 `--policy.path=<a checkpoint of ours>` with changed `--policy.*` flags rebuilds its processors the same way.
 """
 
-import shutil
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +28,7 @@ from lerobot.configs.train import TrainPipelineConfig
 
 from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.cli import local_dataset_root, run_cli
+from lerobot_vla_ext.io import staged_folder
 
 PROG = "lerobot-vla-convert"
 
@@ -77,18 +76,12 @@ def convert(cfg: ConvertConfig) -> Path:
     policy = make_policy(policy_cfg, ds_meta=meta, rename_map=cfg.rename_map)
     preprocessor, postprocessor = make_pre_post_processors(policy_cfg, dataset_stats=meta.stats)
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
-    try:
+    with staged_folder(target, PROG, "--convert_to", overwrite=None) as staging:
         policy.save_pretrained(staging)
         preprocessor.save_pretrained(staging)
         postprocessor.save_pretrained(staging)
         write_card(staging, policy_cfg, base_model=base, dataset_repo_id=cfg.dataset.repo_id, command=run_command(),
                    converted=True)  # fmt: skip
-        staging.rename(target)  # atomic; fails rather than merge if the target appeared meanwhile
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return target
 
 

@@ -9,7 +9,9 @@ dataset's stats and `--normalization`), then the tokenizer is fitted (lerobot_vl
 fast_tokenizer.py: DCT, `--scale`, rounding, BPE to `--vocab_size`). Writes, under --output_dir:
 `tokenizer.json`, `tokenizer_config.json`, `fast_tokenizer_config.json` (the tokenizer, plain files), and
 `fit_report.json`: chunks used, coefficients per chunk, tokens per chunk (mean, max), compression ratio, and
-the round-trip error max |decode(encode(a)) - a| beside its bound sqrt(H) * 0.5 / scale.
+the round-trip error max |decode(encode(a)) - a| beside its bound sqrt(H) * 0.5 / scale. The folder is
+written beside --output_dir and renamed into place when complete; an existing --output_dir is replaced only
+with --overwrite, and only when it holds a FAST tokenizer of ours; two fits into one folder cannot run at once.
 Load it with `FASTActionTokenizer.from_pretrained(<folder or hub repo id>)`.
 """
 
@@ -23,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_vla_ext.cli import LeRobotArgumentParser, open_dataset, run_cli
-from lerobot_vla_ext.io import write_text_atomic
+from lerobot_vla_ext.io import staged_folder, write_text_atomic
 
+PROG = "lerobot-vla-fast-tokenizer"
 NORMALIZATIONS = ("QUANTILES", "MEAN_STD", "MIN_MAX", "QUANTILE10", "IDENTITY")
 
 
@@ -78,7 +81,7 @@ def fit_report(tokenizer, chunks: np.ndarray) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = LeRobotArgumentParser(prog="lerobot-vla-fast-tokenizer", description=__doc__,
+    parser = LeRobotArgumentParser(prog=PROG, description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument(
         "--dataset.repo_id",
@@ -96,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stride", type=int, default=1, help="step between chunk starts (default: %(default)s)")
     parser.add_argument("--max_chunks", type=int, default=None, help="fit on a random subset of this many chunks")
     parser.add_argument("--output_dir", type=Path, required=True)
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --output_dir that holds a FAST tokenizer of ours")  # fmt: skip
     parser.add_config_path()
     args = parser.parse_args(argv)
     for name in ("chunk_size", "stride", "vocab_size") + (("max_chunks",) if args.max_chunks is not None else ()):
@@ -106,16 +111,36 @@ def main(argv: list[str] | None = None) -> int:
         from lerobot_vla_ext.backbones.fast_tokenizer import FASTActionTokenizer
 
         dataset = open_dataset(args.repo_id, args.dataset_root)
+        if "action" not in (dataset.meta.stats or {}) and args.normalization != "IDENTITY":
+            raise ValueError(
+                f"--dataset {dataset.root} has no action statistics (meta/stats.json), which --normalization "
+                f"{args.normalization} needs: use a dataset with its stats (LeRobot writes them when it finalizes one)."
+            )
         chunks = normalize_actions(action_chunks(dataset, args.chunk_size, args.stride, args.max_chunks),
                                    dataset.meta.stats, args.normalization)  # fmt: skip
         tokenizer = FASTActionTokenizer.fit(chunks, args.scale, args.vocab_size, normalization=args.normalization)
-        tokenizer.save_pretrained(args.output_dir)
         report = fit_report(tokenizer, chunks) | {"dataset": args.repo_id or str(dataset.root)}
-        write_text_atomic(args.output_dir / "fit_report.json", json.dumps(report, indent=2) + "\n")
+        with staged_folder(args.output_dir, PROG, "--output_dir", args.overwrite, replaceable) as staged:
+            tokenizer.save_pretrained(staged)
+            write_text_atomic(staged / "fit_report.json", json.dumps(report, indent=2) + "\n")
         print(json.dumps(report, indent=2))
         return 0
 
-    return run_cli("lerobot-vla-fast-tokenizer", fit)
+    def replaceable(folder: Path) -> None:
+        from lerobot_vla_ext.backbones.fast_tokenizer import CONFIG_NAME
+
+        if not (folder / CONFIG_NAME).is_file():
+            entries = sorted(p.name for p in folder.iterdir())[:5] if folder.is_dir() else "a file"
+            raise FileExistsError(
+                f"Refusing to replace --output_dir {folder}: it is not a FAST tokenizer folder of ours (no "
+                f"{CONFIG_NAME}; it holds {entries}). Choose another --output_dir."
+            )
+
+    if args.output_dir.exists() and not args.overwrite:  # before the dataset is read
+        parser.error(f"--output_dir {args.output_dir} already exists; pass --overwrite to replace it, or choose "
+                     "another --output_dir.")  # fmt: skip
+
+    return run_cli(PROG, fit)
 
 
 if __name__ == "__main__":

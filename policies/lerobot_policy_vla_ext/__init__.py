@@ -13,6 +13,7 @@ CLIs' plugin import stays light.
 """
 
 import lerobot_vla_ext.backbones.tokenizers  # noqa: F401  (registers the offline tokenizer step)
+import lerobot_vla_ext.cli
 import lerobot_vla_ext.envs  # noqa: F401  (registers --env.type=vla_ext_metaworld, vla_ext_libero, ...)
 import lerobot_vla_ext.transforms  # noqa: F401  (registers the lerobot_vla_ext_* processor steps)
 
@@ -28,6 +29,8 @@ from .configuration_vla_ext_pi0fast import VLAExtPI0FastConfig
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
 from .processor_vla_ext_pi0fast import FASTActionTokenizerProcessorStep  # noqa: F401  (registers its step)
 from .processor_vla_ext_pi05 import TextPromptProcessorStep  # noqa: F401  (registers its step)
+
+lerobot_vla_ext.cli.install_one_line_errors()  # lerobot-train / lerobot-eval print our ConfigErrors as one line
 
 _TYPES = (
     "gf_vla",

@@ -28,7 +28,7 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
 )
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
+from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs, reading_checkpoint
 from lerobot_vla_ext.checks import check_chunk_fits_episodes
 from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
@@ -152,9 +152,10 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
         """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs. (The processors of
         a checkpoint with others than ours are rebuilt by `make_mvp_pre_post_processors_from_pretrained`.)"""
-        if config is not None:
-            keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
-        policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        with reading_checkpoint(pretrained_name_or_path):
+            if config is not None:
+                keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
+            policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
         if policy._dataset_action_stats is not None:  # training: the dataset's stats, as the normalizer's
             policy.model.set_action_stats(policy._dataset_action_stats)
         return policy

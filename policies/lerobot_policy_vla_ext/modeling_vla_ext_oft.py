@@ -26,7 +26,7 @@ from lerobot_vla_ext.backbones.mvp_encoders import build_backbones
 from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs
+from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs, reading_checkpoint
 from lerobot_vla_ext.checks import ConfigError, check_chunk_fits_episodes, require_extra
 from lerobot_vla_ext.observations import check_inference_batch
 
@@ -155,9 +155,10 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
         """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs (as `mvp`)."""
-        if config is not None:
-            keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
-        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        with reading_checkpoint(pretrained_name_or_path):
+            if config is not None:
+                keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
+            return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     def get_optim_params(self):
         """The trainable parameters: LoRA adapters, projector, proprio projector and action head (all of them

@@ -108,7 +108,7 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
 
         from lerobot_vla_ext.cli import resolve_checkpoint
 
-        folder = resolve_checkpoint(str(pretrained_name_or_path), "pretrained_name_or_path", kwargs.get("revision"))
+        folder = resolve_checkpoint(str(pretrained_name_or_path), "--policy.pretrained_path", kwargs.get("revision"))
         if config is None:
             config = PreTrainedConfig.from_pretrained(folder)
         if (folder / ACTION_TOKENIZER_DIR).is_dir():

@@ -21,7 +21,7 @@ from torch import nn
 
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import checkpoint_config
+from lerobot_vla_ext.checkpoints import checkpoint_config, reading_checkpoint
 from lerobot_vla_ext.checks import check_chunk_fits_episodes
 from lerobot_vla_ext.observations import check_inference_batch
 
@@ -125,7 +125,8 @@ class ConfigurableSizesPolicy(CardMixin):
         when not ours, are rebuilt by our types' `make_<type>_pre_post_processors_from_pretrained`
         (lerobot_vla_ext.checkpoints).
         """
-        return PreTrainedPolicy.from_pretrained.__func__(cls, pretrained_name_or_path, config=config, **kwargs)
+        with reading_checkpoint(pretrained_name_or_path):
+            return PreTrainedPolicy.from_pretrained.__func__(cls, pretrained_name_or_path, config=config, **kwargs)
 
     def predict_action_chunk(self, batch, **kwargs):
         """The base's, after `check_inference_batch` (select_action plans through here too)."""

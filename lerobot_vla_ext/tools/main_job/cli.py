@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from lerobot_vla_ext.cli import LeRobotArgumentParser, run_cli
+from lerobot_vla_ext.io import exclusive
 from lerobot_vla_ext.tools.main_job.job import MainJob
 from lerobot_vla_ext.tools.main_job.runner import ENV_DEFAULTS
 from lerobot_vla_ext.tools.main_job.runs import (
@@ -189,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault(key, value)
 
     def run() -> int:
-        MainJob(args)()
+        with exclusive(args.output_dir, "lerobot-vla-main", "--output-dir"):  # one job per folder at a time
+            MainJob(args)()
         return 0
 
     return run_cli("lerobot-vla-main", run)

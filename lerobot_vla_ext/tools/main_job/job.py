@@ -27,7 +27,7 @@ from lerobot_vla_ext.io import write_json_atomic
 from lerobot_vla_ext.tools.main_job import runner
 from lerobot_vla_ext.tools.main_job.eval_batch import ARGS, RESULT
 from lerobot_vla_ext.tools.main_job.metrics import TRACKIO_FLAGS, read_training_metrics, store_dir
-from lerobot_vla_ext.tools.main_job.report import machine_description, write_report
+from lerobot_vla_ext.tools.main_job.report import machine_description, outcomes_digest, read_summary, write_report
 from lerobot_vla_ext.tools.main_job.runs import (
     CONDITIONS,
     MODES,
@@ -120,7 +120,7 @@ class MainJob:
         mine, wanted = self.settings(), [c.name for c in self.conditions]
         trials = {trial.name: trial for trial in self.trials}
         for path in self.args.import_summary:
-            summary = json.loads(Path(path).read_text())
+            summary = read_summary(path)
             theirs = summary["settings"]
             differ = sorted(k for k in mine if k != "train_seeds" and k in theirs and theirs[k] != mine[k])
             if differ:
@@ -212,13 +212,11 @@ class MainJob:
         chunk = int(self.policy_field(run, "chunk_size"))
         folder = self.out / "fast_tokenizers" / f"{run.dataset}_chunk{chunk}"
         with self.fitting:  # trials of pi0-FAST runs train at once: one of them fits it
-            if not (folder / "fit_report.json").is_file():
-                staging = folder.with_name(folder.name + ".partial")
+            if not folder.is_dir():  # the fitter writes it through a staging folder
                 command = [runner.console_script("lerobot-vla-fast-tokenizer"),
                            f"--dataset.root={self.dataset_root(run.dataset)}", f"--chunk_size={chunk}",
-                           f"--output_dir={staging}"]  # fmt: skip
+                           f"--output_dir={folder}"]  # fmt: skip
                 runner.run_logged(command, self.out / "fast_tokenizers" / f"{folder.name}.log")
-                staging.rename(folder)
         return folder
 
     def policy_field(self, run: Run, field: str):
@@ -331,6 +329,7 @@ class MainJob:
             "runs": runs,
             "conditions": [{"name": c.name, "label": c.label, "flags": list(c.flags)} for c in self.conditions],
             "results": results,
+            "digests": {name: outcomes_digest(trial_results) for name, trial_results in results.items()},
             "curves": curves,
             "imported": imported,
             "notes": NOTES[a.mode],

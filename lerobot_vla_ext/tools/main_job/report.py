@@ -201,6 +201,44 @@ def _imported_lines(imported: list[dict]) -> list[str]:
     return lines
 
 
+SUMMARY_KEYS = ("settings", "runs", "results")
+
+
+def outcomes_digest(results: dict) -> str:
+    """The sha256 of one trial's results (each condition's successes, episodes and per-episode outcomes) as
+    canonical JSON: recorded in the summary's `digests`, checked when the summary is imported."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(results, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def read_summary(path: str | Path, flag: str = "--import-summary") -> dict:
+    """A main job's summary.json, checked: one-line errors for a file that cannot be read, invalid JSON (line and
+    column named), a file without `settings` / `runs` / `results`, and a trial whose results differ from the
+    digest the job recorded ("edited since it was written"). Summaries written before digests existed (0.1.0)
+    are read unchecked, and say so."""
+    try:
+        summary = json.loads(Path(path).read_text())
+    except OSError as error:
+        raise ValueError(f"{flag} {path}: cannot be read ({error.strerror or error}).") from None
+    except ValueError as error:
+        where = f"line {error.lineno}, column {error.colno}: {error.msg}" if hasattr(error, "lineno") else str(error)
+        raise ValueError(f"{flag} {path}: not valid JSON ({where}).") from None
+    missing = [key for key in SUMMARY_KEYS if key not in summary] if isinstance(summary, dict) else SUMMARY_KEYS
+    if missing:
+        raise ValueError(f"{flag} {path}: not a summary.json of lerobot-vla-main (no {', '.join(missing)}).")
+    digests = summary.get("digests")
+    if digests is None:
+        print(f"    {path}: written without outcome digests (before 0.2.0); its outcomes are not checked", flush=True)
+    for name, digest in (digests or {}).items():
+        if outcomes_digest(summary["results"].get(name, {})) != digest:
+            raise ValueError(
+                f"{flag} {path}: the results of trial {name} were edited since it was written (their sha256 is not "
+                "the one in `digests`); import an unedited copy or run it again."
+            )
+    return summary
+
+
 def write_report(out_dir: str | Path, summary: dict) -> Path:
     """report.md, success.png and training.png in `out_dir` from the main job's summary; the report's path.
 

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_vla_ext.io import write_json_atomic
+from lerobot_vla_ext.io import exclusive, write_json_atomic
 from lerobot_vla_ext.tools.main_job.metrics import trackio_env
 
 # Off-screen rendering and no hub, unless the caller's environment says otherwise.
@@ -166,7 +166,10 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str,
     with open(log, "a") as handle:
         handle.write(START_MARKER.format(step=done, log_freq=log_freq) + "\n")
     started = time.monotonic()
-    run_logged(command, log, progress=f"train {name}", env={**(env or {}), **trackio_env(run_dir)})
+    # lerobot-train's own check that --output_dir is new races (two runs on one folder both pass it): nothing we
+    # launch shares a folder with a running lerobot-train of ours
+    with exclusive(train_dir, "lerobot-train", "--output_dir"):
+        run_logged(command, log, progress=f"train {name}", env={**(env or {}), **trackio_env(run_dir)})
     previous = json.loads(record.read_text())["wall_s"] if record.exists() else 0.0
     write_json_atomic(record, {"steps": steps, "wall_s": previous + time.monotonic() - started})
     newest = newest_checkpoint(train_dir / "checkpoints")

@@ -84,7 +84,7 @@ class MetaworldSuite(Suite):
     def num_tasks(self, a):
         from lerobot_vla_ext.envs.metaworld import resolve_tasks
 
-        return len(resolve_tasks(a.tasks))
+        return len(resolve_tasks(a.tasks, "--tasks"))
 
     def data_seconds(self, a):  # ~30 % of the expert's attempts fail
         return self.num_tasks(a) * a.episodes_per_task * self.expert_episode_s * 1.3
