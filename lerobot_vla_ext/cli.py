@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from lerobot_vla_ext.checks import ConfigError, hub_errors, hub_failure, local_or_repo_id
+from lerobot_vla_ext.io import check_writable
 
 EXPECTED = (ConfigError, ValueError, RuntimeError, OSError)  # FileExistsError, PermissionError, ... are OSErrors
 
@@ -151,9 +152,11 @@ def add_json_output(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def check_json_output(path: Path | None) -> None:
-    """An `--output` that is a folder is refused before any work is done."""
+    """An `--output` that is a folder, or in a folder this user cannot write, is refused before any work."""
     if path is not None and path.is_dir():
         raise IsADirectoryError(f"`--output` {path} is a folder; give a file path for the JSON.")
+    if path is not None:
+        check_writable(path, "`--output`")
 
 
 def run_cli(prog: str, body: Callable[[], int]) -> int:

@@ -21,6 +21,18 @@ from pathlib import Path
 from typing import Any
 
 
+def check_writable(path: str | Path, flag: str) -> None:
+    """Refuse, before any work, a `path` (to be written, with its missing parents) below a folder this user
+    cannot write: a PermissionError naming `flag`, the path and the folder."""
+    path = Path(path).expanduser().absolute()
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(f"{flag} {path}: cannot write there ({folder} is not writable by this user); choose "
+                              "a folder you can write to.")  # fmt: skip
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside `path`; when the block succeeds it replaces `path` (parents created).
@@ -30,6 +42,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             save_file(tensors, str(tmp))
     """
     path = Path(path)
+    check_writable(path, "writing")
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(handle)
@@ -51,6 +64,7 @@ def exclusive(target: str | Path, owner: str, flag: str) -> Iterator[None]:
     with a FileExistsError naming its pid and `flag` (the option that chose `target`). The lock appears with its
     owner's pid already in it (a hard link of a written file); a lock whose process is gone is taken over."""
     target = Path(target).expanduser().absolute()
+    check_writable(target, flag)
     target.parent.mkdir(parents=True, exist_ok=True)
     lock = target.parent / f".{target.name}.lock"
     mine = target.parent / f".{target.name}.lock.{os.getpid()}"

@@ -415,6 +415,30 @@ def test_a_committed_summary_continues_in_a_new_folder_with_more_seeds(tmp_path,
                                      f"--output-dir={tmp_path / 'flags'}"]))  # fmt: skip
 
 
+def test_an_imported_summary_that_was_edited_or_is_not_one_is_refused_in_one_line(tmp_path):
+    """The job records a digest of each trial's results; --import-summary checks it, and names the file and
+    what is wrong for invalid JSON or a file that is no summary."""
+    from lerobot_vla_ext.tools.main_job.report import outcomes_digest
+
+    results = {"pi05": {"clean": {"successes": 1, "episodes": 2, "outcomes": [True, False]}}}
+    summary = {"settings": {}, "runs": [], "results": results, "digests": {"pi05": outcomes_digest(results["pi05"])}}
+    path = tmp_path / "summary.json"
+    cases = [
+        (dict(summary, results={"pi05": {"clean": {"successes": 2, "episodes": 2, "outcomes": [True, True]}}}),
+         "the results of trial pi05 were edited since it was written"),
+        ({key: value for key, value in summary.items() if key != "settings"}, "not a summary.json of lerobot-vla-main "
+         "(no settings)"),
+        ('{"settings": {},\n  "runs": [],, }', "not valid JSON (line 2, column 14"),
+    ]  # fmt: skip
+    for content, message in cases:
+        path.write_text(content if isinstance(content, str) else json.dumps(content))
+        command = [str(BIN / "lerobot-vla-main"), "--quick", "--runs=pi05", f"--import-summary={path}",
+                   f"--output-dir={tmp_path / 'out'}"]  # fmt: skip
+        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr[-3000:]
+        assert f"lerobot-vla-main: error: --import-summary {path}: {message}" in done.stderr, done.stderr
+
+
 def test_pi0fast_runs_train_with_a_fast_tokenizer_the_job_fits_once(tmp_path, monkeypatch):
     from lerobot_vla_ext.tools.main_job import job as main_job
     from lerobot_vla_ext.tools.main_job import runner

@@ -311,7 +311,16 @@ def test_fingerprints_follow_content_not_paths(tmp_path):
 CLI_ERRORS = [
     (
         ["lerobot-vla-probe", "--policy.path=/nonexistent/ckpt", "--dataset.root=/nonexistent/data"],
-        "`--policy.path` /nonexistent/ckpt holds no config.json",
+        "`--policy.path` /nonexistent/ckpt: no such folder here (a path is never looked up on the hub",
+    ),
+    (  # ./corrupt is a folder here: corrupt/model is a path (a typo), not the hub repo of a user "corrupt"
+        ["lerobot-vla-replay", "--policy.path=corrupt/model", "--dataset.root={data}"],
+        "`--policy.path` corrupt/model: no such folder here",
+    ),
+    (
+        ["lerobot-vla-replay", "--policy.path=owner/model", "--dataset.root={data}"],
+        "`--policy.path` owner/model: not a local folder, and the hub repo could not be read (the hub is off "
+        "(HF_HUB_OFFLINE=1) and it is not in the hub cache)",
     ),
     (
         ["lerobot-vla-probe", "--policy.path=owner/model", "--dataset.root=/nonexistent/data"],
@@ -323,7 +332,7 @@ CLI_ERRORS = [
     ),
     (
         ["lerobot-vla-attention", "--policy.path=./not_here", "--dataset.root={data}"],
-        "`--policy.path` ./not_here holds no config.json",
+        "`--policy.path` ./not_here: no such folder here",
     ),
     (
         ["lerobot-vla-attention", "--policy.path=x/y", "--dataset.root={data}", "--output={data}"],
@@ -345,6 +354,175 @@ def test_cli_errors_are_one_line_without_a_traceback(command, message, tmp_path,
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr and message.format(**paths) in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+@pytest.fixture(scope="module")
+def small_checkpoint(tmp_path_factory, synthetic_dataset):
+    from conftest import save_pi_checkpoint
+
+    return save_pi_checkpoint("vla_ext_pi05", synthetic_dataset, tmp_path_factory.mktemp("ckpt") / "pi05")
+
+
+def _truncate(folder: Path) -> None:
+    """Half the weights, in a checkpoint without our card (whose sha256 record would report the change first)."""
+    (folder / "README.md").unlink()
+    weights = folder / "model.safetensors"
+    with open(weights, "r+b") as handle:
+        handle.truncate(weights.stat().st_size // 2)
+
+
+def _overwrite_4kib(folder: Path) -> None:
+    weights = folder / "model.safetensors"
+    with open(weights, "r+b") as handle:
+        handle.seek(weights.stat().st_size // 2)
+        handle.write(bytes(range(256)) * 16)
+
+
+def _remote_code_step(folder: Path) -> None:
+    """A foreign processor config naming LeRobot's action tokenizer step with a hub repo and remote code."""
+    config = json.loads((folder / "policy_preprocessor.json").read_text())
+    config["steps"].append({"registry_name": "action_tokenizer_processor",
+                            "config": {"tokenizer_name": "someone/fast", "trust_remote_code": True}})  # fmt: skip
+    (folder / "policy_preprocessor.json").write_text(json.dumps(config))
+
+
+DAMAGE = {
+    "truncated weights": (_truncate, "model.safetensors is not a readable safetensors file"),
+    "4 KiB of weights overwritten": (_overwrite_4kib, "model.safetensors was edited since it was written"),
+    "no processor json": (lambda f: (f / "policy_preprocessor.json").unlink(), "'policy_preprocessor.json' not found"),
+    "remote code step": (_remote_code_step, "Step 'action_tokenizer_processor' needs custom code"),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGE))
+def test_a_damaged_or_foreign_checkpoint_is_refused_in_one_line(damage, small_checkpoint, synthetic_dataset, tmp_path):
+    """Each through the installed lerobot-vla-replay (loading as lerobot-eval does): exit 2, one line naming
+    what is wrong. The remote-code step is refused by LeRobot 0.7.1's own pipeline loader (callers must consent
+    with trust_remote_code, which no tool of ours passes)."""
+    import shutil
+
+    spoil, message = DAMAGE[damage]
+    folder = tmp_path / "checkpoint"
+    shutil.copytree(small_checkpoint, folder)
+    spoil(folder)
+    result = _cli([str(BIN / "lerobot-vla-replay"), f"--policy.path={folder}",
+                   f"--dataset.root={synthetic_dataset.root}"], cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    errors = [line for line in result.stderr.splitlines() if line.startswith("lerobot-vla-replay: error:")]
+    assert len(errors) == 1 and message in errors[0], result.stderr[-3000:]
+
+
+@pytest.mark.parametrize("tool", ["lerobot-vla-replay", "lerobot-vla-attention", "lerobot-vla-probe"])
+def test_a_dataset_of_other_dimensions_is_refused_naming_both_shapes(tool, small_checkpoint, tmp_path_factory,
+                                                                    tmp_path):  # fmt: skip
+    other = tmp_path_factory.getbasetemp() / "wider_state"
+    if not other.exists():
+        make_synthetic_dataset(make_synthetic_config(other, state_dim=11, min_length=8, max_length=10))
+    extra = {"lerobot-vla-attention": [f"--output={tmp_path / 'a.json'}"],
+             "lerobot-vla-probe": [f"--output_dir={tmp_path / 'probe'}"]}.get(tool, [])  # fmt: skip
+    result = _cli([str(BIN / tool), f"--policy.path={small_checkpoint}", f"--dataset.root={other}", *extra],
+                  cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    errors = [line for line in result.stderr.splitlines() if line.startswith(f"{tool}: error:")]
+    assert len(errors) == 1 and "was trained on `observation.state` of shape (8,), the dataset" in errors[0], errors
+    assert "has (11,)" in errors[0]
+
+
+def test_an_unchanged_checkpoint_loads_and_its_card_records_its_weights(small_checkpoint):
+    from lerobot_vla_ext.cards import recorded_model_sha256
+    from lerobot_vla_ext.io import sha256_file
+    from lerobot_vla_ext.tools.loading import load_checkpoint
+
+    assert recorded_model_sha256(small_checkpoint) == sha256_file(small_checkpoint / "model.safetensors")
+    assert load_checkpoint(small_checkpoint)[0].type == "vla_ext_pi05"
+
+
+def test_hub_names_offline_or_unreachable_and_missing_folders_are_named(tmp_path, monkeypatch):
+    import httpx
+    from huggingface_hub import constants
+
+    from lerobot_vla_ext.backbones.fast_tokenizer import load_action_tokenizer
+    from lerobot_vla_ext.cli import resolve_checkpoint
+
+    with pytest.raises(ConfigError, match=r"`--policy.action_tokenizer_name` ./fast: no such folder here"):
+        load_action_tokenizer("./fast")  # before: looked up as a hub repo
+    with pytest.raises(ConfigError, match=r"`--policy.action_tokenizer_name` owner/fast: .*the hub is off"):
+        load_action_tokenizer("owner/fast")
+
+    def unreachable(*args, **kwargs):
+        raise httpx.ConnectError("[Errno -3] Temporary failure in name resolution")
+
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setattr("huggingface_hub.snapshot_download", unreachable)
+    with pytest.raises(ConfigError, match=r"`--policy.path` owner/model: .*cannot be reached \(ConnectError\)"):
+        resolve_checkpoint("owner/model")
+
+
+def test_lerobot_train_prints_our_config_errors_in_one_line(tmp_path, synthetic_dataset):
+    """Under LeRobot's own CLIs the plugin turns our ConfigErrors into one line (other errors keep LeRobot's
+    traceback); here a path-like --policy.pretrained_path that does not exist, never looked up on the hub."""
+    (tmp_path / "outputs").mkdir()
+    result = _cli([str(BIN / "lerobot-train"), "--policy.type=vla_ext_pi05", "--policy.pretrained_path=outputs/model",
+                   "--dataset.repo_id=local/data", f"--dataset.root={synthetic_dataset.root}", "--steps=1",
+                   "--policy.push_to_hub=false", f"--output_dir={tmp_path / 'run'}", *PI_TINY_FLAGS],
+                  cwd=tmp_path)  # fmt: skip
+    assert result.returncode != 0 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert "lerobot-train: error: `--policy.pretrained_path` outputs/model: no such folder here" in result.stderr
+
+
+def test_fast_tokenizer_fit_on_a_dataset_without_stats_is_one_line(synthetic_dataset, tmp_path, capsys):
+    import shutil
+
+    from lerobot_vla_ext.tools.fast_tokenizer_cli import main
+
+    root = tmp_path / "data"
+    shutil.copytree(synthetic_dataset.root, root)
+    (root / "meta" / "stats.json").unlink()
+    assert main([f"--dataset.root={root}", "--chunk_size=4", f"--output_dir={tmp_path / 'fast'}"]) == 2
+    assert (
+        "has no action statistics (meta/stats.json), which --normalization QUANTILES needs" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "fast").exists()
+
+
+READ_ONLY_CASES = {
+    "data": (["lerobot-vla-data", "synthetic", "--root", "{ro}/data", "--num-episodes", "2"], "--root {ro}/data"),
+    "fast tokenizer": (["lerobot-vla-fast-tokenizer", "--dataset.root={data}", "--chunk_size=4",
+                        "--output_dir={ro}/fast"], "--output_dir {ro}/fast"),  # fmt: skip
+    "main job": (["lerobot-vla-main", "--quick", "--output-dir={ro}/main"], "--output-dir {ro}/main"),
+    "replay output": (["lerobot-vla-replay", "--policy.path={checkpoint}", "--dataset.root={data}",
+                       "--output={ro}/replay.json"], "`--output` {ro}/replay.json"),  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("case", sorted(READ_ONLY_CASES))
+def test_a_read_only_folder_is_one_line_for_an_unprivileged_user(case, tmp_path, synthetic_dataset, small_checkpoint):
+    """Run as user nobody when the tests run as root (who writes anywhere), keeping only the right to read and
+    search every folder (CAP_DAC_READ_SEARCH: the interpreter may live under /root), never to write."""
+    import shutil
+
+    command, named = READ_ONLY_CASES[case]
+    ro, home = tmp_path / "ro", tmp_path / "home"
+    ro.mkdir(mode=0o555)
+    ro.chmod(0o555)
+    home.mkdir()
+    home.chmod(0o777)
+    prefix = []
+    if os.geteuid() == 0:
+        if shutil.which("setpriv") is None:
+            pytest.skip("running as root without setpriv: nothing here can be made read-only")
+        prefix = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=+dac_read_search",
+                  "--ambient-caps=+dac_read_search"]  # fmt: skip
+    paths = {"ro": ro, "data": synthetic_dataset.root, "checkpoint": small_checkpoint}
+    command = [part.format(**paths) for part in command]
+    env = {**ENV, "HOME": str(home), "HF_HOME": str(home / "hf"), "TRACKIO_DIR": str(home / "trackio")}
+    result = subprocess.run([*prefix, str(BIN / command[0]), *command[1:]], env=env, cwd=home, capture_output=True,
+                            text=True, timeout=300)  # fmt: skip
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    errors = [line for line in result.stderr.splitlines() if ": error: " in line]
+    wanted = f"{named.format(**paths)}: cannot write there ({ro} is not writable by this user)"
+    assert len(errors) == 1 and wanted in errors[0], errors
+    assert list(ro.iterdir()) == []
 
 
 def test_libero_check_is_not_ready_when_its_config_points_at_another_installation(tmp_path, monkeypatch):

@@ -32,7 +32,7 @@ from lerobot_vla_ext.cli import (
 )
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
-from lerobot_vla_ext.tools.loading import evaluation_inputs, load_checkpoint
+from lerobot_vla_ext.tools.loading import check_dataset_fits, evaluation_inputs, load_checkpoint
 
 REPORTED = (CURRENT, PAST_FRAME, PAST_ACTION, LANGUAGE)
 
@@ -73,6 +73,7 @@ def sample_batches(policy_path: str | Path, dataset_root: str | Path | None, rep
         raise ValueError(f"{policy_path}: the attention analysis is for `mvp` checkpoints, not `{kind}`.")
     config, policy, preprocessor, _ = load_checkpoint(policy_path)
     dataset = open_dataset(repo_id, dataset_root, policy_config=config)
+    check_dataset_fits(config, dataset, policy_path)
     reach = config.history_length * config.history_stride
     eligible = [i for i in range(len(dataset)) if int(dataset.hf_dataset[i]["frame_index"]) >= reach]
     if not eligible:

@@ -28,7 +28,7 @@ from lerobot.configs.train import TrainPipelineConfig
 
 from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.cli import local_dataset_root, run_cli
-from lerobot_vla_ext.io import staged_folder
+from lerobot_vla_ext.io import check_writable, staged_folder
 
 PROG = "lerobot-vla-convert"
 
@@ -70,6 +70,7 @@ def convert(cfg: ConvertConfig) -> Path:
     if target.exists():
         raise FileExistsError(f"`--convert_to` {target} exists; the converter never replaces a folder. "
                               "Choose a new one or move it away.")  # fmt: skip
+    check_writable(target, "`--convert_to`")
     root = local_dataset_root(cfg.dataset.root) if cfg.dataset.root else None
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root, revision=cfg.dataset.revision)
     base = str(policy_cfg.pretrained_path)

@@ -27,8 +27,8 @@ from lerobot_vla_ext.cli import (
     resolve_comparison,
     run_cli,
 )
-from lerobot_vla_ext.io import atomic_path, fingerprint
-from lerobot_vla_ext.tools.loading import load_checkpoint
+from lerobot_vla_ext.io import atomic_path, check_writable, fingerprint
+from lerobot_vla_ext.tools.loading import check_dataset_fits, load_checkpoint
 from lerobot_vla_ext.tools.probes import (
     ProbeConfig,
     dynamics_probe,
@@ -66,6 +66,7 @@ def extract_features(policy_path: str | Path, dataset, layer_text: str, batch_si
     masks, episode / frame / task indices and normalized actions: the frames a probe at `frame_stride` needs
     (`strided_frames`), the first `max_frames` of them."""
     policy, preprocessor = load_policy(policy_path, device)
+    check_dataset_fits(policy.config, dataset, policy_path)
     depth = len(policy.model.paligemma_with_expert.paligemma.model.language_model.layers)
     layers = parse_layers(layer_text, depth)
     frames = strided_frames(torch.as_tensor(dataset.hf_dataset["frame_index"]), frame_stride).nonzero().squeeze(-1)
@@ -203,6 +204,7 @@ def _main(argv: list[str] | None) -> int:
     checkpoints = resolve_comparison(args)
     if args.output_dir.exists() and not args.output_dir.is_dir():
         raise FileExistsError(f"`--output_dir` {args.output_dir} is a file, not a folder.")
+    check_writable(args.output_dir / "probes.md", "`--output_dir`")
     args.output_dir.mkdir(parents=True, exist_ok=True)
     dataset = open_dataset(args.repo_id, args.dataset_root)
     config = ProbeConfig(semantic_epochs=args.semantic_epochs, dynamics_epochs=args.dynamics_epochs, seed=args.seed,

@@ -33,7 +33,7 @@ from lerobot_vla_ext.cli import (
     run_cli,
 )
 from lerobot_vla_ext.io import write_text_atomic
-from lerobot_vla_ext.tools.loading import evaluation_inputs, load_checkpoint
+from lerobot_vla_ext.tools.loading import check_dataset_fits, evaluation_inputs, load_checkpoint
 
 
 def parse_episodes(text: str | None, total: int) -> list[int] | None:
@@ -122,6 +122,7 @@ def _main(argv: list[str] | None) -> int:
         # The frame alone, as the policy sees one at evaluation (no history, no future frame), and the
         # next chunk_size actions to compare with.
         dataset = open_dataset(args.repo_id, args.dataset_root, policy_config=config, keys=("action",))
+        check_dataset_fits(config, dataset, path)
         episodes = parse_episodes(args.episodes, dataset.meta.total_episodes)
         frames = list(range(len(dataset)))
         if episodes is not None:

@@ -10,6 +10,7 @@ GateFlow's or SWOL's predictor), which are logged as newly initialized.
 from __future__ import annotations
 
 import logging
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import ClassVar
@@ -26,6 +27,11 @@ from lerobot_vla_ext.checks import check_chunk_fits_episodes
 from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
+# torch's load_state_dict error, one per tensor: name, shape in the checkpoint, shape in the model built here
+SIZE_MISMATCH = re.compile(
+    r"size mismatch for ([\w.]+): copying a param with shape torch.Size\((\[[\d, ]*\])\) from checkpoint, "
+    r"the shape in current model is torch.Size\((\[[\d, ]*\])\)"
+)
 
 
 def build_pi_backbone(model: nn.Module, config, rtc_processor, use_adarms: tuple[bool, bool]):
@@ -144,7 +150,18 @@ class ConfigurableSizesPolicy(CardMixin):
             logger.warning("%s: %d tensors of an earlier lerobot_policy_vla_ext are not read (%s...): %s", model_file,
                            len(retired), retired[0], cls.retired_note)  # fmt: skip
             state_dict = {key: value for key, value in state_dict.items() if key not in retired}
-        missing, unexpected = model.load_state_dict(state_dict, strict=False)
+        try:
+            missing, unexpected = model.load_state_dict(state_dict, strict=False)
+        except RuntimeError as error:  # shapes differ: torch lists every tensor, hundreds of lines for a VLM
+            mismatched = SIZE_MISMATCH.findall(str(error))
+            if not mismatched:
+                raise
+            name, saved, built = mismatched[0]
+            raise ValueError(
+                f"Checkpoint {model_file} does not match `{cls.name}` ({model.config.sizes_description()}): "
+                f"{len(mismatched)} tensors have other shapes, e.g. {name} {saved} in the checkpoint, {built} here. "
+                "Give the sizes it was trained with (its config.json)."
+            ) from None
         new = [key for key in missing if cls.new_parameter_prefixes and key.startswith(cls.new_parameter_prefixes)]
         saved = checkpoint_config(Path(model_file).parent) or {}
         if saved.get("type") == cls.name:  # a checkpoint of this very type: its own tensors must all be there
