@@ -106,6 +106,11 @@ PI_TINY_FLAGS = [
 
 
 # tiny MVP flags for lerobot-train ("--policy.type=mvp" included)
+MVP_TINY_OPTIONS = dict(  # tiny MVP as config options (MVP_TINY: as flags)
+    vision_backbones=("cnn_tiny",), language_model="llama_tiny", vision_image_size=None,
+    tokenizer_name="lerobot_vla_ext/byte-tokenizer", tokenizer_max_length=12, pool_size=(2, 2), dit_width=32,
+    dit_depth=1, dit_heads=4, chunk_size=4, n_action_steps=2, history_length=2, repeated_diffusion_steps=2,
+    num_inference_steps=2, device="cpu", push_to_hub=False)  # fmt: skip
 MVP_TINY = [
     "--policy.type=mvp", "--policy.vision_backbones=[cnn_tiny]", "--policy.language_model=llama_tiny",
     "--policy.vision_image_size=null",

@@ -9,13 +9,10 @@ from pathlib import Path
 
 import pytest
 from conftest import BIN, make_synthetic_config, run_cli, save_checkpoint, save_pi_checkpoint
+from conftest import MVP_TINY_OPTIONS as MVP
 
 ROOT = Path(__file__).parents[1]
 SCRIPTS = sorted(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"])
-MVP = dict(vision_backbones=("cnn_tiny",), language_model="llama_tiny", vision_image_size=None,
-           tokenizer_name="lerobot_vla_ext/byte-tokenizer", tokenizer_max_length=12, pool_size=(2, 2), dit_width=32,
-           dit_depth=1, dit_heads=4, chunk_size=4, n_action_steps=2, history_length=2, repeated_diffusion_steps=2,
-           num_inference_steps=2, device="cpu", push_to_hub=False)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +33,26 @@ def checkpoints(tmp_path_factory):
     }
 
 
+HELP_IMPORTS = """import runpy, sys
+sys.argv = [sys.argv[1], "--help"] + sys.argv[2:]
+try:
+    runpy.run_path(sys.argv[0], run_name="__main__")
+except SystemExit:
+    pass
+print("IMPORTED", sorted(name for name in sys.modules if name.split(".")[0] in {"torch", "transformers", "mujoco",
+      "metaworld"} or name.startswith(("lerobot.policies", "lerobot.envs"))))
+"""
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_every_console_script_answers_help_from_a_shell(script):
-    output = run_cli([str(BIN / script), "--help"], cwd=ROOT)
+def test_every_console_script_answers_help_from_a_shell_without_importing_torch(script):
+    """`--help` reads no model, simulator or torch (what made it take 10-37 s): the installed script, run as
+    `python <script> --help`, ends with none of them imported (the timings are in the README, not asserted)."""
+    arguments = ["metaworld"] if script == "lerobot-vla-data" else []
+    output = run_cli([str(BIN / "python"), "-c", HELP_IMPORTS, str(BIN / script), *arguments], cwd=ROOT)
     assert "usage:" in output.lower(), output[-1000:]
+    imported = [line for line in output.splitlines() if line.startswith("IMPORTED ")]
+    assert imported == ["IMPORTED []"], imported
 
 
 def test_attention_runs_from_a_shell_on_an_mvp_checkpoint(checkpoints, tmp_path):

@@ -339,6 +339,21 @@ def test_options_lerobot_07s_libero_cannot_apply_are_refused_by_name():
             make_vector_env(VlaExtLiberoEnvConfig(**base, **options), n_envs=1, use_async_envs=False)
 
 
+def test_an_unknown_suite_or_task_id_is_refused_by_flag_before_any_env_is_built():
+    from lerobot.envs.factory import make_env as make_vector_env
+
+    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+
+    cases = [
+        ({"task": "libero_obj"}, r"`--env.task`='libero_obj': unknown LIBERO suite \['libero_obj'\]; valid: "),
+        ({"task": "libero_object", "task_ids": [2, 10]}, r"`--env.task_ids`=\[2, 10\]: \[10\] out of range for "
+         r"libero_object \(tasks 0-9\)"),
+    ]  # fmt: skip
+    for options, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            make_vector_env(VlaExtLiberoEnvConfig(**options), n_envs=1, use_async_envs=False)
+
+
 def test_init_state_offset_outside_libero_s_states_is_refused():
     from lerobot_vla_ext.checks import ConfigError
     from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig

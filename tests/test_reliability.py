@@ -413,15 +413,22 @@ def test_a_damaged_or_foreign_checkpoint_is_refused_in_one_line(damage, small_ch
 
 
 @pytest.mark.parametrize("tool", ["lerobot-vla-replay", "lerobot-vla-attention", "lerobot-vla-probe"])
-def test_a_dataset_of_other_dimensions_is_refused_naming_both_shapes(tool, small_checkpoint, tmp_path_factory,
-                                                                    tmp_path):  # fmt: skip
+def test_a_dataset_of_other_dimensions_is_refused_naming_both_shapes(tool, small_checkpoint, synthetic_dataset,
+                                                                    tmp_path_factory, tmp_path):  # fmt: skip
     other = tmp_path_factory.getbasetemp() / "wider_state"
     if not other.exists():
         make_synthetic_dataset(make_synthetic_config(other, state_dim=11, min_length=8, max_length=10))
-    extra = {"lerobot-vla-attention": [f"--output={tmp_path / 'a.json'}"],
-             "lerobot-vla-probe": [f"--output_dir={tmp_path / 'probe'}"]}.get(tool, [])  # fmt: skip
-    result = _cli([str(BIN / tool), f"--policy.path={small_checkpoint}", f"--dataset.root={other}", *extra],
-                  cwd=tmp_path)  # fmt: skip
+    checkpoint, extra = small_checkpoint, []
+    if tool == "lerobot-vla-attention":  # MVP's analysis
+        from conftest import MVP_TINY_OPTIONS, save_checkpoint
+        from lerobot.policies.factory import make_policy_config
+
+        mvp = make_policy_config("mvp", **MVP_TINY_OPTIONS, action_layout="xyz_rotvec_gripper")
+        checkpoint = save_checkpoint(mvp, synthetic_dataset, tmp_path / "mvp")
+        extra = [f"--output={tmp_path / 'a.json'}"]
+    elif tool == "lerobot-vla-probe":
+        extra = [f"--output_dir={tmp_path / 'probe'}"]
+    result = _cli([str(BIN / tool), f"--policy.path={checkpoint}", f"--dataset.root={other}", *extra], cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
     errors = [line for line in result.stderr.splitlines() if line.startswith(f"{tool}: error:")]
     assert len(errors) == 1 and "was trained on `observation.state` of shape (8,), the dataset" in errors[0], errors
@@ -487,11 +494,15 @@ def test_fast_tokenizer_fit_on_a_dataset_without_stats_is_one_line(synthetic_dat
 
 READ_ONLY_CASES = {
     "data": (["lerobot-vla-data", "synthetic", "--root", "{ro}/data", "--num-episodes", "2"], "--root {ro}/data"),
-    "fast tokenizer": (["lerobot-vla-fast-tokenizer", "--dataset.root={data}", "--chunk_size=4",
-                        "--output_dir={ro}/fast"], "--output_dir {ro}/fast"),  # fmt: skip
+    "fast tokenizer": (
+        ["lerobot-vla-fast-tokenizer", "--dataset.root={data}", "--chunk_size=4", "--output_dir={ro}/fast"],
+        "--output_dir {ro}/fast",
+    ),  # fmt: skip
     "main job": (["lerobot-vla-main", "--quick", "--output-dir={ro}/main"], "--output-dir {ro}/main"),
-    "replay output": (["lerobot-vla-replay", "--policy.path={checkpoint}", "--dataset.root={data}",
-                       "--output={ro}/replay.json"], "`--output` {ro}/replay.json"),  # fmt: skip
+    "replay output": (
+        ["lerobot-vla-replay", "--policy.path={checkpoint}", "--dataset.root={data}", "--output={ro}/replay.json"],
+        "`--output` {ro}/replay.json",
+    ),  # fmt: skip
 }
 
 

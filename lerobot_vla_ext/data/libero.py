@@ -58,7 +58,6 @@ from lerobot_vla_ext.data.writer import (
     task_summary,
     vector_feature,
 )
-from lerobot_vla_ext.envs.libero import INIT_STATES_PER_TASK
 
 STATE_NAMES = ["x", "y", "z", "ax", "ay", "az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
@@ -225,6 +224,8 @@ class LiberoMakerConfig:
             raise ValueError(f"`image_size` must be >= 32. Got {self.image_size}.")
         if self.init_states not in INIT_STATE_MODES:
             raise ValueError(f"`init_states` must be one of {INIT_STATE_MODES}. Got {self.init_states!r}.")
+        from lerobot_vla_ext.envs.libero import INIT_STATES_PER_TASK  # imports LeRobot's env configs: not at --help
+
         fixed_starts = self.episodes_per_task * self.max_attempts_per_episode
         if self.init_states == "fixed" and fixed_starts > INIT_STATES_PER_TASK:
             raise ValueError(
@@ -302,6 +303,8 @@ def make_libero_dataset(cfg: LiberoMakerConfig):
     """Write the dataset and return it (a `LeRobotDataset` at `cfg.root`); per-task expert success in its
     maker record. Raises RuntimeError (nothing written) when a task keeps fewer than `episodes_per_task`."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_vla_ext.envs.libero import INIT_STATES_PER_TASK
 
     record: dict = {"maker": "libero", "options": asdict(cfg), "episodes": [], "failed_attempts": [], "tasks": {}}
     recorder = FrameRecorder()

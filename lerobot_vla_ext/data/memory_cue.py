@@ -18,7 +18,6 @@ from tqdm import tqdm
 
 from lerobot_vla_ext.checks import check_number
 from lerobot_vla_ext.data.writer import image_feature, staged_dataset, vector_feature
-from lerobot_vla_ext.envs.memory_cue import MemoryCueEnv, MemoryCueExpert
 
 
 @dataclass
@@ -49,6 +48,8 @@ def make_memory_cue_dataset(cfg: MemoryCueMakerConfig):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rng = np.random.default_rng(cfg.seed)
+    from lerobot_vla_ext.envs.memory_cue import MemoryCueEnv, MemoryCueExpert
+
     env = MemoryCueEnv(image_size=cfg.image_size, cue_steps=cfg.cue_steps, max_episode_steps=cfg.max_episode_steps)
     expert = MemoryCueExpert(cfg.approach_steps, seed=cfg.seed)
     features = {

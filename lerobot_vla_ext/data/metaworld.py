@@ -34,7 +34,6 @@ from lerobot_vla_ext.data.writer import (
     task_summary,
     vector_feature,
 )
-from lerobot_vla_ext.envs.metaworld import resolve_tasks, validate_render_options
 
 STATE_NAMES = ["x", "y", "z", "gripper"]
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
@@ -75,6 +74,8 @@ class MetaworldMakerConfig:
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
+        from lerobot_vla_ext.envs.metaworld import resolve_tasks, validate_render_options  # not at --help
+
         self.task_names = resolve_tasks(self.tasks, "--tasks")
         validate_render_options(
             self.camera_name, self.image_height, self.image_width, ("--camera-name", "--image-height", "--image-width")

@@ -11,10 +11,10 @@ Rotating the action frame by R maps each action's translation d to R d and its r
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
-
-from lerobot_vla_ext.methods import so3
+if TYPE_CHECKING:  # torch is imported where it is used: the dataset makers' --help reads the layouts only
+    import torch
 
 ROTATION_REPRS = ("rotvec", "rpy")
 
@@ -67,6 +67,10 @@ def rotate_actions(actions: torch.Tensor, rotation: torch.Tensor, layout: Action
     Returns:
         A new tensor shaped like `actions`: d -> R d; rotvec w -> R w; rpy: dR -> R dR R^T.
     """
+    import torch
+
+    from lerobot_vla_ext.methods import so3
+
     layout.check(actions.shape[-1])
     squeeze = actions.ndim == 2
     x = actions.unsqueeze(1) if squeeze else actions  # (B, T, A)
@@ -116,6 +120,8 @@ def rotation_covering_stats(stats: dict, layout: ActionLayout | str, mode: str) 
     (gripper, z under "z") keep their stats. rpy blocks are treated like rotation vectors (exact for small
     angles). Returns a new dict; `stats` is not modified.
     """
+    import torch
+
     if mode == "off":
         return stats
     layout = ACTION_LAYOUTS[layout] if isinstance(layout, str) else layout
@@ -141,6 +147,8 @@ def covering_affine(stats: dict, layout: ActionLayout | str, mode: str, norm_mod
     """(scale, shift) with covering = scale * normalized + shift: from actions normalized with the dataset's own
     stats (LeRobot's normalizer, `norm_mode` "QUANTILES" or "MIN_MAX", its eps for an empty range) to actions
     normalized with `rotation_covering_stats`. Identity for other modes and for `mode` "off"."""
+    import torch
+
     keys = COVERED_RANGES.get(str(norm_mode).split(".")[-1].upper())
     # a per-dim stat for the identity's shape (LeRobot's stats also hold a 1-element "count")
     reference = torch.as_tensor(next(v for k, v in stats.items() if k != "count"), dtype=torch.float32)

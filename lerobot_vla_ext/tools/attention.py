@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING
 
 from lerobot_vla_ext.cli import (
     add_json_output,
@@ -31,10 +29,17 @@ from lerobot_vla_ext.cli import (
     run_cli,
 )
 from lerobot_vla_ext.io import write_text_atomic
-from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME, SEGMENT_NAMES
 from lerobot_vla_ext.tools.loading import check_dataset_fits, evaluation_inputs, load_checkpoint
 
-REPORTED = (CURRENT, PAST_FRAME, PAST_ACTION, LANGUAGE)
+if TYPE_CHECKING:  # torch is imported where it is used: `--help` answers without it
+    from torch import Tensor
+
+
+def reported_segments() -> tuple[int, ...]:
+    """The segments whose shares are reported: current frame, past frames, past actions, language."""
+    from lerobot_vla_ext.methods.memory import CURRENT, LANGUAGE, PAST_ACTION, PAST_FRAME
+
+    return (CURRENT, PAST_FRAME, PAST_ACTION, LANGUAGE)
 
 
 def cognition_attention_shares(attentions: tuple[Tensor, ...], segments: Tensor, layers: str = "all") -> Tensor:
@@ -42,23 +47,29 @@ def cognition_attention_shares(attentions: tuple[Tensor, ...], segments: Tensor,
 
     attentions: per LM layer (B, heads, S, S) softmax weights; segments (S,) segment ids of the keys.
     """
+    import torch
+
     if layers not in ("all", "last"):
         raise ValueError(f"`layers` must be 'all' or 'last'. Got {layers!r}.")
     chosen = attentions if layers == "all" else attentions[-1:]
     weights = torch.stack([a[:, :, -1].float() for a in chosen]).mean(dim=(0, 2))  # (B, S): layers, heads
-    return torch.stack([weights[:, segments == seg].sum(-1) for seg in REPORTED], dim=-1)
+    return torch.stack([weights[:, segments == seg].sum(-1) for seg in reported_segments()], dim=-1)
 
 
-@torch.no_grad()
 def attention_shares(policy, batches, layers: str = "all") -> dict[str, float]:
     """Mean shares over the samples of `batches` (preprocessed training-format batches, with history)."""
+    import torch
+
+    from lerobot_vla_ext.methods.memory import SEGMENT_NAMES
+
     policy.eval()
     rows = []
-    for batch in batches:
-        _, (attentions, segments, _) = policy.training_feature(batch, output_attentions=True)
-        rows.append(cognition_attention_shares(attentions, segments, layers))
+    with torch.no_grad():
+        for batch in batches:
+            _, (attentions, segments, _) = policy.training_feature(batch, output_attentions=True)
+            rows.append(cognition_attention_shares(attentions, segments, layers))
     shares = torch.cat(rows).mean(0)
-    return {SEGMENT_NAMES[seg]: float(value) for seg, value in zip(REPORTED, shares, strict=True)}
+    return {SEGMENT_NAMES[seg]: float(value) for seg, value in zip(reported_segments(), shares, strict=True)}
 
 
 def sample_batches(policy_path: str | Path, dataset_root: str | Path | None, repo_id: str | None, num_samples: int,
@@ -66,6 +77,7 @@ def sample_batches(policy_path: str | Path, dataset_root: str | Path | None, rep
     """Preprocessed batches of `num_samples` frames spread over the dataset (a local folder `dataset_root`, or
     the repo `repo_id` without one), each with its whole history."""
     import lerobot_policy_vla_ext  # noqa: F401  (registers our types before LeRobot reads the config)
+    import torch
     from lerobot.configs import PreTrainedConfig
 
     kind = PreTrainedConfig.from_pretrained(policy_path).type
@@ -104,7 +116,9 @@ def _main(argv: list[str] | None) -> int:
     for role, path in resolve_comparison(args).items():  # keyed by the flag's value, as given
         policy, batches = sample_batches(path, args.dataset_root, args.repo_id, args.num_samples)
         results[getattr(args, f"{role}_path")] = attention_shares(policy, batches, args.layers)
-    names = [SEGMENT_NAMES[s] for s in REPORTED]
+    from lerobot_vla_ext.methods.memory import SEGMENT_NAMES
+
+    names = [SEGMENT_NAMES[s] for s in reported_segments()]
     print("| checkpoint | " + " | ".join(names) + " |\n|---|" + "---:|" * len(names))
     for path, shares in results.items():
         print(f"| {path} | " + " | ".join(f"{100 * shares[n]:.1f} %" for n in names) + " |")

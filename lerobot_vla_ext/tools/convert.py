@@ -1,23 +1,4 @@
-"""`lerobot-vla-convert`: a checkpoint of one of our types, ready for `lerobot-train --policy.path`, from a base
-checkpoint (LeRobot's pi0 / pi0.5, or one of ours) and the training dataset.
-
-    lerobot-vla-convert --policy.type=swol_pi0 --policy.pretrained_path=lerobot/pi0_base \\
-        --dataset.repo_id=HuggingFaceVLA/libero --convert_to=outputs/swol_pi0_init
-    lerobot-train --policy.path=outputs/swol_pi0_init --dataset.repo_id=HuggingFaceVLA/libero ...
-
-Why: lerobot-train 0.6.1 runs the processors saved with `--policy.pretrained_path` and never ours
-(lerobot_vla_ext.checkpoints), so a pi0 checkpoint under `--policy.type=swol_pi0` would train without SWOL's
-future-frame split. The command takes lerobot-train's own flags (`--config_path` of a train config too;
-`--steps`, `--batch_size`, `--output_dir` ... are read and not used) plus `--convert_to`, and writes there,
-all at once (a staging folder renamed into place):
-- config.json and model.safetensors: the policy `--policy.*` describes, with every tensor of the base
-  checkpoint loaded (strictly) and the tensors new to it initialized as training would;
-- policy_preprocessor.json / policy_postprocessor.json (+ their state): our factory's processors for that
-  config, with the dataset's statistics (lerobot-train's own choice when it starts a policy afresh;
-  lerobot-train replaces them by the same dataset's statistics again when it loads this folder);
-- README.md: the model card (`lerobot_vla_ext.cards`), with the base checkpoint as `base_model`.
-`--policy.path=<a checkpoint of ours>` with changed `--policy.*` flags rebuilds its processors the same way.
-"""
+"""The converter behind `lerobot-vla-convert` (usage and what it writes: `lerobot_vla_ext.tools.convert_cli`)."""
 
 import sys
 from dataclasses import dataclass

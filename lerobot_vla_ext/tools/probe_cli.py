@@ -14,11 +14,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
-
-import torch
-from safetensors import safe_open
-from safetensors.torch import save_file
-from tqdm import tqdm
+from typing import TYPE_CHECKING
 
 from lerobot_vla_ext.checks import require_extra
 from lerobot_vla_ext.cli import (
@@ -28,17 +24,11 @@ from lerobot_vla_ext.cli import (
     run_cli,
 )
 from lerobot_vla_ext.io import atomic_path, check_writable, fingerprint
-from lerobot_vla_ext.tools.loading import check_dataset_fits, load_checkpoint
-from lerobot_vla_ext.tools.probes import (
-    ProbeConfig,
-    dynamics_probe,
-    episode_split,
-    instruction_split,
-    next_frame_pairs,
-    prefix_layer_features,
-    semantic_probe,
-    strided_frames,
-)
+from lerobot_vla_ext.tools.probe_config import ProbeConfig
+
+# torch, the probes and the checkpoint loader are imported where they are used: `--help` answers without them
+if TYPE_CHECKING:
+    import torch
 
 
 def parse_layers(text: str, depth: int) -> list[int]:
@@ -54,6 +44,8 @@ def parse_layers(text: str, depth: int) -> list[int]:
 
 
 def load_policy(path: str | Path, device: str):
+    from lerobot_vla_ext.tools.loading import load_checkpoint
+
     config, policy, preprocessor, _ = load_checkpoint(path, device)
     if not hasattr(getattr(policy, "model", None), "paligemma_with_expert"):
         raise ValueError(f"{path}: `{config.type}` is not a pi0 / pi0.5-family policy (no PaliGemma VLM to probe).")
@@ -65,6 +57,12 @@ def extract_features(policy_path: str | Path, dataset, layer_text: str, batch_si
     """Each requested layer's perception features on the dataset's frames (float16), with the frames' pad
     masks, episode / frame / task indices and normalized actions: the frames a probe at `frame_stride` needs
     (`strided_frames`), the first `max_frames` of them."""
+    import torch
+    from tqdm import tqdm
+
+    from lerobot_vla_ext.tools.loading import check_dataset_fits
+    from lerobot_vla_ext.tools.probes import prefix_layer_features, strided_frames
+
     policy, preprocessor = load_policy(policy_path, device)
     check_dataset_fits(policy.config, dataset, policy_path)
     depth = len(policy.model.paligemma_with_expert.paligemma.model.language_model.layers)
@@ -89,6 +87,9 @@ def cached_features(args, policy_path: Path, name: str, dataset) -> dict[str, to
     key holds the checkpoint's and the dataset's content fingerprints (of the local folders they were read
     from: a hub repo's cached snapshot), so remaking either in place (same paths, new contents) extracts
     again."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
     path = args.output_dir / f"features_{name}.safetensors"
     root = Path(dataset.root)
     key = {"policy": str(policy_path.resolve()), "dataset": str(root.resolve()),
@@ -112,6 +113,16 @@ def probe_all(features: dict[str, torch.Tensor], config: ProbeConfig, episodes: 
     held-out paraphrases, labels = tasks); without, the episode split (labels = the dataset's task index). At
     `config.frame_stride` k the semantic probe sees the frames t = 0, k, 2k, ... and the dynamics probe their pairs
     (t, t + 1)."""
+    from tqdm import tqdm
+
+    from lerobot_vla_ext.tools.probes import (
+        dynamics_probe,
+        episode_split,
+        instruction_split,
+        next_frame_pairs,
+        semantic_probe,
+    )
+
     if episodes is not None:
         test, labels = instruction_split(features["episode_index"], episodes)
     else:

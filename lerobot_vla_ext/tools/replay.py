@@ -21,9 +21,6 @@ from __future__ import annotations
 
 import json
 
-import torch
-from tqdm import tqdm
-
 from lerobot_vla_ext.cli import (
     add_json_output,
     check_json_output,
@@ -49,11 +46,20 @@ def parse_episodes(text: str | None, total: int) -> list[int] | None:
     return episodes
 
 
-@torch.no_grad()
 def replay(policy, preprocessor, postprocessor, dataset, frames: list[int], batch_size: int, seed: int) -> dict:
     """The open-loop error of `policy` on the dataset frames `frames` (see the module docstring): per action
     dimension `first_action_mae`, `chunk_mae`, `chunk_bias`, `data_mean_abs`; per chunk step `step_mae` (mean
     over dimensions); `frames` and `samples` (frame-step pairs compared)."""
+    import torch  # here, not at the top: `--help` answers without importing torch
+
+    with torch.no_grad():
+        return _replay(policy, preprocessor, postprocessor, dataset, frames, batch_size, seed)
+
+
+def _replay(policy, preprocessor, postprocessor, dataset, frames: list[int], batch_size: int, seed: int) -> dict:
+    import torch
+    from tqdm import tqdm
+
     torch.manual_seed(seed)
     loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, frames), batch_size=batch_size)
     sums: dict[str, torch.Tensor] = {}
@@ -126,6 +132,8 @@ def _main(argv: list[str] | None) -> int:
         episodes = parse_episodes(args.episodes, dataset.meta.total_episodes)
         frames = list(range(len(dataset)))
         if episodes is not None:
+            import torch
+
             chosen = torch.isin(torch.as_tensor(dataset.hf_dataset["episode_index"]), torch.tensor(episodes))
             frames = chosen.nonzero().squeeze(-1).tolist()
         results[getattr(args, f"{role}_path")] = replay(
