@@ -55,23 +55,74 @@ METHODS: dict[str, tuple[str, str, str]] = {
     ),
 }
 
+# The papers' public pages (GateFlow's later version: DiG-Flow, arXiv 2512.01715)
+PAPER_LINKS = {
+    GATEFLOW[1]: "https://openreview.net/forum?id=qOSy2PX4xS",
+    SWOL[1]: "https://openreview.net/forum?id=qR2TjMZ10B",
+    MVP[1]: "https://openreview.net/forum?id=Yz2DnYBJXd",
+}
+# The settings a reader of the card needs first, per method (each shown when the config has it)
+COMMON_FIELDS = ("chunk_size", "n_action_steps", "optimizer_lr")
+METHOD_FIELDS = {
+    "gf_vla": ("gamma", "temperature", "num_projections", "transport_dim", "gate_placement", "gate_action_target",
+               "gate_layer", "gate_input_norm", "gate_stop_gradient", "enhance_init", "refinement_iterations"),
+    "swol": ("swol_mode", "swol_weight", "swol_input_layer", "swol_target_layer", "swol_predictor",
+             "swol_future_offset"),
+    "mvp": ("history_length", "pool_size", "dit_width", "dit_depth", "num_inference_steps", "cfg_scale",
+            "repeated_diffusion_steps"),
+    "oft": ("lora_rank", "use_proprio", "attention_mode"),
+    "pi": ("paligemma_size", "action_expert_size", "vision_variant"),
+}  # fmt: skip
+
+
+def key_settings(config) -> list[tuple[str, str]]:
+    """(flag, value) of the settings the card lists for `config`'s type: the method's, the backbone sizes, the
+    chunk and the learning rate."""
+    kind = config.type
+    groups = [METHOD_FIELDS[k] for k in ("gf_vla", "swol", "mvp", "oft") if k in kind]
+    groups += [METHOD_FIELDS["pi"], COMMON_FIELDS]
+    names = dict.fromkeys(name for group in groups for name in group if hasattr(config, name))
+    return [(f"--policy.{name}", str(getattr(config, name))) for name in names]
+
+
+def dataset_on_the_hub(config) -> tuple[str | None, bool]:
+    """(repo id, whether it can be linked) of the dataset lerobot-train passes the policy (LeRobot 0.7's
+    `_runtime_dataset_meta`): a dataset read from outside LeRobot's hub cache ($HF_LEROBOT_HOME) is local, and
+    gets no hub link."""
+    meta = getattr(config, "_runtime_dataset_meta", None)
+    if meta is None:
+        return None, False
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    root = Path(meta.root).resolve()
+    return meta.repo_id, root.is_relative_to(Path(HF_LEROBOT_HOME).resolve()) and not is_path_like(meta.repo_id)
+
+
 TEMPLATE = """---
 {{ card_data }}
 ---
 
 # {{ policy_type }}: {{ method }}
 
-{{ summary }}{% if paper %}, from the paper *{{ paper }}*{% endif %}, implemented by the
+{{ summary }}{% if paper %}, from the paper [*{{ paper }}*]({{ paper_link }}){% endif %}, implemented by the
 `{{ distribution }}` package as a LeRobot plugin policy.
 {% if converted %}
 Not trained yet: written by `lerobot-vla-convert` from {{ base_model or converted_from }} (its weights, the
 tensors new to it freshly initialized) with this type's processors, to be trained with
 `lerobot-train --policy.path=<this folder>`{% if dataset %} on {{ dataset }}{% endif %}.
 {% elif base_model %}
-Fine-tuned from [{{ base_model }}](https://huggingface.co/{{ base_model }}){% if dataset %} on
-[{{ dataset }}](https://huggingface.co/datasets/{{ dataset }}){% endif %}.
+Fine-tuned from [{{ base_model }}](https://huggingface.co/{{ base_model }}){{ on_dataset }}.
 {% elif dataset %}
-Trained on [{{ dataset }}](https://huggingface.co/datasets/{{ dataset }}).
+Trained on {{ dataset_text }}.
+{% endif %}{% if settings %}
+## Key settings
+
+| flag | value |
+|---|---|
+{% for flag, value in settings %}| `{{ flag }}` | `{{ value }}` |
+{% endfor %}
+Every other setting is in `config.json` (and the training run's `train_config.json`). Evaluation results are
+not part of the card: `lerobot-eval` writes them to its own `eval_info.json`.
 {% endif %}
 ## Load it
 
@@ -118,11 +169,12 @@ def base_model_of(pretrained_path) -> str | None:
 
 def render_card(config, *, base_model: str | None = None, dataset_repo_id: str | None = None,
                 command: str | None = None, license: str | None = None, tags: list[str] | None = None,
-                repo_id: str | None = None, converted: bool = False,
-                model_sha256: str | None = None) -> ModelCard:  # fmt: skip
+                repo_id: str | None = None, converted: bool = False, model_sha256: str | None = None,
+                dataset_linked: bool = True) -> ModelCard:  # fmt: skip
     """Our card for `config.type` (its `base_model` resolved by `base_model_of`); `converted`: written by
     lerobot-vla-convert, not trained yet; `model_sha256`: the sha256 of the model.safetensors beside it
-    (`recorded_model_sha256` reads it back, and loading checks it)."""
+    (`recorded_model_sha256` reads it back, and loading checks it); `dataset_linked`: the dataset is on the hub
+    (a local one is named, not linked)."""
     if config.type not in METHODS:
         raise ValueError(f"No card for policy type {config.type!r}; known: {sorted(METHODS)}.")
     method, paper, summary = METHODS[config.type]
@@ -133,11 +185,13 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
         pipeline_tag="robotics",
         tags=sorted(set(tags or []) | set(config.tags or hub_tags(config.type)) | {"robotics", "lerobot", config.type}),
         model_name=config.type,
-        datasets=dataset_repo_id,
+        datasets=dataset_repo_id if dataset_linked else None,
         base_model=base,
         **({MODEL_SHA256: model_sha256} if model_sha256 else {}),
     )
     folder = repo_id or getattr(config, "repo_id", None) or "<this repo or folder>"
+    dataset_text = (f"[{dataset_repo_id}](https://huggingface.co/datasets/{dataset_repo_id})" if dataset_linked
+                    else f"a local dataset (`{dataset_repo_id}`)")  # fmt: skip
     return ModelCard.from_template(
         data,
         template_str=TEMPLATE,
@@ -149,6 +203,12 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
         install=INSTALL,
         base_model=base,
         dataset=dataset_repo_id,
+        dataset_text=f"[{dataset_repo_id}](https://huggingface.co/datasets/{dataset_repo_id})"
+        if dataset_linked
+        else f"a local dataset (`{dataset_repo_id}`)",
+        on_dataset=f" on {dataset_text}" if dataset_repo_id else "",
+        paper_link=PAPER_LINKS.get(paper, ""),
+        settings=[] if converted else key_settings(config),
         command=command,
         converted=converted,
         converted_from=base_model,
@@ -213,5 +273,7 @@ class CardMixin:
 
         super()._save_pretrained(save_directory)
         if is_main_process():  # the rank that wrote the files (LeRobot gates its own writes the same way)
+            dataset, linked = dataset_on_the_hub(self.config)
             write_card(save_directory, self.config, base_model=self.config.pretrained_path, command=run_command(),
-                       repo_id=getattr(self.config, "repo_id", None))  # fmt: skip
+                       repo_id=getattr(self.config, "repo_id", None), dataset_repo_id=dataset,
+                       dataset_linked=linked)  # fmt: skip

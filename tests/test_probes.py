@@ -75,7 +75,7 @@ def test_a_frame_stride_keeps_every_kth_frame_and_the_frame_after_it():
 
 def test_probes_at_a_frame_stride_see_the_strided_frames_and_their_next_frame_pairs(monkeypatch):
     """The semantic probe gets the frames t = 0, k, 2k, ...; the dynamics probe the pairs (t, t + 1) from those t."""
-    from lerobot_vla_ext.tools import probe_cli
+    from lerobot_vla_ext.tools import probe_cli, probes
 
     seen = {}
 
@@ -87,8 +87,8 @@ def test_probes_at_a_frame_stride_see_the_strided_frames_and_their_next_frame_pa
         seen["dynamics"] = list(zip(x[pairs[0], 0, 0].tolist(), x[pairs[1], 0, 0].tolist(), strict=True))
         return {"train_mse": 0.0, "test_mse": 0.0}
 
-    monkeypatch.setattr(probe_cli, "semantic_probe", semantic)
-    monkeypatch.setattr(probe_cli, "dynamics_probe", dynamics)
+    monkeypatch.setattr(probes, "semantic_probe", semantic)  # probe_cli reads them from there when it runs
+    monkeypatch.setattr(probes, "dynamics_probe", dynamics)
     frame_index = torch.tensor([t for _ in range(4) for t in range(7)])
     episode_index = torch.arange(4).repeat_interleave(7)
     keep = strided_frames(frame_index, 3)  # what extraction keeps: t in {0, 1, 3, 4, 6}
@@ -246,4 +246,5 @@ def test_cli_reads_a_hub_checkpoint_and_a_dataset_by_repo_id_from_a_config_file(
     config["policy"]["path"] = "someone/not_cached"
     (tmp_path / "probe.json").write_text(json.dumps(config))
     done = subprocess.run(command, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 2 and "`--policy.path` someone/not_cached: the hub repo could not be read" in done.stderr
+    wanted = "`--policy.path` someone/not_cached: not a local folder, and the hub repo could not be read (the hub is"
+    assert done.returncode == 2 and wanted in done.stderr

@@ -22,7 +22,7 @@ from conftest import BIN, MW_TASK, PI_TINY_FLAGS, make_pi_config, writer_running
 from hub_fixtures import pi_base_checkpoint, pi_ext_checkpoint
 from safetensors import safe_open
 
-from lerobot_vla_ext.cards import METHODS, base_model_of, render_card
+from lerobot_vla_ext.cards import METHODS, base_model_of, key_settings, render_card
 from lerobot_vla_ext.checkpoints import saved_normalizer_stats
 
 
@@ -221,6 +221,28 @@ def test_cards_name_method_install_and_base(policy_type):
     assert method in body and (not paper or paper in body)
     assert "pip install -e <a checkout of lerobot_policy_vla_ext>" in body and "import lerobot_policy_vla_ext" in body
     assert "Fine-tuned from [lerobot/pi05_base]" in body and "lerobot-train --policy.type=x" in body
+    assert "on [HuggingFaceVLA/libero](https://huggingface.co/datasets/HuggingFaceVLA/libero)" in body
+    assert data["datasets"] == "HuggingFaceVLA/libero"
+    link = {"gf_vla": "qOSy2PX4xS", "mvp": "Yz2DnYBJXd"}.get(policy_type, "qR2TjMZ10B" if "swol" in policy_type else "")
+    assert (f"](https://openreview.net/forum?id={link})" in body) == bool(link)
+    for flag, value in key_settings(config):  # the method's settings, the sizes, chunk and learning rate
+        assert f"| `{flag}` | `{value}` |" in body
+    assert f"| `--policy.chunk_size` | `{config.chunk_size}` |" in body
+    if policy_type == "gf_vla":
+        assert f"| `--policy.gamma` | `{config.gamma}` |" in body and "`--policy.gate_placement`" in body
+
+
+def test_a_local_dataset_is_named_on_the_card_but_not_linked(tmp_path, metaworld_dataset):
+    """lerobot-train hands the policy its dataset (LeRobot 0.7's `_runtime_dataset_meta`): one read from a local
+    folder is named in the card, with no hub link and no `datasets:` metadata (both would be dead)."""
+    from lerobot.policies.factory import get_policy_class
+
+    config = make_pi_config("gf_vla", pretrained_path="lerobot/pi05_base")
+    config._runtime_dataset_meta = metaworld_dataset.meta
+    get_policy_class("gf_vla")(config).save_pretrained(tmp_path)
+    front, body = (tmp_path / "README.md").read_text().split("---\n", 2)[1:]
+    assert f"on a local dataset (`{metaworld_dataset.meta.repo_id}`)" in body and "huggingface.co/datasets" not in body
+    assert "datasets" not in yaml.safe_load(front)
 
 
 def test_card_base_model_follows_a_converted_folder(tmp_path):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -106,6 +107,8 @@ def make_metaworld_dataset(cfg: MetaworldMakerConfig):
 
     from lerobot_vla_ext.envs.metaworld_gym import ResizedMetaworldEnv
 
+    # metaworld's scripted experts warn each time they clip a command to [-1, 1], which the env does anyway
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", module="metaworld")
     rng = np.random.default_rng(cfg.seed)
     record: dict = {"maker": "metaworld", "options": asdict(cfg), "episodes": [], "failed_attempts": [], "tasks": {}}
     create = dict(repo_id=cfg.repo_id, fps=cfg.fps, features=_features(cfg), robot_type="sawyer")

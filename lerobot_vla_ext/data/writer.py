@@ -53,6 +53,20 @@ def staged_dataset_root(root: str | Path, overwrite: bool = False) -> Iterator[P
 
 
 @contextmanager
+def _without_datasets_bars() -> Iterator[None]:
+    """No `Map:` progress bars of the `datasets` library (LeRobot's writer runs them) between the maker's own."""
+    from datasets.utils import logging as datasets_logging
+
+    shown = datasets_logging.is_progress_bar_enabled()
+    datasets_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if shown:
+            datasets_logging.enable_progress_bar()
+
+
+@contextmanager
 def staged_dataset(root: str | Path, overwrite: bool, record: dict[str, Any], **create_kwargs: Any) -> Iterator[Any]:
     """Yield a new image-file `LeRobotDataset` (write mode) that appears at `root` only if the body finishes.
 
@@ -61,7 +75,7 @@ def staged_dataset(root: str | Path, overwrite: bool, record: dict[str, Any], **
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    with staged_dataset_root(root, overwrite) as staged:
+    with _without_datasets_bars(), staged_dataset_root(root, overwrite) as staged:
         dataset = LeRobotDataset.create(root=staged, use_videos=False, **create_kwargs)
         try:
             yield dataset
