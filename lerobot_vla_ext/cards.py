@@ -82,7 +82,16 @@ def key_settings(config) -> list[tuple[str, str]]:
     groups = [METHOD_FIELDS[k] for k in ("gf_vla", "swol", "mvp", "oft") if k in kind]
     groups += [METHOD_FIELDS["pi"], COMMON_FIELDS]
     names = dict.fromkeys(name for group in groups for name in group if hasattr(config, name))
-    return [(f"--policy.{name}", str(getattr(config, name))) for name in names]
+    return [(f"--policy.{name}", _as_flag(getattr(config, name))) for name in names]
+
+
+def _as_flag(value) -> str:
+    """A value as lerobot-train's command line spells it: true / false / null, lists as [a,b]."""
+    if value is None or isinstance(value, bool):
+        return "null" if value is None else str(value).lower()
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_as_flag(item) for item in value) + "]"
+    return str(value)
 
 
 def dataset_on_the_hub(config) -> tuple[str | None, bool]:
