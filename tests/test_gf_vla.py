@@ -336,6 +336,32 @@ def test_pinned_loss():
     assert values["input_norm chunk sum"] == pytest.approx(1.944816, rel=1e-4), values
 
 
+def test_input_norm_and_rms_readings_differ_once_the_norm_weights_are_learned():
+    """`gate_input_norm`: "input_norm" is the gated layer's own RMSNorm, x / rms(x) * (1 + w) (Gemma's), "rms"
+    drops the learned scale. Fresh tiny weights have w = 0, where the two agree (so a pin on them cannot tell
+    them apart); with learned weights they differ, and so does the gate."""
+    _, gf = make_pair(gate_input_norm="input_norm")
+    model = gf.model
+    layer = model.paligemma_with_expert.paligemma.model.language_model.layers[gf.config.resolved_gate_layer]
+    width = layer.input_layernorm.weight.shape[0]
+    hidden = torch.randn(2, 5, width, generator=torch.Generator().manual_seed(3))
+    rms = hidden * torch.rsqrt(hidden.square().mean(-1, keepdim=True) + 1e-6)
+    torch.testing.assert_close(model._gate_input(hidden), rms, rtol=1e-5, atol=1e-6)
+    learned = torch.linspace(-0.5, 2.0, width)
+    with torch.no_grad():
+        layer.input_layernorm.weight.copy_(learned)
+    torch.testing.assert_close(model._gate_input(hidden), rms * (1 + learned), rtol=1e-5, atol=1e-6)
+    transport = {}
+    for norm in ("input_norm", "rms"):
+        gf.config.gate_input_norm = norm
+        gf.train()
+        torch.manual_seed(7)
+        _, info = gf.forward(make_pi_batch())
+        transport[norm] = info["gateflow/wasserstein"]
+    torch.testing.assert_close(model._gate_input(hidden), rms, rtol=1e-5, atol=1e-6)  # "rms" ignores w
+    assert abs(transport["input_norm"] - transport["rms"]) > 1e-3 * abs(transport["rms"]), transport
+
+
 def test_gradient_checkpointing_gives_the_same_gradients():
     """The checkpointed joint pass is recomputed in backward with the same GateFlow draws."""
     grads = []

@@ -245,7 +245,8 @@ def test_save_load_round_trip_and_feedback_learning_step(tmp_path):
     covered = policy.model.to_covering(out["action"])
     torch.testing.assert_close(covered[..., :2], expected[..., :2] / 2**0.5, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(covered[..., 2:], out["action"][..., 2:])
-    torch.testing.assert_close(policy.model.from_covering(covered), out["action"], rtol=1e-5, atol=1e-6)
+    edge = policy.model.from_covering(torch.ones(1, 1, ACTION_DIM))  # the covering range's edge is +-sqrt(2) in x, y
+    torch.testing.assert_close(edge, torch.tensor([[[2**0.5, 2**0.5, 1.0, 1.0]]]), rtol=1e-5, atol=1e-6)
 
 
 def test_covering_map_follows_the_training_datasets_stats_and_is_saved(tmp_path):
@@ -265,10 +266,11 @@ def test_covering_map_follows_the_training_datasets_stats_and_is_saved(tmp_path)
     assert torch.equal(evaluated.model.covering_scale, scale) and torch.equal(evaluated.model.covering_shift, shift)
     finetuned = MVPPolicy.from_pretrained(tmp_path, dataset_stats={"action": {"q01": new["q01"] - 1,
                                                                              "q99": new["q99"]}})  # fmt: skip
-    scale_new, shift_new = covering_affine({"q01": new["q01"] - 1, "q99": new["q99"]}, "xyz_gripper", "z", "QUANTILES")
-    assert torch.equal(finetuned.model.covering_scale, scale_new) and torch.equal(finetuned.model.covering_shift,
-                                                                                  shift_new)  # fmt: skip
-    assert not torch.equal(scale_new, scale)
+    # by hand: q01 -4, q99 3 normalize x to n = 2 (x + 4) / 7 - 1; z rotations mix x and y, so both are covered
+    # by +-r, r = sqrt(4^2 + 4^2), and covering = x / r = n * 3.5 / r + (3.5 - 4) / r; z and the gripper keep n
+    r = (4**2 + 4**2) ** 0.5
+    torch.testing.assert_close(finetuned.model.covering_scale, torch.tensor([3.5 / r, 3.5 / r, 1.0, 1.0]))
+    torch.testing.assert_close(finetuned.model.covering_shift, torch.tensor([-0.5 / r, -0.5 / r, 0.0, 0.0]))
 
 
 @pytest.mark.parametrize(

@@ -79,7 +79,14 @@ def test_trains_only_the_adapters_and_new_heads_and_loads_bit_exact(metaworld_da
     policy.train()
     loss, info = policy.forward(batch)
     per_sample, _ = policy.forward(batch, reduction="none")
-    assert per_sample.shape == (4,) and loss.item() == pytest.approx(info["l1_loss"])
+    with torch.no_grad():  # OFT's L1 over every element of the real steps, from the chunk the model predicts
+        predicted = policy.predict_action_chunk({k: v for k, v in batch.items() if not k.startswith("action")})
+    policy.train()
+    real = ~batch["action_is_pad"]
+    assert real.all()  # the first frames of their episodes: no padding here (test_oft_loss_masks_padded_steps)
+    assert loss.item() == pytest.approx((predicted - batch["action"]).abs().mean().item(), rel=1e-5)
+    assert per_sample.shape == (4,)
+    torch.testing.assert_close(per_sample, (predicted - batch["action"]).abs().mean(dim=(1, 2)), rtol=1e-5, atol=1e-6)
     loss.backward()
     assert all(p.grad is not None for p in policy.parameters() if p.requires_grad)
     assert frozen.grad is None
@@ -183,6 +190,29 @@ def test_swol_target_is_ofts_own_pass_at_t_plus_c_cut_to_the_perception_tokens(m
     torch.testing.assert_close(target[pad], captured[0][:, : pad.shape[1]][pad], rtol=1e-5, atol=1e-5)
 
 
+def test_oft_loss_masks_padded_steps(metaworld_dataset):
+    """Padded chunk steps (past an episode's end) add nothing to the loss: changing their targets changes
+    nothing, changing a real step's target does; the mean is over the real steps only."""
+    policy = _policy(metaworld_dataset.meta)
+    policy.eval()  # no dropout: the same prediction on each call
+    batch = _batch(policy, metaworld_dataset)
+    pad = torch.zeros_like(batch["action_is_pad"])
+    pad[:, 1:] = True  # every step after the first padded (CHUNK = 3)
+    batch = {**batch, "action_is_pad": pad}
+    with torch.no_grad():
+        loss, _ = policy.forward(batch)
+        predicted = policy.predict_action_chunk({k: v for k, v in batch.items() if not k.startswith("action")})
+        error = (predicted - batch["action"])[:, :1]  # the real step only
+        moved = batch["action"].clone()
+        moved[pad] += 100.0
+        assert policy.forward({**batch, "action": moved})[0].item() == pytest.approx(loss.item(), rel=1e-6)
+        moved = batch["action"].clone()
+        moved[:, 0] += 100.0  # |e - 100| = 100 - e for every |e| < 100
+        assert policy.forward({**batch, "action": moved})[0].item() == pytest.approx(100 - error.mean().item())
+    expected = error.abs().mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
 def test_swol_oft_trains_with_both_terms_and_infers_as_its_base(metaworld_dataset):
     plain, swol = _swol_pair(metaworld_dataset.meta)
     assert swol.model.swol_predictor.net[0].in_features == swol.model.language_model.config.hidden_size
@@ -190,7 +220,14 @@ def test_swol_oft_trains_with_both_terms_and_infers_as_its_base(metaworld_datase
     swol.train()
     loss, info = swol.forward(batch)
     assert info["swol_loss"] > 0 and info["swol_samples"] > 0
-    assert loss.item() == pytest.approx(info["base_loss"] + swol.config.swol_weight * info["swol_loss"], rel=1e-5)
+    plain.eval()
+    swol.eval()  # the base term is the plain OFT's own loss on the same weights and frames (no dropout)
+    with torch.no_grad():
+        loss, info = swol.forward(batch)
+        base, _ = plain.forward({k: v for k, v in batch.items() if k in _batch(plain, metaworld_dataset)})
+    assert loss.item() == pytest.approx(base.item() + swol.config.swol_weight * info["swol_loss"], rel=1e-5)
+    swol.train()
+    loss, info = swol.forward(batch)
     loss.backward()
     assert swol.model.swol_predictor.net[0].weight.grad.abs().sum() > 0
     observation = _batch(plain, metaworld_dataset, with_action=False)

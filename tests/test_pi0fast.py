@@ -192,8 +192,10 @@ def test_swol_pi0fast_trains_with_both_terms_and_infers_as_its_base(metaworld_da
     batch = _swol_batch(swol, metaworld_dataset)
     swol.train()
     loss, info = swol.forward(batch)
-    assert info["swol_loss"] > 0 and info["base_loss"] == pytest.approx(info["ce_loss"])
-    assert loss.item() == pytest.approx(info["base_loss"] + swol.config.swol_weight * info["swol_loss"], rel=1e-5)
+    assert info["swol_loss"] > 0
+    with torch.no_grad():  # the base term is the plain pi0-FAST's own cross-entropy on the same weights and frames
+        base, _ = PI0FastPolicy.forward(plain, batch)
+    assert loss.item() == pytest.approx(base.item() + swol.config.swol_weight * info["swol_loss"], rel=1e-5)
     loss.backward()
     assert swol.model.swol_predictor.net[0].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="reduction='mean' only"):
