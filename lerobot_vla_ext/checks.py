@@ -9,7 +9,8 @@ dropping the message; the text of any other exception is what `lerobot-train` pr
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from numbers import Integral, Real
 from pathlib import Path
 
@@ -135,6 +136,22 @@ def hub_errors() -> tuple[type[BaseException], ...]:
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
 
     return (LocalEntryNotFoundError, HfHubHTTPError, OfflineModeIsEnabled, httpx.TransportError)
+
+
+@contextmanager
+def reading_from_hub(name: str, flag: str) -> Iterator[None]:
+    """Around a transformers `from_pretrained(name)` of a backbone, tokenizer or config: a path-like name that
+    does not exist is "no such folder" before any lookup, and a hub repo that cannot be read (offline,
+    unreachable, missing; transformers says so with an OSError) is one ConfigError naming `flag`."""
+    local = local_or_repo_id(name, flag)
+    try:
+        yield
+    except hub_errors() as error:
+        raise hub_failure(flag, str(name), error) from None
+    except OSError as error:
+        if isinstance(local, Path):
+            raise ConfigError(f"`{flag}` {name}: {' '.join(str(error).split())[:300]}") from None
+        raise hub_failure(flag, str(name), error) from None
 
 
 def hub_failure(flag: str, name: str, error: BaseException) -> ConfigError:

@@ -185,14 +185,33 @@ def install_one_line_errors() -> None:
     previous = sys.excepthook
 
     def hook(kind, error, traceback):
-        if issubclass(kind, ConfigError) and not os.environ.get("VLA_EXT_DEBUG"):
-            message = " ".join(str(error).split())
-            print(f"{script}: error: {message}  (VLA_EXT_DEBUG=1 shows the traceback)", file=sys.stderr)
-        else:
+        message = None if os.environ.get("VLA_EXT_DEBUG") else one_line(error)
+        if message is None:
             previous(kind, error, traceback)
+        else:
+            print(f"{script}: error: {message}  (VLA_EXT_DEBUG=1 shows the traceback)", file=sys.stderr)
 
     hook.vla_ext = True
     sys.excepthook = hook
+
+
+def one_line(error: BaseException) -> str | None:
+    """The one-line message `install_one_line_errors` prints for `error`, or None (keep the traceback): our
+    ConfigErrors, and a `--config_path` file that is not valid JSON (LeRobot's parser raises the bare
+    JSONDecodeError, which names neither the file nor the flag)."""
+    import json
+
+    if isinstance(error, ConfigError):
+        return " ".join(str(error).split())
+    if isinstance(error, json.JSONDecodeError):
+        for path in [arg.split("=", 1)[1] for arg in sys.argv[1:] if arg.startswith("--config_path=")]:
+            try:
+                if Path(path).read_text() == error.doc:
+                    where = f"line {error.lineno}, column {error.colno}: {error.msg}"
+                    return f"--config_path {path}: not valid JSON ({where})."
+            except OSError:
+                continue
+    return None
 
 
 def local_dataset_root(root: str | Path, flag: str = "--dataset.root") -> Path:

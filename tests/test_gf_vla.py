@@ -257,15 +257,22 @@ def test_pi05_checkpoint_loads_into_gf_vla_and_logs_the_new_keys(tmp_path, caplo
     assert torch.equal(chunk(gf, batch), chunk(base, batch))  # it acts exactly like the pi0.5 it came from
 
 
+def replace_weights(folder, tensors: dict) -> None:
+    """`tensors` as `folder`'s model.safetensors, as a checkpoint written elsewhere (or by 0.1.0) holds them: no
+    card of ours records the sha256 of other weights (that case: tests/test_reliability.py)."""
+    save_file(tensors, folder / "model.safetensors")
+    (folder / "README.md").unlink(missing_ok=True)
+
+
 def test_checkpoints_that_do_not_match_raise(tmp_path):
     base, _ = make_pair()
     base.save_pretrained(tmp_path)
     weights = load_file(tmp_path / "model.safetensors")
-    save_file({**weights, "model.extra.weight": torch.zeros(2)}, tmp_path / "model.safetensors")
+    replace_weights(tmp_path, {**weights, "model.extra.weight": torch.zeros(2)})
     with pytest.raises(ValueError, match=r"1 unexpected keys \['model.extra.weight'\]"):
         GFVLAPolicy.from_pretrained(tmp_path, config=make_pi_config("gf_vla"))
     del weights["model.action_out_proj.bias"]
-    save_file(weights, tmp_path / "model.safetensors")
+    replace_weights(tmp_path, weights)
     with pytest.raises(ValueError, match=r"1 missing keys \['model.action_out_proj.bias'\]"):
         VLAExtPI05Policy.from_pretrained(tmp_path)
 
@@ -276,7 +283,7 @@ def test_a_gf_vla_checkpoint_missing_its_gate_is_refused_not_reinitialized(tmp_p
     _, gf = make_pair()
     gf.save_pretrained(tmp_path)
     weights = load_file(tmp_path / "model.safetensors")
-    save_file({k: v for k, v in weights.items() if not k.startswith("model.gateflow.")}, tmp_path / "model.safetensors")
+    replace_weights(tmp_path, {k: v for k, v in weights.items() if not k.startswith("model.gateflow.")})
     with pytest.raises(ValueError, match=r"does not match `gf_vla`.*9 missing keys \['model.gateflow."):
         GFVLAPolicy.from_pretrained(tmp_path)
 
@@ -424,7 +431,7 @@ def test_a_0_1_0_checkpoint_with_its_own_ema_loads_without_it(tmp_path, caplog):
     gf.save_pretrained(tmp_path)
     weights = load_file(tmp_path / "model.safetensors")
     ema = {"model.ema.updates": torch.tensor(3), "model.ema.avg__action_out_proj__weight": torch.zeros(2, 2)}
-    save_file({**weights, **ema}, tmp_path / "model.safetensors")
+    replace_weights(tmp_path, {**weights, **ema})
     with caplog.at_level(logging.WARNING):
         loaded = GFVLAPolicy.from_pretrained(tmp_path)
     assert "2 tensors of an earlier lerobot_policy_vla_ext are not read" in caplog.text and "--ema.type" in caplog.text

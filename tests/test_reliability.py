@@ -475,6 +475,21 @@ def test_lerobot_train_prints_our_config_errors_in_one_line(tmp_path, synthetic_
                   cwd=tmp_path)  # fmt: skip
     assert result.returncode != 0 and "Traceback" not in result.stderr, result.stderr[-3000:]
     assert "lerobot-train: error: `--policy.pretrained_path` outputs/model: no such folder here" in result.stderr
+    (tmp_path / "train.json").write_text('{"steps": 3,\n "policy": {,}}')  # LeRobot's parser: a bare JSONDecodeError
+    result = _cli([str(BIN / "lerobot-train"), "--config_path=train.json"], cwd=tmp_path)
+    assert result.returncode != 0 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert "lerobot-train: error: --config_path train.json: not valid JSON (line 2, column 13" in result.stderr
+
+
+def test_hub_backbones_and_tokenizers_offline_are_named_by_their_flag():
+    from lerobot_vla_ext.backbones.mvp_encoders import build_language_model
+    from lerobot_vla_ext.backbones.tokenizers import action_side_tokenizer
+
+    with pytest.raises(ConfigError, match=r"`--policy.language_model` someone/llama: not a local folder, and the "
+                                          r"hub repo could not be read \(the hub is off"):  # fmt: skip
+        build_language_model("someone/llama")
+    with pytest.raises(ConfigError, match=r"`--policy.text_tokenizer_name` someone/tok: .*the hub is off"):
+        action_side_tokenizer("someone/tok")
 
 
 def test_fast_tokenizer_fit_on_a_dataset_without_stats_is_one_line(synthetic_dataset, tmp_path, capsys):

@@ -26,6 +26,8 @@ from torch import Tensor, nn
 from torch.nn import functional as F  # noqa: N812
 from transformers import AutoConfig, AutoModel
 
+from lerobot_vla_ext.checks import reading_from_hub
+
 VISION_PRESETS: dict[str, dict] = {
     "dinov2_tiny": dict(model_type="dinov2", hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
                         intermediate_size=64, patch_size=8, image_size=32),
@@ -121,9 +123,10 @@ class VisionEncoder(nn.Module):
             elif saved_config is not None:
                 self.model = AutoModel.from_config(config_from_dict(saved_config))
             else:
-                config = AutoConfig.from_pretrained(name)
-                config = getattr(config, "vision_config", None) or config  # a dual model's vision tower
-                self.model = AutoModel.from_pretrained(name, config=config)
+                with reading_from_hub(name, "--policy.vision_backbones"):
+                    config = AutoConfig.from_pretrained(name)
+                    config = getattr(config, "vision_config", None) or config  # a dual model's vision tower
+                    self.model = AutoModel.from_pretrained(name, config=config)
             config = self.model.config
             self.kind = config.model_type
             if self.kind not in PIXEL_STATS:
@@ -215,7 +218,8 @@ def language_model_config(name: str, saved_config: dict | None = None):
     _check_name("language_model", name, LM_PRESETS)
     if saved_config is not None or name in LM_PRESETS:
         return config_from_dict(saved_config if saved_config is not None else LM_PRESETS[name])
-    return AutoConfig.from_pretrained(name)
+    with reading_from_hub(name, "--policy.language_model"):
+        return AutoConfig.from_pretrained(name)
 
 
 def build_backbones(config) -> tuple[nn.Module, VisualFeatures]:
@@ -244,7 +248,8 @@ def build_language_model(name: str, saved_config: dict | None = None) -> nn.Modu
         config = config_from_dict(saved)
         config._attn_implementation = "sdpa"  # noqa: SLF001
         return AutoModel.from_config(config)
-    return AutoModel.from_pretrained(name, attn_implementation="sdpa")
+    with reading_from_hub(name, "--policy.language_model"):
+        return AutoModel.from_pretrained(name, attn_implementation="sdpa")
 
 
 @contextmanager

@@ -17,7 +17,7 @@ from functools import cache
 from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
 from transformers import PreTrainedTokenizerFast
 
-from lerobot_vla_ext.checks import check_choice
+from lerobot_vla_ext.checks import check_choice, reading_from_hub
 
 PALIGEMMA_VOCAB_SIZE = 257_152
 
@@ -86,7 +86,8 @@ def action_side_tokenizer(tokenizer_name: str):
         raise ValueError(f"`{tokenizer_name}` has no room for FAST action tokens; use {BYTE_TOKENIZER_FAST!r}.")
     from transformers import AutoTokenizer
 
-    return AutoTokenizer.from_pretrained(tokenizer_name, add_eos_token=True, add_bos_token=False)
+    with reading_from_hub(tokenizer_name, "--policy.text_tokenizer_name"):
+        return AutoTokenizer.from_pretrained(tokenizer_name, add_eos_token=True, add_bos_token=False)
 
 
 def tokenizer_vocab_size(tokenizer_name: str) -> int:
