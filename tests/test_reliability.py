@@ -483,13 +483,16 @@ def test_lerobot_train_prints_our_config_errors_in_one_line(tmp_path, synthetic_
 
 def test_hub_backbones_and_tokenizers_offline_are_named_by_their_flag():
     from lerobot_vla_ext.backbones.mvp_encoders import build_language_model
-    from lerobot_vla_ext.backbones.tokenizers import action_side_tokenizer
+    from lerobot_vla_ext.backbones.tokenizers import action_side_tokenizer, make_tokenizer_step
 
     with pytest.raises(ConfigError, match=r"`--policy.language_model` someone/llama: not a local folder, and the "
                                           r"hub repo could not be read \(the hub is off"):  # fmt: skip
         build_language_model("someone/llama")
     with pytest.raises(ConfigError, match=r"`--policy.text_tokenizer_name` someone/tok: .*the hub is off"):
         action_side_tokenizer("someone/tok")
+    flags = "`--policy.tokenizer_name / --policy.text_tokenizer_name`"
+    with pytest.raises(ConfigError, match=rf"{flags} someone/tok: not a local folder, and the hub repo could not"):
+        make_tokenizer_step("someone/tok", max_length=8)
 
 
 def test_fast_tokenizer_fit_on_a_dataset_without_stats_is_one_line(synthetic_dataset, tmp_path, capsys):

@@ -156,9 +156,10 @@ def make_tokenizer_step(tokenizer_name: str, pad_fallback: str | None = None, **
     `pad_fallback`, `PaddedTokenizerProcessorStep` (tokenizers without a pad token)."""
     if tokenizer_name in OFFLINE_TOKENIZERS:
         return OfflineTokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
-    if pad_fallback is not None:
-        return PaddedTokenizerProcessorStep(tokenizer_name=tokenizer_name, pad_fallback=pad_fallback, **kwargs)
-    return TokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
+    with reading_from_hub(tokenizer_name, "--policy.tokenizer_name / --policy.text_tokenizer_name"):
+        if pad_fallback is not None:
+            return PaddedTokenizerProcessorStep(tokenizer_name=tokenizer_name, pad_fallback=pad_fallback, **kwargs)
+        return TokenizerProcessorStep(tokenizer_name=tokenizer_name, **kwargs)
 
 
 def make_llama_prompt_step(tokenizer_name: str, max_length: int) -> TokenizerProcessorStep:
