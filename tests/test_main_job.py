@@ -545,6 +545,36 @@ def test_a_tiny_p_value_is_not_printed_as_zero():
     assert _paired_cell({"better": 10, "worse": 2, "pairs": 20, "p": 0.0386}) == "+40 pp (10+ / 2-, p = 0.04)"
 
 
+def test_paired_tables_state_their_tests_chance_rejections_q_values_and_excluded_effects(tmp_path):
+    from lerobot_vla_ext.tools.main_job.report import bh_qvalues, chance_rejections, paired_interval
+
+    # exact McNemar: 5 discordant pairs can never reach p < 0.05 (at best 2 / 2^5), 6 can, at 0 or 6 (2 / 2^6)
+    assert chance_rejections([5]) == 0 and chance_rejections([5, 6]) == pytest.approx(2 / 64)
+    # BH by hand: sorted 0.01, 0.03, 0.04 -> 0.01 * 3, min(0.03 * 3 / 2, 0.04), 0.04
+    assert bh_qvalues([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.04, 0.04])
+    low, high = paired_interval(10, 2, 20)  # d = 0.4, var = (12 / 20 - 0.16) / 20
+    assert (low, high) == pytest.approx((0.4 - 1.96 * 0.022**0.5, 0.4 + 1.96 * 0.022**0.5), rel=1e-4)
+
+    runs = [dict(name=n, arm=n, label=RUNS[n].label, dataset="metaworld", config=RUNS[n].config, flags=[], steps=4,
+                 base=RUNS[n].base, seed=0, lerobot="0.7.1") for n in ("pi05", "gf_vla")]  # fmt: skip
+    outcomes = {"pi05": [True] * 4 + [False] * 16, "gf_vla": [True] * 10 + [False] * 10}  # 6 gained, 0 lost
+    summary = {
+        "title": "t", "mode": "quick", "wall_s": 1.0, "machine": "m", "command": "c", "settings": {},
+        "datasets": {"metaworld": {"title": "MetaWorld", "description": "d"}}, "runs": runs,
+        "conditions": [{"name": "clean", "label": "clean", "flags": []}],
+        "results": {n: {"clean": {"successes": sum(o), "episodes": 20, "outcomes": o}} for n, o in outcomes.items()},
+        "curves": {},
+    }  # fmt: skip
+    report = write_report(tmp_path, summary).read_text()
+    assert "This table holds 1 paired tests; with their discordant counts, 0.0 of them would fall below" in report
+    low, high = paired_interval(6, 0, 20)
+    assert (
+        f"| GF-VLA | PI05 (base) | +30 pp [{100 * low:+.0f}, {100 * high:+.0f}] (6+ / 0-, p = 0.03, q = 0.03) |"
+        in report
+    )
+    assert "| 0.7.1 |" in report  # the release each trial ran on
+
+
 def test_the_estimate_counts_only_what_is_left(tmp_path):
     from lerobot_vla_ext.tools.main_job import runner
     from lerobot_vla_ext.tools.main_job.eval_batch import RESULT

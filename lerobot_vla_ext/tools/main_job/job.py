@@ -27,7 +27,13 @@ from lerobot_vla_ext.io import write_json_atomic
 from lerobot_vla_ext.tools.main_job import runner
 from lerobot_vla_ext.tools.main_job.eval_batch import ARGS, RESULT
 from lerobot_vla_ext.tools.main_job.metrics import TRACKIO_FLAGS, read_training_metrics, store_dir
-from lerobot_vla_ext.tools.main_job.report import machine_description, outcomes_digest, read_summary, write_report
+from lerobot_vla_ext.tools.main_job.report import (
+    lerobot_release,
+    machine_description,
+    outcomes_digest,
+    read_summary,
+    write_report,
+)
 from lerobot_vla_ext.tools.main_job.runs import (
     CONDITIONS,
     MODES,
@@ -307,7 +313,7 @@ class MainJob:
                 continue
             record = self.run_dir(trial) / "train_stage.json"
             wall = json.loads(record.read_text())["wall_s"] if record.exists() else None
-            runs.append(self.run_entry(trial) | {"train_wall_s": wall})
+            runs.append(self.run_entry(trial) | {"train_wall_s": wall, "lerobot": lerobot_release()})
             curves[trial.name] = read_training_metrics(store_dir(self.run_dir(trial)))
         sources = dict.fromkeys(entry["source"] for entry in self.imported.values())
         imported = [{"source": source, "trials": [n for n, e in self.imported.items() if e["source"] == source],

@@ -16,14 +16,21 @@ from lerobot_vla_ext.tools.main_job.runs import RUNS
 
 
 def machine_description() -> str:
-    """Host, CPU count, GPU (or none) and torch version, for reports and benchmarks."""
+    """Host, CPU count, GPU (or none), torch and LeRobot versions, for reports and benchmarks."""
     import torch
 
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU used"
     return (
         f"{platform.node()} ({platform.machine()}, {os.cpu_count()} CPU cores, {device}), "
-        f"torch {torch.__version__}, {time.strftime('%Y-%m-%d')}"
+        f"torch {torch.__version__}, LeRobot {lerobot_release()}, {time.strftime('%Y-%m-%d')}"
     )
+
+
+def lerobot_release() -> str:
+    """The installed LeRobot's version (each trial of a summary records the one it ran on)."""
+    from importlib.metadata import version
+
+    return version("lerobot")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -82,15 +89,46 @@ def paired_comparison(summary: dict, arm: dict, base: dict, condition: str) -> d
     if not pairs:
         return None
     p_value = binomtest(min(better, worse), better + worse, 0.5).pvalue if better + worse else 1.0
-    return {"better": better, "worse": worse, "pairs": pairs, "p": p_value}
+    low, high = paired_interval(better, worse, pairs)
+    return {"better": better, "worse": worse, "pairs": pairs, "p": p_value, "low": low, "high": high}
 
 
-def _paired_cell(result: dict | None) -> str:
+def paired_interval(better: int, worse: int, pairs: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The 95 % (Wald) interval of a paired success-rate difference (better - worse) / pairs: the effects the
+    data do not exclude. Its upper bound is the smallest gain a null cell excludes ("no effect above X")."""
+    delta = (better - worse) / pairs
+    variance = max(0.0, (better + worse) / pairs - delta * delta) / pairs
+    half = z * math.sqrt(variance)
+    return delta - half, delta + half
+
+
+def chance_rejections(discordant: list[int], alpha: float = 0.05) -> float:
+    """How many of the exact McNemar tests with these discordant counts would fall below `alpha` by chance, if
+    no arm differed from its base: the sum over tests of P(p < alpha) under the null (a test with few
+    discordant pairs can never reach it)."""
+    from scipy.stats import binom, binomtest
+
+    expected = 0.0
+    for n in discordant:
+        expected += sum(binom.pmf(k, n, 0.5) for k in range(n + 1) if binomtest(k, n, 0.5).pvalue < alpha)
+    return expected
+
+
+def bh_qvalues(p_values: list[float]) -> list[float]:
+    """Benjamini-Hochberg q-values (scipy's `false_discovery_control`), in the order given."""
+    from scipy.stats import false_discovery_control
+
+    return [float(q) for q in false_discovery_control(p_values, method="bh")] if p_values else []
+
+
+def _paired_cell(result: dict | None, q: float | None = None) -> str:
     if result is None:
         return "-"
     delta = 100 * (result["better"] - result["worse"]) / result["pairs"]
     p = "p < 0.01" if result["p"] < 0.005 else f"p = {result['p']:.2f}"  # never "p = 0.00"
-    return f"{delta:+.0f} pp ({result['better']}+ / {result['worse']}-, {p})"
+    interval = f" [{100 * result['low']:+.0f}, {100 * result['high']:+.0f}]" if "low" in result else ""
+    q_text = "" if q is None else f", q = {q:.2f}"
+    return f"{delta:+.0f} pp{interval} ({result['better']}+ / {result['worse']}-, {p}{q_text})"
 
 
 def _cell(result: dict | None) -> str:
@@ -289,15 +327,24 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
             and any(paired_comparison(summary, run, by_arm[run["base"]], c["name"]) for c in conditions)
         ]
         if pairs:
+            table = {(run["arm"], c["name"]): paired_comparison(summary, run, base, c["name"])
+                     for run, base in pairs for c in conditions}  # fmt: skip
+            tested = [key for key, result in table.items() if result is not None]
+            q_values = dict(zip(tested, bh_qvalues([table[key]["p"] for key in tested]), strict=True))
+            chance = chance_rejections([table[key]["better"] + table[key]["worse"] for key in tested])
             lines += [
-                "Each run against its base on the same episodes: success-rate difference, episodes only the run "
-                "solved (+) / only its base solved (-), and the exact McNemar p-value of those discordant pairs "
-                "(two-sided; no correction for the number of cells).", "",
+                "Each run against its base on the same episodes: success-rate difference in points with its 95 % "
+                "paired interval [low, high] (a cell whose interval holds 0 reads \"no effect above high points\"), "
+                "episodes only the run solved (+) / only its base solved (-), the exact McNemar p-value of those "
+                "discordant pairs (two-sided) and its Benjamini-Hochberg q-value over this table's tests.", "",
+                f"This table holds {len(tested)} paired tests; with their discordant counts, {chance:.1f} of them "
+                "would fall below p = 0.05 by chance if no run differed from its base.", "",
                 "| run | against | " + " | ".join(c["label"] for c in conditions) + " |",
                 "|---|---|" + "---:|" * len(conditions),
             ]  # fmt: skip
             for run, base in pairs:
-                cells = [_paired_cell(paired_comparison(summary, run, base, c["name"])) for c in conditions]
+                cells = [_paired_cell(table[run["arm"], c["name"]], q_values.get((run["arm"], c["name"])))
+                         for c in conditions]  # fmt: skip
                 lines.append(f"| {run['label']} | {base['label']} | " + " | ".join(cells) + " |")
             lines.append("")
         if len(seeds) > 1:
@@ -308,15 +355,16 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
                 lines.append(f"| {run['label']}, seed {run.get('seed', 0)} | " + " | ".join(cells) + " |")
             lines.append("")
     lines += ["![success rates](success.png)", "", "## Training", ""]
-    lines += ["| run | seed | dataset | steps | first logged loss | last logged loss | train wall time |",
-              "|---|---:|---|---:|---:|---:|---:|"]  # fmt: skip
+    lines += ["| run | seed | dataset | steps | first logged loss | last logged loss | train wall time | LeRobot |",
+              "|---|---:|---|---:|---:|---:|---:|---|"]  # fmt: skip
     for run in summary["runs"]:
         records = summary["curves"].get(run["name"], [])
         first, last = (f"{records[0]['loss']:.4f}", f"{records[-1]['loss']:.4f}") if records else ("-", "-")
         wall = run.get("train_wall_s")
         wall_text = f"{wall:.0f} s" if wall is not None else "-"
+        release = run.get("lerobot", "not recorded (before 0.2.0)")
         lines.append(f"| {run['label']} | {run.get('seed', '-')} | {run['dataset']} | {run['steps']} | {first} | "
-                     f"{last} | {wall_text} |")  # fmt: skip
+                     f"{last} | {wall_text} | {release} |")  # fmt: skip
     lines += ["", "![training curves](training.png)", "", "## Conditions", ""]
     for condition in conditions:
         flags = " ".join(condition["flags"]) or "(no perturbation)"
