@@ -362,7 +362,7 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
         first, last = (f"{records[0]['loss']:.4f}", f"{records[-1]['loss']:.4f}") if records else ("-", "-")
         wall = run.get("train_wall_s")
         wall_text = f"{wall:.0f} s" if wall is not None else "-"
-        release = run.get("lerobot", "not recorded (before 0.2.0)")
+        release = run.get("lerobot", "not recorded")
         lines.append(f"| {run['label']} | {run.get('seed', '-')} | {run['dataset']} | {run['steps']} | {first} | "
                      f"{last} | {wall_text} | {release} |")  # fmt: skip
     lines += ["", "![training curves](training.png)", "", "## Conditions", ""]
