@@ -64,6 +64,8 @@ RUNS = {
             ("--policy.gate_mode=random",), train_step_s=0.75, base="pi05"),
         Run("gf_vla_raw", "GF-VLA, raw H (gate_input_norm=none)", "gf_vla_tiny_cpu.json", "metaworld",
             ("--policy.gate_input_norm=none",), train_step_s=0.75, base="pi05"),
+        Run("gf_vla_authors", "GF-VLA, the authors' reading (suffix gate, action encoder, stop-gradient)",
+            "gf_vla_authors_tiny_cpu.json", "metaworld", train_step_s=0.75, base="pi05"),
         Run("swol_pi05", "SWOL on PI05", "swol_pi05_tiny_cpu.json", "metaworld", train_step_s=0.9, base="pi05"),
         Run("pi0", "PI0 (base)", "vla_ext_pi0_tiny_cpu.json", "metaworld"),
         Run("swol_pi0", "SWOL on PI0", "swol_pi0_tiny_cpu.json", "metaworld", train_step_s=0.75, base="pi0"),
