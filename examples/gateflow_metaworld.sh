@@ -12,11 +12,15 @@
 # CONDITIONS (a comma list of lerobot-vla-main --conditions) replaces the five default conditions, e.g. adding
 # cosine_sine_half (the signal at half spread; not the paper's):
 #   CONDITIONS=clean,cosine,sine,cosine_sine,rotation,cosine_sine_half examples/gateflow_metaworld.sh drawer-open-v3 0
+# RUNS (a comma list of lerobot-vla-main --runs) replaces the five arms, e.g. the literal Algorithm 1 and the
+# authors' reading added to the committed table (its five arms imported, only the two new ones run):
+#   RUNS=pi05,gf_vla,gf_vla_layer0,gf_vla_fixed,gf_vla_random,gf_vla_raw,gf_vla_authors \
+#   IMPORT_SUMMARY=docs/results/gateflow_metaworld/summary.json examples/gateflow_metaworld.sh button-press-v3 0
 set -euo pipefail
 TASK=${1:-button-press-v3}
 SEEDS=${2:-0}
 OUT=${3:-outputs/gateflow_mw_${TASK}}
-exec "$(dirname "$0")/../scripts/main.sh" --runs=pi05,gf_vla,gf_vla_layer0,gf_vla_fixed,gf_vla_random \
+exec "$(dirname "$0")/../scripts/main.sh" --runs="${RUNS:-pi05,gf_vla,gf_vla_layer0,gf_vla_fixed,gf_vla_random}" \
     --tasks="$TASK" --episodes-per-task=20 --steps=2000 --train-seeds="$SEEDS" --eval-episodes=30 \
     --eval-episode-length=150 --train-jobs=2 --eval-jobs=2 --output-dir="$OUT" \
     ${CONDITIONS:+--conditions="$CONDITIONS"} ${IMPORT_SUMMARY:+--import-summary="$IMPORT_SUMMARY"}
