@@ -143,7 +143,12 @@ def staged_folder(
                     replaceable(target)  # nothing else took its place meanwhile
                 # Folders cannot be atomically replaced: move the old one aside first, delete it after.
                 os.replace(target, staging_parent / "replaced")
-            os.replace(staged, target)
+            try:
+                os.replace(staged, target)
+            except BaseException:
+                if (staging_parent / "replaced").exists():  # put the old folder back: it is never lost
+                    os.replace(staging_parent / "replaced", target)
+                raise
             _fsync_folder(target.parent)
         finally:
             shutil.rmtree(staging_parent, ignore_errors=True)
