@@ -124,8 +124,10 @@ def local_or_repo_id(name: str | Path, flag: str) -> Path | str:
     if path.exists():
         return path
     if is_path_like(name):
+        owner = str(name).split("/", 1)[0]
+        hint = f"; for the hub repo, run from a folder without ./{owner}" if str(name).count("/") == 1 else ""
         raise ConfigError(f"`{flag}` {name}: no such folder here (a path is never looked up on the hub; a hub repo "
-                          "id reads owner/name, with no local folder named owner).")  # fmt: skip
+                          f"id reads owner/name, with no local folder named owner{hint}).")  # fmt: skip
     return str(name)
 
 
