@@ -11,6 +11,7 @@ own card (what `lerobot-vla-convert` writes), so a run trained from a converted 
 
 from __future__ import annotations
 
+import json
 import shlex
 import sys
 from pathlib import Path
@@ -107,6 +108,28 @@ def dataset_on_the_hub(config) -> tuple[str | None, bool]:
     return meta.repo_id, root.is_relative_to(Path(HF_LEROBOT_HOME).resolve()) and not is_path_like(meta.repo_id)
 
 
+def eval_flags_of_the_data(config) -> str | None:
+    """The lerobot-eval env flags that render as the training data was recorded, from the maker record of the
+    dataset lerobot-train passed the policy (MetaWorld data of `lerobot-vla-data`: camera, size, fast render);
+    None for other data. LeRobot 0.7's lerobot-eval cannot check them against the checkpoint (README)."""
+    meta = getattr(config, "_runtime_dataset_meta", None)
+    record = Path(meta.root) / "meta" / "vla_ext_maker.json" if meta is not None else None
+    if record is None or not record.is_file():
+        return None
+    try:
+        made = json.loads(record.read_text())
+    except ValueError:
+        return None
+    options = made.get("options", {})
+    if made.get("maker") != "metaworld" or "camera_name" not in options:
+        return None
+    tasks = str(options.get("tasks", ""))
+    task = tasks if tasks and "," not in tasks and tasks.endswith("-v3") else "<one task of the data>"
+    return (f"--env.type=vla_ext_metaworld --env.task={task} --env.camera_name={options['camera_name']} "
+            f"--env.observation_height={options['image_height']} --env.observation_width={options['image_width']} "
+            f"--env.fast_render={str(options.get('fast_render', True)).lower()}")  # fmt: skip
+
+
 TEMPLATE = """---
 {{ card_data }}
 ---
@@ -123,6 +146,9 @@ tensors new to it freshly initialized) with this type's processors, to be traine
 Fine-tuned from [{{ base_model }}](https://huggingface.co/{{ base_model }}){{ on_dataset }}.
 {% elif dataset %}
 Trained on {{ dataset_text }}.
+{% endif %}{% if eval_flags %}
+Its data was recorded in this env; evaluate in the same one (the same camera, size and rendering):
+`lerobot-eval --policy.path=<this folder> {{ eval_flags }}`.
 {% endif %}{% if settings %}
 ## Key settings
 
@@ -179,7 +205,7 @@ def base_model_of(pretrained_path) -> str | None:
 def render_card(config, *, base_model: str | None = None, dataset_repo_id: str | None = None,
                 command: str | None = None, license: str | None = None, tags: list[str] | None = None,
                 repo_id: str | None = None, converted: bool = False, model_sha256: str | None = None,
-                dataset_linked: bool = True) -> ModelCard:  # fmt: skip
+                dataset_linked: bool = True, eval_flags: str | None = None) -> ModelCard:  # fmt: skip
     """Our card for `config.type` (its `base_model` resolved by `base_model_of`); `converted`: written by
     lerobot-vla-convert, not trained yet; `model_sha256`: the sha256 of the model.safetensors beside it
     (`recorded_model_sha256` reads it back, and loading checks it); `dataset_linked`: the dataset is on the hub
@@ -218,6 +244,7 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
         on_dataset=f" on {dataset_text}" if dataset_repo_id else "",
         paper_link=PAPER_LINKS.get(paper, ""),
         settings=[] if converted else key_settings(config),
+        eval_flags=eval_flags,
         command=command,
         converted=converted,
         converted_from=base_model,
@@ -285,4 +312,4 @@ class CardMixin:
             dataset, linked = dataset_on_the_hub(self.config)
             write_card(save_directory, self.config, base_model=self.config.pretrained_path, command=run_command(),
                        repo_id=getattr(self.config, "repo_id", None), dataset_repo_id=dataset,
-                       dataset_linked=linked)  # fmt: skip
+                       dataset_linked=linked, eval_flags=eval_flags_of_the_data(self.config))  # fmt: skip

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from conftest import BIN, MW_TASK, PI_TINY_FLAGS, make_pi_config, writer_running
+from conftest import BIN, MW_HEIGHT, MW_TASK, MW_WIDTH, PI_TINY_FLAGS, make_pi_config, writer_running
 from hub_fixtures import pi_base_checkpoint, pi_ext_checkpoint
 from safetensors import safe_open
 
@@ -243,6 +243,11 @@ def test_a_local_dataset_is_named_on_the_card_but_not_linked(tmp_path, metaworld
     front, body = (tmp_path / "README.md").read_text().split("---\n", 2)[1:]
     assert f"on a local dataset (`{metaworld_dataset.meta.repo_id}`)" in body and "huggingface.co/datasets" not in body
     assert "datasets" not in yaml.safe_load(front)
+    # the env the data was recorded in, from the maker record (lerobot-eval cannot check it against the checkpoint)
+    assert (
+        f"--env.type=vla_ext_metaworld --env.task={MW_TASK} --env.camera_name=corner2 "
+        f"--env.observation_height={MW_HEIGHT} --env.observation_width={MW_WIDTH} --env.fast_render=true"
+    ) in body
 
 
 def test_card_base_model_follows_a_converted_folder(tmp_path):
