@@ -280,8 +280,8 @@ def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
     from lerobot.envs.factory import make_env as make_vector_env
     from lerobot.envs.utils import prepare_canonical_observation
 
-    from lerobot_vla_ext.data.libero import INIT_STATES_PER_TASK, FrameRecorder, make_env
-    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+    from lerobot_vla_ext.data.libero import FrameRecorder, make_env
+    from lerobot_vla_ext.envs.libero import INIT_STATES_PER_TASK, VlaExtLiberoEnvConfig
 
     # The keys and shapes of HuggingFaceVLA/libero, which LeRobot's LIBERO env produces.
     features = libero_dataset.meta.features
