@@ -235,6 +235,28 @@ def test_a_second_maker_on_the_same_root_fails_clearly(tmp_path):
     assert not (tmp_path / ".data.lock").exists()
 
 
+def test_a_replaced_folder_comes_back_when_the_new_one_cannot_be_put_in_place(tmp_path, monkeypatch):
+    from lerobot_vla_ext import io
+
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "model.txt").write_text("finished")
+    real_replace, calls = os.replace, []
+
+    def failing_second_rename(src, dst):  # the old folder moves aside, then the new one fails to move in
+        calls.append(Path(dst).name)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(io.os, "replace", failing_second_rename)
+    with pytest.raises(OSError, match="No space left"):
+        with io.staged_folder(target, "tool", "--out", overwrite=True) as staged:
+            staged.mkdir()
+            (staged / "model.txt").write_text("new")
+    assert (target / "model.txt").read_text() == "finished" and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
 def test_a_second_main_job_on_one_output_dir_stops_at_once(tmp_path):
     out = tmp_path / "main"
     with writer_running(out, "lerobot-vla-main") as pid:
