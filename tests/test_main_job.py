@@ -124,7 +124,8 @@ def test_eval_jobs_evaluate_checkpoints_at_once_each_on_one_thread(tmp_path, mon
     assert summary["results"]["pi05"]["clean"] == {"successes": 0, "episodes": 2, "outcomes": [False, False]}
     assert set(summary["results"]) == {"pi05", "gf_vla", "mvp_k8"}
     report = (tmp_path / "report.md").read_text()  # paired on the same episodes: gf_vla solved one pi05 did not
-    assert "| GF-VLA | PI05 (base) | +50 pp (1+ / 0-, p = 1.00) | +50 pp (1+ / 0-, p = 1.00) |" in report
+    cell = "+50 pp [-48, +50] (1+ / 0-, p = 1.00, q = 1.00)"  # 1 gained of 2: the exact bounds of 1 in 1, halved
+    assert f"| GF-VLA | PI05 (base) | {cell} | {cell} |" in report
     assert all(env == {"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} for env in envs.values()), envs
     assert spans["gf_vla"][0] < spans["pi05"][1] and spans["pi05"][0] < spans["gf_vla"][1]  # overlapping
     assert spans["mvp_k8"][0] >= min(spans["pi05"][1], spans["gf_vla"][1])  # at most 2 at once
@@ -516,8 +517,8 @@ def test_each_arm_is_compared_with_its_own_base_not_the_first_run(tmp_path, reco
         "curves": {},
     }  # fmt: skip
     report = write_report(tmp_path, summary).read_text()
-    assert "| SWOL on PI0 | PI0 (base) | +20 pp (2+ / 0-, p = 0.50) |" in report
-    assert "| SWOL on PI05 | PI05 (base) | -30 pp (0+ / 3-, p = 0.25) |" in report
+    assert "| SWOL on PI0 | PI0 (base) | +20 pp [-14, +20] (2+ / 0-, p = 0.50, q = 0.50) |" in report
+    assert "| SWOL on PI05 | PI05 (base) | -30 pp [-30, +12] (0+ / 3-, p = 0.25, q = 0.50) |" in report
     assert "| PI05 (base) | PI0 (base) |" not in report  # a base is not compared with the other base
 
 
@@ -552,8 +553,17 @@ def test_paired_tables_state_their_tests_chance_rejections_q_values_and_excluded
     assert chance_rejections([5]) == 0 and chance_rejections([5, 6]) == pytest.approx(2 / 64)
     # BH by hand: sorted 0.01, 0.03, 0.04 -> 0.01 * 3, min(0.03 * 3 / 2, 0.04), 0.04
     assert bh_qvalues([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.04, 0.04])
-    low, high = paired_interval(10, 2, 20)  # d = 0.4, var = (12 / 20 - 0.16) / 20
-    assert (low, high) == pytest.approx((0.4 - 1.96 * 0.022**0.5, 0.4 + 1.96 * 0.022**0.5), rel=1e-4)
+    # the interval of 10 gained / 2 lost in 20 pairs: the exact binomial bounds of the share won (0.6 of the
+    # pairs are discordant), each leaving 2.5 % in its tail
+    from scipy.stats import binom, binomtest
+
+    low, high = paired_interval(10, 2, 20)
+    share_low, share_high = (low / 0.6 + 1) / 2, (high / 0.6 + 1) / 2
+    assert binom.sf(9, 12, share_low) == pytest.approx(0.025, rel=1e-4)  # P(>= 10 won) at the lower bound
+    assert binom.cdf(10, 12, share_high) == pytest.approx(0.025, rel=1e-4)  # P(<= 10 won) at the upper bound
+    for gained in range(13):  # it holds 0 exactly where the exact McNemar test is not significant
+        low, high = paired_interval(gained, 12 - gained, 20)
+        assert (low <= 0 <= high) == (binomtest(min(gained, 12 - gained), 12, 0.5).pvalue >= 0.05)
 
     runs = [dict(name=n, arm=n, label=RUNS[n].label, dataset="metaworld", config=RUNS[n].config, flags=[], steps=4,
                  base=RUNS[n].base, seed=0, lerobot="0.7.1") for n in ("pi05", "gf_vla")]  # fmt: skip

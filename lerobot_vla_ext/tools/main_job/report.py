@@ -93,13 +93,20 @@ def paired_comparison(summary: dict, arm: dict, base: dict, condition: str) -> d
     return {"better": better, "worse": worse, "pairs": pairs, "p": p_value, "low": low, "high": high}
 
 
-def paired_interval(better: int, worse: int, pairs: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """The 95 % (Wald) interval of a paired success-rate difference (better - worse) / pairs: the effects the
-    data do not exclude. Its upper bound is the smallest gain a null cell excludes ("no effect above X")."""
-    delta = (better - worse) / pairs
-    variance = max(0.0, (better + worse) / pairs - delta * delta) / pairs
-    half = z * math.sqrt(variance)
-    return delta - half, delta + half
+def paired_interval(better: int, worse: int, pairs: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The 95 % interval of a paired success-rate difference (better - worse) / pairs, the effects the data do
+    not exclude: the exact (Clopper-Pearson) interval of the share of discordant pairs the run won, scaled by
+    the discordant pairs' share of all pairs. It is the interval of the exact McNemar test (conditional on the
+    discordant count), so it holds 0 exactly when that test's p >= 0.05. Its upper bound is the smallest gain a
+    null cell excludes ("no effect above X"); with no discordant pair it is [0, 0]."""
+    from scipy.stats import binomtest
+
+    discordant = better + worse
+    if not discordant:
+        return 0.0, 0.0
+    ci = binomtest(better, discordant, 0.5).proportion_ci(confidence_level=confidence, method="exact")
+    share = discordant / pairs
+    return share * (2 * ci.low - 1), share * (2 * ci.high - 1)
 
 
 def chance_rejections(discordant: list[int], alpha: float = 0.05) -> float:
@@ -334,7 +341,8 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
             chance = chance_rejections([table[key]["better"] + table[key]["worse"] for key in tested])
             lines += [
                 "Each run against its base on the same episodes: success-rate difference in points with its 95 % "
-                "paired interval [low, high] (a cell whose interval holds 0 reads \"no effect above high points\"), "
+                "paired interval [low, high] (exact, conditional on the discordant pairs, as the McNemar test; a cell "
+                "whose interval holds 0 reads \"no effect above high points\"), "
                 "episodes only the run solved (+) / only its base solved (-), the exact McNemar p-value of those "
                 "discordant pairs (two-sided) and its Benjamini-Hochberg q-value over this table's tests.", "",
                 f"This table holds {len(tested)} paired tests; with their discordant counts, {chance:.1f} of them "
