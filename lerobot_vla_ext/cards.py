@@ -238,9 +238,7 @@ def render_card(config, *, base_model: str | None = None, dataset_repo_id: str |
         install=INSTALL,
         base_model=base,
         dataset=dataset_repo_id,
-        dataset_text=f"[{dataset_repo_id}](https://huggingface.co/datasets/{dataset_repo_id})"
-        if dataset_linked
-        else f"a local dataset (`{dataset_repo_id}`)",
+        dataset_text=dataset_text,
         on_dataset=f" on {dataset_text}" if dataset_repo_id else "",
         paper_link=PAPER_LINKS.get(paper, ""),
         settings=[] if converted else key_settings(config),

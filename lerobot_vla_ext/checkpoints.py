@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from lerobot_vla_ext.checks import ConfigError, hub_errors, hub_failure, local_or_repo_id
+from lerobot_vla_ext.checks import ConfigError, local_or_repo_id, reading_from_hub
 
 CONFIG_NAME = "config.json"  # LeRobot's `CONFIG_NAME` (pinned in tests/test_lerobot_surface.py)
 
@@ -52,17 +52,12 @@ def reading_checkpoint(name: str | Path, flag: str = "--policy.pretrained_path")
     if isinstance(local, Path):
         check_weights_unchanged(local)
     try:
-        yield
+        with reading_from_hub(str(name), flag):  # the path and hub errors, as for a backbone
+            yield
     except SafetensorError as error:
         where = local / "model.safetensors" if isinstance(local, Path) else f"model.safetensors of {name}"
         raise ConfigError(f"{where} is not a readable safetensors file ({error}): the checkpoint is truncated or "
                           "corrupt; copy or download it again.") from None  # fmt: skip
-    except hub_errors() as error:
-        raise hub_failure(flag, str(name), error) from None
-    except FileNotFoundError as error:
-        if isinstance(local, Path):
-            raise ConfigError(f"`{flag}` {name}: {error}") from None
-        raise hub_failure(flag, str(name), error) from None
 
 
 def check_weights_unchanged(folder: Path) -> None:

@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = open_dataset(args.repo_id, args.dataset_root)
         if "action" not in (dataset.meta.stats or {}) and args.normalization != "IDENTITY":
             raise ValueError(
-                f"--dataset {dataset.root} has no action statistics (meta/stats.json), which --normalization "
+                f"The dataset at {dataset.root} has no action statistics (meta/stats.json), which --normalization "
                 f"{args.normalization} needs: use a dataset with its stats (LeRobot writes them when it finalizes one)."
             )
         chunks = normalize_actions(action_chunks(dataset, args.chunk_size, args.stride, args.max_chunks),
