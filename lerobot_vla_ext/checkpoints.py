@@ -136,7 +136,11 @@ def pretrained_processors(
     **_: Any,
 ):
     """Our types' `make_<type>_pre_post_processors_from_pretrained` (module docstring), `make_processors` being
-    the type's `make_<type>_pre_post_processors`. None: LeRobot loads the checkpoint's own processors."""
+    the type's `make_<type>_pre_post_processors`. None: LeRobot loads the checkpoint's own processors.
+
+    The pipelines are built, saved to a temporary folder and loaded from it with LeRobot's loader, so its
+    overrides apply as to any saved pipeline; files saved with a step (the FAST tokenizer's copy) are read
+    before that folder goes (`load_artifacts`)."""
     import tempfile
 
     from lerobot.processor.factory import load_pretrained_policy_processors
@@ -157,11 +161,15 @@ def pretrained_processors(
     with tempfile.TemporaryDirectory(prefix="vla_ext_processors_") as folder:
         preprocessor.save_pretrained(folder)
         postprocessor.save_pretrained(folder)
-        return load_pretrained_policy_processors(
+        pipelines = load_pretrained_policy_processors(
             folder,
             preprocessor_overrides=preprocessor_overrides,
             postprocessor_overrides=postprocessor_overrides,
         )
+        for step in (step for pipeline in pipelines for step in pipeline.steps):
+            if hasattr(step, "load_artifacts"):  # a step that reads its saved files lazily reads them now
+                step.load_artifacts()
+        return pipelines
 
 
 def _jsonable(value):

@@ -52,16 +52,37 @@ class _OfflineAutoTokenizer:
         return make_byte_tokenizer()
 
 
-def pi_base_checkpoint(folder: Path, kind: str, dataset) -> Path:
-    """A `lerobot/{kind}_base`-shaped checkpoint for `dataset`'s features (module docstring)."""
+PI0FAST_TINY_SIZES = dict(
+    paligemma_size="gemma_tiny",
+    vision_variant="siglip_tiny",
+    text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast",
+    image_resolution=(32, 32),
+    dtype=torch.float32,
+    tokenizer_max_length=64,
+    device="cpu",
+)
+
+
+def pi_base_checkpoint(folder: Path, kind: str, dataset, fast_tokenizer: Path | None = None) -> Path:
+    """A `lerobot/{kind}_base`-shaped checkpoint for `dataset`'s features (module docstring); kind "pi0fast"
+    (`lerobot/pi0fast_base`) needs `fast_tokenizer`, the universal tokenizer's folder (universal_fast_tokenizer),
+    which LeRobot's processor factory is handed where it would load the hub's with remote code."""
     import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.configs import FeatureType
     from lerobot.policies.factory import make_policy_config
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
+    sizes = PI_TINY_SIZES
     if kind == "pi0":
         from lerobot.policies.pi0.configuration_pi0 import PI0Config as LeRobotConfig
         from lerobot.policies.pi0.processor_pi0 import make_pi0_pre_post_processors as lerobot_processors
+    elif kind == "pi0fast":
+        from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig as LeRobotConfig
+        from lerobot.policies.pi0_fast.processor_pi0_fast import (
+            make_pi0_fast_pre_post_processors as lerobot_processors,
+        )
+
+        sizes = {**PI0FAST_TINY_SIZES, "action_tokenizer_name": str(fast_tokenizer)}
     else:
         from lerobot.policies.pi05.configuration_pi05 import PI05Config as LeRobotConfig
         from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors as lerobot_processors
@@ -70,7 +91,7 @@ def pi_base_checkpoint(folder: Path, kind: str, dataset) -> Path:
         input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
         output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
     )
-    ours = make_policy_config(f"vla_ext_{kind}", **PI_TINY_SIZES, **split)
+    ours = make_policy_config(f"vla_ext_{kind}", **sizes, **split)
     from lerobot.policies.factory import get_policy_class
 
     policy = get_policy_class(ours.type)(ours)
@@ -78,14 +99,21 @@ def pi_base_checkpoint(folder: Path, kind: str, dataset) -> Path:
     save_model(policy, str(folder / "model.safetensors"))  # as PreTrainedPolicy._save_pretrained does
     config = LeRobotConfig(**split, device="cpu")
     config._save_pretrained(folder)
-    with mock.patch("lerobot.processor.tokenizer_processor.AutoTokenizer", _OfflineAutoTokenizer):
+    universal = policy.action_tokenizer if kind == "pi0fast" else None
+    with (
+        mock.patch("lerobot.processor.tokenizer_processor.AutoTokenizer", _OfflineAutoTokenizer),
+        mock.patch("lerobot.processor.tokenizer_processor.AutoProcessor.from_pretrained", lambda *_, **__: universal),
+    ):
         preprocessor, postprocessor = lerobot_processors(config, dataset_stats=dataset.meta.stats)
-    # The hub's pi0 / pi0.5 bases predate LeRobot 0.7's processor artifacts: their JSON names the tokenizer
-    # ("google/paligemma-3b-pt-224") instead of holding a copy of it under tokenizer/.
-    with mock.patch("lerobot.processor.tokenizer_processor.TokenizerProcessorStep.save_artifacts", lambda *_: {}):
+    # The hub's pi bases predate LeRobot 0.7's processor artifacts: their JSON names the tokenizers
+    # ("google/paligemma-3b-pt-224", the FAST one) instead of holding copies of them beside it.
+    with (
+        mock.patch("lerobot.processor.tokenizer_processor.TokenizerProcessorStep.save_artifacts", lambda *_: {}),
+        mock.patch("lerobot.processor.tokenizer_processor.ActionTokenizerProcessorStep.save_artifacts", lambda *_: {}),
+    ):
         preprocessor.save_pretrained(folder)
     postprocessor.save_pretrained(folder)
-    assert json.loads((folder / "config.json").read_text())["type"] == kind
+    assert json.loads((folder / "config.json").read_text())["type"] == config.type  # "pi0", "pi05", "pi0_fast"
     return folder
 
 
@@ -173,3 +201,34 @@ def in_hub_cache(folder: Path, cache: Path, repo_id: str, repo_type: str = "mode
     (repo / "refs").mkdir(parents=True)
     (repo / "refs" / "main").write_text(commit)
     return snapshot
+
+
+# --- Physical Intelligence's universal FAST tokenizer (`physical-intelligence/fast`, what openpi and LeRobot's
+# pi0-FAST load). The hub folder: processor_config.json (the keys and `auto_map` of the hub's file),
+# tokenizer.json (a ByteLevel BPE model trained with `tokenizers`' BpeTrainer over an initial alphabet of
+# chr(0) .. chr(range), as that processor's `fit` does), tokenizer_config.json and special_tokens_map.json
+# (transformers' PreTrainedTokenizerFast files), and processing_action_tokenizer.py, the remote code, here a
+# file that raises if anything runs it. Differences: a tiny vocabulary fitted on `chunks` (the hub's has 2,048
+# tokens and min_token -354, fitted on a large robot-data mix), and the README.
+def universal_fast_tokenizer(folder: Path, chunks, vocab_size: int = 300, scale: float = 10.0) -> Path:
+    import numpy as np
+    from scipy.fft import dct
+    from tokenizers import ByteLevelBPETokenizer, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    coefficients = np.around(dct(np.asarray(chunks, np.float64), axis=1, norm="ortho") * scale).astype(int)
+    flat = coefficients.reshape(len(coefficients), -1)
+    low, high = int(flat.min()), int(flat.max())
+    bpe = ByteLevelBPETokenizer()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, min_frequency=2, show_progress=False, special_tokens=[],
+                                  initial_alphabet=[chr(i) for i in range(high - low + 1)], max_token_length=10000)  # fmt: skip
+    bpe._tokenizer.train_from_iterator(("".join(map(chr, row - low)) for row in flat), trainer=trainer)
+    PreTrainedTokenizerFast(tokenizer_object=bpe, clean_up_tokenization_spaces=False).save_pretrained(folder)
+    if not (folder / "special_tokens_map.json").exists():  # on the hub; transformers 5 no longer writes it
+        (folder / "special_tokens_map.json").write_text("{}\n")
+    config = {"action_dim": None, "auto_map": {"AutoProcessor": "processing_action_tokenizer.UniversalActionProcessor"},
+              "min_token": low, "processor_class": "UniversalActionProcessor", "scale": scale, "time_horizon": None,
+              "vocab_size": vocab_size}  # fmt: skip
+    (folder / "processor_config.json").write_text(json.dumps(config, indent=2) + "\n")
+    (folder / "processing_action_tokenizer.py").write_text('raise RuntimeError("remote code must never run")\n')
+    return folder

@@ -61,7 +61,7 @@ def test_saved_as_plain_files_and_loaded_by_path_or_hub_repo_id(fitted, tmp_path
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "hub"))  # offline (conftest)
     assert FASTActionTokenizer.from_pretrained("someone/fast_mw")(chunks) == tokenizer(chunks)
     (folder / CONFIG_NAME).unlink()
-    with pytest.raises(FileNotFoundError, match="not a FAST tokenizer of ours"):
+    with pytest.raises(FileNotFoundError, match="so it is not a FAST tokenizer"):
         FASTActionTokenizer.from_pretrained(folder)
 
 
@@ -137,3 +137,67 @@ def test_fit_cli_never_replaces_a_folder_silently(metaworld_dataset, tmp_path, c
     assert main([*args, "--overwrite", "--scale=20"]) == 0  # ours: replaced, as a whole
     assert FASTActionTokenizer.from_pretrained(out).scale == 20.0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fast"]  # no staging folder or lock left
+
+
+def reference_tokens(folder, chunks) -> list[list[int]]:
+    """What Physical Intelligence's processor computes from its files, written out with `tokenizers` alone
+    (not the transformers wrapper our class uses): DCT over time, scale, round, row-major flatten, minus
+    min_token, clipped at 0 from below only, one character per value, the BPE model's ids."""
+    from tokenizers import Tokenizer
+
+    config = json.loads((folder / "processor_config.json").read_text())
+    bpe = Tokenizer.from_file(str(folder / "tokenizer.json"))
+    coefficients = np.around(dct(np.asarray(chunks, np.float64), axis=1, norm="ortho") * config["scale"])
+    symbols = np.maximum(coefficients.reshape(len(coefficients), -1) - config["min_token"], 0).astype(int)
+    return [bpe.encode("".join(map(chr, row))).ids for row in symbols]
+
+
+@pytest.fixture(scope="module")
+def universal(tmp_path_factory):
+    from hub_fixtures import universal_fast_tokenizer
+
+    return universal_fast_tokenizer(tmp_path_factory.mktemp("pi") / "fast", smooth_chunks(300))
+
+
+def test_physical_intelligences_tokenizer_loads_from_its_hub_files_and_tokenizes_as_its_processor(
+    universal, tmp_path, monkeypatch
+):
+    import sys
+
+    import huggingface_hub.constants
+    from hub_fixtures import in_hub_cache
+    from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy
+
+    from lerobot_vla_ext.backbones.fast_tokenizer import UNIVERSAL_FAST
+
+    in_hub_cache(universal, tmp_path / "hub", UNIVERSAL_FAST)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "hub"))  # offline (conftest)
+    tokenizer = FASTActionTokenizer.from_pretrained(UNIVERSAL_FAST)
+    assert tokenizer.layout == "universal" and tokenizer.normalization == "QUANTILES"
+    assert "processing_action_tokenizer" not in sys.modules  # its remote code never ran (it raises)
+    held_out = smooth_chunks(20, seed=1)
+    beyond = np.concatenate([held_out[:2] * 3.0, held_out[:2] - 2.0])  # coefficients past both ends of its range
+    for chunks in (held_out, beyond):
+        assert tokenizer(chunks) == reference_tokens(universal, chunks)
+    assert tokenizer.clipped_coefficients > 0  # the ones below min_token, clipped as the processor clips them
+    tokens = tokenizer(held_out)
+    decoded = tokenizer.decode(tokens, time_horizon=10, action_dim=4)
+    assert np.abs(decoded - held_out).max() <= tokenizer.rounding_bound(10)
+    lerobot = PI0FastPolicy.decode_actions_with_fast(
+        SimpleNamespace(action_tokenizer=tokenizer), [torch.tensor(t) for t in tokens], time_horizon=10, action_dim=4
+    )
+    np.testing.assert_allclose(lerobot, decoded, atol=1e-12)
+
+
+def test_a_saved_copy_of_the_universal_tokenizer_keeps_its_layout_without_the_code_pointer(universal, tmp_path):
+    tokenizer = FASTActionTokenizer.from_pretrained(universal)
+    copy = tokenizer.save_pretrained(tmp_path / "copy")
+    names = sorted(p.name for p in copy.iterdir())
+    assert "processor_config.json" in names and CONFIG_NAME not in names and not any(n.endswith(".py") for n in names)
+    saved = json.loads((copy / "processor_config.json").read_text())
+    assert "auto_map" not in saved and saved["min_token"] == tokenizer.min_token
+    chunks = smooth_chunks(20, seed=2)
+    assert FASTActionTokenizer.from_pretrained(copy)(chunks) == reference_tokens(universal, chunks)
+    (copy / "processor_config.json").write_text(json.dumps({**saved, "processor_class": "SomethingElse"}))
+    with pytest.raises(ValueError, match="processor_class 'SomethingElse', expected 'UniversalActionProcessor'"):
+        FASTActionTokenizer.from_pretrained(copy)

@@ -7,6 +7,7 @@ import json
 import shutil
 
 import lerobot_policy_vla_ext  # noqa: F401  (registers the policy types)
+import numpy as np
 import pytest
 import torch
 from conftest import BIN, MW_TASK, PI_TINY_FLAGS, eval_metaworld_cli, run_cli
@@ -112,6 +113,34 @@ def test_bad_settings_name_the_flag_and_the_fix(fast_folder, metaworld_dataset):
         make_policy(VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(folder)), ds_meta=metaworld_dataset.meta)
     with pytest.raises(ConfigError, match="has no room for FAST action tokens"):
         VLAExtPI0FastConfig(**{**TINY, "text_tokenizer_name": "lerobot_vla_ext/byte-tokenizer"})
+    large = FASTActionTokenizer.fit(smooth_chunks(50, CHUNK), scale=300.0, vocab_size=2048, normalization="QUANTILES")
+    folder = large.save_pretrained(fast_folder.parent / "large")  # more tokens than the byte tokenizer reserves
+    with pytest.raises(ConfigError, match=r"has \d{4} tokens, but `--policy.text_tokenizer_name` .* has room for 1024 "
+                                          r"after `--policy.fast_skip_tokens` 128"):  # fmt: skip
+        make_policy(VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(folder)), ds_meta=meta)
+
+
+def test_lerobots_detokenize_decodes_what_the_processor_wrote_with_physical_intelligences_tokenizer(
+    metaworld_dataset, tmp_path
+):
+    """The universal tokenizer's files (hub-shaped) through our processor (the normalized chunk's FAST tokens
+    written as text tokens) and back through LeRobot's own `detokenize_actions` ("Action: " removed, cut at
+    "|", text ids to FAST ids, its relaxed decoder): the chunk, rounded as FAST rounds."""
+    from hub_fixtures import universal_fast_tokenizer
+    from scipy.fft import dct, idct
+
+    folder = universal_fast_tokenizer(tmp_path / "fast", 2 * smooth_chunks(300, CHUNK))
+    config = VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(folder))
+    assert config.normalization_mapping["STATE"].value == "QUANTILES"  # the prompt's 256 bins span [-1, 1]
+    policy = make_policy(config, ds_meta=metaworld_dataset.meta)
+    assert policy.action_tokenizer.layout == "universal"
+    pre, _ = make_pre_post_processors(config, dataset_stats=metaworld_dataset.meta.stats)
+    batch = _batch(metaworld_dataset, pre)
+    generated = batch[ACTION_TOKENS][:, 1:]  # what decoding emits after the prompt: "Action: " ... "|" <eos> <pad>
+    decoded = policy.detokenize_actions(generated, action_horizon=CHUNK, action_dim=4)
+    action = batch["action"].double().numpy()
+    rounded = idct(np.around(dct(action, axis=1, norm="ortho") * 10.0) / 10.0, axis=1, norm="ortho")
+    torch.testing.assert_close(decoded.double(), torch.from_numpy(rounded), rtol=0, atol=1e-6)
 
 
 @pytest.mark.slow
@@ -205,3 +234,20 @@ def test_swol_pi0fast_trains_with_both_terms_and_infers_as_its_base(metaworld_da
     plain.eval()
     swol.eval()
     assert torch.equal(swol.predict_action_chunk(observation), plain.predict_action_chunk(observation))
+
+
+def test_swol_pi0fast_trains_under_gradient_checkpointing_as_without(metaworld_dataset, fast_folder):
+    """The paper config checkpoints activations: SWOL's extra pass must not run between the base's forward
+    and the backward that recomputes it (autograd refused: "a different number of tensors was saved")."""
+    from lerobot_policy_vla_ext import SWOLPI0FastConfig
+
+    grads = []
+    for checkpointing in (False, True):
+        torch.manual_seed(0)
+        config = SWOLPI0FastConfig(**TINY, action_tokenizer_name=str(fast_folder), swol_target_layer=1,
+                                   gradient_checkpointing=checkpointing)  # fmt: skip
+        policy = make_policy(config, ds_meta=metaworld_dataset.meta)
+        policy.train()
+        policy.forward(_swol_batch(policy, metaworld_dataset))[0].backward()
+        grads.append(policy.model.swol_predictor.net[0].weight.grad)
+    torch.testing.assert_close(grads[1], grads[0])

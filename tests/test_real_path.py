@@ -33,8 +33,8 @@ def pi_bases(metaworld_dataset, tmp_path_factory):
     return bases | {"vla_ext_pi05": pi_ext_checkpoint(root / "vla_ext_pi05", "pi05", metaworld_dataset)}
 
 
-def _cli(command: list[str], cwd) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+def _cli(command: list[str], cwd, **env_vars) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", **env_vars}
     return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
 
 
@@ -324,6 +324,39 @@ def test_pi_paper_config_trains_from_the_base(name, kind, sizes, logged, pi_base
     paper = json.loads((CONFIGS / name).read_text())["policy"]
     for key in ("optimizer_lr", "scheduler_warmup_steps", "scheduler_decay_steps", "chunk_size", "dtype"):
         assert saved[key] == paper[key], key  # the recipe survived the flags
+
+
+@pytest.mark.slow
+def test_pi0fast_paper_config_trains_from_the_base_on_physical_intelligences_tokenizer(metaworld_dataset, tmp_path):
+    """configs/swol_pi0fast_paper.json from a `lerobot/pi0fast_base`-shaped checkpoint, its FAST tokenizer named
+    "physical-intelligence/fast" and served from a hub cache holding that repo's files (its remote-code file
+    raises if run): the action tokens the base learned, our processors, and the tokenizer's copy in the
+    checkpoint, in Physical Intelligence's layout."""
+    from hub_fixtures import in_hub_cache, universal_fast_tokenizer
+    from test_fast_tokenizer import smooth_chunks
+
+    from lerobot_vla_ext.backbones.fast_tokenizer import UNIVERSAL_FAST
+
+    fast = universal_fast_tokenizer(tmp_path / "fast", 2 * smooth_chunks(300))
+    in_hub_cache(fast, tmp_path / "hub", UNIVERSAL_FAST)
+    base = pi_base_checkpoint(tmp_path / "pi0fast_base", "pi0fast", metaworld_dataset, fast_tokenizer=fast)
+    assert json.loads((base / "config.json").read_text())["type"] == "pi0_fast"
+    assert "action_tokenizer_processor" in _steps(base)
+    sizes = ["--policy.paligemma_size=gemma_tiny", "--policy.vision_variant=siglip_tiny",
+             "--policy.image_resolution=[32,32]", "--policy.text_tokenizer_name=lerobot_vla_ext/byte-tokenizer-fast",
+             "--policy.tokenizer_max_length=64", "--policy.swol_target_layer=1"]  # fmt: skip
+    config = [f"--config_path={CONFIGS / 'swol_pi0fast_paper.json'}", f"--policy.pretrained_path={base}", *sizes]
+    trained = _cli([str(BIN / "lerobot-train"), *config, *_dataset_flags(metaworld_dataset),
+                    *_run_flags(tmp_path / "train")], cwd=tmp_path, HF_HUB_CACHE=str(tmp_path / "hub"))  # fmt: skip
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    assert "swol_loss:" in trained.stdout + trained.stderr
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert saved["type"] == "swol_pi0fast" and saved["normalization_mapping"]["STATE"] == "QUANTILES"
+    copy = checkpoint / "action_tokenizer"
+    assert json.loads((copy / "processor_config.json").read_text())["min_token"] == json.loads(
+        (fast / "processor_config.json").read_text())["min_token"]  # fmt: skip
+    assert not list(copy.glob("*.py")) and "lerobot_vla_ext_fast_action_tokenizer" in _steps(checkpoint)
 
 
 @pytest.mark.slow

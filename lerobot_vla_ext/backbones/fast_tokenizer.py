@@ -15,9 +15,21 @@ most that much.
 The interface is that of Physical Intelligence's `physical-intelligence/fast` processor, which LeRobot's
 pi0-FAST calls (`tokenizer(chunk)` -> token lists, `tokenizer.decode(tokens, time_horizon=, action_dim=)`,
 and the attributes `bpe_tokenizer`, `scale`, `min_token`, `vocab_size` its decoder reads), so that
-processor and this one are interchangeable. This one is fitted here (`fit`, `lerobot-vla-fast-tokenizer`)
-and saved as plain files: `tokenizer.json` (the BPE model, `tokenizers`' format) and
-`fast_tokenizer_config.json` (scale, min_token, ...). Loading runs no code from the folder or repo.
+processor and this one are interchangeable. Two layouts of files load, neither running code from the folder
+or repo:
+
+- ours (`layout="lerobot_vla_ext"`): fitted here (`fit`, `lerobot-vla-fast-tokenizer`), saved as
+  `tokenizer.json` (the BPE model, `tokenizers`' format) and `fast_tokenizer_config.json` (scale, min_token,
+  the fitted alphabet, horizon, dimension and normalization). Coefficients outside the fitted alphabet are
+  clipped into it.
+- Physical Intelligence's universal tokenizer (`layout="universal"`, FAST+ of the FAST paper, the repo
+  `physical-intelligence/fast` that openpi's and LeRobot's pi0-FAST load): a ByteLevel BPE `tokenizer.json`
+  and `processor_config.json` (`processor_class` "UniversalActionProcessor", scale, min_token, vocab_size).
+  Its Python file (`processing_action_tokenizer.py`, remote code) is neither downloaded nor read: the
+  algorithm above is ours, with that processor's two conventions, so the same files give the same tokens:
+  coefficients are clipped from below only (at `min_token`), and the BPE model is called with its defaults.
+  It was fitted on actions normalized by their 1st / 99th quantiles to [-1, 1] (as the FAST paper
+  normalizes), which `normalization` records.
 """
 
 from __future__ import annotations
@@ -34,6 +46,10 @@ from lerobot_vla_ext.io import write_text_atomic
 
 CONFIG_NAME = "fast_tokenizer_config.json"
 FORMAT = "lerobot_vla_ext/fast-action-tokenizer/v1"
+UNIVERSAL_CONFIG_NAME = "processor_config.json"  # Physical Intelligence's universal FAST tokenizer
+UNIVERSAL_PROCESSOR_CLASS = "UniversalActionProcessor"
+UNIVERSAL_FAST = "physical-intelligence/fast"
+LAYOUTS = ("lerobot_vla_ext", "universal")
 
 
 def _as_chunks(action_chunk) -> np.ndarray:
@@ -58,13 +74,20 @@ class FASTActionTokenizer:
     min_token: the smallest rounded coefficient of the fitting data; symbol k stands for k + min_token.
     Coefficients outside the fitted range [min_token, min_token + alphabet - 1] are clipped to it when
     encoding (the decoded action then differs from the input by more than the rounding bound);
-    `clipped_coefficients` counts them and the first clip is logged.
+    `clipped_coefficients` counts them and the first clip is logged. With `layout="universal"` (Physical
+    Intelligence's files, module docstring) only coefficients below `min_token` are clipped, as its processor
+    does, and `universal_config` keeps its processor_config.json as read.
     """
 
     def __init__(self, bpe_tokenizer, scale: float = 10.0, vocab_size: int = 1024, min_token: int = 0, *,
                  alphabet_size: int | None = None, time_horizon: int | None = None, action_dim: int | None = None,
-                 normalization: str | None = None):  # fmt: skip
+                 normalization: str | None = None, layout: str = "lerobot_vla_ext",
+                 universal_config: dict | None = None):  # fmt: skip
         check_number("scale", scale, 1e-6)
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout {layout!r} is not one of {LAYOUTS}.")
+        self.layout = layout
+        self.universal_config = universal_config
         self.bpe_tokenizer = bpe_tokenizer
         self.scale = float(scale)
         self.vocab_size = int(vocab_size)
@@ -81,6 +104,13 @@ class FASTActionTokenizer:
         coefficients = dct_coefficients(action_chunk, self.scale)
         _, self.time_horizon, self.action_dim = coefficients.shape
         symbols = coefficients.reshape(len(coefficients), -1) - self.min_token
+        if self.layout == "universal":  # Physical Intelligence's processor: max(symbol, 0), the model's defaults
+            if (symbols < 0).any() and not self.clipped_coefficients:
+                logging.warning("FAST tokenizer: DCT coefficient(s) below min_token %d were clipped to it.",
+                                self.min_token)  # fmt: skip
+            self.clipped_coefficients += int((symbols < 0).sum())
+            texts = ["".join(map(chr, row)) for row in np.maximum(symbols, 0).tolist()]
+            return [self.bpe_tokenizer(text)["input_ids"] for text in texts]
         clipped = int(((symbols < 0) | (symbols >= self.alphabet_size)).sum())
         if clipped:
             if not self.clipped_coefficients:
@@ -103,7 +133,7 @@ class FASTActionTokenizer:
             raise ValueError("decode needs time_horizon and action_dim (nothing was encoded or fitted yet).")
         chunks = []
         for i, ids in enumerate(tokens):
-            text = self.bpe_tokenizer.decode(list(ids), skip_special_tokens=True)
+            text = self.bpe_tokenizer.decode(list(ids), skip_special_tokens=self.layout != "universal")
             coefficients = np.array([ord(c) for c in text], dtype=np.float64) + self.min_token
             if coefficients.size != time_horizon * action_dim:
                 raise ValueError(f"Token list {i} decodes to {coefficients.size} coefficients, not time_horizon x "
@@ -157,21 +187,27 @@ class FASTActionTokenizer:
                 "action_dim": self.action_dim, "normalization": self.normalization}  # fmt: skip
 
     def save_pretrained(self, folder: str | Path) -> Path:
-        """tokenizer.json (and transformers' tokenizer_config.json) plus fast_tokenizer_config.json in `folder`."""
+        """tokenizer.json (and transformers' tokenizer_config.json) plus fast_tokenizer_config.json in `folder`;
+        a universal tokenizer keeps its own layout: its processor_config.json as read, less `auto_map` (the
+        pointer to its remote code, which is not copied)."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         self.bpe_tokenizer.save_pretrained(str(folder))
-        write_text_atomic(folder / CONFIG_NAME, json.dumps(self.config_dict(), indent=2) + "\n")
+        if self.layout == "universal":
+            config = {k: v for k, v in self.universal_config.items() if k != "auto_map"}
+            write_text_atomic(folder / UNIVERSAL_CONFIG_NAME, json.dumps(config, indent=2) + "\n")
+        else:
+            write_text_atomic(folder / CONFIG_NAME, json.dumps(self.config_dict(), indent=2) + "\n")
         return folder
 
     @classmethod
     def from_pretrained(
         cls, name_or_path: str | Path, flag: str = "--policy.action_tokenizer_name"
     ) -> FASTActionTokenizer:
-        """A tokenizer saved by `save_pretrained`: a local folder, or a hub repo id holding those files
-        (downloaded into the hub cache, or read from it with HF_HUB_OFFLINE=1); a path-like name that does not
-        exist is refused before any hub lookup (errors name `flag`). Plain files only: nothing executable is
-        loaded."""
+        """A tokenizer saved by `save_pretrained`, or Physical Intelligence's universal one (`UNIVERSAL_FAST`):
+        a local folder, or a hub repo id holding those files (downloaded into the hub cache, or read from it
+        with HF_HUB_OFFLINE=1); a path-like name that does not exist is refused before any hub lookup (errors
+        name `flag`). JSON files only are downloaded and read: nothing executable is loaded."""
         from transformers import PreTrainedTokenizerFast
 
         folder = local_or_repo_id(name_or_path, flag)
@@ -183,8 +219,11 @@ class FASTActionTokenizer:
             except hub_errors() as error:
                 raise hub_failure(flag, str(name_or_path), error) from None
         config_file = folder / CONFIG_NAME
+        if not config_file.is_file() and (folder / UNIVERSAL_CONFIG_NAME).is_file():
+            return cls._universal(folder, name_or_path)
         if not config_file.is_file():
-            raise FileNotFoundError(f"{name_or_path}: no {CONFIG_NAME}, so it is not a FAST tokenizer of ours.")
+            raise FileNotFoundError(f"{name_or_path}: neither {CONFIG_NAME} (ours) nor {UNIVERSAL_CONFIG_NAME} "
+                                    f"(Physical Intelligence's, {UNIVERSAL_FAST}), so it is not a FAST tokenizer.")  # fmt: skip
         config = json.loads(config_file.read_text())
         if config.get("format") != FORMAT:
             raise ValueError(f"{config_file}: format {config.get('format')!r}, expected {FORMAT!r}.")
@@ -192,6 +231,25 @@ class FASTActionTokenizer:
         return cls(bpe, config["scale"], config["vocab_size"], config["min_token"],
                    alphabet_size=config["alphabet_size"], time_horizon=config["time_horizon"],
                    action_dim=config["action_dim"], normalization=config.get("normalization"))  # fmt: skip
+
+    @classmethod
+    def _universal(cls, folder: Path, name_or_path) -> FASTActionTokenizer:
+        """Physical Intelligence's layout: processor_config.json + the ByteLevel BPE tokenizer.json."""
+        from transformers import PreTrainedTokenizerFast
+
+        config_file = folder / UNIVERSAL_CONFIG_NAME
+        config = json.loads(config_file.read_text())
+        if config.get("processor_class") != UNIVERSAL_PROCESSOR_CLASS:
+            raise ValueError(f"{config_file}: processor_class {config.get('processor_class')!r}, expected "
+                             f"{UNIVERSAL_PROCESSOR_CLASS!r} (Physical Intelligence's FAST tokenizer).")  # fmt: skip
+        missing = [key for key in ("scale", "min_token", "vocab_size") if key not in config]
+        if missing or not (folder / "tokenizer.json").is_file():
+            raise ValueError(f"{name_or_path}: a universal FAST tokenizer needs tokenizer.json and scale, min_token "
+                             f"and vocab_size in {UNIVERSAL_CONFIG_NAME}; missing: {missing or ['tokenizer.json']}.")  # fmt: skip
+        bpe = PreTrainedTokenizerFast(tokenizer_file=str(folder / "tokenizer.json"), clean_up_tokenization_spaces=False)
+        return cls(bpe, config["scale"], config["vocab_size"], config["min_token"],
+                   time_horizon=config.get("time_horizon"), action_dim=config.get("action_dim"),
+                   normalization="QUANTILES", layout="universal", universal_config=config)  # fmt: skip
 
 
 def load_action_tokenizer(name_or_path: str | None) -> FASTActionTokenizer:

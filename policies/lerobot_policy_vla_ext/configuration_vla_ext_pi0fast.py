@@ -5,10 +5,11 @@ tree of `--policy.type=pi0_fast`, parameter names included, so `lerobot/pi0fast_
 into it. Two things differ from LeRobot's type, both because LeRobot loads its tokenizers from the hub with
 `trust_remote_code=True`:
 
-- the FAST action tokenizer is ours (lerobot_vla_ext/backbones/fast_tokenizer.py: the FAST paper's DCT +
-  rounding + BPE, fitted on your dataset by `lerobot-vla-fast-tokenizer`, saved as plain files) and
-  `action_tokenizer_name` is its folder or hub repo; the policy saves a copy in every checkpoint
-  (`action_tokenizer/`) and a loaded checkpoint uses that copy;
+- the FAST action tokenizer is read by our code (lerobot_vla_ext/backbones/fast_tokenizer.py: the FAST
+  paper's DCT + rounding + BPE): Physical Intelligence's universal tokenizer (`physical-intelligence/fast`,
+  the one `lerobot/pi0fast_base` was trained with) from its JSON files, never its Python, or one fitted on
+  your dataset by `lerobot-vla-fast-tokenizer`; `action_tokenizer_name` is its folder or hub repo; the
+  policy saves a copy in every checkpoint (`action_tokenizer/`) and a loaded checkpoint uses that copy;
 - `text_tokenizer_name` may be "lerobot_vla_ext/byte-tokenizer-fast" (offline, 1,412 tokens with room for
   1,024 FAST tokens) instead of PaliGemma's; a hub name is loaded by transformers without remote code.
 """
@@ -50,20 +51,27 @@ class VLAExtPI0FastConfig(ScheduleFields, PI0FastConfig):
     paligemma_size: str | None = None
     # SigLIP tower: "siglip_so400m" (LeRobot's) or "siglip_tiny" / "siglip_small" (8 px patches).
     vision_variant: str = "siglip_so400m"
-    # Our FAST tokenizer: a folder or hub repo written by `lerobot-vla-fast-tokenizer` (required: FAST is fitted
-    # on the data it tokenizes). LeRobot's default, "lerobot/fast-action-tokenizer", is Physical Intelligence's
-    # processor, which only loads with remote code: use `--policy.type=pi0_fast` for that one.
+    # The FAST tokenizer (required), a folder or hub repo id. Fine-tuning `lerobot/pi0fast_base`: Physical
+    # Intelligence's universal tokenizer "physical-intelligence/fast" (openpi's; the paper config sets it), so each
+    # action token means the DCT string the base learned; it loads from its JSON files, without its remote code.
+    # Training from scratch (no pretrained action vocabulary): one fitted on your data by
+    # `lerobot-vla-fast-tokenizer`, shorter sequences for your actions. LeRobot's default,
+    # "lerobot/fast-action-tokenizer", is read the same way when it holds the same files.
     action_tokenizer_name: str | None = None
     # LeRobot checks that a decoded sequence starts with the PaliGemma tokens ["Action", ":"]; the offline byte
     # tokenizer spells "Action: " byte by byte, so the check is off by default here (the "Action: " prefix is
     # still removed before decoding, by LeRobot's code, token sequence by token sequence).
     validate_action_token_prefix: bool = False
-    # The FAST paper normalizes actions by their 1st / 99th quantiles to [-1, 1] before the DCT (LeRobot's
-    # pi0-FAST config says MEAN_STD); the tokenizer must be fitted with the same mode (its config records it).
+    # ACTION: the FAST paper normalizes actions by their 1st / 99th quantiles to [-1, 1] before the DCT; the
+    # tokenizer must be fitted with the same mode (its config records it; the universal one was fitted so).
+    # STATE: quantiles as well, as openpi normalizes pi0-FAST's state: the prompt writes the state as one of
+    # 256 bins of [-1, 1] (LeRobot's Pi0FastPrepareStateAndLanguageTokenizerProcessorStep), and under mean/std
+    # about a third of the values would fall outside that range. LeRobot 0.7.1's PI0FastConfig sets MEAN_STD
+    # for both (its comments say pi0-FAST uses quantiles).
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.QUANTILES,
             "ACTION": NormalizationMode.QUANTILES,
         }
     )

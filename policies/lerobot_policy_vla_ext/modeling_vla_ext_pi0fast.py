@@ -21,13 +21,34 @@ from torch import nn
 
 from lerobot_vla_ext.backbones.fast_tokenizer import load_action_tokenizer
 from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePI0FastPaliGemma
-from lerobot_vla_ext.backbones.tokenizers import action_side_tokenizer, tokenizer_vocab_size
+from lerobot_vla_ext.backbones.tokenizers import (
+    BYTE_TOKENIZER_FAST,
+    FAST_RESERVED_TOKENS,
+    action_side_tokenizer,
+    tokenizer_vocab_size,
+)
 from lerobot_vla_ext.checks import ConfigError
 
 from .configuration_vla_ext_pi0fast import VLAExtPI0FastConfig
 from .pi_common import ConfigurableSizesPolicy
 
 ACTION_TOKENIZER_DIR = "action_tokenizer"  # the FAST tokenizer's copy inside a saved checkpoint
+
+
+def check_fast_vocabulary_fits(config: VLAExtPI0FastConfig, fast_tokens: int) -> None:
+    """LeRobot writes FAST token t as text token `vocab - 1 - fast_skip_tokens - t`: with the offline byte
+    tokenizer every t must land in its reserved range, or action tokens would be read as bytes ("|" ends the
+    action). A hub text tokenizer's layout is its own (PaliGemma's: openpi writes 2,048 FAST tokens there)."""
+    if config.text_tokenizer_name != BYTE_TOKENIZER_FAST:
+        return
+    room = FAST_RESERVED_TOKENS - config.fast_skip_tokens
+    if fast_tokens > room:
+        raise ConfigError(
+            f"The FAST tokenizer `--policy.action_tokenizer_name` {config.action_tokenizer_name} has {fast_tokens} "
+            f"tokens, but `--policy.text_tokenizer_name` {BYTE_TOKENIZER_FAST!r} has room for {room} after "
+            f"`--policy.fast_skip_tokens` {config.fast_skip_tokens}: fit one with --vocab_size<={room} or use the "
+            f"PaliGemma tokenizer (google/paligemma-3b-pt-224)."
+        )
 
 
 class VLAExtPI0FastPytorch(PI0FastPytorch):
@@ -88,6 +109,7 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
                 f"-normalized actions, but the policy normalizes actions with {mode}: refit it with "
                 f"--normalization={mode}."
             )
+        check_fast_vocabulary_fits(config, len(self.action_tokenizer.bpe_tokenizer))
         self._paligemma_tokenizer = action_side_tokenizer(config.text_tokenizer_name)
         return self.model_class(config, rtc_processor=self.rtc_processor, paligemma_tokenizer=self._paligemma_tokenizer)
 

@@ -43,11 +43,15 @@ class FASTActionTokenizerProcessorStep(ActionTokenizerProcessorStep):
     def __post_init__(self):
         self.action_tokenizer = self.action_tokenizer_input_object
 
-    def _tokenize_action(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def load_artifacts(self) -> None:
+        """Load both tokenizers now (lerobot_vla_ext.checkpoints reads a temporary pipeline's files so)."""
         if self.action_tokenizer is None:
             self.action_tokenizer = load_action_tokenizer(self.action_tokenizer_name)
         if self._paligemma_tokenizer is None:
             self._paligemma_tokenizer = action_side_tokenizer(self.paligemma_tokenizer_name)
+
+    def _tokenize_action(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        self.load_artifacts()
         return super()._tokenize_action(action)
 
     def get_config(self) -> dict[str, Any]:
@@ -57,8 +61,7 @@ class FASTActionTokenizerProcessorStep(ActionTokenizerProcessorStep):
     def save_artifacts(self, save_directory) -> dict[str, str]:
         """LeRobot 0.7's portable pipeline: the FAST tokenizer's files saved with it (`action_tokenizer/`, the
         folder the policy writes its own copy to as well), loaded first if no action has arrived yet."""
-        if self.action_tokenizer is None:
-            self.action_tokenizer = load_action_tokenizer(self.action_tokenizer_name)
+        self.load_artifacts()
         return super().save_artifacts(save_directory)
 
 

@@ -162,9 +162,12 @@ class SWOLPolicy:
                 "policy's own processors (they split LeRobot's two-frame `observation_delta_indices`)."
             )
         input_layer, target_layer = self.config.swol_layers
+        # The no-grad pass at t + c runs first: with gradient checkpointing, nothing may run the model between
+        # the base's forward and its backward, which recomputes that forward (pi0-FAST's recomputation then
+        # saves other tensors than its forward did, and autograd refuses).
+        target, future_pad, images = self._auxiliary_pass(batch, future, target_layer)
         with capture_stream(self._language_model, input_layer) as captured:  # Z^L_P of the base's own pass
             base_loss, loss_dict = self._base_forward(batch, reduction)
-        target, future_pad, images = self._auxiliary_pass(batch, future, target_layer)
         language = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()  # (B, L)
         # The prefix is [image tokens of every camera, language tokens, (anything LeRobot appends)]; the image
         # tokens' masks are the same at t and t + c, the language's may differ (pi0.5's prompt carries state).
