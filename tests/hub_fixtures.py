@@ -220,8 +220,9 @@ def universal_fast_tokenizer(folder: Path, chunks, vocab_size: int = 300, scale:
     flat = coefficients.reshape(len(coefficients), -1)
     low, high = int(flat.min()), int(flat.max())
     bpe = ByteLevelBPETokenizer()
+    alphabet = [chr(i) for i in range(high - low + 1)]
     trainer = trainers.BpeTrainer(vocab_size=vocab_size, min_frequency=2, show_progress=False, special_tokens=[],
-                                  initial_alphabet=[chr(i) for i in range(high - low + 1)], max_token_length=10000)  # fmt: skip
+                                  initial_alphabet=alphabet, max_token_length=10000)  # fmt: skip
     bpe._tokenizer.train_from_iterator(("".join(map(chr, row - low)) for row in flat), trainer=trainer)
     PreTrainedTokenizerFast(tokenizer_object=bpe, clean_up_tokenization_spaces=False).save_pretrained(folder)
     if not (folder / "special_tokens_map.json").exists():  # on the hub; transformers 5 no longer writes it

@@ -222,8 +222,10 @@ class FASTActionTokenizer:
         if not config_file.is_file() and (folder / UNIVERSAL_CONFIG_NAME).is_file():
             return cls._universal(folder, name_or_path)
         if not config_file.is_file():
-            raise FileNotFoundError(f"{name_or_path}: neither {CONFIG_NAME} (ours) nor {UNIVERSAL_CONFIG_NAME} "
-                                    f"(Physical Intelligence's, {UNIVERSAL_FAST}), so it is not a FAST tokenizer.")  # fmt: skip
+            raise FileNotFoundError(
+                f"{name_or_path}: neither {CONFIG_NAME} (ours) nor {UNIVERSAL_CONFIG_NAME} (Physical Intelligence's, "
+                f"{UNIVERSAL_FAST}), so it is not a FAST tokenizer."
+            )
         config = json.loads(config_file.read_text())
         if config.get("format") != FORMAT:
             raise ValueError(f"{config_file}: format {config.get('format')!r}, expected {FORMAT!r}.")
@@ -244,8 +246,10 @@ class FASTActionTokenizer:
                              f"{UNIVERSAL_PROCESSOR_CLASS!r} (Physical Intelligence's FAST tokenizer).")  # fmt: skip
         missing = [key for key in ("scale", "min_token", "vocab_size") if key not in config]
         if missing or not (folder / "tokenizer.json").is_file():
-            raise ValueError(f"{name_or_path}: a universal FAST tokenizer needs tokenizer.json and scale, min_token "
-                             f"and vocab_size in {UNIVERSAL_CONFIG_NAME}; missing: {missing or ['tokenizer.json']}.")  # fmt: skip
+            raise ValueError(
+                f"{name_or_path}: a universal FAST tokenizer needs tokenizer.json and scale, min_token and "
+                f"vocab_size in {UNIVERSAL_CONFIG_NAME}; missing: {missing or ['tokenizer.json']}."
+            )
         bpe = PreTrainedTokenizerFast(tokenizer_file=str(folder / "tokenizer.json"), clean_up_tokenization_spaces=False)
         return cls(bpe, config["scale"], config["vocab_size"], config["min_token"],
                    time_horizon=config.get("time_horizon"), action_dim=config.get("action_dim"),
