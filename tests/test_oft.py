@@ -108,7 +108,7 @@ def test_trains_only_the_adapters_and_new_heads_and_loads_bit_exact(metaworld_da
 def test_attention_modes(metaworld_dataset, mode, sees_the_tail):
     """Bidirectional: the perception tokens see the proprio token after them; causal_prefix: they do not, and
     each sees only the tokens before it. The action slots see everything in both."""
-    policy = _policy(metaworld_dataset.meta, attention_mode=mode, use_proprio=True)
+    policy = _policy(metaworld_dataset.meta, attention_mode=mode, use_proprio=True, sequence_layout="slots")
     batch = _batch(policy, metaworld_dataset, count=2, with_action=False)
     model, lm = policy.model, policy.model.language_model
     from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
@@ -116,14 +116,75 @@ def test_attention_modes(metaworld_dataset, mode, sees_the_tail):
     def streams(state):
         images = [batch[key] for key in policy.config.image_features]
         tokens, mask = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
-        embeddings, pad, mask_4d, positions, perception = model.embed(images, tokens, mask, state)
+        sequence = model.embed(images, tokens, mask, state)  # the proprio token after the perception tokens
         with torch.no_grad():
-            return run_vlm_layers(lm, embeddings, 0, len(lm.layers), mask_4d, positions), perception
+            hidden = run_vlm_layers(lm, sequence.embeddings, 0, len(lm.layers), sequence.mask_4d, sequence.positions)
+        return hidden, sequence.perception
 
     (before, perception), (after, _) = streams(batch["observation.state"]), streams(batch["observation.state"] + 1)
     changed = ~torch.isclose(before[:, :perception], after[:, :perception]).all(dim=-1)
     assert changed.any().item() == sees_the_tail
     assert not torch.allclose(before[:, -1], after[:, -1])  # the last action slot sees the proprio token
+
+
+def test_ofts_layout_and_the_hidden_states_its_head_reads(metaworld_dataset):
+    """sequence_layout "oft": [BOS, patches, proprio, the prompt's other tokens, slots, EOS], and the head reads the
+    position before each slot (the last real prompt token for the first); "slots" reads the slots' own."""
+    from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
+
+    policy = _policy(metaworld_dataset.meta, use_proprio=True, tokenizer_max_length=96)  # a right-padded prompt
+    assert policy.config.sequence_layout == "oft"
+    batch = _batch(policy, metaworld_dataset, count=2, with_action=False)
+    model, lm = policy.model, policy.model.language_model
+    images = [batch[key] for key in policy.config.image_features]
+    tokens, mask = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+    state = batch["observation.state"]
+    sequence = model.embed(images, tokens, mask, state)
+    patches, prompt, slots = 16 * len(images), tokens.shape[1], model.num_slots
+    embed = lm.get_input_embeddings()
+    with torch.no_grad():
+        assert torch.equal(sequence.embeddings[:, 0], embed(tokens[:, 0]))  # BOS first
+        assert torch.equal(sequence.embeddings[:, 1 + patches], model.proprio(state))  # right after the patches
+        assert torch.equal(sequence.embeddings[:, 2 + patches : 1 + patches + prompt], embed(tokens[:, 1:]))
+        assert sequence.slot_start == 1 + patches + prompt
+        assert sequence.embeddings.shape[1] == sequence.slot_start + slots + 1
+        assert torch.equal(sequence.embeddings[:, -1], embed(torch.full_like(tokens[:, 0], model.eos_token_id)))
+        real = mask.sum(dim=1)  # right-padded: BOS and real - 1 prompt tokens after the patches and the proprio
+        assert (real < prompt).all()
+        expected = torch.stack([torch.cat([(patches + r).view(1), sequence.slot_start + torch.arange(slots - 1)])
+                                for r in real])  # fmt: skip
+        assert torch.equal(model.head_positions(sequence), expected)
+        hidden = lm.norm(run_vlm_layers(lm, sequence.embeddings, 0, len(lm.layers), sequence.mask_4d,
+                                        sequence.positions))  # fmt: skip
+        by_hand = model.action_head(torch.stack([hidden[i, expected[i]] for i in range(len(real))]))
+        torch.testing.assert_close(model(images, tokens, mask, state), by_hand)
+        own = model.action_head(hidden[:, sequence.slot_start : sequence.slot_start + slots])
+        assert not torch.allclose(by_hand, own)  # the two readings differ on the same pass
+        model.config.sequence_layout = "slots"
+        slots_sequence = model.embed(images, tokens, mask, state)
+        assert torch.equal(model.head_positions(slots_sequence)[0], slots_sequence.slot_start + torch.arange(slots))
+
+
+def test_normalized_actions_and_state_are_clipped_to_ofts_bounds(metaworld_dataset):
+    from lerobot_policy_vla_ext.processor_vla_ext_oft import ClipNormalizedProcessorStep
+
+    stats = {key: dict(value) for key, value in metaworld_dataset.meta.stats.items()}
+    for key in ("action", "observation.state"):  # narrow the quantiles so that some values fall beyond them
+        middle = (torch.as_tensor(stats[key]["q01"]) + torch.as_tensor(stats[key]["q99"])) / 2
+        stats[key] = {**stats[key], "q01": middle - 0.01, "q99": middle + 0.01}
+    for clip in (True, False):
+        config = VLAExtOFTConfig(**TINY, use_proprio=True, clip_normalized=clip)
+        make_policy(config, ds_meta=metaworld_dataset.meta)  # the features
+        pre, _ = make_pre_post_processors(config, dataset_stats=stats)
+        assert any(isinstance(step, ClipNormalizedProcessorStep) for step in pre.steps) == clip
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        frames = LeRobotDataset(metaworld_dataset.repo_id, root=metaworld_dataset.root,
+                                delta_timestamps={"action": [i / metaworld_dataset.fps for i in range(CHUNK)]})  # fmt: skip
+        batch = pre(torch.utils.data.default_collate([frames[i] for i in range(4)]))
+        for key in ("action", "observation.state"):
+            peak = batch[key].abs().max().item()
+            assert (peak == 1.0) if clip else (peak > 1.0), (key, peak)
 
 
 def test_bad_settings_name_the_field():
@@ -185,8 +246,8 @@ def test_swol_target_is_ofts_own_pass_at_t_plus_c_cut_to_the_perception_tokens(m
     with torch.no_grad(), capture_stream(lm, 1) as captured:
         VLAExtOFTPolicy.forward(swol, batch)
     target, pad, images = swol._auxiliary_pass(batch, current, 1)
-    prompt = batch["observation.language.tokens"].shape[1]
-    assert images == 16 * len(swol.config.image_features) and pad.shape[1] == images + prompt
+    prompt, patches = batch["observation.language.tokens"].shape[1], 16 * len(swol.config.image_features)
+    assert images == slice(1, 1 + patches) and pad.shape[1] == patches + prompt  # [BOS, patches, the prompt's rest]
     torch.testing.assert_close(target[pad], captured[0][:, : pad.shape[1]][pad], rtol=1e-5, atol=1e-5)
 
 

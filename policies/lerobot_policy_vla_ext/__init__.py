@@ -27,6 +27,7 @@ from .configuration_vla_ext_oft import VLAExtOFTConfig
 from .configuration_vla_ext_pi0 import VLAExtPI0Config
 from .configuration_vla_ext_pi0fast import VLAExtPI0FastConfig
 from .configuration_vla_ext_pi05 import VLAExtPI05Config
+from .processor_vla_ext_oft import ClipNormalizedProcessorStep  # noqa: F401  (registers its step)
 from .processor_vla_ext_pi0fast import FASTActionTokenizerProcessorStep  # noqa: F401  (registers its step)
 from .processor_vla_ext_pi05 import TextPromptProcessorStep  # noqa: F401  (registers its step)
 

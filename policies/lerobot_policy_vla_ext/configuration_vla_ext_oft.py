@@ -21,6 +21,7 @@ from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.schedules import StepDecaySchedulerConfig
 
 ATTENTION_MODES = ("bidirectional", "causal_prefix")
+SEQUENCE_LAYOUTS = ("oft", "slots")
 OPENVLA_PROMPT = "In: What action should the robot take to {task}?\nOut:"
 
 
@@ -28,7 +29,8 @@ OPENVLA_PROMPT = "In: What action should the robot take to {task}?\nOut:"
 @dataclass
 class VLAExtOFTConfig(PreTrainedConfig):
     # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
-    processor_fields: ClassVar[tuple[str, ...]] = ("tokenizer_name", "tokenizer_max_length", "prompt_template")
+    processor_fields: ClassVar[tuple[str, ...]] = ("tokenizer_name", "tokenizer_max_length", "prompt_template",
+                                                   "clip_normalized")  # fmt: skip
 
     n_obs_steps: int = 1
     chunk_size: int = 10  # Table 6: 10 for CALVIN (20 for the real-world tasks)
@@ -50,13 +52,20 @@ class VLAExtOFTConfig(PreTrainedConfig):
     backbone_configs: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     # --- parallel decoding -----------------------------------------------------------------------------------
-    # The sequence is [patches of every camera, prompt tokens, (proprio token), chunk x action_dim action slots];
-    # each action slot's input embedding is zero ("empty"), its position its own. "bidirectional": every token
-    # attends to every real token, as OFT's patched Llama does (its authors: "all attention masks become
-    # bidirectional", openvla-oft issue 27); so the perception tokens see the action slots and the proprio.
-    # "causal_prefix": the perception tokens keep the LM's causal attention and only the proprio and action
-    # slots attend to everything (the reading "bidirectional among the actions").
+    # The sequence holds the perception tokens (patches of every camera, the prompt, the proprio token under
+    # `sequence_layout="oft"`), then chunk x action_dim action slots (and EOS under "oft"); each action slot's
+    # input embedding is zero ("empty"), its position its own. "bidirectional": every token attends to every
+    # real token, as OFT's patched Llama does (its authors: "all attention masks become bidirectional",
+    # openvla-oft issue 27); so the perception tokens see the action slots. "causal_prefix": the perception
+    # tokens keep the LM's causal attention and only the tokens after them (the action slots, and the proprio
+    # under "slots") attend to everything (the reading "bidirectional among the actions").
     attention_mode: str = "bidirectional"
+    # Where the tokens sit and which hidden states the head reads (the paper does not say). "oft" (default, the
+    # OFT code base): [BOS, patches, proprio, prompt, action slots, EOS], as OpenVLA inserts the patches after
+    # BOS and OFT appends the proprio token to the patches and the stop token to the slots; the head reads the
+    # hidden state at the position before each slot (OFT's slices `hidden[:, num_patches:-1]` against the labels
+    # shifted by one). "slots": [patches, prompt, proprio, slots], the head reading the slots' own states.
+    sequence_layout: str = "oft"
     use_proprio: bool = False  # Table 6: no for CALVIN, yes for the real-world tasks
     # The L1-regression head (OFT's MLPResNet): per chunk step, the action_dim slots' hidden states concatenated
     # -> LayerNorm, Linear(action_dim * d, h), ReLU, `action_head_blocks` residual blocks, LayerNorm, Linear(h,
@@ -79,6 +88,9 @@ class VLAExtOFTConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.QUANTILES,
         }
     )
+    # OFT's "bounds_q99" also clips the normalized actions and proprio to [-1, 1] (its code); LeRobot's QUANTILES
+    # normalizer does not. true = clip (ClipNormalizedProcessorStep, after the normalizer); false = LeRobot's.
+    clip_normalized: bool = True
 
     # --- optimization: Table 6's lr, OFT's AdamW (torch defaults) and MultiStepLR ------------------------------
     optimizer_lr: float = 5e-4
@@ -101,6 +113,7 @@ class VLAExtOFTConfig(PreTrainedConfig):
         if self.action_head_hidden_dim is not None:
             check_number("--policy.action_head_hidden_dim (or null)", self.action_head_hidden_dim, 1, integer=True)
         check_choice("--policy.attention_mode", self.attention_mode, ATTENTION_MODES)
+        check_choice("--policy.sequence_layout", self.sequence_layout, SEQUENCE_LAYOUTS)
         check_choice("--policy.projector", self.projector, ("fused_mlp", "mlp"))
         check_number("--policy.vision_feature_layer", self.vision_feature_layer, integer=True)
         if self.vision_image_size is not None:

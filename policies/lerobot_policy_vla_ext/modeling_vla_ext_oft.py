@@ -6,14 +6,19 @@ Batch contract (training and inference alike; OFT uses no history):
     "observation.language.tokens" / "...attention_mask": (B, L) the prompt, right-padded
     "action": (B, N, A) normalized, "action_is_pad": (B, N)     (training)
 
-The LM sees [patches of every camera | prompt | (proprio) | N x A action slots] in one pass: the slots' input
-embeddings are zero, each slot has its own position, and `attention_mode` sets who attends to whom. The last
-hidden states of the slots go to the L1-regression head, which outputs the whole chunk at once.
+The LM sees the whole sequence in one pass (`sequence_layout`):
+    "oft":   [BOS | patches of every camera | (proprio) | the prompt's other tokens | N x A action slots | EOS]
+    "slots": [patches of every camera | prompt | (proprio) | N x A action slots]
+The slots' input embeddings are zero, each slot has its own position, and `attention_mode` sets who attends to
+whom. The L1-regression head reads N x A last hidden states and outputs the whole chunk at once: under "oft"
+those at the position before each slot (the last real prompt token, then slots 0 .. N x A - 2), as OFT's
+training and inference slice them; under "slots" the slots' own.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
@@ -88,11 +93,28 @@ def add_lora(module: nn.Module, rank: int, alpha: float, dropout: float) -> None
         parameter.requires_grad = "lora_" in name
 
 
+@dataclass
+class OFTSequence:
+    """One parallel-decoding pass's input: embeddings (B, T, d), pad mask (B, T), 4-D additive attention mask,
+    position ids (counted over real tokens), the number of perception tokens (those SWOL compares), the index
+    of the first action slot, and where the image patches are."""
+
+    embeddings: Tensor
+    pad: Tensor
+    mask_4d: Tensor
+    positions: Tensor
+    perception: int
+    slot_start: int
+    image_tokens: slice
+
+
 class OFTModel(nn.Module):
     def __init__(self, config: VLAExtOFTConfig):
         super().__init__()
         self.config = config
         self.language_model, self.visual = build_backbones(config)  # the LM and the fused patch features
+        eos = self.language_model.config.eos_token_id
+        self.eos_token_id = eos[0] if isinstance(eos, list | tuple) else eos
         width = self.language_model.config.hidden_size
         self.action_dim = config.action_feature.shape[0]
         self.num_slots = config.chunk_size * self.action_dim
@@ -107,31 +129,60 @@ class OFTModel(nn.Module):
             for module in (self.language_model, *towers):  # a CNN preset is not pretrained: it trains in full
                 add_lora(module, config.lora_rank, config.lora_scale_alpha, config.lora_dropout)
 
-    def embed(self, images: list[Tensor], tokens: Tensor, token_mask: Tensor, state: Tensor | None):
-        """The LM's input: embeddings (B, T, d), pad mask (B, T), 4-D additive attention mask, position ids,
-        and the number of perception tokens (patches + prompt) at the start of the sequence."""
+    def embed(self, images: list[Tensor], tokens: Tensor, token_mask: Tensor, state: Tensor | None) -> OFTSequence:
+        """The LM's input in the layout `config.sequence_layout` names (OFTSequence)."""
         patches = [self.visual(camera).flatten(1, 2) for camera in images]  # (B, h w, d) per camera
         language = self.language_model.get_input_embeddings()(tokens)
-        batch, width = language.shape[0], language.shape[-1]
-        tail = [] if self.proprio is None else [self.proprio(state).unsqueeze(1)]
-        tail.append(language.new_zeros(batch, self.num_slots, width))  # the empty action embeddings
-        embeddings = torch.cat([*patches, language, *tail], dim=1)
-        perception = embeddings.shape[1] - sum(part.shape[1] for part in tail)
-        ones = torch.ones(batch, 1, dtype=torch.bool, device=language.device)
-        pad = torch.cat([ones.expand(batch, perception - tokens.shape[1]), token_mask.bool(),
-                         ones.expand(batch, embeddings.shape[1] - perception)], dim=1)  # fmt: skip
+        batch, width, device = language.shape[0], language.shape[-1], language.device
+        real = token_mask.bool()
+
+        def ones(count: int) -> Tensor:
+            return torch.ones(batch, count, dtype=torch.bool, device=device)
+
+        proprio = [] if self.proprio is None else [self.proprio(state).unsqueeze(1)]
+        n_patches = sum(part.shape[1] for part in patches)
+        if self.config.sequence_layout == "oft":  # [BOS, patches, proprio, prompt, slots, EOS]
+            parts = [language[:, :1], *patches, *proprio, language[:, 1:]]
+            masks = [real[:, :1], ones(n_patches + len(proprio)), real[:, 1:]]
+            image_tokens = slice(1, 1 + n_patches)
+        else:  # "slots": [patches, prompt, proprio, slots]
+            parts = [*patches, language, *proprio]
+            masks = [ones(n_patches), real, ones(len(proprio))]
+            image_tokens = slice(0, n_patches)
+        perception = sum(part.shape[1] for part in parts) - (0 if self.config.sequence_layout == "oft" else len(proprio))
+        slot_start = sum(part.shape[1] for part in parts)
+        tail = [language.new_zeros(batch, self.num_slots, width)]  # the empty action embeddings
+        if self.config.sequence_layout == "oft" and self.eos_token_id is not None:  # OFT's stop token
+            eos = torch.full((batch, 1), self.eos_token_id, dtype=torch.long, device=device)
+            tail.append(self.language_model.get_input_embeddings()(eos))
+        embeddings = torch.cat([*parts, *tail], dim=1)
+        pad = torch.cat([*masks, ones(embeddings.shape[1] - slot_start)], dim=1)
         blocks = torch.zeros_like(pad, dtype=torch.long)  # "bidirectional": one block, all attend to all
         if self.config.attention_mode == "causal_prefix":  # causal perception, then one block that sees all
             blocks[:, : perception + 1] = 1
         mask_4d = prepare_attention_masks_4d(make_att_2d_masks(pad, blocks), dtype=embeddings.dtype)
-        return embeddings, pad, mask_4d, pad.cumsum(dim=1) - 1, perception
+        return OFTSequence(embeddings, pad, mask_4d, pad.cumsum(dim=1) - 1, perception, slot_start, image_tokens)
+
+    def head_positions(self, sequence: OFTSequence) -> Tensor:
+        """(B, N x A) indices of the hidden states the head reads (module docstring)."""
+        slots = torch.arange(self.num_slots, device=sequence.pad.device) + sequence.slot_start
+        slots = slots.expand(sequence.pad.shape[0], -1)
+        if self.config.sequence_layout != "oft":
+            return slots
+        # OFT: the position before each slot; before the first, the last real token (the prompt is right-padded)
+        before = torch.arange(sequence.slot_start, device=slots.device).expand_as(sequence.pad[:, : sequence.slot_start])
+        last_real = torch.where(sequence.pad[:, : sequence.slot_start], before, -1).max(dim=1).values
+        return torch.cat([last_real[:, None], slots[:, :-1]], dim=1)
 
     def forward(self, images: list[Tensor], tokens: Tensor, token_mask: Tensor, state: Tensor | None) -> Tensor:
         """The chunk (B, N, A), normalized, from one parallel-decoding pass."""
-        embeddings, _, mask_4d, positions, _ = self.embed(images, tokens, token_mask, state)
+        sequence = self.embed(images, tokens, token_mask, state)
         lm = self.language_model
-        hidden = lm.norm(run_vlm_layers(lm, embeddings, 0, len(lm.layers), mask_4d, positions))
-        return self.action_head(hidden[:, -self.num_slots :])
+        hidden = lm.norm(run_vlm_layers(lm, sequence.embeddings, 0, len(lm.layers), sequence.mask_4d,
+                                        sequence.positions))  # fmt: skip
+        index = self.head_positions(sequence)
+        read = hidden.gather(1, index[..., None].expand(-1, -1, hidden.shape[-1]))
+        return self.action_head(read)
 
 
 class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):

@@ -142,6 +142,15 @@ class SWOLPolicy:
         embeddings, pad_masks, att_masks = self.model.embed_prefix(images, img_masks, tokens, masks)
         return embeddings, pad_masks, *prefix_attention(pad_masks, att_masks)
 
+    def _current_pad(self, batch: dict, future_pad: Tensor, images: slice) -> Tensor:
+        """The perception tokens' pad mask at t. The prefix is [image tokens of every camera, language tokens,
+        (anything LeRobot appends)]; the image tokens' masks are the same at t and t + c, the language's may
+        differ (pi0.5's prompt carries state)."""
+        language = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()  # (B, L)
+        current_pad = future_pad.clone()
+        current_pad[:, images.stop : images.stop + language.shape[1]] = language
+        return current_pad
+
     @torch.no_grad()
     def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor, int]:
         """Z^l_P' of the observation at t + c (stops after block l), its prefix pad mask (B, T) and the number
@@ -168,16 +177,14 @@ class SWOLPolicy:
         target, future_pad, images = self._auxiliary_pass(batch, future, target_layer)
         with capture_stream(self._language_model, input_layer) as captured:  # Z^L_P of the base's own pass
             base_loss, loss_dict = self._base_forward(batch, reduction)
-        language = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()  # (B, L)
-        # The prefix is [image tokens of every camera, language tokens, (anything LeRobot appends)]; the image
-        # tokens' masks are the same at t and t + c, the language's may differ (pi0.5's prompt carries state).
-        current_pad = future_pad.clone()  # (B, T_prefix)
-        current_pad[:, images : images + language.shape[1]] = language
+        images = images if isinstance(images, slice) else slice(0, images)
+        current_pad = self._current_pad(batch, future_pad, images)  # (B, T_prefix)
         token_mask = current_pad & future_pad
         if self.config.swol_tokens == "image":
-            token_mask[:, images:] = False
+            token_mask[:, : images.start] = False
+            token_mask[:, images.stop :] = False
         padded = future_is_pad(batch, list(self.config.input_features))
-        sample_mask = torch.ones_like(language[:, 0]) if padded is None else ~padded
+        sample_mask = torch.ones_like(token_mask[:, 0]) if padded is None else ~padded
         predictor = self.model.swol_predictor
         dtype = next(predictor.parameters()).dtype  # bfloat16 VLMs hand over bfloat16 streams
         perception = captured[0][:, : current_pad.shape[1]]  # pi0-FAST's pass continues with the action tokens
