@@ -179,8 +179,8 @@ def test_normalized_actions_and_state_are_clipped_to_ofts_bounds(metaworld_datas
         assert any(isinstance(step, ClipNormalizedProcessorStep) for step in pre.steps) == clip
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        frames = LeRobotDataset(metaworld_dataset.repo_id, root=metaworld_dataset.root,
-                                delta_timestamps={"action": [i / metaworld_dataset.fps for i in range(CHUNK)]})  # fmt: skip
+        deltas = {"action": [i / metaworld_dataset.fps for i in range(CHUNK)]}
+        frames = LeRobotDataset(metaworld_dataset.repo_id, root=metaworld_dataset.root, delta_timestamps=deltas)
         batch = pre(torch.utils.data.default_collate([frames[i] for i in range(4)]))
         for key in ("action", "observation.state"):
             peak = batch[key].abs().max().item()

@@ -149,8 +149,8 @@ class OFTModel(nn.Module):
             parts = [*patches, language, *proprio]
             masks = [ones(n_patches), real, ones(len(proprio))]
             image_tokens = slice(0, n_patches)
-        perception = sum(part.shape[1] for part in parts) - (0 if self.config.sequence_layout == "oft" else len(proprio))
         slot_start = sum(part.shape[1] for part in parts)
+        perception = slot_start - (0 if self.config.sequence_layout == "oft" else len(proprio))
         tail = [language.new_zeros(batch, self.num_slots, width)]  # the empty action embeddings
         if self.config.sequence_layout == "oft" and self.eos_token_id is not None:  # OFT's stop token
             eos = torch.full((batch, 1), self.eos_token_id, dtype=torch.long, device=device)
@@ -170,8 +170,9 @@ class OFTModel(nn.Module):
         if self.config.sequence_layout != "oft":
             return slots
         # OFT: the position before each slot; before the first, the last real token (the prompt is right-padded)
-        before = torch.arange(sequence.slot_start, device=slots.device).expand_as(sequence.pad[:, : sequence.slot_start])
-        last_real = torch.where(sequence.pad[:, : sequence.slot_start], before, -1).max(dim=1).values
+        real = sequence.pad[:, : sequence.slot_start]
+        before = torch.arange(sequence.slot_start, device=slots.device).expand_as(real)
+        last_real = torch.where(real, before, -1).max(dim=1).values
         return torch.cat([last_real[:, None], slots[:, :-1]], dim=1)
 
     def forward(self, images: list[Tensor], tokens: Tensor, token_mask: Tensor, state: Tensor | None) -> Tensor:
