@@ -308,6 +308,7 @@ class CardMixin:
         super()._save_pretrained(save_directory)
         if is_main_process():  # the rank that wrote the files (LeRobot gates its own writes the same way)
             dataset, linked = dataset_on_the_hub(self.config)
-            write_card(save_directory, self.config, base_model=self.config.pretrained_path, command=run_command(),
+            base = self.config.pretrained_path or getattr(self.config, "openvla_path", None)  # OFT from OpenVLA
+            write_card(save_directory, self.config, base_model=base, command=run_command(),
                        repo_id=getattr(self.config, "repo_id", None), dataset_repo_id=dataset,
                        dataset_linked=linked, eval_flags=eval_flags_of_the_data(self.config))  # fmt: skip

@@ -26,6 +26,7 @@ from pathlib import Path
 from unittest import mock
 
 import torch
+from torch import nn
 from safetensors.torch import save_model
 
 PI_TINY_SIZES = dict(
@@ -233,3 +234,87 @@ def universal_fast_tokenizer(folder: Path, chunks, vocab_size: int = 300, scale:
     (folder / "processor_config.json").write_text(json.dumps(config, indent=2) + "\n")
     (folder / "processing_action_tokenizer.py").write_text('raise RuntimeError("remote code must never run")\n')
     return folder
+
+
+# --- OpenVLA-7B (`openvla/openvla-7b`): the files its hub repo holds, at tiny sizes. config.json with the keys
+# of Prismatic's OpenVLAConfig (model_type "openvla", its architectures and auto_map, timm_model_ids, image_sizes,
+# text_config, norm_stats, ...), the weights in two shards with model.safetensors.index.json under OpenVLA's
+# parameter names (its towers are timm's own models with the real timm ids, LayerScale `gamma` renamed
+# `scale_factor` as OpenVLA renames it; its fused-GELU projector; a LlamaForCausalLM, vocabulary padded to a
+# multiple of 64 with <PAD> at 32000's place), preprocessor_config.json, the Llama tokenizer files, and its
+# three remote-code files, here files that raise if anything runs them. Differences: widths and depths, the
+# character vocabulary of `llama` above, and norm_stats for one dataset.
+def openvla_checkpoint(folder: Path, seed: int = 0) -> tuple[Path, dict]:
+    """The folder, and the timm towers and projector it was written from (for reference computations)."""
+    import timm
+    from safetensors.torch import save_file
+    from transformers import LlamaConfig, LlamaForCausalLM, LlamaTokenizer
+
+    torch.manual_seed(seed)
+    towers = {
+        "featurizer": timm.create_model("vit_large_patch14_reg4_dinov2.lvd142m", pretrained=False, num_classes=0,
+                                        img_size=224, embed_dim=128, depth=3, num_heads=2),
+        "fused_featurizer": timm.create_model("vit_so400m_patch14_siglip_224", pretrained=False, num_classes=0,
+                                              img_size=224, embed_dim=144, depth=3, num_heads=2),
+    }  # fmt: skip
+    for tower in towers.values():  # timm initializes LayerScale at 1e-5; a trained tower's differ
+        for name, parameter in tower.named_parameters():
+            if name.endswith("gamma"):
+                parameter.data.uniform_(0.5, 1.5)
+    fused, width = 128 + 144, 64
+    projector = nn.ModuleDict({"fc1": nn.Linear(fused, 4 * fused), "fc2": nn.Linear(4 * fused, width),
+                               "fc3": nn.Linear(width, width)})  # fmt: skip
+    tokenizer_folder = llama(folder / "_llama")  # the character tokenizer of `llama`, plus OpenVLA's <PAD>
+    tokenizer = LlamaTokenizer.from_pretrained(tokenizer_folder)
+    tokenizer.add_special_tokens({"pad_token": "<PAD>"})
+    vocab = -(-len(tokenizer) // 64) * 64
+    text_config = dict(model_type="llama", hidden_size=width, intermediate_size=128, num_hidden_layers=2,
+                       num_attention_heads=4, num_key_value_heads=4, vocab_size=vocab, pad_token_id=len(tokenizer) - 1,
+                       max_position_embeddings=2048, torch_dtype="bfloat16")  # fmt: skip
+    lm = LlamaForCausalLM(LlamaConfig(**{k: v for k, v in text_config.items() if k != "model_type"}))
+    state = {f"vision_backbone.{name}.{key.replace('.gamma', '.scale_factor')}": value
+             for name, tower in towers.items() for key, value in tower.state_dict().items()}  # fmt: skip
+    state |= {f"projector.{key}": value for key, value in projector.state_dict().items()}
+    state |= {f"language_model.{key}": value for key, value in lm.state_dict().items()}
+    state = {key: value.contiguous() for key, value in state.items()}
+    import shutil
+
+    shutil.rmtree(tokenizer_folder)
+    tokenizer.save_pretrained(folder)
+    keys = sorted(state)
+    shards = {"model-00001-of-00002.safetensors": keys[: len(keys) // 2],
+              "model-00002-of-00002.safetensors": keys[len(keys) // 2 :]}  # fmt: skip
+    for file, names in shards.items():
+        save_file({k: state[k] for k in names}, str(folder / file), metadata={"format": "pt"})
+    weight_map = {key: file for file, names in shards.items() for key in names}
+    (folder / "model.safetensors.index.json").write_text(json.dumps({"metadata": {}, "weight_map": weight_map}))
+    config = {
+        "architectures": ["OpenVLAForActionPrediction"],
+        "auto_map": {"AutoConfig": "configuration_prismatic.OpenVLAConfig",
+                     "AutoModelForVision2Seq": "modeling_prismatic.OpenVLAForActionPrediction"},
+        "model_type": "openvla", "arch_specifier": "no-align+fused-gelu-mlp", "hf_llm_id": "meta-llama/Llama-2-7b-hf",
+        "image_resize_strategy": "resize-naive", "image_sizes": [224, 224], "llm_backbone_id": "llama2-7b-pure",
+        "llm_max_length": 2048, "n_action_bins": 256, "output_projector_states": False, "pad_to_multiple_of": 64,
+        "pad_token_id": len(tokenizer) - 1, "text_config": text_config,
+        "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
+        "timm_override_act_layers": [None, None], "torch_dtype": "bfloat16", "transformers_version": "4.40.1",
+        "use_fused_vision_backbone": True, "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "norm_stats": {"bridge_orig": {"action": {"q01": [0.0] * 7, "q99": [1.0] * 7}}},
+    }  # fmt: skip
+    (folder / "config.json").write_text(json.dumps(config, indent=2))
+    (folder / "preprocessor_config.json").write_text(json.dumps({
+        "auto_map": {"AutoImageProcessor": "processing_prismatic.PrismaticImageProcessor",
+                     "AutoProcessor": "processing_prismatic.PrismaticProcessor"},
+        "image_processor_type": "PrismaticImageProcessor", "image_resize_strategy": "resize-naive",
+        "input_sizes": [[3, 224, 224], [3, 224, 224]], "interpolations": ["bicubic", "bicubic"],
+        "means": [[0.485, 0.456, 0.406], [0.5, 0.5, 0.5]], "stds": [[0.229, 0.224, 0.225], [0.5, 0.5, 0.5]],
+        "processor_class": "PrismaticProcessor", "tvf_crop_params": [{"output_size": [224, 224]}] * 2,
+        "tvf_do_letterbox": False, "tvf_letterbox_fill": None, "tvf_normalize_params": [
+            {"mean": [0.484375, 0.455078125, 0.40625], "std": [0.228515625, 0.2236328125, 0.224609375]},
+            {"mean": [0.5, 0.5, 0.5], "std": [0.5, 0.5, 0.5]}],
+        "tvf_resize_params": [{"antialias": True, "interpolation": 3, "max_size": None, "size": [224, 224]}] * 2,
+        "use_fused_vision_backbone": True,
+    }, indent=2))  # fmt: skip
+    for name in ("configuration_prismatic.py", "modeling_prismatic.py", "processing_prismatic.py"):
+        (folder / name).write_text('raise RuntimeError("remote code must never run")\n')
+    return folder, {"towers": towers, "projector": projector}

@@ -60,6 +60,7 @@ def test_config_parses_and_builds_its_policy(path, tmp_path):
             vision_image_size=None,
             tokenizer_name="lerobot_vla_ext/byte-tokenizer",
             vision_feature_layer=-1,
+            openvla_path=None,  # from OpenVLA: test_real_path's paper-config run on the OpenVLA-shaped folder
         )
         policy_config = dataclasses.replace(policy_config, **tiny, **swol)
     if hasattr(policy_config, "pretrained_backbone_weights"):

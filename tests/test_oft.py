@@ -335,3 +335,87 @@ def test_a_lora_rank_above_the_narrowest_adapted_width_is_refused(metaworld_data
     """--policy.lora_rank=100000 used to die in the allocator; now one line names the flag and the bound."""
     with pytest.raises(ConfigError, match=r"--policy.lora_rank=100000 exceeds the narrowest adapted layer's width"):
         _policy(metaworld_dataset.meta, lora_rank=100000)
+
+
+# --- from OpenVLA-7B ------------------------------------------------------------------------------------------
+OPENVLA_SIZES = dict(tokenizer_max_length=48, chunk_size=CHUNK, n_action_steps=CHUNK, lora_rank=0, device="cpu",
+                     push_to_hub=False)  # fmt: skip
+
+
+def _openvla_policy(meta, folder, **overrides):
+    """vla_ext_oft from an OpenVLA folder, at the paper's towers and image size (the folder's tiny widths)."""
+    torch.manual_seed(0)
+    config = VLAExtOFTConfig(openvla_path=str(folder), **{"tokenizer_name": str(folder), **OPENVLA_SIZES, **overrides})
+    return make_policy(config, ds_meta=meta)
+
+
+@pytest.fixture(scope="module")
+def openvla(tmp_path_factory):
+    from hub_fixtures import openvla_checkpoint
+
+    return openvla_checkpoint(tmp_path_factory.mktemp("openvla") / "openvla-7b")
+
+
+def test_an_openvla_checkpoint_loads_by_name_and_computes_what_openvlas_towers_and_projector_do(
+    openvla, metaworld_dataset
+):
+    """OpenVLA's own towers (timm) on the same pixels: their second-to-last block's patch tokens are ours, and
+    the projector of both concatenated is ours; the LM's weights are the checkpoint's. Its remote code never ran."""
+    import sys
+
+    folder, reference = openvla
+    policy = _openvla_policy(metaworld_dataset.meta, folder)
+    assert not [name for name in sys.modules if "prismatic" in name]
+    images = torch.rand(2, 3, 224, 224)
+    encoders, ours = policy.model.visual.encoders, []
+    with torch.no_grad():
+        features = []
+        for encoder, (name, tower), (mean, std) in zip(encoders, reference["towers"].items(),
+                                                       [((0.485, 0.456, 0.406), (0.229, 0.224, 0.225)),
+                                                        ((0.5,) * 3, (0.5,) * 3)], strict=True):  # fmt: skip
+            pixels = (images - torch.tensor(mean).view(1, 3, 1, 1)) / torch.tensor(std).view(1, 3, 1, 1)
+            timm_patches = tower.get_intermediate_layers(pixels, n={len(tower.blocks) - 2})[0]  # OpenVLA's forward
+            ours.append(encoder(images).flatten(1, 2))
+            torch.testing.assert_close(ours[-1], timm_patches, rtol=1e-4, atol=1e-4, msg=name)
+            features.append(timm_patches)
+        projector = reference["projector"]
+        fused = torch.cat(features, dim=-1)
+        expected = projector.fc3(
+            torch.nn.functional.gelu(projector.fc2(torch.nn.functional.gelu(projector.fc1(fused))))
+        )
+        torch.testing.assert_close(policy.model.visual(images).flatten(1, 2), expected, rtol=1e-4, atol=1e-4)
+    from safetensors import safe_open
+
+    name = "language_model.model.layers.1.mlp.down_proj.weight"
+    shard = json.loads((folder / "model.safetensors.index.json").read_text())["weight_map"][name]
+    with safe_open(str(folder / shard), "pt") as weights:
+        ours = policy.model.state_dict()["language_model.layers.1.mlp.down_proj.weight"]
+        assert ours.dtype == torch.float32 and torch.equal(ours, weights.get_tensor(name).float())
+    assert policy.config.backbone_configs["google/siglip-so400m-patch14-224"]["hidden_act"] == "gelu"  # timm's
+
+
+def test_a_saved_checkpoint_from_openvla_no_longer_needs_it_and_bad_folders_are_refused(
+    openvla, metaworld_dataset, tmp_path
+):
+    folder, _ = openvla
+    policy = _openvla_policy(metaworld_dataset.meta, folder)
+    policy.save_pretrained(tmp_path / "ckpt")
+    moved = tmp_path / "openvla-moved"
+    folder.rename(moved)  # the checkpoint holds every weight and the backbone configs
+    try:
+        loaded = VLAExtOFTPolicy.from_pretrained(tmp_path / "ckpt")
+        state, reloaded = policy.state_dict(), loaded.state_dict()
+        assert all(torch.equal(state[k], reloaded[k]) for k in state)
+        with pytest.raises(ConfigError, match="`--policy.openvla_path` .* no such folder here"):
+            _openvla_policy(metaworld_dataset.meta, folder, tokenizer_name=TINY["tokenizer_name"])
+    finally:
+        moved.rename(folder)
+    broken = tmp_path / "not-openvla"
+    shutil.copytree(folder, broken)
+    (broken / "config.json").write_text(
+        json.dumps({**json.loads((folder / "config.json").read_text()), "model_type": "llama"})
+    )
+    with pytest.raises(ConfigError, match="config.json model_type 'llama', not 'openvla'"):
+        _openvla_policy(metaworld_dataset.meta, broken)
+    with pytest.raises(ConfigError, match="needs `--policy.vision_backbones`"):
+        VLAExtOFTConfig(openvla_path=str(folder), vision_backbones=("dinov2_tiny",))

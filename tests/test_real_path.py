@@ -360,6 +360,29 @@ def test_pi0fast_paper_config_trains_from_the_base_on_physical_intelligences_tok
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", ["vla_ext_oft_paper.json", "swol_oft_paper.json"])
+def test_oft_paper_configs_train_from_an_openvla_checkpoint(name, metaworld_dataset, tmp_path):
+    """The OFT paper configs start from OpenVLA-7B: here an openvla/openvla-7b-shaped folder (its remote-code
+    files raise if run), read by name, with its own tokenizer."""
+    from hub_fixtures import openvla_checkpoint
+
+    folder, _ = openvla_checkpoint(tmp_path / "openvla-7b")
+    swol = ["--policy.swol_target_layer=1"] if name.startswith("swol") else []  # layer 9 of 2: a size
+    config = [f"--config_path={CONFIGS / name}", f"--policy.openvla_path={folder}", f"--policy.tokenizer_name={folder}",
+              *swol]  # fmt: skip
+    trained = _cli([str(BIN / "lerobot-train"), *config, *_dataset_flags(metaworld_dataset),
+                    *_run_flags(tmp_path / "train")], cwd=tmp_path)  # fmt: skip
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    output = trained.stdout + trained.stderr
+    assert "OpenVLA weights from" in output and ("swol_loss:" in output) == bool(swol)
+    saved = json.loads((tmp_path / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    paper = json.loads((CONFIGS / name).read_text())["policy"]
+    assert saved["sequence_layout"] == "oft" and saved["clip_normalized"] is True
+    for key in ("optimizer_lr", "lora_rank", "chunk_size", "vision_image_size"):
+        assert saved[key] == paper[key], key
+
+
+@pytest.mark.slow
 def test_mvp_paper_configs_pretrain_then_finetune_on_the_paper_backbones(tmp_path):
     from conftest import make_synthetic_config
     from hub_fixtures import dinov2_with_registers, llama, siglip

@@ -50,6 +50,12 @@ class VLAExtOFTConfig(PreTrainedConfig):
     # The hub backbones' transformers configs, saved with the checkpoint (as in `mvp`): loading builds from
     # them and takes every weight from the checkpoint, without the hub.
     backbone_configs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # OFT's starting point: an OpenVLA checkpoint ("openvla/openvla-7b", or a folder laid out as it is; the paper
+    # configs set it). Its two towers, trained projector and Llama-2 LM are read by name from its safetensors
+    # (lerobot_vla_ext/backbones/openvla.py, no remote code) instead of the separate hub backbones and a fresh
+    # projector; `vision_backbones` must then name OpenVLA's towers in its order and `language_model` its LM
+    # (the defaults). null = start from the separate backbones named above.
+    openvla_path: str | None = None
 
     # --- parallel decoding -----------------------------------------------------------------------------------
     # The sequence holds the perception tokens (patches of every camera, the prompt, the proprio token under
@@ -136,6 +142,16 @@ class VLAExtOFTConfig(PreTrainedConfig):
         from lerobot_vla_ext.backbones.mvp_encoders import check_backbone_names
 
         check_backbone_names(self.vision_backbones, self.language_model)
+        if self.openvla_path is not None:
+            from lerobot_vla_ext.backbones.openvla import OPENVLA_VISION_BACKBONES
+
+            if tuple(self.vision_backbones) != OPENVLA_VISION_BACKBONES or "/" not in self.language_model:
+                raise ConfigError(
+                    f"`--policy.openvla_path` {self.openvla_path} needs `--policy.vision_backbones` "
+                    f"{list(OPENVLA_VISION_BACKBONES)} (OpenVLA's towers, in its order) and a hub-named "
+                    f"`--policy.language_model`; got {list(self.vision_backbones)} and {self.language_model!r}."
+                )
+            check_choice("--policy.projector (with --policy.openvla_path)", self.projector, ("fused_mlp",))
 
     def validate_features(self) -> None:
         if not self.image_features:

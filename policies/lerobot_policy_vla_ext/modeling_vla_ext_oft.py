@@ -17,6 +17,7 @@ training and inference slice them; under "slots" the slots' own.
 
 from __future__ import annotations
 
+import contextvars
 from collections import deque
 from dataclasses import dataclass
 from typing import ClassVar
@@ -108,10 +109,22 @@ class OFTSequence:
     image_tokens: slice
 
 
+# Set while a checkpoint of ours loads: its file holds every weight, so an `openvla_path` is not read again.
+RESTORING = contextvars.ContextVar("vla_ext_oft_restoring", default=False)
+
+
 class OFTModel(nn.Module):
     def __init__(self, config: VLAExtOFTConfig):
         super().__init__()
         self.config = config
+        openvla = None
+        if config.openvla_path is not None and not RESTORING.get():
+            from lerobot_vla_ext.backbones.openvla import backbone_configs, read_openvla
+
+            openvla = read_openvla(config.openvla_path)
+            names = (*config.vision_backbones, config.language_model)
+            config.backbone_configs = {**config.backbone_configs,
+                                       **dict(zip(names, backbone_configs(openvla), strict=True))}  # fmt: skip
         self.language_model, self.visual = build_backbones(config)  # the LM and the fused patch features
         eos = self.language_model.config.eos_token_id
         self.eos_token_id = eos[0] if isinstance(eos, list | tuple) else eos
@@ -124,6 +137,10 @@ class OFTModel(nn.Module):
             self.proprio = nn.Sequential(nn.Linear(state_dim, width), nn.GELU(), nn.Linear(width, width))
         hidden = config.action_head_hidden_dim or width
         self.action_head = L1RegressionHead(width, self.action_dim, hidden, config.action_head_blocks)
+        if openvla is not None:  # before LoRA, which renames the linear layers' weights
+            from lerobot_vla_ext.backbones.openvla import load_openvla_weights
+
+            load_openvla_weights(self, openvla)
         if config.lora_rank:
             towers = [encoder.model for encoder in self.visual.encoders if encoder.kind != "cnn"]
             for module in (self.language_model, *towers):  # a CNN preset is not pretrained: it trains in full
@@ -210,7 +227,11 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
         with reading_checkpoint(pretrained_name_or_path):
             if config is not None:
                 keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
-            return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+            restoring = RESTORING.set(True)
+            try:
+                return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+            finally:
+                RESTORING.reset(restoring)
 
     def get_optim_params(self):
         """The trainable parameters: LoRA adapters, projector, proprio projector and action head (all of them
