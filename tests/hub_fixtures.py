@@ -26,8 +26,8 @@ from pathlib import Path
 from unittest import mock
 
 import torch
-from torch import nn
 from safetensors.torch import save_model
+from torch import nn
 
 PI_TINY_SIZES = dict(
     paligemma_size="gemma_tiny",

@@ -119,9 +119,9 @@ def backbone_configs(checkpoint: OpenVLACheckpoint) -> tuple[dict, dict, dict]:
         if width % head_width or overrides[index] not in ACTIVATIONS or not ratio_fits:
             raise ConfigError(f"`--policy.openvla_path` {checkpoint.name}: tower {index} (width {width}, activation "
                               f"{overrides[index]!r}) is not a {list(TOWERS)[index]}.")  # fmt: skip
-        common = dict(hidden_size=width, num_hidden_layers=_blocks(shapes, prefix), num_attention_heads=width // head_width,
-                      patch_size=patch, image_size=sizes[index], layer_norm_eps=1e-6,
-                      hidden_act=ACTIVATIONS[overrides[index]])  # fmt: skip
+        common = dict(hidden_size=width, num_hidden_layers=_blocks(shapes, prefix),
+                      num_attention_heads=width // head_width, patch_size=patch, image_size=sizes[index],
+                      layer_norm_eps=1e-6, hidden_act=ACTIVATIONS[overrides[index]])  # fmt: skip
         if model_type == "dinov2_with_registers":
             extra = dict(mlp_ratio=hidden // width, num_register_tokens=shapes[prefix + "reg_token"][1], qkv_bias=True)
         else:
