@@ -419,3 +419,12 @@ def test_a_saved_checkpoint_from_openvla_no_longer_needs_it_and_bad_folders_are_
         _openvla_policy(metaworld_dataset.meta, broken)
     with pytest.raises(ConfigError, match="needs `--policy.vision_backbones`"):
         VLAExtOFTConfig(openvla_path=str(folder), vision_backbones=("dinov2_tiny",))
+    from safetensors.torch import save_file
+
+    (broken / "config.json").write_text((folder / "config.json").read_text())
+    save_file({"language_model.model.mystery.weight": torch.zeros(2)}, str(broken / "model-extra.safetensors"))
+    index = json.loads((broken / "model.safetensors.index.json").read_text())
+    index["weight_map"]["language_model.model.mystery.weight"] = "model-extra.safetensors"
+    (broken / "model.safetensors.index.json").write_text(json.dumps(index))
+    with pytest.raises(ConfigError, match=r"does not load into vla_ext_oft by name: not placed: \['language_model"):
+        _openvla_policy(metaworld_dataset.meta, broken)  # strictly by name: nothing is dropped unannounced
