@@ -8,7 +8,8 @@ states with an L1 loss; proprio is projected in as one more token. The defaults 
 and those of the OFT code base for what Table 6 leaves out (LoRA alpha min(rank, 16), dropout 0, Gaussian
 LoRA init, AdamW with torch's defaults, lr x 0.1 after 100k steps, q01 / q99 normalization, no gradient
 clipping). The backbones are shared with `mvp` (lerobot_vla_ext/backbones/mvp_encoders.py): hub names, local
-folders laid out as hub models, or the tiny presets. Tiny CPU presets are in configs/.
+folders laid out as hub models, or the tiny presets; or, as OFT does, all of them from an OpenVLA checkpoint
+(`openvla_path`, the paper configs' start). Tiny CPU presets are in configs/.
 """
 
 from dataclasses import dataclass, field
@@ -81,8 +82,8 @@ class VLAExtOFTConfig(PreTrainedConfig):
 
     # --- LoRA (Table 6: rank 32; OFT's code: alpha min(rank, 16), dropout 0, Gaussian init) ------------------------
     # Applied to every Linear of the vision towers and the LM (OFT's "all-linear"). The projector, proprio
-    # projector and action head are new here (OFT starts from OpenVLA, whose projector was trained; we start
-    # from the separate hub backbones) and train in full. 0 = full fine-tuning of everything.
+    # projector and action head train in full (the projector starts trained from `openvla_path`, new from the
+    # separate backbones). 0 = full fine-tuning of everything.
     lora_rank: int = 32
     lora_alpha: float | None = None  # null: min(rank, 16), OFT's
     lora_dropout: float = 0.0
