@@ -89,6 +89,9 @@ RUNS = {
         mvp_run("cue_mvp_k0", "MVP K=0 (memory task)", "memory_cue", "--policy.history_length=0"),
         mvp_run("cue_mvp_k8_noso3", "MVP K=8 without SO(3) (memory task)", "memory_cue", "--policy.history_length=8",
                 "--policy.so3_mode=off", base="cue_mvp_k8"),
+        # memory's effect without the augmentation: paired with K = 8 without SO(3) on the same episodes
+        mvp_run("cue_mvp_k0_noso3", "MVP K=0 without SO(3) (memory task)", "memory_cue", "--policy.history_length=0",
+                "--policy.so3_mode=off", base="cue_mvp_k8_noso3"),
     ]
 }  # fmt: skip
 CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
