@@ -414,6 +414,43 @@ def test_a_committed_summary_continues_in_a_new_folder_with_more_seeds(tmp_path,
     with pytest.raises(ValueError, match="trial pi05 was trained with other flags"):
         main_job.MainJob(parse_args([*common, "--train-flags=--policy.chunk_size=5", f"--import-summary={committed}",
                                      f"--output-dir={tmp_path / 'flags'}"]))  # fmt: skip
+    edited = json.loads(committed.read_text())  # a preset whose content changed since the trial was trained
+    edited["runs"][0]["config_sha256"] = "0" * 64
+    (tmp_path / "docs" / "edited.json").write_text(json.dumps(edited))
+    with pytest.raises(ValueError, match="trial pi05 was trained with other config_sha256"):
+        main_job.MainJob(parse_args([*common, f"--import-summary={tmp_path / 'docs' / 'edited.json'}",
+                                     f"--output-dir={tmp_path / 'content'}"]))  # fmt: skip
+
+
+def test_a_report_names_the_trials_trained_exactly_as_in_a_committed_table(tmp_path, monkeypatch):
+    """Same config, flags, steps, data and seed as a committed table's trial: the same model, said in the report
+    and recorded in the summary, whatever the evaluation; another seed is not a twin."""
+    from lerobot_vla_ext.tools.main_job import job as main_job
+    from lerobot_vla_ext.tools.main_job import runner
+
+    def fake_eval_batch(command, log_path, progress="", env=None):
+        for entry in json.loads(Path(command[-1]).read_text()):
+            Path(entry["output_dir"]).mkdir(parents=True)
+            (Path(entry["output_dir"]) / "args.json").write_text(json.dumps(entry["args"]))
+            (Path(entry["output_dir"]) / "result.json").write_text(json.dumps({"per_task": [{"metrics": {
+                "successes": [True] * entry["args"]["eval.n_episodes"] if "eval.n_episodes" in entry["args"]
+                else [True]}}]}))  # fmt: skip
+
+    monkeypatch.setattr(runner, "run_logged", fake_eval_batch)
+    monkeypatch.setattr(main_job.MainJob, "make_dataset", lambda job, dataset: {})
+    monkeypatch.setattr(main_job.MainJob, "train", lambda job, trial: tmp_path / trial.name / "pretrained_model")
+    monkeypatch.setattr(main_job, "COMMITTED_RESULTS", tmp_path / "results")
+    common = ["--runs=pi05,gf_vla", "--conditions=clean", "--steps=40"]
+    main_job.MainJob(parse_args([*common, f"--output-dir={tmp_path / 'results' / 'table'}"]))()
+    assert json.loads((tmp_path / "results" / "table" / "summary.json").read_text())["twins"] == []
+    main_job.MainJob(parse_args([*common, "--eval-episodes=3", "--train-seeds=0,1",
+                                 f"--output-dir={tmp_path / 'again'}"]))()  # fmt: skip
+    twins = json.loads((tmp_path / "again" / "summary.json").read_text())["twins"]
+    source = str(tmp_path / "results" / "table" / "summary.json")
+    assert twins == [{"trial": "pi05", "source": source, "other": "pi05"},
+                     {"trial": "gf_vla", "source": source, "other": "gf_vla"}]  # fmt: skip
+    report = (tmp_path / "again" / "report.md").read_text()
+    assert "Trained exactly as in another table" in report and f"pi05 = `{source}` pi05" in report
 
 
 def test_an_imported_summary_that_was_edited_or_is_not_one_is_refused_in_one_line(tmp_path):

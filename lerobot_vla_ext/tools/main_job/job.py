@@ -49,6 +49,42 @@ from lerobot_vla_ext.tools.train_configs import config_dir
 
 CONFIGS = config_dir()  # the packaged configs (lerobot_vla_ext/configs/), from a checkout or a wheel
 SPEC_KEYS = ("arm", "seed", "config", "flags", "steps", "dataset")  # what makes an imported trial this job's
+# Settings that do not change a trained model (evaluation, parallelism, the seeds of other trials, the record).
+NOT_TRAINING = ("eval_episodes", "eval_episode_length", "libero_eval_episodes", "libero_episode_length", "train_jobs",
+                "eval_jobs", "train_seeds", "expert")  # fmt: skip
+# The committed tables of a checkout (docs/results/*/summary.json), against which a report names twin trials.
+COMMITTED_RESULTS = Path(__file__).resolve().parents[3] / "docs" / "results"
+
+
+def config_sha256(config: str) -> str:
+    """The sha256 of a packaged config's content (`configs/<name>` in a summary's runs)."""
+    from lerobot_vla_ext.io import sha256_file
+
+    return sha256_file(CONFIGS / Path(config).name)
+
+
+def training_key(run: dict, settings: dict) -> str:
+    """What makes two trials the same trained model: config, flags, steps, data and seed."""
+    data = {key: value for key, value in settings.items() if key not in NOT_TRAINING}
+    spec = {key: run.get(key) for key in ("config", "flags", "steps", "dataset", "seed")}
+    return json.dumps([spec, data], sort_keys=True, default=str)
+
+
+def twin_trials(summary: dict, others: list[Path], skip: set[tuple[str, str]] = frozenset()) -> list[dict]:
+    """Trials of `summary` trained exactly as a trial of another summary (`training_key`): the same model, so
+    their outcomes are not independent evidence. `skip`: (source, trial) pairs already imported from there."""
+    mine = {training_key(run, summary["settings"]): run["name"] for run in summary["runs"]}
+    twins = []
+    for path in others:
+        try:
+            other = json.loads(Path(path).read_text())
+        except (OSError, ValueError):
+            continue
+        for run in other.get("runs", []):
+            name = mine.get(training_key(run, other.get("settings", {})))
+            if name is not None and (str(path), name) not in skip:
+                twins.append({"trial": name, "source": str(path), "other": run["name"]})
+    return twins
 
 
 class MainJob:
@@ -115,8 +151,8 @@ class MainJob:
         """The summary's record of a trial's spec (train_wall_s added by `summary`)."""
         run = trial.run
         return {"name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
-                "config": f"configs/{run.config}", "flags": [*run.flags, *self.args.train_flags],
-                "steps": self.steps(run), "base": run.base}  # fmt: skip
+                "config": f"configs/{run.config}", "config_sha256": config_sha256(run.config),
+                "flags": [*run.flags, *self.args.train_flags], "steps": self.steps(run), "base": run.base}  # fmt: skip
 
     def load_imports(self) -> dict[str, dict]:
         """The trials of this job finished in earlier jobs (--import-summary): name -> {"run", "results",
@@ -137,7 +173,11 @@ class MainJob:
                 if trial is None or entry["name"] in imported:
                     continue
                 spec = self.run_entry(trial)
-                if changed := [k for k in SPEC_KEYS if entry.get(k) != spec[k]]:
+                keys = [*SPEC_KEYS, *(["config_sha256"] if "config_sha256" in entry else [])]
+                if "config_sha256" not in entry:
+                    print(f"    {trial.name}: {path} predates config digests; its config file's content is not "
+                          "compared", flush=True)  # fmt: skip
+                if changed := [k for k in keys if entry.get(k) != spec[k]]:
                     listed = ", ".join(f"{k} {entry.get(k)!r} (here {spec[k]!r})" for k in changed)
                     raise ValueError(f"--import-summary {path}: trial {trial.name} was trained with other {listed}.")
                 results = summary["results"].get(trial.name, {})
@@ -391,6 +431,10 @@ class MainJob:
                             "wall_s": summary["wall_s"]})  # fmt: skip
         write_json_atomic(record, invocations)
         summary["invocations"] = invocations
+        committed = sorted(COMMITTED_RESULTS.glob("*/summary.json")) if COMMITTED_RESULTS.is_dir() else []
+        others = [path for path in committed if path.resolve() != (self.out / "summary.json").resolve()]
+        imported = {(entry["source"], name) for name, entry in self.imported.items()}
+        summary["twins"] = twin_trials(summary, [*others, *self.args.import_summary], skip=imported)
         write_json_atomic(self.out / "summary.json", summary)
         report = write_report(self.out, summary)
         print(f"Report: {report} (wall time {summary['wall_s'] / 60:.1f} min)", flush=True)

@@ -246,6 +246,15 @@ def _imported_lines(imported: list[dict]) -> list[str]:
     return lines
 
 
+def _twin_lines(twins: list[dict]) -> list[str]:
+    """The trials trained exactly as a trial of another table (job.twin_trials): one measurement, not two."""
+    if not twins:
+        return []
+    pairs = "; ".join(f"{t['trial']} = `{t['source']}` {t['other']}" for t in twins)
+    return [f"Trained exactly as in another table (same config, flags, steps, data and seed: the same model, so "
+            f"not independent evidence; the evaluation episodes may differ): {pairs}."]  # fmt: skip
+
+
 SUMMARY_KEYS = ("settings", "runs", "results")
 
 
@@ -304,6 +313,7 @@ def write_report(out_dir: str | Path, summary: dict) -> Path:
         + ".",
         f"Command: `{summary['command']}`",
         *_imported_lines(summary.get("imported", [])),
+        *_twin_lines(summary.get("twins", [])),
         "",
         "## Success rate",
         "",
