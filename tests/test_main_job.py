@@ -446,7 +446,7 @@ def test_a_report_names_the_trials_trained_exactly_as_in_a_committed_table(tmp_p
     main_job.MainJob(parse_args([*common, "--eval-episodes=3", "--train-seeds=0,1",
                                  f"--output-dir={tmp_path / 'again'}"]))()  # fmt: skip
     twins = json.loads((tmp_path / "again" / "summary.json").read_text())["twins"]
-    source = str(tmp_path / "results" / "table" / "summary.json")
+    source = str((tmp_path / "results" / "table" / "summary.json").relative_to(tmp_path.parent))  # from the root
     assert twins == [{"trial": "pi05", "source": source, "other": "pi05"},
                      {"trial": "gf_vla", "source": source, "other": "gf_vla"}]  # fmt: skip
     report = (tmp_path / "again" / "report.md").read_text()

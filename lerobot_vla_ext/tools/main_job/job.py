@@ -70,20 +70,33 @@ def training_key(run: dict, settings: dict) -> str:
     return json.dumps([spec, data], sort_keys=True, default=str)
 
 
+def _shown(path) -> str:
+    """A committed summary's path from the checkout's root (the same on every machine), others as given."""
+    try:
+        return str(Path(path).resolve().relative_to(COMMITTED_RESULTS.parents[1]))
+    except ValueError:
+        return str(path)
+
+
 def twin_trials(summary: dict, others: list[Path], skip: set[tuple[str, str]] = frozenset()) -> list[dict]:
     """Trials of `summary` trained exactly as a trial of another summary (`training_key`): the same model, so
     their outcomes are not independent evidence. `skip`: (source, trial) pairs already imported from there."""
     mine = {training_key(run, summary["settings"]): run["name"] for run in summary["runs"]}
-    twins = []
+    skip = {(str(Path(source).resolve()), name) for source, name in skip}
+    twins, seen = [], set()
     for path in others:
+        resolved = str(Path(path).resolve())
+        if resolved in seen:
+            continue
+        seen.add(resolved)
         try:
             other = json.loads(Path(path).read_text())
         except (OSError, ValueError):
             continue
         for run in other.get("runs", []):
             name = mine.get(training_key(run, other.get("settings", {})))
-            if name is not None and (str(path), name) not in skip:
-                twins.append({"trial": name, "source": str(path), "other": run["name"]})
+            if name is not None and (resolved, name) not in skip:
+                twins.append({"trial": name, "source": _shown(path), "other": run["name"]})
     return twins
 
 
