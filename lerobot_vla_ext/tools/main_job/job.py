@@ -63,11 +63,15 @@ def config_sha256(config: str) -> str:
     return sha256_file(CONFIGS / Path(config).name)
 
 
-def training_key(run: dict, settings: dict) -> str:
-    """What makes two trials the same trained model: config, flags, steps, data and seed."""
-    data = {key: value for key, value in settings.items() if key not in NOT_TRAINING}
-    spec = {key: run.get(key) for key in ("config", "flags", "steps", "dataset", "seed")}
-    return json.dumps([spec, data], sort_keys=True, default=str)
+def same_training(run: dict, settings: dict, other_run: dict, other_settings: dict) -> bool:
+    """Whether two trials are the same trained model: config, flags, steps, data, seed and LeRobot release (the
+    same spec trained on 0.6.1 and on 0.7.1 gave other models, docs/results/lerobot_0_7_cellpair.md); a data
+    setting one summary predates is not compared."""
+    keys = ("config", "flags", "steps", "dataset", "seed", "lerobot")
+    if any(run.get(key) != other_run.get(key) for key in keys):
+        return False
+    common = [key for key in settings if key in other_settings and key not in NOT_TRAINING]
+    return all(settings[key] == other_settings[key] for key in common)
 
 
 def _shown(path) -> str:
@@ -79,9 +83,8 @@ def _shown(path) -> str:
 
 
 def twin_trials(summary: dict, others: list[Path], skip: set[tuple[str, str]] = frozenset()) -> list[dict]:
-    """Trials of `summary` trained exactly as a trial of another summary (`training_key`): the same model, so
+    """Trials of `summary` trained exactly as a trial of another summary (`same_training`): the same model, so
     their outcomes are not independent evidence. `skip`: (source, trial) pairs already imported from there."""
-    mine = {training_key(run, summary["settings"]): run["name"] for run in summary["runs"]}
     skip = {(str(Path(source).resolve()), name) for source, name in skip}
     twins, seen = [], set()
     for path in others:
@@ -93,10 +96,12 @@ def twin_trials(summary: dict, others: list[Path], skip: set[tuple[str, str]] = 
             other = json.loads(Path(path).read_text())
         except (OSError, ValueError):
             continue
-        for run in other.get("runs", []):
-            name = mine.get(training_key(run, other.get("settings", {})))
-            if name is not None and (resolved, name) not in skip:
-                twins.append({"trial": name, "source": _shown(path), "other": run["name"]})
+        for mine in summary["runs"]:
+            for run in other.get("runs", []):
+                if (resolved, mine["name"]) not in skip and same_training(
+                    mine, summary["settings"], run, other.get("settings", {})
+                ):
+                    twins.append({"trial": mine["name"], "source": _shown(path), "other": run["name"]})
     return twins
 
 

@@ -251,8 +251,8 @@ def _twin_lines(twins: list[dict]) -> list[str]:
     if not twins:
         return []
     pairs = "; ".join(f"{t['trial']} = `{t['source']}` {t['other']}" for t in twins)
-    return [f"Trained exactly as in another table (same config, flags, steps, data and seed: the same model, so "
-            f"not independent evidence; the evaluation episodes may differ): {pairs}."]  # fmt: skip
+    return [f"Trained exactly as in another table (same config, flags, steps, data, seed and LeRobot: the same "
+            f"model, so not independent evidence; the evaluation episodes may differ): {pairs}."]  # fmt: skip
 
 
 SUMMARY_KEYS = ("settings", "runs", "results")
