@@ -147,6 +147,7 @@ def test_ofts_layout_and_the_hidden_states_its_head_reads(metaworld_dataset):
         assert torch.equal(sequence.embeddings[:, 1 + patches], model.proprio(state))  # right after the patches
         assert torch.equal(sequence.embeddings[:, 2 + patches : 1 + patches + prompt], embed(tokens[:, 1:]))
         assert sequence.slot_start == 1 + patches + prompt
+        assert sequence.perception == sequence.slot_start  # SWOL's Z_P: every token before the slots, proprio too
         assert sequence.embeddings.shape[1] == sequence.slot_start + slots + 1
         assert torch.equal(sequence.embeddings[:, -1], embed(torch.full_like(tokens[:, 0], model.eos_token_id)))
         real = mask.sum(dim=1)  # right-padded: BOS and real - 1 prompt tokens after the patches and the proprio
@@ -163,6 +164,7 @@ def test_ofts_layout_and_the_hidden_states_its_head_reads(metaworld_dataset):
         model.config.sequence_layout = "slots"
         slots_sequence = model.embed(images, tokens, mask, state)
         assert torch.equal(model.head_positions(slots_sequence)[0], slots_sequence.slot_start + torch.arange(slots))
+        assert slots_sequence.perception == slots_sequence.slot_start - 1  # the proprio after the perception tokens
 
 
 def test_normalized_actions_and_state_are_clipped_to_ofts_bounds(metaworld_dataset):
