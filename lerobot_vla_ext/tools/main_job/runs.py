@@ -104,7 +104,7 @@ LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_layer0", "libero_g
 # The full mode: where the base learns. On one MetaWorld task the tiny PI05 succeeds after 2,000 steps, so GF-VLA
 # (transport, fixed and random gates) and SWOL are compared against a base that works; MVP's memory is compared on
 # the memory task, where memory is needed, with SO(3) augmentation (MVP's training) and without it (K = 8 without
-# SO(3) is the run in which memory shows: 80 % against 18 % with it, docs/results/mvp_memory.md). LIBERO is not
+# SO(3) is the run in which memory shows: +33 points over K = 0 without it, docs/results/mvp_feedback.md). LIBERO is not
 # in it: at the steps a 2-core CPU allows, every LIBERO arm scored 0 (docs/results/gf_vla_libero_small), a table
 # that ranks nothing. The quick mode checks every stage of these runs; LIBERO's are left out since LeRobot 0.7:
 # its LIBERO integration cannot apply the perturbation conditions (lerobot_vla_ext/envs/libero.py), so a LIBERO run
