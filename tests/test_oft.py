@@ -127,6 +127,19 @@ def test_attention_modes(metaworld_dataset, mode, sees_the_tail):
     assert not torch.allclose(before[:, -1], after[:, -1])  # the last action slot sees the proprio token
 
 
+def test_a_checkpoint_saved_before_the_layout_field_keeps_the_layout_it_was_trained_in(metaworld_dataset, tmp_path):
+    policy = _policy(metaworld_dataset.meta, sequence_layout="slots")
+    policy.save_pretrained(tmp_path / "ckpt")
+    config = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    del config["sequence_layout"]  # as 0.2.0-dev wrote it
+    (tmp_path / "ckpt" / "config.json").write_text(json.dumps(config))
+    loaded = VLAExtOFTPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.sequence_layout == "slots"
+    observation = _batch(policy, metaworld_dataset, with_action=False)
+    policy.eval()
+    assert torch.equal(loaded.predict_action_chunk(observation), policy.predict_action_chunk(observation))
+
+
 def test_ofts_layout_and_the_hidden_states_its_head_reads(metaworld_dataset):
     """sequence_layout "oft": [BOS, patches, proprio, the prompt's other tokens, slots, EOS], and the head reads the
     position before each slot (the last real prompt token for the first); "slots" reads the slots' own."""

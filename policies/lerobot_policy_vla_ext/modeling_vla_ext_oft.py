@@ -18,6 +18,7 @@ training and inference slice them; under "slots" the slots' own.
 from __future__ import annotations
 
 import contextvars
+import logging
 from collections import deque
 from dataclasses import dataclass
 from typing import ClassVar
@@ -32,11 +33,13 @@ from lerobot_vla_ext.backbones.mvp_encoders import build_backbones
 from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs, reading_checkpoint
+from lerobot_vla_ext.checkpoints import checkpoint_config, keep_saved_backbone_configs, reading_checkpoint
 from lerobot_vla_ext.checks import ConfigError, check_chunk_fits_episodes, require_extra
 from lerobot_vla_ext.observations import check_inference_batch
 
 from .configuration_vla_ext_oft import VLAExtOFTConfig
+
+logger = logging.getLogger(__name__)
 
 
 class ResidualBlock(nn.Module):
@@ -225,6 +228,15 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
         """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs (as `mvp`)."""
         with reading_checkpoint(pretrained_name_or_path):
+            saved = checkpoint_config(pretrained_name_or_path, kwargs.get("revision")) or {}
+            if saved and "sequence_layout" not in saved:  # saved before the field: trained in the layout "slots"
+                if config is None:
+                    from lerobot.configs import PreTrainedConfig
+
+                    config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, revision=kwargs.get("revision"))
+                config.sequence_layout = "slots"
+                logger.info("%s was saved before `sequence_layout` existed: it is read in the layout it was "
+                            "trained in, \"slots\".", pretrained_name_or_path)  # fmt: skip
             if config is not None:
                 keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
             restoring = RESTORING.set(True)
