@@ -53,15 +53,10 @@ class _OfflineAutoTokenizer:
         return make_byte_tokenizer()
 
 
-PI0FAST_TINY_SIZES = dict(
-    paligemma_size="gemma_tiny",
-    vision_variant="siglip_tiny",
-    text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast",
-    image_resolution=(32, 32),
-    dtype=torch.float32,
-    tokenizer_max_length=64,
-    device="cpu",
-)
+# pi0-FAST has no action expert, needs the byte tokenizer with room for FAST tokens, and keeps its chunk size
+PI0FAST_TINY_SIZES = {k: v for k, v in PI_TINY_SIZES.items()
+                      if k not in ("action_expert_size", "chunk_size", "n_action_steps")} | dict(
+    text_tokenizer_name="lerobot_vla_ext/byte-tokenizer-fast")  # fmt: skip
 
 
 def pi_base_checkpoint(folder: Path, kind: str, dataset, fast_tokenizer: Path | None = None) -> Path:

@@ -152,15 +152,15 @@ class SWOLPolicy:
         return current_pad
 
     @torch.no_grad()
-    def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor, int]:
-        """Z^l_P' of the observation at t + c (stops after block l), its prefix pad mask (B, T) and the number
-        of image tokens at the start of the prefix (every camera the model embeds, empty cameras included)."""
+    def _auxiliary_pass(self, batch: dict, future: dict, target_layer: int) -> tuple[Tensor, Tensor, slice]:
+        """Z^l_P' of the observation at t + c (stops after block l), its prefix pad mask (B, T) and where the
+        image tokens are: the start of the prefix (every camera the model embeds, empty cameras included)."""
         images, img_masks = self._preprocess_images(future)
         tokens = future.get(OBS_LANGUAGE_TOKENS, batch[OBS_LANGUAGE_TOKENS])  # the same prompt unless state is in it
         masks = future.get(OBS_LANGUAGE_ATTENTION_MASK, batch[OBS_LANGUAGE_ATTENTION_MASK])
         embeddings, pad_masks, mask_4d, position_ids = self._perception_pass(images, img_masks, tokens, masks)
         target = run_vlm_layers(self._language_model, embeddings, 0, target_layer, mask_4d, position_ids)
-        return target, pad_masks, len(images) * self._tokens_per_image
+        return target, pad_masks, slice(0, len(images) * self._tokens_per_image)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """L_base + w * L_SWOL; the output dict has both terms ("base_loss", "swol_loss") and "loss"."""
@@ -177,7 +177,6 @@ class SWOLPolicy:
         target, future_pad, images = self._auxiliary_pass(batch, future, target_layer)
         with capture_stream(self._language_model, input_layer) as captured:  # Z^L_P of the base's own pass
             base_loss, loss_dict = self._base_forward(batch, reduction)
-        images = images if isinstance(images, slice) else slice(0, images)
         current_pad = self._current_pad(batch, future_pad, images)  # (B, T_prefix)
         token_mask = current_pad & future_pad
         if self.config.swol_tokens == "image":
