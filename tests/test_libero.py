@@ -3,8 +3,8 @@ expert, the made dataset against the env, and lerobot-eval with a perturbation o
 
 from __future__ import annotations
 
+import json
 import os
-import re
 import subprocess
 
 import numpy as np
@@ -322,21 +322,75 @@ def test_made_dataset_matches_what_lerobot_eval_feeds_a_policy(libero_dataset):
     np.testing.assert_allclose(frame["observation.state"].numpy(), first["observation.state"], atol=1e-5)
 
 
-@pytest.mark.slow
-def test_options_lerobot_07s_libero_cannot_apply_are_refused_by_name():
-    """On LeRobot 0.7 the LIBERO integration builds its sub-envs with no wrapper hook: our perturbation, action
-    rotation and initial-state offset are refused when the envs are made, each named (docs/lerobot_0_7.md)."""
+def test_robustness_options_take_one_suite_and_one_task_per_lerobot_eval():
+    """With a robustness option LeRobot's LIBERO runs through its gym integration, one gym suite of one task: more
+    tasks are refused naming the flags, before any env is built."""
     from lerobot.envs.factory import make_env as make_vector_env
+
+    from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
+    from lerobot_vla_ext.methods.perturbation import PerturbationConfig
+
+    for options in ({"task_ids": [0, 2]}, {"task_ids": None}, {"task": "libero_object,libero_goal", "task_ids": [0]}):
+        config = VlaExtLiberoEnvConfig(**{"task": "libero_object", **options}, init_state_offset=3,
+                                       perturbation=PerturbationConfig(kind="cosine"))  # fmt: skip
+        with pytest.raises(ConfigError, match=r"`--env.task_ids`=.*with --env.perturbation.kind, "
+                           r"--env.init_state_offset, `--env.type=vla_ext_libero` runs one suite and one task"):
+            make_vector_env(config, n_envs=1, use_async_envs=False)
+
+
+@pytest.mark.slow
+def test_offset_perturbation_and_rotation_wrap_lerobots_own_libero_env(libero_dataset):
+    """The wrapped path is LeRobot's env: at --env.init_state_offset=48, episodes seeded 1000 and 1001 (lerobot-eval's
+    first two) start from states 48 and 49, exactly as LeRobot's own sub-env 49 does, and 49 is the dataset's
+    first frame; the wrapped env is described as LeRobot's; the perturbation moves both images and the state, the rotation
+    moves where an action takes the arm."""
+    from lerobot.envs.factory import make_env as make_vector_env
+    from lerobot.sim.integrations import libero as lerobot_libero
 
     from lerobot_vla_ext.envs.libero import VlaExtLiberoEnvConfig
     from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
     base = dict(task="libero_object", task_ids=[0], observation_height=IMAGE, observation_width=IMAGE)
-    for options, flag in (({"perturbation": PerturbationConfig(kind="cosine")}, "--env.perturbation.kind='cosine'"),
-                          ({"action_rotation": ActionRotationConfig(mode="z")}, "--env.action_rotation.mode='z'"),
-                          ({"init_state_offset": 48}, "--env.init_state_offset=48")):  # fmt: skip
-        with pytest.raises(ConfigError, match=re.escape(flag) + r".*cannot apply this on LeRobot 0.7"):
-            make_vector_env(VlaExtLiberoEnvConfig(**base, **options), n_envs=1, use_async_envs=False)
+
+    described = []
+
+    def first_and_moved(n_envs: int = 1, **options) -> tuple[dict, np.ndarray]:
+        env = make_vector_env(VlaExtLiberoEnvConfig(**base, **options), n_envs=n_envs)["libero_object"][0]
+        described.append(env.descriptor)
+        try:
+            first, _ = env.reset(seed=1000)
+            action = np.tile(np.array([0.8, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0], np.float32), (n_envs, 1))
+            for _ in range(4):
+                moved, *_ = env.step(action)
+        finally:
+            env.close()
+        return first, moved["observation.state"][:, :3] - first["observation.state"][:, :3]
+
+    shifted, _ = first_and_moved(2, init_state_offset=48)
+    (lerobots_49,) = lerobot_libero.env_fns(task="libero_object", n_envs=50,
+                                            **VlaExtLiberoEnvConfig(**base).sim_settings()["kwargs"])["libero_object"][0][49:]  # fmt: skip
+    env = lerobots_49()
+    try:
+        reference = lerobot_libero.canonical_observation(env.reset(seed=1001)[0])
+    finally:
+        env.close()
+    frame = libero_dataset[0]
+    for key, value in reference.items():
+        np.testing.assert_array_equal(shifted[key][1], value)
+        if key.startswith("observation.images."):
+            np.testing.assert_allclose(frame[key].permute(1, 2, 0).numpy(), value / 255.0, atol=1 / 255 + 1e-6)
+            assert np.abs(shifted[key][0].astype(float) - value).max() > 25  # state 48 is another scene
+
+    clean, clean_move = first_and_moved()
+    perturbed, _ = first_and_moved(perturbation=PerturbationConfig(kind="cosine"))
+    for key in clean:
+        assert np.abs(perturbed[key].astype(float) - clean[key]).max() > 0.05, key
+    lerobots, wrapped = described[1], described[2]  # LeRobot's integration, and ours through its gym integration
+    assert (lerobots.sim_type, wrapped.sim_type) == ("libero", "gym") and not lerobots.schema_difference(wrapped)
+    for field in ("fps", "max_episode_steps", "robot_type", "control_mode"):
+        assert getattr(wrapped, field) == getattr(lerobots, field), field
+    _, rotated_move = first_and_moved(action_rotation=ActionRotationConfig(mode="z"))
+    assert clean_move[0, 0] > 0.01 and np.abs(rotated_move - clean_move).max() > 0.005, (clean_move, rotated_move)
 
 
 def test_an_unknown_suite_or_task_id_is_refused_by_flag_before_any_env_is_built():
@@ -377,6 +431,9 @@ def test_train_on_made_data_then_lerobot_eval_on_libero(libero_dataset, tmp_path
     output = run_cli([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=vla_ext_libero",
                       "--env.task=libero_object", "--env.task_ids=[0]", f"--env.observation_height={IMAGE}",
                       f"--env.observation_width={IMAGE}", "--env.episode_length=5",
+                      "--env.perturbation.kind=cosine", "--env.action_rotation.mode=z", "--env.init_state_offset=40",
                       "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
                       f"--output_dir={tmp_path / 'eval'}"], cwd=tmp_path)  # fmt: skip
-    assert (tmp_path / "eval" / "eval_info.json").exists(), output[-2000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1, output[-2000:]
+    assert "'kind': 'cosine'" in output and "'mode': 'z'" in output and "'init_state_offset': 40" in output

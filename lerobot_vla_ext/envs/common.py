@@ -30,6 +30,7 @@ GYM_NAMESPACE = "lerobot_policy_vla_ext"
 GYM_ENTRY_POINTS = {
     "metaworld": "lerobot_vla_ext.envs.metaworld:make_gym_env",
     "memory_cue": "lerobot_vla_ext.envs.memory_cue:make_gym_env",
+    "libero": "lerobot_vla_ext.envs.libero_gym:make_gym_env",  # with robustness options (envs/libero.py)
 }
 
 

@@ -119,10 +119,11 @@ class MainJob:
         self.conditions = [CONDITIONS[name] for name in args.conditions]
         env_conditions = [c.name for c in self.conditions if any(flag.startswith("--env.") for flag in c.flags)]
         libero = [run.name for run in self.runs if run.dataset == "libero_object"]
-        if libero and env_conditions:
+        if libero and env_conditions and len(args.libero_tasks.split(",")) != 1:
             raise ConfigError(
-                f"`--conditions` {env_conditions} perturb the env, which LeRobot 0.7's LIBERO cannot do "
-                f"(lerobot_vla_ext/envs/libero.py): run {libero} with --conditions=clean (or policy-only conditions)."
+                f"`--libero-tasks`={args.libero_tasks!r} with `--conditions` {env_conditions}: a perturbed LIBERO env "
+                "runs one task per lerobot-eval on LeRobot 0.7 (lerobot_vla_ext/envs/libero.py), and the job "
+                f"evaluates the tasks in one: run {libero} with one --libero-tasks, or with --conditions=clean."
             )
         self.datasets = list(dict.fromkeys(run.dataset for run in self.runs))
         self.started = time.monotonic()
