@@ -9,7 +9,8 @@
 #   IMAGE_SIZE=128 examples/gateflow_libero.sh 0 0,1
 # IMAGE_SIZE sets the cameras and the pi presets' policy.image_resolution together (64 by default).
 # ACTION_NOISE: noise injection on the expert's executed moves (lerobot-vla-data libero --action-noise; 0 by default).
-# CONDITIONS defaults to clean: on LeRobot 0.7 the LIBERO env cannot apply the perturbations (docs/lerobot_0_7.md).
+# CONDITIONS defaults to clean and cosine_sine (CONDITIONS=clean,cosine,sine,cosine_sine for Table 3's three); on
+# LeRobot 0.7 a perturbed LIBERO env takes one task per lerobot-eval (docs/libero.md), as this script runs.
 # RUNS and CONDITIONS (comma lists of lerobot-vla-main --runs / --conditions) choose a part of the table, e.g.
 #   RUNS=libero_pi05 CONDITIONS=clean examples/gateflow_libero.sh 0 0      # the base check alone
 # Every finished training and evaluation is reused, and an interrupted run continues where it stopped
@@ -23,7 +24,7 @@ OUT=${3:-outputs/gateflow_libero_task${TASK}}
 SIZE=${IMAGE_SIZE:-64}
 exec env OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 "$(dirname "$0")/../scripts/main.sh" \
     --runs="${RUNS:-libero_pi05,libero_gf_vla,libero_gf_vla_layer0,libero_gf_vla_fixed,libero_gf_vla_random}" \
-    --conditions="${CONDITIONS:-clean}" --libero-tasks="$TASK" --libero-episodes-per-task=40 \
+    --conditions="${CONDITIONS:-clean,cosine_sine}" --libero-tasks="$TASK" --libero-episodes-per-task=40 \
     --libero-init-states=sampled --libero-action-noise="${ACTION_NOISE:-0}" --libero-steps=3000 \
     --libero-eval-episodes=30 --image-size="$SIZE" --train-flags="--policy.image_resolution=[$SIZE,$SIZE]" \
     --train-seeds="$SEEDS" --train-jobs=2 --eval-jobs=2 --output-dir="$OUT" \

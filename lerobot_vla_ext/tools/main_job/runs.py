@@ -107,8 +107,8 @@ LIBERO_RUNS = ("libero_pi05", "libero_gf_vla", "libero_gf_vla_layer0", "libero_g
 # SO(3) is the run in which memory shows: +33 points over K = 0 without it, docs/results/mvp_feedback.md). LIBERO is not
 # in it: at the steps a 2-core CPU allows, every LIBERO arm scored 0 (docs/results/gf_vla_libero_small), a table
 # that ranks nothing. The quick mode checks every stage of these runs; LIBERO's are left out since LeRobot 0.7:
-# its LIBERO integration cannot apply the perturbation conditions (lerobot_vla_ext/envs/libero.py), so a LIBERO run
-# is evaluated with `--conditions=clean` alone (tests/test_libero.py drives LIBERO's train and eval CLIs).
+# a perturbed LIBERO env runs one task per lerobot-eval (lerobot_vla_ext/envs/libero.py), so a LIBERO run of several
+# tasks is evaluated with `--conditions=clean` alone (tests/test_libero.py drives LIBERO's train and eval CLIs).
 DEFAULT_RUNS = {
     "quick": CORE_RUNS,
     "full": (
