@@ -74,6 +74,19 @@ def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_pat
     assert "--eval.n_episodes=20" in job.eval_args(RUNS["pi05"], tmp_path / "ckpt", CONDITIONS["sine"])
 
 
+def test_lerobots_memory_pi05_is_paired_with_mvp_on_the_memory_task_at_mvps_reach(tmp_path):
+    from lerobot_vla_ext.tools.main_job.job import MainJob
+
+    job = MainJob(parse_args(["--runs=cue_mvp_k8,cue_pi05_mem", f"--output-dir={tmp_path}"]))
+    ours, mvp = RUNS["cue_pi05_mem"], RUNS["cue_mvp_k8"]
+    assert ours.base == "cue_mvp_k8" and job.policy_field(ours, "use_visual_memory") is True
+    reach = (job.policy_field(ours, "memory_frames") - 1) * job.policy_field(ours, "memory_stride")
+    assert reach == job.policy_field(mvp, "history_length")  # frames back, the 3-step cue included
+    for field in ("chunk_size", "n_action_steps"):
+        assert job.policy_field(ours, field) == job.policy_field(mvp, field), field
+    assert job.resolution_notes() == []  # the 32 px cue cameras, unresized
+
+
 def test_full_mode_compares_where_the_base_learns_and_libero_is_checked_first(tmp_path, monkeypatch):
     from lerobot_vla_ext.tools import libero_setup
     from lerobot_vla_ext.tools.main_job.job import MainJob

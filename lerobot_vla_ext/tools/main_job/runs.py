@@ -92,6 +92,14 @@ RUNS = {
         # memory's effect without the augmentation: paired with K = 8 without SO(3) on the same episodes
         mvp_run("cue_mvp_k0_noso3", "MVP K=0 without SO(3) (memory task)", "memory_cue", "--policy.history_length=0",
                 "--policy.so3_mode=off", base="cue_mvp_k8_noso3"),
+        # The baseline a LeRobot user would pick instead of MVP: LeRobot 0.7's pi0.5 with its own visual memory
+        # (MEM), paired with MVP as its paper trains it (K = 8 with SO(3)). At MVP's image size and chunk; its 3
+        # frames 4 apart reach back 8 frames as K = 8 does, past the 3-step cue; both SigLIP layers attend across
+        # frames (at the default every 4th, the 2-layer tiny tower would have none).
+        Run("cue_pi05_mem", "PI05 with LeRobot's visual memory (memory task)", "vla_ext_pi05_tiny_cpu.json",
+            "memory_cue", ("--policy.image_resolution=[32,32]", "--policy.chunk_size=4", "--policy.n_action_steps=2",
+                           "--policy.use_visual_memory=true", "--policy.memory_frames=3", "--policy.memory_stride=4",
+                           "--policy.memory_temporal_attention_every=1"), train_step_s=0.8, base="cue_mvp_k8"),
     ]
 }  # fmt: skip
 CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
