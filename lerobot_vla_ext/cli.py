@@ -189,10 +189,19 @@ def install_one_line_errors() -> None:
         if message is None:
             previous(kind, error, traceback)
         else:
+            _close_progress_bars()
             print(f"{script}: error: {message}  (VLA_EXT_DEBUG=1 shows the traceback)", file=sys.stderr)
 
     hook.vla_ext = True
     sys.excepthook = hook
+
+
+def _close_progress_bars() -> None:
+    """Close the tqdm bars an exception left open (lerobot-eval's rollout bars), so that their last redraw, which
+    would come at exit, after the error, comes before it: the error stays the last line."""
+    tqdm = sys.modules.get("tqdm")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
+        bar.close()
 
 
 def one_line(error: BaseException) -> str | None:

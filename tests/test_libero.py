@@ -333,17 +333,20 @@ def test_robustness_options_take_one_suite_and_one_task_per_lerobot_eval():
     for options in ({"task_ids": [0, 2]}, {"task_ids": None}, {"task": "libero_object,libero_goal", "task_ids": [0]}):
         config = VlaExtLiberoEnvConfig(**{"task": "libero_object", **options}, init_state_offset=3,
                                        perturbation=PerturbationConfig(kind="cosine"))  # fmt: skip
-        with pytest.raises(ConfigError, match=r"`--env.task_ids`=.*with --env.perturbation.kind, "
-                           r"--env.init_state_offset, `--env.type=vla_ext_libero` runs one suite and one task"):
+        with pytest.raises(
+            ConfigError,
+            match=r"`--env.task_ids`=.*with --env.perturbation.kind, "
+            r"--env.init_state_offset, `--env.type=vla_ext_libero` runs one suite and one task",
+        ):
             make_vector_env(config, n_envs=1, use_async_envs=False)
 
 
 @pytest.mark.slow
 def test_offset_perturbation_and_rotation_wrap_lerobots_own_libero_env(libero_dataset):
     """The wrapped path is LeRobot's env: at --env.init_state_offset=48, episodes seeded 1000 and 1001 (lerobot-eval's
-    first two) start from states 48 and 49, exactly as LeRobot's own sub-env 49 does, and 49 is the dataset's
-    first frame; the wrapped env is described as LeRobot's; the perturbation moves both images and the state, the rotation
-    moves where an action takes the arm."""
+    first two) start from states 48 and 49, exactly as LeRobot's own sub-env 49 does, and 49 is the dataset's first
+    frame; the wrapped env is described as LeRobot's; the perturbation moves both images and the state, the
+    rotation moves where an action takes the arm."""
     from lerobot.envs.factory import make_env as make_vector_env
     from lerobot.sim.integrations import libero as lerobot_libero
 
@@ -367,8 +370,10 @@ def test_offset_perturbation_and_rotation_wrap_lerobots_own_libero_env(libero_da
         return first, moved["observation.state"][:, :3] - first["observation.state"][:, :3]
 
     shifted, _ = first_and_moved(2, init_state_offset=48)
-    (lerobots_49,) = lerobot_libero.env_fns(task="libero_object", n_envs=50,
-                                            **VlaExtLiberoEnvConfig(**base).sim_settings()["kwargs"])["libero_object"][0][49:]  # fmt: skip
+    lerobots_options = VlaExtLiberoEnvConfig(**base).sim_settings()["kwargs"]
+    (lerobots_49,) = lerobot_libero.env_fns(task="libero_object", n_envs=50, **lerobots_options)["libero_object"][0][
+        49:
+    ]
     env = lerobots_49()
     try:
         reference = lerobot_libero.canonical_observation(env.reset(seed=1001)[0])

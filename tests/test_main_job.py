@@ -55,8 +55,11 @@ def test_libero_runs_evaluate_on_lerobots_libero_env_with_the_made_tasks(tmp_pat
     from lerobot_vla_ext.tools.main_job.job import MainJob
 
     runs = "--runs=" + ",".join(LIBERO_RUNS)
-    with pytest.raises(ConfigError, match=r"`--libero-tasks`='0,2' with `--conditions` \['cosine', 'sine', "
-                       r"'cosine_sine', 'rotation'\]: a perturbed LIBERO env runs one task per lerobot-eval"):
+    with pytest.raises(
+        ConfigError,
+        match=r"`--libero-tasks`='0,2' with `--conditions` \['cosine', 'sine', "
+        r"'cosine_sine', 'rotation'\]: a perturbed LIBERO env runs one task per lerobot-eval",
+    ):
         MainJob(parse_args([runs, "--libero-tasks=0,2", f"--output-dir={tmp_path}"]))  # LeRobot 0.7's LIBERO
     one_task = MainJob(parse_args([runs, "--libero-tasks=3", f"--output-dir={tmp_path}"]))
     perturbed = one_task.eval_args(RUNS["libero_gf_vla"], tmp_path / "ckpt", CONDITIONS["cosine"])

@@ -81,7 +81,8 @@ class VlaExtLiberoEnvConfig(RobustnessFields, LiberoEnvConfig):
         (task_id,) = self.task_ids
         lerobots = SimConfig.resolve(SimSettings(**settings), suites[0])  # how LeRobot describes this LIBERO env
         gym_kwargs = {"suite": suites[0], "task_id": int(task_id), "init_state_offset": self.init_state_offset,
-                      "robustness": self.robustness_options(), "fps": self.fps, "libero_options": settings["kwargs"]}  # fmt: skip
+                      "robustness": self.robustness_options(), "fps": self.fps,
+                      "libero_options": settings["kwargs"]}  # fmt: skip
         gym = gym_sim_settings(
             self,
             "libero",

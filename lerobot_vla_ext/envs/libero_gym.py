@@ -71,7 +71,9 @@ class GymCanonicalObservation(gym.ObservationWrapper):
 
     def observation(self, observation: dict) -> dict:
         mapped = lerobot_libero.canonical_observation(observation)
-        pixels = {key.removeprefix(f"{OBS_IMAGES}."): value for key, value in mapped.items() if key.startswith(OBS_IMAGES)}
+        pixels = {
+            key.removeprefix(f"{OBS_IMAGES}."): value for key, value in mapped.items() if key.startswith(OBS_IMAGES)
+        }
         result: dict[str, Any] = {"pixels": pixels}
         if OBS_STATE in mapped:
             result["agent_pos"] = mapped[OBS_STATE]

@@ -148,6 +148,21 @@ class VlaExtMetaworldEnvConfig(RobustnessFields, EnvConfig):
             "fast_render": self.fast_render,
         }
 
+    def render_options(self) -> dict[str, Any]:
+        """What this env renders, by the dataset maker's option names (`lerobot_vla_ext.envs.render`)."""
+        return {"camera_name": self.camera_name, "image_height": self.observation_height,
+                "image_width": self.observation_width, "fast_render": self.fast_render}  # fmt: skip
+
+    def get_env_processors(self):
+        """LeRobot's env processor hook: writes `render_options` into each batch's info, where our policies'
+        preprocessors compare them with their training data's (`lerobot_vla_ext.envs.render`)."""
+        from lerobot.processor import PolicyProcessorPipeline
+
+        from lerobot_vla_ext.envs.render import RenderInfoStep
+
+        preprocessor = PolicyProcessorPipeline(steps=[RenderInfoStep(render=self.render_options())])
+        return preprocessor, PolicyProcessorPipeline(steps=[])
+
     def sim_settings(self) -> dict[str, Any]:
         """LeRobot 0.7's env API: our gym id for this task, at this resolution and camera, with the wrappers."""
         tasks = resolve_tasks(self.task)

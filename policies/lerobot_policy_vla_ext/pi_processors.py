@@ -13,6 +13,8 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
+from lerobot_vla_ext.envs.render import with_render_check
+
 
 def relative_actions_step(config) -> RelativeActionsProcessorStep:
     """LeRobot's RelativeActionsProcessorStep as its pi factories build it from the config."""
@@ -36,4 +38,6 @@ def pi_pipelines(
         AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
         steps.to_cpu,
     ]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+    return make_policy_processor_pipelines(
+        input_steps=with_render_check(config, input_steps), output_steps=output_steps
+    )

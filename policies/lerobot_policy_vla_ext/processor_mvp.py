@@ -14,6 +14,7 @@ from lerobot.processor import (
 
 from lerobot_vla_ext.backbones.tokenizers import make_llama_prompt_step
 from lerobot_vla_ext.checkpoints import from_pretrained_hook
+from lerobot_vla_ext.envs.render import with_render_check
 from lerobot_vla_ext.transforms.so3_augmentation import SO3AugmentationStep
 
 from .configuration_mvp import MVPConfig
@@ -49,7 +50,9 @@ def make_mvp_pre_post_processors(
         steps.to_device,
     ]
     output_steps: list[ProcessorStep] = [steps.unnormalize, steps.to_cpu]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+    return make_policy_processor_pipelines(
+        input_steps=with_render_check(config, input_steps), output_steps=output_steps
+    )
 
 
 make_mvp_pre_post_processors_from_pretrained = from_pretrained_hook(make_mvp_pre_post_processors)

@@ -19,6 +19,7 @@ from lerobot.utils.constants import OBS_STATE
 
 from lerobot_vla_ext.backbones.tokenizers import make_llama_prompt_step
 from lerobot_vla_ext.checkpoints import from_pretrained_hook
+from lerobot_vla_ext.envs.render import with_render_check
 
 from .configuration_vla_ext_oft import VLAExtOFTConfig
 from .processor_vla_ext_pi05 import TextPromptProcessorStep
@@ -72,7 +73,9 @@ def make_vla_ext_oft_pre_post_processors(
         steps.to_device,
     ]
     output_steps: list[ProcessorStep] = [steps.unnormalize, steps.to_cpu]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+    return make_policy_processor_pipelines(
+        input_steps=with_render_check(config, input_steps), output_steps=output_steps
+    )
 
 
 make_vla_ext_oft_pre_post_processors_from_pretrained = from_pretrained_hook(make_vla_ext_oft_pre_post_processors)
