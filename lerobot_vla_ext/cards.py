@@ -11,7 +11,6 @@ own card (what `lerobot-vla-convert` writes), so a run trained from a converted 
 
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -111,23 +110,19 @@ def dataset_on_the_hub(config) -> tuple[str | None, bool]:
 def eval_flags_of_the_data(config) -> str | None:
     """The lerobot-eval env flags that render as the training data was recorded, from the maker record of the
     dataset lerobot-train passed the policy (MetaWorld data of `lerobot-vla-data`: camera, size, fast render);
-    None for other data. LeRobot 0.7's lerobot-eval cannot check them against the checkpoint (README)."""
-    meta = getattr(config, "_runtime_dataset_meta", None)
-    record = Path(meta.root) / "meta" / "vla_ext_maker.json" if meta is not None else None
-    if record is None or not record.is_file():
+    None for other data. lerobot-eval refuses other ones for our types (`lerobot_vla_ext.envs.render`); the card
+    gives them to every reader, LeRobot's own policy types trained on our data included."""
+    from lerobot_vla_ext.envs.render import ENV_FLAGS, metaworld_maker_options, render_options_of_the_data
+
+    render = render_options_of_the_data(config)
+    if "camera_name" not in render:
         return None
-    try:
-        made = json.loads(record.read_text())
-    except ValueError:
-        return None
-    options = made.get("options", {})
-    if made.get("maker") != "metaworld" or "camera_name" not in options:
-        return None
-    tasks = str(options.get("tasks", ""))
+    tasks = str(metaworld_maker_options(config).get("tasks", ""))
     task = tasks if tasks and "," not in tasks and tasks.endswith("-v3") else "<one task of the data>"
-    return (f"--env.type=vla_ext_metaworld --env.task={task} --env.camera_name={options['camera_name']} "
-            f"--env.observation_height={options['image_height']} --env.observation_width={options['image_width']} "
-            f"--env.fast_render={str(options.get('fast_render', True)).lower()}")  # fmt: skip
+    render.setdefault("fast_render", True)
+    flags = " ".join(f"{ENV_FLAGS[name]}={str(value).lower() if isinstance(value, bool) else value}"
+                     for name, value in render.items())  # fmt: skip
+    return f"--env.type=vla_ext_metaworld --env.task={task} {flags}"
 
 
 TEMPLATE = """---

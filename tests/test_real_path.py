@@ -243,7 +243,7 @@ def test_a_local_dataset_is_named_on_the_card_but_not_linked(tmp_path, metaworld
     front, body = (tmp_path / "README.md").read_text().split("---\n", 2)[1:]
     assert f"on a local dataset (`{metaworld_dataset.meta.repo_id}`)" in body and "huggingface.co/datasets" not in body
     assert "datasets" not in yaml.safe_load(front)
-    # the env the data was recorded in, from the maker record (lerobot-eval cannot check it against the checkpoint)
+    # the env the data was recorded in, from the maker record (lerobot-eval refuses another for our types)
     assert (
         f"--env.type=vla_ext_metaworld --env.task={MW_TASK} --env.camera_name=corner2 "
         f"--env.observation_height={MW_HEIGHT} --env.observation_width={MW_WIDTH} --env.fast_render=true"

@@ -35,9 +35,10 @@ ENV_FLAGS = {
 }
 
 
-def render_options_of_the_data(config) -> dict[str, Any]:
-    """The render options of the dataset lerobot-train passes `config` (LeRobot 0.7's `_runtime_dataset_meta`),
-    from its maker record: MetaWorld data of `lerobot-vla-data`; {} for other data or outside training."""
+def metaworld_maker_options(config) -> dict[str, Any]:
+    """The maker options of the dataset lerobot-train passes `config` (LeRobot 0.7's `_runtime_dataset_meta`),
+    from its maker record, when it is MetaWorld data of `lerobot-vla-data`; {} for other data or outside
+    training."""
     meta = getattr(config, "_runtime_dataset_meta", None)
     record = Path(meta.root) / "meta" / "vla_ext_maker.json" if meta is not None else None
     if record is None or not record.is_file():
@@ -46,9 +47,12 @@ def render_options_of_the_data(config) -> dict[str, Any]:
         made = json.loads(record.read_text())
     except ValueError:
         return {}
-    options = made.get("options", {})
-    if made.get("maker") != "metaworld":
-        return {}
+    return made.get("options", {}) if made.get("maker") == "metaworld" else {}
+
+
+def render_options_of_the_data(config) -> dict[str, Any]:
+    """The render options (`ENV_FLAGS`' names) of the MetaWorld data `config` trains on; {} for other data."""
+    options = metaworld_maker_options(config)
     return {name: options[name] for name in ENV_FLAGS if name in options}
 
 
