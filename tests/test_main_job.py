@@ -19,7 +19,7 @@ from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.tools.main_job.cli import parse_args
 from lerobot_vla_ext.tools.main_job.metrics import read_rows, store_dir
 from lerobot_vla_ext.tools.main_job.report import wilson_interval, write_report
-from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, GATEFLOW_RUNS, LIBERO_RUNS, RUNS
+from lerobot_vla_ext.tools.main_job.runs import CONDITIONS, GATEFLOW_RUNS, LIBERO_RUNS, RUNS, Trial
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 2), (1, 2), (3, 10), (10, 10), (17, 50)])
@@ -88,6 +88,14 @@ def test_lerobots_memory_pi05_is_paired_with_mvp_on_the_memory_task_at_mvps_reac
     for field in ("chunk_size", "n_action_steps"):
         assert job.policy_field(ours, field) == job.policy_field(mvp, field), field
     assert job.resolution_notes() == []  # the 32 px cue cameras, unresized
+    # MVP's --train-flags of its committed arms go to MVP alone, so those arms import into a job with a pi0.5 run
+    pooled = MainJob(parse_args(["--runs=cue_mvp_k8,cue_pi05_mem", "--train-flags=--policy.pool_size=[4,4]",
+                                 f"--output-dir={tmp_path}"]))  # fmt: skip
+    assert pooled.run_entry(Trial(mvp, 0, "cue_mvp_k8"))["flags"] == ["--policy.history_length=8",
+                                                                       "--policy.pool_size=[4,4]"]  # fmt: skip
+    assert pooled.run_entry(Trial(ours, 0, "cue_pi05_mem"))["flags"] == list(ours.flags)
+    with pytest.raises(ConfigError, match=r"`--train-flags` '--policy.pool_siz=\[4,4\]': no run of this job has"):
+        MainJob(parse_args(["--runs=cue_mvp_k8", "--train-flags=--policy.pool_siz=[4,4]", f"--output-dir={tmp_path}"]))
 
 
 def test_full_mode_compares_where_the_base_learns_and_libero_is_checked_first(tmp_path, monkeypatch):

@@ -131,7 +131,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--train-flags",
         default="",
         help='lerobot-train flags added to every run after its own, e.g. "--policy.pool_size=[4,4]" (recorded '
-        "in each run's spec: a finished run is reused only with the same flags).",
+        "in each run's spec: a finished run is reused only with the same flags). A --policy.<field> flag goes to "
+        "the runs whose policy type has that field (the job names the others); one no run has is refused.",
     )
     parser.add_argument(
         "--train-jobs",

@@ -105,6 +105,20 @@ def twin_trials(summary: dict, others: list[Path], skip: set[tuple[str, str]] = 
     return twins
 
 
+def _policy_takes(run: Run, flag: str) -> bool:
+    """Whether `run`'s policy type has the field a `--policy.<field>[.sub]=...` flag sets (other flags: True)."""
+    if not flag.startswith("--policy."):
+        return True
+    from dataclasses import fields
+
+    import lerobot_policy_vla_ext  # noqa: F401  (registers our policy types)
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy_type = json.loads((CONFIGS / run.config).read_text())["policy"]["type"]
+    name = flag.removeprefix("--policy.").split("=", 1)[0].split(".", 1)[0]
+    return name in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy_type))}
+
+
 class MainJob:
     def __init__(self, args: argparse.Namespace):
         self.args = args
@@ -117,6 +131,7 @@ class MainJob:
             for seed in seeds
         ]
         self.conditions = [CONDITIONS[name] for name in args.conditions]
+        self.check_train_flags()
         env_conditions = [c.name for c in self.conditions if any(flag.startswith("--env.") for flag in c.flags)]
         libero = [run.name for run in self.runs if run.dataset == "libero_object"]
         if libero and env_conditions and len(args.libero_tasks.split(",")) != 1:
@@ -171,7 +186,7 @@ class MainJob:
         run = trial.run
         return {"name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
                 "config": f"configs/{run.config}", "config_sha256": config_sha256(run.config),
-                "flags": [*run.flags, *self.args.train_flags], "steps": self.steps(run), "base": run.base}  # fmt: skip
+                "flags": [*run.flags, *self.train_flags(run)], "steps": self.steps(run), "base": run.base}  # fmt: skip
 
     def load_imports(self) -> dict[str, dict]:
         """The trials of this job finished in earlier jobs (--import-summary): name -> {"run", "results",
@@ -253,7 +268,7 @@ class MainJob:
         With --train-jobs > 1 each lerobot-train computes on one thread (runner.ONE_THREAD)."""
         a, run, steps = self.args, trial.run, self.steps(trial.run)
         self.announce(f"train {trial.name} ({run.label}, seed {trial.seed}), {steps} steps")
-        flags = [*run.flags, *a.train_flags]
+        flags = [*run.flags, *self.train_flags(run)]
         if run.fast_tokenizer:  # pi0-FAST types: a FAST tokenizer fitted on this dataset at the run's chunk size
             flags.append(f"--policy.action_tokenizer_name={self.fast_tokenizer(run)}")
         spec = {"config": run.config, "flags": flags, "dataset": str(self.dataset_root(run.dataset)),
@@ -284,11 +299,27 @@ class MainJob:
                 runner.run_logged(command, self.out / "fast_tokenizers" / f"{folder.name}.log")
         return folder
 
+    def train_flags(self, run: Run) -> list[str]:
+        """The --train-flags `run` takes: all but `--policy.<field>` flags its policy type has no field for (an
+        MVP-only flag is not given to a pi0.5 run of the same job; `check_train_flags` refuses one no run takes)."""
+        return [flag for flag in self.args.train_flags if _policy_takes(run, flag)]
+
+    def check_train_flags(self) -> None:
+        """Refuse a --train-flags flag that no run's policy takes; name each run a flag skips."""
+        for flag in self.args.train_flags:
+            skipped = [run.name for run in self.runs if not _policy_takes(run, flag)]
+            if len(skipped) == len(self.runs):
+                raise ConfigError(f"`--train-flags` {flag!r}: no run of this job has that policy field "
+                                  f"(runs: {', '.join(skipped)}).")  # fmt: skip
+            if skipped:
+                print(f"Note: --train-flags {flag} is not a field of {', '.join(skipped)}'s policy: not passed "
+                      "to them.", flush=True)  # fmt: skip
+
     def policy_field(self, run: Run, field: str):
         """`policy.<field>` as `run` trains it: its config's value (None if the config has none), overridden
         by the run's flags and then --train-flags, as in lerobot-train (a later flag wins)."""
         value = json.loads((CONFIGS / run.config).read_text())["policy"].get(field)
-        for flag in (*run.flags, *self.args.train_flags):
+        for flag in (*run.flags, *self.train_flags(run)):
             if flag.startswith(f"--policy.{field}="):
                 text = flag.split("=", 1)[1]
                 try:
