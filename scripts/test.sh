@@ -8,7 +8,11 @@ cd "$REPO_ROOT"
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 TRANSFORMERS_OFFLINE=1 WANDB_MODE=disabled
 # setup.sh installed the `libero` extra and ran `lerobot-vla-libero setup`: LIBERO tests must run, not skip.
 export VLA_EXT_REQUIRE_LIBERO=1
-# Two workers, each running whole test files (module fixtures are built once): most tests wait on a subprocess's
-# imports or a simulator, so two at a time use a 2-core machine. VLA_EXT_TEST_WORKERS=0 runs in one process; a
-# later -n in the arguments wins.
-exec python -m pytest -n "${VLA_EXT_TEST_WORKERS:-2}" --dist loadfile "$@"
+# Two workers, each running whole test files (module fixtures are built once), each computing on one thread (the
+# CLIs they start too), so that two at a time use a 2-core machine without oversubscribing it.
+# VLA_EXT_TEST_WORKERS=0 runs in one process with the default threads; a later -n in the arguments wins.
+WORKERS="${VLA_EXT_TEST_WORKERS:-2}"
+if [ "$WORKERS" != 0 ]; then
+  export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
+fi
+exec python -m pytest -n "$WORKERS" --dist loadfile "$@"

@@ -81,6 +81,22 @@ PINNED = {
         "14eed5ef23e2a403", "the LIBERO maker records frames through it (lerobot_vla_ext/data/libero.py)"),
     "lerobot.envs.configs:LiberoEnvConfig.sim_settings": (
         "b3b017ac67028545", "VlaExtLiberoEnvConfig.sim_settings returns it (lerobot_vla_ext/envs/libero.py)"),
+    "lerobot.sim.integrations.libero:env_fns": (
+        "60bb79f04b9613da", "the wrapped LIBERO env is one of its sub-envs (lerobot_vla_ext/envs/libero_gym.py)"),
+    "lerobot.sim.integrations.libero:LiberoEnv.__init__": (
+        "5ebf096e5d8d5d14", "InitialStateFromSeed sets its init_state_id (lerobot_vla_ext/envs/libero_gym.py)"),
+    "lerobot.sim.integrations.libero:LiberoEnv.reset": (
+        "95c9f26d5697a8bf", "InitialStateFromSeed: reset takes state init_state_id modulo the task's (libero_gym.py)"),
+    "lerobot.sim.config:SimConfig.resolve": (
+        "630c42453067c814", "the wrapped LIBERO env is described as LeRobot's (lerobot_vla_ext/envs/libero.py)"),
+    "lerobot.sim.local_vector_env:LocalVectorEnv._read_descriptor": (
+        "0b2365c395df2c0c", "GymCanonicalObservation declares the space it is described from (libero_gym.py)"),
+    "lerobot.processor.converters:batch_to_transition": (
+        "f68906363b193121", "the render check reads the env's info through it (lerobot_vla_ext/envs/render.py)"),
+    "lerobot.processor.converters:transition_to_batch": (
+        "ec1489e24b3307b8", "the env's render info reaches the policy's preprocessor through it (envs/render.py)"),
+    "lerobot.scripts.lerobot_eval:rollout": (
+        "b1c3eb835be631d5", "env preprocessor, then the policy's: where the render check runs (envs/render.py)"),
 }  # fmt: skip
 
 
