@@ -19,11 +19,15 @@ from torch import Tensor
 from lerobot_vla_ext.checks import ConfigError
 
 
-def check_inference_batch(batch: Mapping[str, Tensor], input_features: Mapping, policy_type: str) -> None:
+def check_inference_batch(
+    batch: Mapping[str, Tensor], input_features: Mapping, policy_type: str, frames: Mapping[str, int] | None = None
+) -> None:
     """Refuse a preprocessed inference batch whose observations differ from `input_features` (module docstring).
 
     Image and state features are compared per sample (the leading batch dim dropped); the language tokens,
-    which our processors add, are not among a checkpoint's input features.
+    which our processors add, are not among a checkpoint's input features. `frames`: the keys a policy stacks
+    past frames of (LeRobot pi0.5's visual and proprioceptive memory), with their frame count: those may also
+    come as (frames, *shape) per sample.
     """
     missing = [key for key in input_features if key not in batch]
     if missing:
@@ -32,10 +36,14 @@ def check_inference_batch(batch: Mapping[str, Tensor], input_features: Mapping, 
                           "too (config.json input_features): map the env's keys with --rename_map or use an env "
                           "with these observations.")  # fmt: skip
     wrong = {}
+    frames = frames or {}
     for key, feature in input_features.items():
         value = batch[key]
-        if isinstance(value, Tensor) and tuple(value.shape[1:]) != tuple(feature.shape):
-            wrong[key] = (tuple(value.shape[1:]), tuple(feature.shape))
+        if not isinstance(value, Tensor):
+            continue
+        allowed = [tuple(feature.shape)] + ([(frames[key], *feature.shape)] if key in frames else [])
+        if tuple(value.shape[1:]) not in allowed:
+            wrong[key] = (tuple(value.shape[1:]), allowed[-1])
     if wrong:
         listed = "; ".join(f"`{key}` is {got} from the env, {want} in training" for key, (got, want) in wrong.items())
         raise ConfigError(f"Observations do not match this `{policy_type}` checkpoint's input features: {listed}. "

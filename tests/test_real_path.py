@@ -413,6 +413,29 @@ def test_mvp_paper_configs_pretrain_then_finetune_on_the_paper_backbones(tmp_pat
 
 
 # --- evaluation: observations against the checkpoint's input features (lerobot_vla_ext.observations) -------------
+def test_inference_with_lerobots_visual_memory_passes_its_stacked_frames_and_refuses_another_size():
+    """LeRobot pi0.5's MEM stacks past frames at inference, (B, frames, C, H, W): the check takes them (the memory
+    task's lerobot-eval failed on it), and still refuses other image sizes."""
+    import torch
+    from conftest import PI_IMAGE, make_pi_batch
+    from lerobot.policies.factory import get_policy_class
+
+    from lerobot_vla_ext.checks import ConfigError
+
+    config = make_pi_config("vla_ext_pi05", use_visual_memory=True, memory_frames=3, memory_stride=1,
+                            memory_temporal_attention_every=1, n_action_steps=1)  # fmt: skip
+    policy = get_policy_class("vla_ext_pi05")(config)
+    policy.reset()
+    batch = {k: v for k, v in make_pi_batch(2).items() if k != "action"}
+    for _ in range(2):  # the second call plans from two stacked frames
+        assert policy.select_action(batch).shape[0] == 2
+    bigger = dict(batch, **{"observation.images.front": torch.rand(2, 3, 2 * PI_IMAGE, 2 * PI_IMAGE)})
+    policy.reset()
+    with pytest.raises(ConfigError, match=r"`observation.images.front` is \(3, 3, 64, 64\) from the env, "
+                       r"\(3, 3, 32, 32\) in training"):  # fmt: skip
+        policy.select_action(bigger)
+
+
 def test_inference_refuses_observations_unlike_training():
     import torch
     from conftest import PI_IMAGE, make_pi_batch

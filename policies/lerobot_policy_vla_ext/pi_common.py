@@ -27,6 +27,15 @@ from lerobot_vla_ext.checks import check_chunk_fits_episodes
 from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
+
+
+def memory_frames(config) -> dict[str, int]:
+    """The input keys LeRobot's pi0.5 stacks past frames of at inference (its MEM memory), with their count."""
+    keys = [*(config.image_features if getattr(config, "use_visual_memory", False) else ()),
+            *(["observation.state"] if getattr(config, "use_proprioceptive_memory", False) else [])]  # fmt: skip
+    return dict.fromkeys(keys, getattr(config, "memory_frames", 1))
+
+
 # torch's load_state_dict error, one per tensor: name, shape in the checkpoint, shape in the model built here
 SIZE_MISMATCH = re.compile(
     r"size mismatch for ([\w.]+): copying a param with shape torch.Size\((\[[\d, ]*\])\) from checkpoint, "
@@ -136,7 +145,7 @@ class ConfigurableSizesPolicy(CardMixin):
 
     def predict_action_chunk(self, batch, **kwargs):
         """The base's, after `check_inference_batch` (select_action plans through here too)."""
-        check_inference_batch(batch, self.config.input_features, self.config.type)
+        check_inference_batch(batch, self.config.input_features, self.config.type, memory_frames(self.config))
         return super().predict_action_chunk(batch, **kwargs)
 
     @classmethod
