@@ -88,6 +88,10 @@ def test_lerobots_memory_pi05_is_paired_with_mvp_on_the_memory_task_at_mvps_reac
     for field in ("chunk_size", "n_action_steps"):
         assert job.policy_field(ours, field) == job.policy_field(mvp, field), field
     assert job.resolution_notes() == []  # the 32 px cue cameras, unresized
+    without = RUNS["cue_pi05"]  # the same pi0.5 without memory, paired with it
+    assert without.base == "cue_pi05_mem" and set(ours.flags) - set(without.flags) == {
+        "--policy.use_visual_memory=true", "--policy.memory_frames=3", "--policy.memory_stride=4",
+        "--policy.memory_temporal_attention_every=1"}  # fmt: skip
     # MVP's --train-flags of its committed arms go to MVP alone, so those arms import into a job with a pi0.5 run
     pooled = MainJob(parse_args(["--runs=cue_mvp_k8,cue_pi05_mem", "--train-flags=--policy.pool_size=[4,4]",
                                  f"--output-dir={tmp_path}"]))  # fmt: skip

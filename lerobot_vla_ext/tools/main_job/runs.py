@@ -100,6 +100,10 @@ RUNS = {
             "memory_cue", ("--policy.image_resolution=[32,32]", "--policy.chunk_size=4", "--policy.n_action_steps=2",
                            "--policy.use_visual_memory=true", "--policy.memory_frames=3", "--policy.memory_stride=4",
                            "--policy.memory_temporal_attention_every=1"), train_step_s=0.8, base="cue_mvp_k8"),
+        # the same pi0.5 without the memory, against it on the same episodes: what the memory itself gives
+        Run("cue_pi05", "PI05 without memory (memory task)", "vla_ext_pi05_tiny_cpu.json", "memory_cue",
+            ("--policy.image_resolution=[32,32]", "--policy.chunk_size=4", "--policy.n_action_steps=2"),
+            train_step_s=0.8, base="cue_pi05_mem"),
     ]
 }  # fmt: skip
 CORE_RUNS = ("pi05", "gf_vla", "swol_pi05", "mvp_k8", "mvp_k0", "cue_mvp_k8", "cue_mvp_k0")
