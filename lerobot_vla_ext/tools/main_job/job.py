@@ -116,6 +116,8 @@ def _policy_takes(run: Run, flag: str) -> bool:
 
     policy_type = json.loads((CONFIGS / run.config).read_text())["policy"]["type"]
     name = flag.removeprefix("--policy.").split("=", 1)[0].split(".", 1)[0]
+    if name in ("path", "type"):  # draccus's own choice flags, not fields
+        return True
     return name in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy_type))}
 
 
