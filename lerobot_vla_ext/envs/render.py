@@ -14,7 +14,6 @@ on our data get the same flags from the checkpoint's card (`lerobot_vla_ext.card
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import ProcessorStep, ProcessorStepRegistry
 
 from lerobot_vla_ext.checks import ConfigError
+from lerobot_vla_ext.data.writer import MAKER_RECORD, read_maker_record
 
 INFO_KEY = "vla_ext_render"  # the batch's info entry the env writes
 # maker option -> the env flag that renders it (lerobot-vla-data metaworld and --env.type=vla_ext_metaworld)
@@ -40,11 +40,10 @@ def metaworld_maker_options(config) -> dict[str, Any]:
     from its maker record, when it is MetaWorld data of `lerobot-vla-data`; {} for other data or outside
     training."""
     meta = getattr(config, "_runtime_dataset_meta", None)
-    record = Path(meta.root) / "meta" / "vla_ext_maker.json" if meta is not None else None
-    if record is None or not record.is_file():
+    if meta is None or not (Path(meta.root) / MAKER_RECORD).is_file():
         return {}
     try:
-        made = json.loads(record.read_text())
+        made = read_maker_record(meta.root)
     except ValueError:
         return {}
     return made.get("options", {}) if made.get("maker") == "metaworld" else {}

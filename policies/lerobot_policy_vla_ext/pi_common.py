@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import ClassVar
 
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import OBS_STATE
 from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file
 from torch import nn
@@ -32,7 +33,7 @@ logger = logging.getLogger(__name__)
 def memory_frames(config) -> dict[str, int]:
     """The input keys LeRobot's pi0.5 stacks past frames of at inference (its MEM memory), with their count."""
     keys = [*(config.image_features if getattr(config, "use_visual_memory", False) else ()),
-            *(["observation.state"] if getattr(config, "use_proprioceptive_memory", False) else [])]  # fmt: skip
+            *([OBS_STATE] if getattr(config, "use_proprioceptive_memory", False) else [])]  # fmt: skip
     return dict.fromkeys(keys, getattr(config, "memory_frames", 1))
 
 
