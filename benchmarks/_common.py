@@ -1,28 +1,88 @@
-"""Helpers shared by the benchmark scripts: interleaved measurement and the machine line of a report."""
+"""Helpers shared by the benchmark scripts: interleaved measurement, every round's figures and the machine line.
+
+A measurement keeps every round. A case is reported as its median and the range of its rounds; a ratio as the
+ratio of the two medians and the range of the per-round ratios (both cases of a round ran back to back, in a
+fresh random order), "within noise" when that range reaches across 1.0.
+"""
 
 from __future__ import annotations
 
+import os
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.tools.main_job.report import machine_description
 
+Rounds = dict[str, list[float]]
+LOAD_AT_START = os.getloadavg()[0]  # the 1-minute load average when the benchmark's process started
 
-def interleaved(cases: dict, measure: Callable, rounds: int) -> dict[str, float]:
-    """Median per case over `rounds`; each round runs every case once, in a fresh random order."""
-    results: dict[str, list[float]] = {name: [] for name in cases}
+
+def interleaved(cases: dict, measure: Callable, rounds: int) -> Rounds:
+    """Every round's value per case, in round order; each round runs every case once, in a fresh random order."""
+    results: Rounds = {name: [] for name in cases}
     order = np.random.default_rng(0)
     for _ in range(rounds):
         for name in order.permutation(list(cases)):
             results[name].append(measure(cases[name]))
+    return results
+
+
+def medians(results: Rounds) -> dict[str, float]:
     return {name: statistics.median(values) for name, values in results.items()}
 
 
+def round_ratios(top: Sequence[float], bottom: Sequence[float]) -> list[float]:
+    """Each round's ratio top / bottom (the two were measured in the same round)."""
+    return [t / b for t, b in zip(top, bottom, strict=True)]
+
+
+def within_noise(ratios: Sequence[float]) -> bool:
+    """Whether the per-round ratios reach across 1.0 (some rounds above, some at or below)."""
+    return min(ratios) <= 1.0 <= max(ratios)
+
+
+def ratio_cell(top: Sequence[float], bottom: Sequence[float], digits: int = 3) -> str:
+    """`1.105 (1.091-1.120)`: the ratio of the medians, the range of the round ratios, and "within noise" when
+    that range includes 1.0."""
+    if top is bottom:
+        return "1 (reference)"
+    ratios = round_ratios(top, bottom)
+    value = statistics.median(top) / statistics.median(bottom)
+    cell = f"{value:.{digits}f} ({min(ratios):.{digits}f}-{max(ratios):.{digits}f})"
+    return cell + ", within noise" if within_noise(ratios) else cell
+
+
+def value_cell(values: Sequence[float], scale: float = 1e3, unit: str = "ms", digits: int = 1) -> str:
+    """`28.8 ms (28.1-29.9)`: the median and the range of the rounds."""
+    low, mid, high = (scale * v for v in (min(values), statistics.median(values), max(values)))
+    return f"{mid:.{digits}f}{' ' + unit if unit else ''} ({low:.{digits}f}-{high:.{digits}f})"
+
+
+def rounds_table(title: str, results: Rounds, scale: float = 1e3, unit: str = "ms", digits: int = 1) -> list[str]:
+    """Markdown lines: every round's value per case, in the order the rounds ran."""
+    count = max(len(values) for values in results.values())
+    return [
+        f"{title} ({unit}, in the order the rounds ran):",
+        "",
+        "| case | " + " | ".join(f"round {i + 1}" for i in range(count)) + " |",
+        "|---|" + "---:|" * count,
+        *(
+            f"| {name} | " + " | ".join(f"{scale * value:.{digits}f}" for value in values) + " |"
+            for name, values in results.items()
+        ),
+        "",
+    ]
+
+
 def machine_line(rounds: int) -> str:
-    return f"Machine: {machine_description()}. Median of {rounds} rounds, cases in random order each round."
+    return (
+        f"Machine: {machine_description()}; 1-minute load average {LOAD_AT_START:.2f} when the benchmark started. "
+        f"Median of {rounds} rounds, cases in random order each round; in brackets the range over the rounds, "
+        'and for a ratio the range of the per-round ratios ("within noise" where it includes 1.0).'
+    )
 
 
 def publish(lines: list[str], output) -> None:

@@ -28,7 +28,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
-from _common import interleaved, machine_line, publish  # noqa: E402
+from _common import interleaved, machine_line, publish, ratio_cell, rounds_table, value_cell  # noqa: E402
 from _pi import COMMON, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 from torch import nn  # noqa: E402
@@ -96,7 +96,7 @@ CHUNK_CASES = {
 
 
 def measure_preset(preset: dict, args) -> tuple[dict, dict, int]:
-    """Median seconds per training step and per chunk for each case; the base's parameter count."""
+    """Every round's seconds per training step and per chunk for each case; the base's parameter count."""
     base, gf = make_policies(preset)
     policies = {"base": base, "gf": gf, "PI05": base, "GF-VLA": gf}
     batch = make_batch(args.batch_size, preset["image_resolution"][0])
@@ -136,15 +136,16 @@ def main() -> None:
             "",
             "| measurement | PI05 | GF-VLA | ratio GF-VLA / PI05 |",
             "|---|---:|---:|---:|",
-            f"| training step | {1e3 * train['PI05']:.1f} ms | {1e3 * train['GF-VLA']:.1f} ms | "
-            f"{train['GF-VLA'] / train['PI05']:.3f} |",
+            f"| training step | {value_cell(train['PI05'])} | {value_cell(train['GF-VLA'])} | "
+            f"{ratio_cell(train['GF-VLA'], train['PI05'])} |",
         ]
         for name in list(chunk)[1:]:
             lines.append(
-                f"| predict_action_chunk: {name} | {1e3 * chunk['PI05']:.1f} ms | {1e3 * chunk[name]:.1f} ms | "
-                f"{chunk[name] / chunk['PI05']:.3f} |"
+                f"| predict_action_chunk: {name} | {value_cell(chunk['PI05'])} | {value_cell(chunk[name])} | "
+                f"{ratio_cell(chunk[name], chunk['PI05'])} |"
             )
-        lines.append("")
+        lines += ["", *rounds_table("Training step, every round", train),
+                  *rounds_table("predict_action_chunk, every round", chunk)]  # fmt: skip
     estimate = paper_scale_estimate()
     lines += [
         "## Estimate at the paper's size (gemma_2b + gemma_300m + SigLIP so400m, 2 cameras, gate at the last layer)",

@@ -22,7 +22,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
-from _common import interleaved, machine_line, publish  # noqa: E402
+from _common import interleaved, machine_line, publish, ratio_cell, rounds_table, value_cell  # noqa: E402
 from _pi import features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import make_policy_config  # noqa: E402
 
@@ -37,7 +37,7 @@ def make_policy(size: int):
 
     options = json.loads(PRESET.read_text())["policy"]
     options.pop("type")
-    options.update(image_resolution=(size, size))
+    options.update(image_resolution=(size, size), dtype=getattr(torch, options["dtype"]))  # LeRobot 0.7 parses it
     torch.manual_seed(0)
     return VLAExtPI05Policy(make_policy_config("vla_ext_pi05", **options, **features(size, CAMERAS)))
 
@@ -99,9 +99,11 @@ def main() -> None:
         tokens = len(CAMERAS) * (size // PATCH) ** 2 + prompt
         share = attention_share(policies[size], batches[size])
         lines.append(
-            f"| 2 x {size} px | {tokens} | {1e3 * step[size]:.0f} ms | {step[size] / step[reference]:.2f}x | "
-            f"{100 * share:.0f} % |"
+            f"| 2 x {size} px | {tokens} | {value_cell(step[size], digits=0)} | "
+            f"{ratio_cell(step[size], step[reference], digits=2)} | {100 * share:.0f} % |"
         )
+    lines += ["", *rounds_table("Training step, every round", {f"2 x {size} px": step[size] for size in args.sizes},
+                                digits=0)]  # fmt: skip
     publish(lines, args.output)
 
 

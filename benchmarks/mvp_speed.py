@@ -113,7 +113,7 @@ def main() -> None:
         child(args.child, args.steps)
         return
     sys.path.insert(0, str(Path(__file__).parent))
-    from _common import interleaved, machine_line, publish
+    from _common import interleaved, machine_line, publish, ratio_cell, rounds_table, value_cell
 
     replan = interleaved({k: k for k in args.lengths}, lambda k: measure(k, 1, args.steps), args.rounds)
     chunked = interleaved({k: k for k in args.lengths}, lambda k: measure(k, 2, args.steps), args.rounds)
@@ -144,12 +144,20 @@ def main() -> None:
     ]
     for k in args.lengths:
         lines.append(
-            f"| {k} | {1e3 * replan[k]:.1f} ms | {replan[k] / replan[base]:.3f} | {1e3 * chunked[k]:.1f} ms | "
-            f"{chunked[k] / chunked[base]:.3f} | {peaks[k]:.0f} MB |"
+            f"| {k} | {value_cell(replan[k])} | {ratio_cell(replan[k], replan[base])} | {value_cell(chunked[k])} | "
+            f"{ratio_cell(chunked[k], chunked[base])} | {peaks[k]:.0f} MB |"
         )
     names = list(parts[base])
     lines += [
         "",
+        *rounds_table(
+            "Every round",
+            {
+                f"K = {k}, {how}": results[k]
+                for k in args.lengths
+                for how, results in (("re-plan", replan), ("chunked", chunked))
+            },
+        ),  # fmt: skip
         f"Where a re-planning step goes (each part timed alone, {args.steps} calls, after the rounds above):",
         "",
         "| K | " + " | ".join(names) + " |",

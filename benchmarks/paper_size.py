@@ -1,10 +1,11 @@
 """The three methods' overheads measured at the papers' sizes on this CPU, with random weights (issue 23).
 
-Each part runs in its own process (`--part NAME`) and writes `<results-dir>/<part>.json` (its medians, the
-process's peak RSS, wall time); `--report` assembles what is there into the markdown table. A part already
-measured is not measured again unless `--force`, so the parts can be run in different sessions. Inside a part
-the cases are measured side by side (interleaved rounds, fresh random order each round). fp32 throughout:
-this CPU has no bf16 matmul units (a bf16 matmul runs at well under 1 % of the fp32 rate here).
+Each part runs in its own process (`--part NAME`) and writes `<results-dir>/<part>.json` (every round's
+seconds per case, their medians, the process's peak RSS, wall time, the load average when it started);
+`--report` assembles what is there into the markdown table. A part already measured is not measured again
+unless `--force`, so the parts can be run in different sessions. Inside a part the cases are measured side by
+side (interleaved rounds, fresh random order each round). fp32 throughout: this CPU has no bf16 matmul units
+(a bf16 matmul runs at well under 1 % of the fp32 rate here).
 
 - `gf`: GF-VLA vs PI05 `predict_action_chunk` at LeRobot's pi0.5 size (gemma_2b + gemma_300m, SigLIP
   so400m/14 at 224 px), 2 cameras, 200 prompt tokens (pi0.5's `tokenizer_max_length`; 40 of them real, the
@@ -56,7 +57,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import interleaved, machine_line, publish  # noqa: E402
+from _common import interleaved, machine_line, medians, publish, ratio_cell  # noqa: E402
 
 from lerobot_vla_ext.io import write_text_atomic  # noqa: E402
 
@@ -186,9 +187,8 @@ def part_gf(args) -> dict:
 
     with torch.no_grad():
         policy.predict_action_chunk(batch)  # warm-up
-    medians = interleaved(cases, measure, args.rounds)
     return dict(
-        medians=medians,
+        rounds=interleaved(cases, measure, args.rounds),
         parameters=untied_parameters(policy),
         setup=pi_setup(config, f"{config.num_inference_steps} Euler steps, N = {config.refinement_iterations}"),
     )
@@ -214,24 +214,26 @@ def part_gf_train(args) -> dict:
     batch = pi_batch(config.chunk_size, config.tokenizer_max_length)
     cases = {"PI05": lambda b: VLAExtPI05Policy.forward(policy, b), "GF-VLA": policy.forward}
     return dict(
-        medians=training_medians(cases, batch, args),
+        rounds=training_rounds(cases, batch, args),
         parameters=untied_parameters(policy),
         setup=pi_setup(config, "gradient checkpointing, forward + backward (A* gate, full gamma, no EMA)"),
     )
 
 
-def training_medians(cases: dict, batch: dict, args) -> dict[str, float]:
-    """Median seconds of forward + backward per case (one warm-up step first)."""
+def training_rounds(forwards: dict, batch: dict, args, others: dict | None = None) -> dict[str, list[float]]:
+    """Every round's seconds of forward + backward per case (one warm-up step first), with `others` (name: a
+    call to time as it is) interleaved in the same rounds."""
 
-    def step(forward) -> float:
+    def step(forward):
         def run():
             loss, _ = forward(batch)
             loss.backward()
 
-        return seconds(run, args.calls)
+        return run
 
-    step(next(iter(cases.values())))  # warm-up
-    return interleaved(cases, step, args.rounds)
+    cases = {name: step(forward) for name, forward in forwards.items()} | (others or {})
+    next(iter(cases.values()))()  # warm-up
+    return interleaved(cases, lambda run: seconds(run, args.calls), args.rounds)
 
 
 def part_swol(args) -> dict:
@@ -250,16 +252,14 @@ def part_swol(args) -> dict:
     drop_gradients(policy)
     batch = pi_batch(config.chunk_size, config.tokenizer_max_length, future=True)
 
-    cases = {"pi0": lambda b: VLAExtPI0Policy.forward(policy, b), "SWOL-pi0": policy.forward}
-    medians = training_medians(cases, batch, args)
-    # the auxiliary pass alone (no grad), for the breakdown
     from lerobot_policy_vla_ext.swol_common import split_future
 
+    cases = {"pi0": lambda b: VLAExtPI0Policy.forward(policy, b), "SWOL-pi0": policy.forward}
     future = split_future(batch)
     target_layer = config.swol_layers[1]
-    auxiliary = lambda: policy._auxiliary_pass(batch, future, target_layer)  # noqa: E731, SLF001
-    medians["auxiliary pass alone"] = statistics.median(seconds(auxiliary, args.calls) for _ in range(args.rounds))
-    return dict(medians=medians, parameters=untied_parameters(policy),
+    auxiliary = lambda: policy._auxiliary_pass(batch, future, target_layer)  # noqa: E731, SLF001  (no grad)
+    rounds = training_rounds(cases, batch, args, others={"auxiliary pass alone": auxiliary})
+    return dict(rounds=rounds, parameters=untied_parameters(policy),
                 setup=pi_setup(config, f"target layer {target_layer} of 18, {config.swol_predictor} predictor, "
                                        "gradient checkpointing, forward + backward"))  # fmt: skip
 
@@ -323,8 +323,8 @@ def part_mvp(args) -> dict:
                 policy.memory.push(pooled, torch.zeros(1, ACTION))
             return seconds(lambda: policy.select_action(observation), args.calls)
 
-    medians = interleaved({f"K = {k}": k for k in lengths}, measure, args.rounds)
-    return dict(medians=medians, parameters=untied_parameters(policy),
+    rounds = interleaved({f"K = {k}": k for k in lengths}, measure, args.rounds)
+    return dict(rounds=rounds, parameters=untied_parameters(policy),
                 setup="DINOv2-L/14 reg + SigLIP so400m/14 at 224 px, Llama-2-7B shape (32 tied layers), DiT-B, "
                       "1 camera, pool 2 x 2, chunk 16, DDIM 10 + CFG, re-planning every step, batch 1")  # fmt: skip
 
@@ -353,7 +353,7 @@ def report(results: Path, output: Path | None) -> None:
             lines += [f"## `{part}`: not measured yet", ""]
             continue
         data = json.loads(path.read_text())
-        medians = data["medians"]
+        rounds = data["rounds"]
         lines += [
             f"## `{part}`: {data['setup']}",
             "",
@@ -361,13 +361,16 @@ def report(results: Path, output: Path | None) -> None:
             f"part wall time {data['wall_min']:.1f} min. Command: `{data['command']}`."
             + (f" Parameter count {data['parameters_note']}." if "parameters_note" in data else ""),
             "",
-            "| case | median |",
-            "|---|---:|",
-            *(f"| {name} | {value:.2f} s |" for name, value in medians.items()),
+            "| case | median | every round, in the order they ran |",
+            "|---|---:|---|",
+            *(
+                f"| {name} | {statistics.median(values):.2f} s | {', '.join(f'{v:.2f}' for v in values)} s |"
+                for name, values in rounds.items()
+            ),  # fmt: skip
             "",
-            "| ratio | measured |",
+            "| ratio | measured (range of the rounds' ratios) |",
             "|---|---:|",
-            *(f"| {label} | {medians[top] / medians[bottom]:.3f} |" for label, top, bottom in part_rows),
+            *(f"| {label} | {ratio_cell(rounds[top], rounds[bottom])} |" for label, top, bottom in part_rows),
             "",
         ]
     publish(lines, output)
@@ -397,6 +400,7 @@ def main() -> None:
     start = time.perf_counter()
     data = PARTS[args.part](args)
     data.update(
+        medians=medians(data["rounds"]),
         machine=machine_line(args.rounds) + f" {args.threads} torch thread(s)",
         peak_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
         wall_min=(time.perf_counter() - start) / 60,

@@ -26,7 +26,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import lerobot_policy_vla_ext  # noqa: E402, F401  (registers the types)
 import torch  # noqa: E402
-from _common import interleaved, machine_line, publish  # noqa: E402
+from _common import interleaved, machine_line, publish, ratio_cell, rounds_table, value_cell  # noqa: E402
 from _pi import ACTION, COMMON, FAST_TOKENS, PRESETS, chunk_seconds, features, make_batch, train_step_seconds  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_policy_config  # noqa: E402
 
@@ -178,17 +178,24 @@ def main() -> None:
         "| base | preset | target layer / L | training step base | SWOL | ratio | chunk base | SWOL | ratio |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
+    every_round = []
     for base in args.bases:
         for name in args.presets:
             train, chunk, target = measure(base, name, args)
             lines.append(
-                f"| {base} | {name} | {target} / {depth(base, name)} | {1e3 * train['base']:.1f} ms"
-                f" | {1e3 * train['SWOL']:.1f} ms"
-                f" | {train['SWOL'] / train['base']:.3f} | {1e3 * chunk['base']:.1f} ms | {1e3 * chunk['SWOL']:.1f} ms"
-                f" | {chunk['SWOL'] / chunk['base']:.3f} |"
+                f"| {base} | {name} | {target} / {depth(base, name)} | {value_cell(train['base'])}"
+                f" | {value_cell(train['SWOL'])} | {ratio_cell(train['SWOL'], train['base'])}"
+                f" | {value_cell(chunk['base'])} | {value_cell(chunk['SWOL'])}"
+                f" | {ratio_cell(chunk['SWOL'], chunk['base'])} |"
             )
+            every_round += rounds_table(
+                f"{base}, {name}, every round",
+                {f"{part} {key}": values for part, rounds in (("training step", train), ("chunk", chunk))
+                 for key, values in rounds.items()},
+            )  # fmt: skip
     lines += [
         "",
+        *every_round,
         f"Estimate at pi0's size (matmul FLOPs from exact parameter counts, not a measurement): training step "
         f"{paper_scale_estimate():.3f}x; inference 1.000x (the same computation).",
     ]

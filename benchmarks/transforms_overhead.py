@@ -24,9 +24,10 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _common import interleaved, machine_line  # noqa: E402
+from _common import interleaved, machine_line, medians, publish, ratio_cell, rounds_table, value_cell  # noqa: E402
 
 ENV_CASES = {
     "no wrapper": {},
@@ -39,6 +40,8 @@ ENV_CASES = {
 
 
 def env_steps_per_second(case: dict, steps: int, size: int) -> float:
+    from lerobot.envs.factory import make_env
+
     from lerobot_vla_ext.envs import VlaExtMetaworldEnvConfig
     from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
@@ -49,7 +52,8 @@ def env_steps_per_second(case: dict, steps: int, size: int) -> float:
         perturbation=PerturbationConfig(**case.get("perturbation", {})),
         action_rotation=ActionRotationConfig(**case.get("action_rotation", {})),
     )
-    env = config.create_envs(n_envs=1)["vla_ext_metaworld"][0]
+    (envs,) = make_env(config, n_envs=1).values()  # LeRobot's factory: {task group: {task id: vector env}}
+    (env,) = envs.values()
     actions = np.random.default_rng(0).uniform(-1, 1, size=(steps, 1, 4)).astype(np.float32)
     try:
         env.reset(seed=0)
@@ -61,34 +65,44 @@ def env_steps_per_second(case: dict, steps: int, size: int) -> float:
         env.close()
 
 
+class RecordedEnv(gym.Env):
+    """A MetaWorld-shaped env that returns one recorded observation: what is left of a step is the wrappers."""
+
+    def __init__(self, size: int):
+        self.observation = {"pixels": np.zeros((size, size, 3), np.uint8), "agent_pos": np.zeros(4)}
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return self.observation, {}
+
+    def step(self, action):
+        return self.observation, 0.0, False, False, {}
+
+
 def wrapper_own_seconds(case: dict, calls: int, size: int) -> float:
-    """Seconds per step spent in the wrappers themselves, on a recorded observation (no simulation)."""
+    """Seconds per step spent in the wrappers themselves: the case's wrappers (as the env applies them) around
+    `RecordedEnv`, less the bare `RecordedEnv` step."""
     from lerobot_vla_ext.envs.wrappers import ActionFrameRotation, NonStationaryObservation
-    from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS, rotate_actions
+    from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
     from lerobot_vla_ext.methods.perturbation import ActionRotationConfig, PerturbationConfig
 
-    obs = {"pixels": np.zeros((size, size, 3), np.uint8), "agent_pos": np.zeros(4)}
-    action = np.zeros(4, np.float32)
     perturbation = PerturbationConfig(**case.get("perturbation", {}))
     rotation = ActionRotationConfig(**case.get("action_rotation", {}))
-    start = time.perf_counter()
+    action = np.zeros(4, np.float32)
+
+    def per_step(env: gym.Env) -> float:
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for _ in range(calls):
+            env.step(action)
+        return (time.perf_counter() - start) / calls
+
+    bare = env = RecordedEnv(size)
     if perturbation.active:
-        wrapper = NonStationaryObservation.__new__(NonStationaryObservation)  # no env needed to time _perturb
-        wrapper.config, wrapper.image_keys, wrapper.state_keys, wrapper.fps = (
-            perturbation,
-            ("pixels",),
-            ("agent_pos",),
-            80,
-        )
-        wrapper._coefficients, wrapper._step = {"image": np.ones((4, 1)), "state": np.ones((4, 1))}, 3
-        for _ in range(calls):
-            wrapper._perturb(obs)
+        env = NonStationaryObservation(env, perturbation, fps=80)
     if rotation.active:
-        wrapper = ActionFrameRotation.__new__(ActionFrameRotation)
-        wrapper.layout, wrapper.rotation, wrapper._rotate = ACTION_LAYOUTS["xyz_gripper"], np.eye(3), rotate_actions
-        for _ in range(calls):
-            wrapper.action(action)
-    return (time.perf_counter() - start) / calls
+        env = ActionFrameRotation(env, rotation, ACTION_LAYOUTS["xyz_gripper"])
+    return 0.0 if env is bare else max(0.0, per_step(env) - per_step(bare))
 
 
 def make_dataset(root: Path):
@@ -171,11 +185,12 @@ def main() -> None:
         "| wrapper | steps/s | ratio to no wrapper | overhead | wrapper's own time per step | own / env step |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    base = env["no wrapper"]
-    for name, value in env.items():
+    env_median = medians(env)
+    base = env_median["no wrapper"]
+    for name, value in env_median.items():
         lines.append(
-            f"| {name} | {value:.1f} | {value / base:.3f} | {100 * (1 - value / base):+.1f} % | "
-            f"{1e6 * own[name]:.0f} us | {100 * own[name] * base:.2f} % |"
+            f"| {name} | {value_cell(env[name], 1, '')} | {ratio_cell(env[name], env['no wrapper'])} | "
+            f"{100 * (1 - value / base):+.1f} % | {1e6 * own[name]:.0f} us | {100 * own[name] * base:.2f} % |"
         )
     lines += [
         "",
@@ -186,22 +201,24 @@ def main() -> None:
         "|---|---:|---:|---:|",
     ]
     step_seconds = step_own_seconds(args.batch_size, 200)
-    base = loader["without SO(3) step"]
-    for name, value in loader.items():
-        lines.append(f"| {name} | {value:.1f} | {value / base:.3f} | {100 * (1 - value / base):+.1f} % |")
+    loader_median = medians(loader)
+    base = loader_median["without SO(3) step"]
+    for name, value in loader_median.items():
+        lines.append(
+            f"| {name} | {value_cell(loader[name], 1, '')} | {ratio_cell(loader[name], loader['without SO(3) step'])}"
+            f" | {100 * (1 - value / base):+.1f} % |"
+        )
     lines += [
         "",
         f"The SO(3) step's own time: {1e6 * step_seconds:.0f} us per batch of {args.batch_size} "
         f"(= {100 * step_seconds * base / args.batch_size:.2f} % of the loader's time per batch).",
-        "Ratios within a few percent of 1 are inside this machine's run-to-run noise (shared 2-core VM); the",
-        "wrappers' and the step's own times, measured alone, bound the true overhead.",
+        "The wrappers' and the step's own times, measured alone, bound the true overhead where the ratios are",
+        "within noise.",
+        "",
+        *rounds_table("Env steps/s, every round", env, 1, "steps/s"),
+        *rounds_table("DataLoader samples/s, every round", loader, 1, "samples/s"),
     ]
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.output:
-        from lerobot_vla_ext.io import write_text_atomic
-
-        write_text_atomic(args.output, report)
+    publish(lines, args.output)
 
 
 if __name__ == "__main__":
