@@ -353,6 +353,9 @@ def report(results: Path, output: Path | None) -> None:
             lines += [f"## `{part}`: not measured yet", ""]
             continue
         data = json.loads(path.read_text())
+        if "rounds" not in data:
+            lines += [f"## `{part}`: measured before every round was kept; measure again with --force", ""]
+            continue
         rounds = data["rounds"]
         lines += [
             f"## `{part}`: {data['setup']}",
