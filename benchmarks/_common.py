@@ -8,7 +8,9 @@ fresh random order), "within noise" when that range reaches across 1.0.
 from __future__ import annotations
 
 import os
+import resource
 import statistics
+import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -17,11 +19,51 @@ from lerobot_vla_ext.io import write_text_atomic
 from lerobot_vla_ext.tools.main_job.report import machine_description
 
 Rounds = dict[str, list[float]]
-LOAD_AT_START = os.getloadavg()[0]  # the 1-minute load average when the benchmark's process started
 
 
-def interleaved(cases: dict, measure: Callable, rounds: int) -> Rounds:
-    """Every round's value per case, in round order; each round runs every case once, in a fresh random order."""
+def _cpu_seconds() -> tuple[float, float, float, float] | None:
+    """(wall clock, every CPU's busy seconds, of which the hypervisor's other guests (steal), this process's
+    and its children's CPU seconds); None where /proc/stat is missing (not Linux)."""
+    try:
+        with open("/proc/stat") as stat:
+            ticks = [int(value) for value in stat.readline().split()[1:9]]
+    except OSError:
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = ticks
+    per_second = os.sysconf("SC_CLK_TCK")
+    own = sum(
+        getattr(resource.getrusage(who), field)
+        for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+        for field in ("ru_utime", "ru_stime")
+    )
+    return time.monotonic(), (user + nice + system + irq + softirq) / per_second, steal / per_second, own
+
+
+START = _cpu_seconds()  # when the benchmark's process started
+
+
+def others_line() -> str:
+    """How busy the machine was with anything but this benchmark since it started: the CPU time every other
+    process used, and the time the hypervisor gave the VM's CPUs to other guests (steal)."""
+    now = _cpu_seconds()
+    if START is None or now is None:
+        return "Other processes' CPU time: not measured (no /proc/stat)."
+    wall = now[0] - START[0]
+    others = max(0.0, (now[1] - START[1]) - (now[3] - START[3]))
+    steal = now[2] - START[2]
+    return (
+        f"While it ran ({wall / 60:.1f} min), every other process together used {others:.0f} CPU-seconds "
+        f"({100 * others / wall:.1f} % of one core) and steal time was {steal:.0f} s."
+    )
+
+
+def interleaved(cases: dict, measure: Callable, rounds: int, warm_up: bool = True) -> Rounds:
+    """Every round's value per case, in round order; each round runs every case once, in a fresh random order.
+    With `warm_up`, each case is measured once first and the value dropped (first-call costs: allocator,
+    one-off initialisation)."""
+    if warm_up:
+        for case in cases.values():
+            measure(case)
     results: Rounds = {name: [] for name in cases}
     order = np.random.default_rng(0)
     for _ in range(rounds):
@@ -78,10 +120,11 @@ def rounds_table(title: str, results: Rounds, scale: float = 1e3, unit: str = "m
 
 
 def machine_line(rounds: int) -> str:
+    """The machine, how busy it was with anything else (call it after measuring), and how to read the figures."""
     return (
-        f"Machine: {machine_description()}; 1-minute load average {LOAD_AT_START:.2f} when the benchmark started. "
-        f"Median of {rounds} rounds, cases in random order each round; in brackets the range over the rounds, "
-        'and for a ratio the range of the per-round ratios ("within noise" where it includes 1.0).'
+        f"Machine: {machine_description()}. {others_line()} Median of {rounds} rounds, cases in random order each "
+        "round (each case run once untimed first); in brackets the range over the rounds, and for a ratio the "
+        'range of the per-round ratios ("within noise" where it includes 1.0).'
     )
 
 

@@ -125,7 +125,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(max(1, os.cpu_count() or 1))
 
-    lines = ["# GF-VLA vs PI05 speed", "", machine_line(args.rounds), ""]
+    lines = ["# GF-VLA vs PI05 speed", "", "", ""]  # the machine line once measured
     for preset_name in args.presets:
         preset = PRESETS[preset_name]
         train, chunk, params = measure_preset(preset, args)
@@ -159,6 +159,7 @@ def main() -> None:
         "`select_action` runs `predict_action_chunk` once every `n_action_steps` calls (10 here) and pops the",
         "queue otherwise, so its amortized ratio equals the chunk ratio.",
     ]
+    lines[2] = machine_line(args.rounds)
     publish(lines, args.output)
 
 

@@ -76,8 +76,6 @@ def main() -> None:
         for size in args.sizes
     }
     optimizers = {size: torch.optim.AdamW(policies[size].parameters(), lr=1e-5) for size in args.sizes}
-    for size in args.sizes:  # warm-up
-        train_step_seconds(policies[size], optimizers[size], batches[size], 1)
     step = interleaved(
         {size: size for size in args.sizes},
         lambda size: train_step_seconds(policies[size], optimizers[size], batches[size], args.train_steps),

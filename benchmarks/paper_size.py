@@ -185,8 +185,6 @@ def part_gf(args) -> dict:
         with torch.no_grad():
             return seconds(lambda: policy.predict_action_chunk(batch), args.calls)
 
-    with torch.no_grad():
-        policy.predict_action_chunk(batch)  # warm-up
     return dict(
         rounds=interleaved(cases, measure, args.rounds),
         parameters=untied_parameters(policy),
@@ -221,8 +219,8 @@ def part_gf_train(args) -> dict:
 
 
 def training_rounds(forwards: dict, batch: dict, args, others: dict | None = None) -> dict[str, list[float]]:
-    """Every round's seconds of forward + backward per case (one warm-up step first), with `others` (name: a
-    call to time as it is) interleaved in the same rounds."""
+    """Every round's seconds of forward + backward per case, with `others` (name: a call to time as it is)
+    interleaved in the same rounds."""
 
     def step(forward):
         def run():
@@ -232,7 +230,6 @@ def training_rounds(forwards: dict, batch: dict, args, others: dict | None = Non
         return run
 
     cases = {name: step(forward) for name, forward in forwards.items()} | (others or {})
-    next(iter(cases.values()))()  # warm-up
     return interleaved(cases, lambda run: seconds(run, args.calls), args.rounds)
 
 

@@ -170,7 +170,7 @@ def main() -> None:
     lines = [
         "# SWOL vs base speed",
         "",
-        machine_line(args.rounds),
+        "",  # the machine line once measured
         "",
         f"Batch {args.batch_size}, chunk 10, 10 Euler steps (pi0-FAST: {FAST_TOKENS} action tokens, decoded greedily "
         f"up to {FAST_TOKENS} steps); one image (plus its t + c frame and prompt for SWOL).",
@@ -204,6 +204,7 @@ def main() -> None:
             f"Estimate at OpenVLA-OFT's size (the same way): training step {oft_paper_scale_estimate():.3f}x "
             f"with LoRA, {oft_paper_scale_estimate(lora=False):.3f}x with full fine-tuning."
         )
+    lines[2] = machine_line(args.rounds)
     publish(lines, args.output)
 
 
