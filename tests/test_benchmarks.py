@@ -42,3 +42,18 @@ def test_gpu_script_refuses_a_missing_gpu_and_unknown_types(tmp_path):
                               text=True, timeout=120)  # fmt: skip
         assert none.returncode == 2 and "--device=cuda: no CUDA device here" in none.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+def test_a_ratio_is_within_noise_only_when_its_rounds_reach_across_one(monkeypatch):
+    monkeypatch.syspath_prepend(str(SCRIPT.parent))
+    from _common import interleaved, ratio_cell, round_ratios
+
+    base, faster_once, slower = [10.0, 10.0, 10.0], [10.5, 9.8, 10.4], [11.0, 12.0, 11.5]
+    assert round_ratios(slower, base) == [1.1, 1.2, 1.15]
+    assert ratio_cell(slower, base) == "1.150 (1.100-1.200)"
+    assert ratio_cell(faster_once, base) == "1.040 (0.980-1.050), within noise"
+    assert ratio_cell(base, base) == "1 (reference)"
+    calls = []
+    rounds = interleaved({"a": "a", "b": "b"}, lambda case: calls.append(case) or float(len(calls)), 3)
+    assert sorted(calls[:2]) == ["a", "b"] and len(calls) == 8  # one untimed warm-up call per case, then 3 rounds
+    assert sorted(rounds["a"] + rounds["b"]) == [3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
