@@ -22,8 +22,8 @@ Rounds = dict[str, list[float]]
 
 
 def _cpu_seconds() -> tuple[float, float, float, float] | None:
-    """(wall clock, every CPU's busy seconds, of which the hypervisor's other guests (steal), this process's
-    and its children's CPU seconds); None where /proc/stat is missing (not Linux)."""
+    """(wall clock, every CPU's busy seconds, the steal time (the CPUs given to the hypervisor's other
+    guests), this process's and its children's CPU seconds); None where /proc/stat is missing (not Linux)."""
     try:
         with open("/proc/stat") as stat:
             ticks = [int(value) for value in stat.readline().split()[1:9]]
