@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _common import interleaved, machine_line, medians, publish, ratio_cell, rounds_table, value_cell  # noqa: E402
+from _common import interleaved, machine_line, publish, ratio_cell, rounds_table, value_cell  # noqa: E402
 
 ENV_CASES = {
     "no wrapper": {},
@@ -103,6 +104,14 @@ def wrapper_own_seconds(case: dict, calls: int, size: int) -> float:
     if rotation.active:
         env = ActionFrameRotation(env, rotation, ACTION_LAYOUTS["xyz_gripper"])
     return 0.0 if env is bare else max(0.0, per_step(env) - per_step(bare))
+
+
+def throughput_cells(results: dict[str, list[float]], reference: str):
+    """(name, "rate | ratio to the reference | overhead") per case of a higher-is-faster measurement."""
+    base = statistics.median(results[reference])
+    for name, values in results.items():
+        overhead = 100 * (1 - statistics.median(values) / base)
+        yield name, f"{value_cell(values, 1, '')} | {ratio_cell(values, results[reference])} | {overhead:+.1f} %"
 
 
 def make_dataset(root: Path):
@@ -185,13 +194,9 @@ def main() -> None:
         "| wrapper | steps/s | ratio to no wrapper | overhead | wrapper's own time per step | own / env step |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    env_median = medians(env)
-    base = env_median["no wrapper"]
-    for name, value in env_median.items():
-        lines.append(
-            f"| {name} | {value_cell(env[name], 1, '')} | {ratio_cell(env[name], env['no wrapper'])} | "
-            f"{100 * (1 - value / base):+.1f} % | {1e6 * own[name]:.0f} us | {100 * own[name] * base:.2f} % |"
-        )
+    base = statistics.median(env["no wrapper"])
+    for name, cells in throughput_cells(env, "no wrapper"):
+        lines.append(f"| {name} | {cells} | {1e6 * own[name]:.0f} us | {100 * own[name] * base:.2f} % |")
     lines += [
         "",
         f"## DataLoader samples/s (synthetic 64x64, action chunk 16, batch {args.batch_size}, "
@@ -201,13 +206,8 @@ def main() -> None:
         "|---|---:|---:|---:|",
     ]
     step_seconds = step_own_seconds(args.batch_size, 200)
-    loader_median = medians(loader)
-    base = loader_median["without SO(3) step"]
-    for name, value in loader_median.items():
-        lines.append(
-            f"| {name} | {value_cell(loader[name], 1, '')} | {ratio_cell(loader[name], loader['without SO(3) step'])}"
-            f" | {100 * (1 - value / base):+.1f} % |"
-        )
+    base = statistics.median(loader["without SO(3) step"])
+    lines += [f"| {name} | {cells} |" for name, cells in throughput_cells(loader, "without SO(3) step")]
     lines += [
         "",
         f"The SO(3) step's own time: {1e6 * step_seconds:.0f} us per batch of {args.batch_size} "
