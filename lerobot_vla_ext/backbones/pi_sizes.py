@@ -17,17 +17,26 @@ this module owns only that config building:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass
 
 import torch
+from lerobot.policies.pi0 import modeling_pi0
 from lerobot.policies.pi0.modeling_pi0 import PaliGemmaWithExpertModel as PI0PaliGemmaWithExpertModel
 from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPaliGemma
+from lerobot.policies.pi05 import modeling_pi05
 from lerobot.policies.pi05.modeling_pi05 import GemmaConfig, PaliGemmaWithExpertModel, get_gemma_config
-from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM, PiGemmaModel
-from torch import nn
+from lerobot.policies.pi_gemma import (
+    PaliGemmaForConditionalGenerationWithPiGemma,
+    PiGemmaForCausalLM,
+    PiGemmaModel,
+    layernorm_forward,
+)
+from torch import Tensor, nn
 from transformers.models.auto import CONFIG_MAPPING
 
+from lerobot_vla_ext.backbones.joint_layers import PrefixTransform, pair_layers
 from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, PALIGEMMA_VOCAB_SIZE, check_tokenizer_name
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 
@@ -131,8 +140,16 @@ def expert_hf_config(expert: GemmaConfig, vocab_size: int, use_adarms: bool) -> 
 
 class ConfigurableSizesMixin:
     """`__init__` of LeRobot's PaliGemmaWithExpertModel (pi0's or pi0.5's), built from `paligemma_hf_config` /
-    `expert_hf_config`: same module tree and parameter names as LeRobot's (so checkpoints load either way); only
-    the sizes LeRobot hard-codes become arguments. All behaviour is inherited from the LeRobot class."""
+    `expert_hf_config`: same parameter names as LeRobot's (so checkpoints load either way); only the sizes LeRobot
+    hard-codes become arguments.
+
+    One addition: `joint_layers`, the VLM / expert layer pairs as modules (backbones/joint_layers.py), the FSDP2
+    wrap units of the pi types. The joint prefix + suffix pass runs through them (`joint_forward`, LeRobot's
+    joint branch of `PaliGemmaWithExpertModel.forward` with each layer called as a module); the prefix-only and
+    suffix-only passes, embedding, precision and freezing are LeRobot's.
+    """
+
+    compute_layer: staticmethod  # the base's module-level `compute_layer_complete`
 
     def __init__(
         self,
@@ -154,16 +171,97 @@ class ConfigurableSizesMixin:
         self.gemma_expert = PiGemmaForCausalLM(config=expert_hf_config(action_expert_config, vocab_size, use_adarms[1]))
         self.gemma_expert.model.embed_tokens = None
         self.precision = precision  # read by LeRobot's vision autocast at inference (`_vision_autocast`)
+        self.joint_layers = pair_layers(self.paligemma.model.language_model, self.gemma_expert.model,
+                                        type(self).compute_layer)  # fmt: skip
         self.to_bfloat16_for_selected_params(precision)
         self._set_requires_grad()
+
+    def train(self, mode: bool = True):
+        """LeRobot's, with the frozen VLM's layers in eval mode too (`paligemma.eval()` reaches them only through
+        their pairs)."""
+        super().train(mode)
+        if self.train_expert_only:
+            for pair in self.joint_layers:
+                pair.layers[0].eval()
+        return self
+
+    def joint_options(self, **call_options) -> dict:
+        """The base's `compute_layer_complete` options of a joint pass (none for pi0)."""
+        return {}
+
+    def joint_forward(self, inputs_embeds: list[Tensor], attention_mask: Tensor, position_ids: Tensor,
+                      adarms_cond: list[Tensor | None] | None, options: dict,
+                      prefix_transforms: dict[int, PrefixTransform] | None = None):  # fmt: skip
+        """LeRobot's joint prefix + suffix branch of `forward` (pi0's and pi0.5's alike): each layer pair, then
+        the final norms, with gradient checkpointing where LeRobot applies it. `prefix_transforms` maps a layer
+        index to a transform of the prefix stream entering it (GF-VLA's gate). Returns ([prefix, suffix], None)."""
+        adarms_cond = [None, None] if adarms_cond is None else adarms_cond
+        transforms = prefix_transforms or {}
+        checkpointing = self.training and (getattr(self.gemma_expert.model, "gradient_checkpointing", False) or
+                                           getattr(self, "gradient_checkpointing", False))  # fmt: skip
+        rotary_emb = self.paligemma.model.language_model.rotary_emb
+        for index, pair in enumerate(self.joint_layers):
+            inputs_embeds = pair(
+                inputs_embeds, attention_mask, position_ids, adarms_cond, rotary_emb=rotary_emb,
+                prefix_transform=transforms.get(index), checkpoint=checkpointing, **options,
+            )  # fmt: skip
+        norms = (self.paligemma.model.language_model.norm, self.gemma_expert.model.norm)
+        no_prefix_grads = options.get("suppress_prefix_grads", False)
+
+        def final_norms(streams, conds):
+            outputs = []
+            for i, (norm, hidden, cond) in enumerate(zip(norms, streams, conds, strict=True)):
+                with torch.no_grad() if i == 0 and no_prefix_grads else contextlib.nullcontext():
+                    outputs.append(layernorm_forward(norm, hidden, cond)[0])
+            return outputs
+
+        if checkpointing:
+            outputs = torch.utils.checkpoint.checkpoint(
+                final_norms, inputs_embeds, adarms_cond, use_reentrant=False, preserve_rng_state=False
+            )
+        else:
+            outputs = final_norms(inputs_embeds, adarms_cond)
+        return outputs, None
+
+
+def _is_joint(inputs_embeds) -> bool:
+    return inputs_embeds is not None and inputs_embeds[0] is not None and inputs_embeds[1] is not None
 
 
 class ConfigurablePaliGemmaWithExpert(ConfigurableSizesMixin, PaliGemmaWithExpertModel):
     """pi0.5's PaliGemma + action expert (adaRMS expert) with configurable sizes."""
 
+    compute_layer = staticmethod(modeling_pi05.compute_layer_complete)
+
+    def forward(self, attention_mask=None, position_ids=None, past_key_values=None, inputs_embeds=None,
+                use_cache=None, adarms_cond=None, *, suppress_prefix_grads: bool = False, attention_fn=None,
+                norm_backend=None):  # fmt: skip
+        """LeRobot's `PaliGemmaWithExpertModel.forward`; its joint branch through `joint_forward`."""
+        if not _is_joint(inputs_embeds):
+            return super().forward(attention_mask, position_ids, past_key_values, inputs_embeds, use_cache, adarms_cond,
+                                   suppress_prefix_grads=suppress_prefix_grads, attention_fn=attention_fn,
+                                   norm_backend=norm_backend)  # fmt: skip
+        options = self.joint_options(suppress_prefix_grads=suppress_prefix_grads, attention_fn=attention_fn,
+                                     norm_backend=norm_backend)  # fmt: skip
+        return self.joint_forward(inputs_embeds, attention_mask, position_ids, adarms_cond, options)
+
+    def joint_options(self, **call_options) -> dict:
+        """pi0.5's per-layer options, as its joint loop passes them (class attributes and call arguments)."""
+        return {"fp32_attention": self.fp32_joint_attention, "knowledge_insulation": self.knowledge_insulation,
+                "suppress_prefix_grads": False, "attention_fn": None, "norm_backend": None, **call_options}  # fmt: skip
+
 
 class ConfigurablePI0PaliGemmaWithExpert(ConfigurableSizesMixin, PI0PaliGemmaWithExpertModel):
     """pi0's PaliGemma + action expert with configurable sizes (pass `use_adarms=(False, False)`)."""
+
+    compute_layer = staticmethod(modeling_pi0.compute_layer_complete)
+
+    def forward(self, attention_mask=None, position_ids=None, past_key_values=None, inputs_embeds=None,
+                use_cache=None, adarms_cond=None):  # fmt: skip
+        """LeRobot's pi0 `PaliGemmaWithExpertModel.forward`; its joint branch through `joint_forward`."""
+        if not _is_joint(inputs_embeds):
+            return super().forward(attention_mask, position_ids, past_key_values, inputs_embeds, use_cache, adarms_cond)
+        return self.joint_forward(inputs_embeds, attention_mask, position_ids, adarms_cond, {})
 
 
 class ConfigurablePI0FastPaliGemma(PI0FastPaliGemma):

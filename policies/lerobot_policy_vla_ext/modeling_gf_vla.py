@@ -4,9 +4,9 @@ H is the prefix (image + language) residual stream entering VLM layer `gate_laye
 `gate_placement="suffix"` (the authors' code), the action expert's input tokens `action_in_proj(x_t)`;
 GateFlow (lerobot_vla_ext/methods/gateflow.py) replaces it by H^ = H + gamma * E(X * g).
 
-Training (Algorithm 1): the joint prefix + suffix layer loop of `PaliGemmaWithExpertModel.forward` is
-re-stated in `GateFlowPaliGemmaWithExpert.forward` with one addition, the transform of the prefix stream
-before layer `gate_layer`; each layer is still LeRobot's `compute_layer_complete`. A* is the normalized,
+Training (Algorithm 1): the joint prefix + suffix pass (`ConfigurablePaliGemmaWithExpert.joint_forward`, LeRobot's
+joint layer loop over the layer pairs) with one addition, the transform of the prefix stream before layer
+`gate_layer`; each layer is still LeRobot's `compute_layer_complete`. A* is the normalized,
 padded ground-truth chunk; padded chunk steps (`action_is_pad`) are left out of the action side.
 
 Inference (Algorithm 2): a_0 is sampled from the unenhanced prefix; then for n = 1..N, H^(n) gates with
@@ -20,11 +20,11 @@ noise, t = 0 the actions (the paper writes the other direction); nothing here de
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch, compute_layer_complete
+from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 from lerobot.policies.pi_gemma import layernorm_forward
 from lerobot.policies.pretrained import RTCActionSelectKwargs
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
@@ -45,7 +45,8 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
     """PaliGemma + expert whose joint pass transforms the prefix stream before layer `gate_layer`.
 
     `prefix_transform` is installed only inside `installed_transform` (GF-VLA's `gate_context`); outside it,
-    and in prefix-only or suffix-only passes, this is LeRobot's forward unchanged.
+    and in prefix-only or suffix-only passes, this is LeRobot's forward unchanged. The transform runs inside the
+    gate layer's `JointLayer` (its FSDP2 unit), where it reads that layer's input norm (`gate_input_norm`).
     """
 
     gate_layer: int = 0
@@ -59,34 +60,14 @@ class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
             return super().forward(attention_mask, position_ids, past_key_values, inputs_embeds, use_cache, adarms_cond,
                                    suppress_prefix_grads=suppress_prefix_grads, attention_fn=attention_fn,
                                    norm_backend=norm_backend)  # fmt: skip
-        adarms_cond = [None, None] if adarms_cond is None else adarms_cond
-        language_model, expert = self.paligemma.model.language_model, self.gemma_expert.model
-        checkpointing = self.training and (getattr(expert, "gradient_checkpointing", False) or
-                                           getattr(self, "gradient_checkpointing", False))  # fmt: skip
         # A prefix token is real iff it may attend to itself (make_att_2d_masks = causal blocks & pad x pad).
         prefix_len = inputs_embeds[0].shape[1]
         prefix_mask = attention_mask[:, 0].diagonal(dim1=-2, dim2=-1)[:, :prefix_len] == 0  # (B, T)
-        # LeRobot's per-layer options, as its own joint loop passes them (class attributes and call arguments)
-        options = {"fp32_attention": self.fp32_joint_attention, "knowledge_insulation": self.knowledge_insulation,
-                   "suppress_prefix_grads": suppress_prefix_grads, "attention_fn": attention_fn,
-                   "norm_backend": norm_backend}  # fmt: skip
-        for index, layers in enumerate(zip(language_model.layers, expert.layers, strict=True)):
-            if index == self.gate_layer:
-                inputs_embeds = [self.prefix_transform(inputs_embeds[0], prefix_mask), inputs_embeds[1]]  # H -> H^
-            args = (inputs_embeds, attention_mask, position_ids, adarms_cond)
-            kwargs = {"layers": layers, "rotary_emb": language_model.rotary_emb, **options}
-            if checkpointing:
-                inputs_embeds = torch.utils.checkpoint.checkpoint(
-                    compute_layer_complete, *args, use_reentrant=False, preserve_rng_state=False, **kwargs
-                )
-            else:
-                inputs_embeds = compute_layer_complete(*args, **kwargs)
-        norms = (language_model.norm, expert.norm)
-        outputs = []
-        for i, (norm, hidden, cond) in enumerate(zip(norms, inputs_embeds, adarms_cond, strict=True)):  # final norms
-            with torch.no_grad() if i == 0 and suppress_prefix_grads else nullcontext():
-                outputs.append(layernorm_forward(norm, hidden, cond)[0])
-        return outputs, None
+        transform = self.prefix_transform
+        options = self.joint_options(suppress_prefix_grads=suppress_prefix_grads, attention_fn=attention_fn,
+                                     norm_backend=norm_backend)  # fmt: skip
+        return self.joint_forward(inputs_embeds, attention_mask, position_ids, adarms_cond, options,
+                                  {self.gate_layer: lambda hidden: transform(hidden, prefix_mask)})  # H -> H^
 
 
 @contextmanager
@@ -189,8 +170,10 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         """H as GateFlow observes it (`gate_input_norm`): raw, the gated layer's own input RMSNorm, or RMS-scaled."""
         mode = self.config.gate_input_norm
         if mode == "input_norm":
-            layer = self.paligemma_with_expert.paligemma.model.language_model.layers[self.config.resolved_gate_layer]
-            return layernorm_forward(layer.input_layernorm, hidden)[0]  # (normed, gate): the VLM's has no adaRMS
+            gate = self.config.resolved_gate_layer
+            pair = self.paligemma_with_expert.joint_layers[gate]  # gathered here when sharded (in training: already)
+            with pair.gathered():
+                return layernorm_forward(pair.layers[0].input_layernorm, hidden)[0]  # (normed, gate): no adaRMS
         if mode == "rms":
             return hidden * torch.rsqrt(hidden.float().square().mean(-1, keepdim=True) + 1e-6).to(hidden.dtype)
         return hidden

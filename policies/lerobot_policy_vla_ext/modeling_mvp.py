@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from typing import ClassVar
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -34,6 +33,7 @@ from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
 from lerobot_vla_ext.observations import check_inference_batch
+from lerobot_vla_ext.sharding import declare_wrap_units, repeated_blocks
 
 from .configuration_mvp import MVPConfig
 
@@ -118,11 +118,10 @@ def _action_stats(dataset_stats, dataset_meta) -> dict | None:
 class MVPPolicy(CardMixin, PreTrainedPolicy):
     config_class = MVPConfig
     name = "mvp"
-    # FSDP wrap units (LeRobot after 0.6.1): the default backbones' blocks and the DiT's. Another LM by name
-    # needs `--accelerator.fsdp.wrap_modules` with its decoder layer class.
-    _fsdp_wrap_modules: ClassVar[list[str]] = [
-        "Dinov2Layer", "SiglipEncoderLayer", "LlamaDecoderLayer", "TransformerEncoderLayer",
-    ]  # fmt: skip
+    # FSDP2 wrap units (`--parallelism.dp_shard`): resolved from the built model in __init__ (the vision towers'
+    # and the LM's repeated blocks, whatever backbones the config names, and the DiT's blocks), see
+    # lerobot_vla_ext/sharding.py. `--accelerator.fsdp.wrap_modules` still overrides them.
+    DIT_BLOCK = "TransformerEncoderLayer"  # lerobot_vla_ext.methods.dit: torch's encoder layers
 
     def __init__(self, config: MVPConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
@@ -141,6 +140,7 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
                 )  # fmt: skip
         self.config = config
         self.model = MVPModel(config)
+        declare_wrap_units(self, [*repeated_blocks(self.model), self.DIT_BLOCK])
         self._dataset_action_stats = _action_stats(dataset_stats, dataset_meta)
         if self._dataset_action_stats is not None:
             self.model.set_action_stats(self._dataset_action_stats)

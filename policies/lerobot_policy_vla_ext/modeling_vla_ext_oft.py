@@ -21,7 +21,6 @@ import contextvars
 import logging
 from collections import deque
 from dataclasses import dataclass
-from typing import ClassVar
 
 import torch
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
@@ -36,6 +35,7 @@ from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, keep_saved_backbone_configs, reading_checkpoint
 from lerobot_vla_ext.checks import ConfigError, check_chunk_fits_episodes, require_extra
 from lerobot_vla_ext.observations import check_inference_batch
+from lerobot_vla_ext.sharding import declare_wrap_units, repeated_blocks
 
 from .configuration_vla_ext_oft import VLAExtOFTConfig
 
@@ -209,8 +209,8 @@ class OFTModel(nn.Module):
 class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
     config_class = VLAExtOFTConfig
     name = "vla_ext_oft"
-    # FSDP wrap units (LeRobot after 0.6.1): the default backbones' blocks (as `mvp`'s).
-    _fsdp_wrap_modules: ClassVar[list[str]] = ["Dinov2WithRegistersLayer", "SiglipEncoderLayer", "LlamaDecoderLayer"]
+    # FSDP2 wrap units (`--parallelism.dp_shard`): resolved from the built model in __init__, the repeated blocks
+    # of its towers and LM (DINOv2 with or without registers, SigLIP, Llama), see lerobot_vla_ext/sharding.py.
 
     def __init__(self, config: VLAExtOFTConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
@@ -220,6 +220,7 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.model = OFTModel(config)
+        declare_wrap_units(self, repeated_blocks(self.model))
         self.to(config.device)
         self.reset()
         after_build(config, self)

@@ -104,9 +104,10 @@ class ConfigurableSizesPolicy(CardMixin):
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
     model_class: ClassVar[type[nn.Module]]
-    # FSDP wrap units (LeRobot 0.7 reads them for `--parallelism.dp_shard`; on GPUs only, docs/lerobot_0_7.md):
-    # the PaliGemma / expert decoder layers (LeRobot's PiGemma layer class) and the SigLIP encoder layers.
-    _fsdp_wrap_modules: ClassVar[list[str]] = ["_PiGemmaDecoderLayerBase", "SiglipEncoderLayer"]
+    # FSDP2 wrap units (LeRobot 0.7's `--parallelism.dp_shard`): each VLM / expert layer pair (`JointLayer`, whose
+    # forward is the joint step that reads both layers' weights; backbones/joint_layers.py) and the SigLIP tower's
+    # encoder layers. A PiGemma decoder layer cannot be a unit of its own: the joint step never calls its forward.
+    _fsdp_wrap_modules: ClassVar[list[str]] = ["JointLayer", "SiglipEncoderLayer"]
     # State-dict key prefixes of tensors a base checkpoint lacks; loading initializes them fresh.
     new_parameter_prefixes: ClassVar[tuple[str, ...]] = ()
     # Prefixes of tensors an earlier release saved that this one does not have (skipped with a warning).

@@ -1,0 +1,47 @@
+"""FSDP2 wrap units resolved from a built model, and declared where LeRobot 0.7 reads them.
+
+LeRobot's sharded path (`--parallelism.dp_shard`) asks the policy's class for `_fsdp_wrap_modules`, class names
+that accelerate then looks up in the built model (`get_module_class_from_name`) and shards one unit per
+instance; a name the model lacks is a hard error ("Could not find the transformer layer class ..."). Types whose
+backbones are chosen by name (`vla_ext_oft`, `swol_oft`, `mvp`: DINOv2 with or without registers, SigLIP, a
+CNN, any causal LM) build different block classes per config, so their units are resolved from the built model:
+
+- `repeated_blocks(model)`: the classes transformers declares unsplittable (`_no_split_modules` of each
+  transformers model inside) whose instances are the items of a layer list, i.e. the repeated blocks of each
+  tower and LM (embeddings and pooling heads are declared too but are one-off modules, left to the root);
+- `declare_wrap_units(policy, names)`: the names as the class attribute LeRobot reads, on a subclass made for
+  those names (cached: every policy built with the same backbones shares one), since LeRobot reads the class
+  (`lerobot.distributed.set_fsdp_wrap_modules`: `getattr(type(policy), "_fsdp_wrap_modules")`), not the
+  instance. The subclass has the policy class's name, module and behaviour; only the declaration differs.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+_UNIT_CLASSES: dict[tuple[type, tuple[str, ...]], type] = {}
+
+
+def repeated_blocks(model: nn.Module) -> list[str]:
+    """Class names of the repeated blocks of every transformers model inside `model` (module docstring), in the
+    order they first appear."""
+    declared: set[str] = set()
+    for module in model.modules():
+        declared.update(getattr(module, "_no_split_modules", None) or ())
+    names: dict[str, None] = {}
+    for module in model.modules():
+        if isinstance(module, nn.ModuleList):
+            names.update((type(item).__name__, None) for item in module if type(item).__name__ in declared)
+    return list(names)
+
+
+def declare_wrap_units(policy: nn.Module, names: list[str]) -> None:
+    """Make `type(policy)._fsdp_wrap_modules` equal `names` for this policy (module docstring)."""
+    base = type(policy)
+    base = getattr(base, "_wrap_units_of", base)  # re-declaring: from the policy class itself
+    key = (base, tuple(names))
+    if key not in _UNIT_CLASSES:
+        attributes = {"_fsdp_wrap_modules": list(names), "_wrap_units_of": base, "__module__": base.__module__,
+                      "__qualname__": base.__qualname__, "__doc__": base.__doc__}  # fmt: skip
+        _UNIT_CLASSES[key] = type(base.__name__, (base,), attributes)
+    policy.__class__ = _UNIT_CLASSES[key]

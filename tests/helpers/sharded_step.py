@@ -1,0 +1,189 @@
+"""One FSDP2 training step of a policy over gloo ranks on CPU, beside the same step in one process.
+
+    torchrun --nproc_per_node=2 tests/helpers/sharded_step.py OUT_DIR <lerobot-train flags>
+
+Each rank builds the policy as lerobot-train does (LeRobot's own `make_dataset`, `make_policy`,
+`make_pre_post_processors` from the flags, e.g. a packaged preset through `--config_path`), takes the same
+global batch (the dataset's first `--batch_size` x world-size samples, each rank's slice through its
+preprocessor) and keeps its slice. Rank 0 also keeps an unsharded deep copy as the reference.
+
+What of LeRobot's sharded path runs here: its wrap-unit resolution (`lerobot.distributed.set_fsdp_wrap_modules`)
+onto the FSDP2 plugin LeRobot builds (`cfg.accelerator.fsdp.build_plugin()`), accelerate's own FSDP2
+preparation (`accelerate.utils.fsdp_utils.fsdp2_prepare_model`) and LeRobot's post-prepare protocol
+(`finalize_sharded_policy`: the FSDP forward methods). What does not: `Accelerator(...)` itself, which refuses a
+ParallelismConfig on CPU ("only compatible DistributedType.FSDP ... but got MULTI_CPU"), so a stand-in carries
+the plugin, the gloo device mesh and the process facts fsdp2_prepare_model reads.
+
+Written to OUT_DIR by rank 0: sharded.safetensors and reference.safetensors, each with `loss`, `grad.<name>`,
+`weight.<name>` (after one AdamW step) and `actions` (a chunk from `predict_action_chunk`), and units.json
+(the wrap units: declared class names and the modules they became).
+"""
+
+
+
+import copy
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+SEED = 1000  # each slice's forward draws (flow noise and time, diffusion steps) from SEED + its rank
+
+
+@dataclass
+class _Process:
+    is_main_process: bool
+    process_index: int
+    num_processes: int
+
+
+class ShardingAccelerator:
+    """What `fsdp2_prepare_model` and `set_fsdp_wrap_modules` read from an `Accelerator`, on a gloo mesh."""
+
+    def __init__(self, cfg, world_size: int):
+        from lerobot.configs.accelerator import _accelerate_parallelism_config
+
+        rank = dist.get_rank()
+        cfg.parallelism.resolve(world_size)
+        self.state = type("State", (), {"fsdp_plugin": cfg.accelerator.fsdp.build_plugin()})()
+        self.parallelism_config = _accelerate_parallelism_config(cfg.parallelism)  # LeRobot's translation
+        self.torch_device_mesh = self.parallelism_config.build_device_mesh("cpu")
+        self.mixed_precision = cfg.accelerator.mixed_precision
+        self.device = torch.device("cpu")
+        self.is_main_process, self.process_index, self.num_processes = rank == 0, rank, world_size
+
+
+def build(flags: list[str]):
+    """(cfg, policy, preprocessor, dataset) as lerobot-train builds them from `flags`."""
+    from lerobot.configs import parser
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.datasets.factory import make_dataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    built = {}
+
+    @parser.wrap()
+    def parse(cfg: TrainPipelineConfig):
+        built["cfg"] = cfg
+
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()  # as lerobot-train's main() does before parsing
+    sys.argv = ["lerobot-train", *flags]
+    parse()
+    cfg = built["cfg"]
+    cfg.validate()
+    torch.manual_seed(cfg.seed or 0)
+    dataset = make_dataset(cfg)
+    policy = make_policy(cfg=cfg.policy, ds_meta=dataset.meta)
+    preprocessor, _ = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
+    return cfg, policy, preprocessor, dataset
+
+
+def rank_slices(dataset, preprocessor, per_rank: int) -> list[dict]:
+    """Every rank's preprocessed slice of the global batch (samples rank * per_rank ...), on every rank.
+
+    Each rank preprocesses its own slice, as lerobot-train does in its loop (MVP's SO(3) augmentation draws each
+    rank's rotations by its rank), and the slices are then gathered, so the reference sees exactly those.
+    """
+    rank, world = dist.get_rank(), dist.get_world_size()
+    samples = [dataset[i] for i in range(rank * per_rank, (rank + 1) * per_rank)]
+    torch.manual_seed(SEED - 1)
+    own = preprocessor(torch.utils.data.default_collate(samples))
+    slices: list[dict] = [{} for _ in range(world)]
+    dist.all_gather_object(slices, own)
+    return slices
+
+
+def step(policy, optimizer, slices: list[dict], ranks: list[int]) -> torch.Tensor:
+    """Mean of the slices' losses (each slice's draws seeded by its rank), backward; returns the loss."""
+    policy.train()
+    losses = []
+    for rank, batch in zip(ranks, slices, strict=True):
+        torch.manual_seed(SEED + rank)
+        losses.append(policy(batch)[0])  # __call__, as lerobot-train: FSDP2 gathers in its hooks
+    loss = torch.stack(losses).mean()
+    loss.backward()
+    return loss.detach()
+
+
+def current_frame(batch: dict, config) -> dict:
+    """The observation at t of a training batch (its last frame where the config loads past frames too)."""
+    if not config.observation_delta_indices:
+        return batch
+    frames = len(config.observation_delta_indices)
+    return {k: v[:, -1] if k.startswith("observation.") and isinstance(v, torch.Tensor) and v.ndim > 2
+            and v.shape[1] == frames and "language" not in k else v for k, v in batch.items()}  # fmt: skip
+
+
+def chunk(policy, batch: dict) -> torch.Tensor:
+    policy.eval()
+    policy.reset()
+    torch.manual_seed(SEED + 99)
+    with torch.no_grad():
+        return policy.predict_action_chunk(batch)
+
+
+def full(tensor: torch.Tensor) -> torch.Tensor:
+    from torch.distributed.tensor import DTensor
+
+    return (tensor.full_tensor() if isinstance(tensor, DTensor) else tensor).detach().clone()
+
+
+def main() -> None:
+    from accelerate.utils.fsdp_utils import fsdp2_prepare_model
+    from lerobot.distributed import finalize_sharded_policy, set_fsdp_wrap_modules
+    from lerobot.distributed.parallel_dims import ParallelDims
+    from safetensors.torch import save_file
+
+    out, flags = Path(sys.argv[1]), sys.argv[2:]
+    dist.init_process_group("gloo")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    flags = [*flags, f"--parallelism.dp_shard={world}"]
+    cfg, policy, preprocessor, dataset = build(flags)
+    slices = rank_slices(dataset, preprocessor, cfg.batch_size)
+    reference = copy.deepcopy(policy) if rank == 0 else None
+
+    # 1. sharded: LeRobot's wrap-unit resolution, accelerate's FSDP2 preparation, LeRobot's finalization
+    accelerator = ShardingAccelerator(cfg, world)
+    set_fsdp_wrap_modules(accelerator, policy)
+    declared = list(accelerator.state.fsdp_plugin.transformer_cls_names_to_wrap or [])
+    policy = fsdp2_prepare_model(accelerator, policy)
+    finalize_sharded_policy(policy, ParallelDims.from_config(cfg.parallelism, world, "cpu"))
+    from torch.distributed.fsdp import FSDPModule
+
+    units = [name for name, module in policy.named_modules() if isinstance(module, FSDPModule) and name]
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    local = step(policy, optimizer, [slices[rank]], [rank])
+    dist.all_reduce(local, op=dist.ReduceOp.AVG)
+    sharded = {"loss": local.reshape(1)}
+    sharded.update({f"grad.{n}": full(p.grad) for n, p in policy.named_parameters() if p.grad is not None})
+    optimizer.step()
+    sharded.update({f"weight.{n}": full(p) for n, p in policy.named_parameters()})
+    observation = current_frame(slices[0], cfg.policy)
+    sharded["actions"] = chunk(policy, observation)
+
+    # 2. the same step in one process on the global batch (rank 0)
+    if rank == 0:
+        optimizer = torch.optim.AdamW(reference.parameters(), lr=1e-3)
+        expected = {"loss": step(reference, optimizer, slices, list(range(world))).reshape(1)}
+        expected.update({f"grad.{n}": p.grad.detach().clone() for n, p in reference.named_parameters()
+                         if p.grad is not None})  # fmt: skip
+        optimizer.step()
+        expected.update({f"weight.{n}": p.detach().clone() for n, p in reference.named_parameters()})
+        expected["actions"] = chunk(reference, observation)
+        out.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.contiguous() for k, v in sharded.items()}, out / "sharded.safetensors")
+        save_file({k: v.contiguous() for k, v in expected.items()}, out / "reference.safetensors")
+        (out / "units.json").write_text(json.dumps({"declared": declared, "units": units}, indent=1))
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    main()
