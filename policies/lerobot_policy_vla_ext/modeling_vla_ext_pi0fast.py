@@ -81,6 +81,9 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
     config_class = VLAExtPI0FastConfig
     name = "vla_ext_pi0fast"
     model_class: ClassVar[type[PI0FastPytorch]] = VLAExtPI0FastPytorch
+    # FSDP2 wrap units: pi0-FAST has no action expert, so its PaliGemma decoder layers run their own forward and
+    # are units themselves (one PiGemma model: one `_PiGemmaDecoderLayerBase` class), beside the SigLIP layers.
+    _fsdp_wrap_modules: ClassVar[list[str]] = ["_PiGemmaDecoderLayerBase", "SiglipEncoderLayer"]
 
     def __init__(self, config: VLAExtPI0FastConfig, **kwargs):
         super().__init__(config, **kwargs)
