@@ -1,4 +1,5 @@
-"""Data parallelism: GateFlow's cross-rank gate (2 gloo ranks) and 2-process lerobot-train under accelerate."""
+"""Data parallelism: GateFlow's cross-rank gate (2 gloo ranks), 2-process lerobot-train under torchrun (LeRobot 0.7's
+launcher) on one node and on two (localhost) nodes."""
 
 from __future__ import annotations
 
@@ -57,11 +58,8 @@ def test_gate_across_ranks_needs_batch_scope():
         make_pi_config("gf_vla", gate_scope="sample", gate_across_ranks=True)
 
 
-# lerobot-train under accelerate, 2 CPU processes. `accelerate launch --cpu --num_processes 2` (accelerate 1.16)
-# starts one process unless given an MPI hostfile; `--multi_gpu --num_processes 2` starts two ranks through
-# torch.distributed.run, and with no GPU Accelerate runs them as MULTI_CPU over gloo.
-ACCELERATE_2_CPU = ["--multi_gpu", "--num_processes=2", "--num_machines=1", "--mixed_precision=no",
-                    "--dynamo_backend=no"]  # fmt: skip
+# lerobot-train under torchrun, LeRobot 0.7's launcher (`accelerate launch` only sets the same rendezvous variables;
+# LeRobot refuses accelerate's configuring ones). Two CPU processes: accelerate runs them as MULTI_CPU over gloo.
 DDP_POLICIES = {
     "gf_vla": ["--policy.gate_across_ranks=true", "--policy.refinement_warmup_steps=0"],
     "swol_pi05": ["--policy.swol_target_layer=1"],
@@ -69,23 +67,15 @@ DDP_POLICIES = {
 }
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("policy_type", sorted(DDP_POLICIES))
-def test_two_process_lerobot_train_ends_with_equal_weights(metaworld_dataset, tmp_path, policy_type):
-    dump, output_dir = tmp_path / "ranks", tmp_path / "train"
-    dump.mkdir()
+def _train_flags(policy_type: str, dataset, output_dir: Path) -> list[str]:
     flags = [f"--policy.type={policy_type}", *PI_TINY_FLAGS] if policy_type != "mvp" else MVP_TINY
-    output = run_cli(
-        [
-            str(BIN / "accelerate"), "launch", *ACCELERATE_2_CPU, str(HELPERS / "ddp_train.py"), str(dump),
-            *flags, *DDP_POLICIES[policy_type],
-            "--dataset.repo_id=local/metaworld", f"--dataset.root={metaworld_dataset.root}",
+    return [*flags, *DDP_POLICIES[policy_type], "--dataset.repo_id=local/metaworld", f"--dataset.root={dataset.root}",
             "--steps=3", "--batch_size=2", "--num_workers=0", "--save_freq=3", "--log_freq=1",
-            "--trackio.enable=false", f"--output_dir={output_dir}",
-        ],
-        cwd=tmp_path,
-    )  # fmt: skip
-    assert "Effective batch size: 2 x 2 dp workers x 1 grad accum = 4" in output
+            "--trackio.enable=false", f"--output_dir={output_dir}"]  # fmt: skip
+
+
+def _equal_ranks_and_checkpoint(dump: Path, output_dir: Path) -> None:
+    """Both ranks over gloo in one world of 2, bit-identical weights, rank 0's being what lerobot-train saved."""
     infos = [json.loads((dump / f"rank{rank}.json").read_text()) for rank in range(2)]
     assert [(info["rank"], info["world_size"], info["backend"]) for info in infos] == [(0, 2, "gloo"), (1, 2, "gloo")]
     weights = [load_file(dump / f"rank{rank}.safetensors") for rank in range(2)]
@@ -95,3 +85,44 @@ def test_two_process_lerobot_train_ends_with_equal_weights(metaworld_dataset, tm
         torch.testing.assert_close(weights[1][name], tensor, rtol=0, atol=0, msg=f"ranks differ in {name}")
     for name, tensor in saved.items():  # what rank 0 trained is what lerobot-train saved
         torch.testing.assert_close(weights[0][name], tensor, rtol=0, atol=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy_type", sorted(DDP_POLICIES))
+def test_two_process_lerobot_train_ends_with_equal_weights(metaworld_dataset, tmp_path, policy_type):
+    dump, output_dir = tmp_path / "ranks", tmp_path / "train"
+    dump.mkdir()
+    output = run_cli([str(BIN / "torchrun"), "--nproc_per_node=2", str(HELPERS / "ddp_train.py"), str(dump),
+                      *_train_flags(policy_type, metaworld_dataset, output_dir)], cwd=tmp_path)  # fmt: skip
+    assert "Effective batch size: 2 x 2 dp workers x 1 grad accum = 4" in output
+    _equal_ranks_and_checkpoint(dump, output_dir)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_node_torchrun_on_localhost_trains_one_world(metaworld_dataset, tmp_path):
+    """`torchrun --nnodes=2 --node_rank=0|1 --rdzv_endpoint=...`, one process per node, as on two machines (the
+    SLURM form in docs/multi_gpu.md starts the same command on each node)."""
+    dump, output_dir = tmp_path / "ranks", tmp_path / "train"
+    dump.mkdir()
+    endpoint = f"127.0.0.1:{_free_port()}"
+    nodes = [
+        subprocess.Popen(
+            [str(BIN / "torchrun"), "--nnodes=2", f"--node_rank={node}", "--nproc_per_node=1", "--rdzv_backend=c10d",
+             f"--rdzv_endpoint={endpoint}", "--rdzv_id=vla_ext_two_nodes", str(HELPERS / "ddp_train.py"), str(dump),
+             *_train_flags("mvp", metaworld_dataset, output_dir)],
+            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        for node in range(2)
+    ]
+    outputs = [node.communicate(timeout=600)[0] for node in nodes]
+    assert [node.returncode for node in nodes] == [0, 0], "\n".join(output[-3000:] for output in outputs)
+    assert any("Effective batch size: 2 x 2 dp workers x 1 grad accum = 4" in output for output in outputs)
+    _equal_ranks_and_checkpoint(dump, output_dir)

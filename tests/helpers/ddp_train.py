@@ -1,6 +1,6 @@
 """lerobot-train (its own `main`, the console script's entry point) that also saves every rank's final weights.
 
-    accelerate launch --multi_gpu --num_processes 2 tests/helpers/ddp_train.py OUT_DIR <lerobot-train flags>
+    torchrun --nproc_per_node=2 tests/helpers/ddp_train.py OUT_DIR <lerobot-train flags>
 
 LeRobot saves checkpoints from the main process only; to check that data-parallel ranks ended with equal
 weights, this records the policy each rank trains (the `policy` that `update_policy` receives, unwrapped) and
