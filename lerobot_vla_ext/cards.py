@@ -298,9 +298,13 @@ class CardMixin:
             config.tags = hub_tags(config.type)
 
     def _save_pretrained(self, save_directory) -> None:
+        """LeRobot's save (`lerobot_vla_ext.sharding.save_weights`: its own, safe for sharded gathers), then our
+        card."""
         from lerobot.distributed import is_main_process
 
-        super()._save_pretrained(save_directory)
+        from lerobot_vla_ext.sharding import save_weights
+
+        save_weights(self, save_directory)
         if is_main_process():  # the rank that wrote the files (LeRobot gates its own writes the same way)
             dataset, linked = dataset_on_the_hub(self.config)
             base = self.config.pretrained_path or getattr(self.config, "openvla_path", None)  # OFT from OpenVLA

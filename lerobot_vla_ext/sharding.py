@@ -17,6 +17,7 @@ CNN, any causal LM) build different block classes per config, so their units are
 
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 _UNIT_CLASSES: dict[tuple[type, tuple[str, ...]], type] = {}
@@ -45,3 +46,28 @@ def declare_wrap_units(policy: nn.Module, names: list[str]) -> None:
                       "__qualname__": base.__qualname__, "__doc__": base.__doc__}  # fmt: skip
         _UNIT_CLASSES[key] = type(base.__name__, (base,), attributes)
     policy.__class__ = _UNIT_CLASSES[key]
+
+
+def _owns_its_storage(tensor: torch.Tensor) -> bool:
+    return tensor.untyped_storage().nbytes() == tensor.numel() * tensor.element_size()
+
+
+def save_weights(policy: nn.Module, save_directory) -> None:
+    """LeRobot 0.7.1's `PreTrainedPolicy._save_pretrained` (lerobot/policies/pretrained.py: gather the full state
+    dict, collectively when sharded; the main process writes config.json and the weights), with one difference:
+    a gathered tensor that is a view into a larger buffer is copied into storage of its own first.
+
+    FSDP2 shards a parameter along dim 0 with padding; gathering one whose dim 0 is not a multiple of the shard
+    count (DINOv2's `cls_token`, (1, 1, D), over 2 ranks) gives a view of the padded buffer, which safetensors
+    refuses ("None is covering the entire storage"). Tied weights cover their storage and are left shared.
+    """
+    from huggingface_hub import save_torch_state_dict
+    from lerobot.distributed import full_model_state_dict, is_main_process
+
+    model = policy.module if hasattr(policy, "module") else policy
+    state_dict = full_model_state_dict(model)  # collective when sharded; {} off the main rank
+    if not state_dict or not is_main_process():
+        return
+    state_dict = {name: t if _owns_its_storage(t) else t.clone() for name, t in state_dict.items()}
+    policy.config._save_pretrained(save_directory)
+    save_torch_state_dict(state_dict, str(save_directory), max_shard_size=policy._max_shard_size)

@@ -16,11 +16,21 @@ from lerobot import __version__ as lerobot_version
 # Re-read against 0.7.1 for our 0.2.0 (the table of that move: docs/lerobot_0_7.md).
 PINNED = {
     "lerobot.policies.pi05.modeling_pi05:compute_layer_complete": (
-        "f8e8cea54b8db802", "GateFlowPaliGemmaWithExpert.forward calls it per layer (modeling_gf_vla.py)"),
+        "f8e8cea54b8db802", "JointLayer.forward calls it per layer pair (lerobot_vla_ext/backbones/joint_layers.py)"),
+    "lerobot.policies.pi0.modeling_pi0:compute_layer_complete": (
+        "8dfa969645afc85a", "JointLayer.forward calls it per layer pair for pi0 (backbones/joint_layers.py)"),
+    "lerobot.policies.pi0.modeling_pi0:PaliGemmaWithExpertModel.forward": (
+        "db44980101487fd6", "ConfigurableSizesMixin.joint_forward re-states its joint branch (backbones/pi_sizes.py)"),
+    "lerobot.policies.pretrained:PreTrainedPolicy._save_pretrained": (
+        "7a552515736e9c8d", "lerobot_vla_ext.sharding.save_weights re-states it (copies gathered views)"),
+    "lerobot.distributed.factory:set_fsdp_wrap_modules": (
+        "038b65469f534cc9", "reads type(policy)._fsdp_wrap_modules: declare_wrap_units (lerobot_vla_ext/sharding.py)"),
+    "lerobot.distributed.utils:finalize_sharded_policy": (
+        "02924cb6ff176a19", "registers our select_action / predict_action_chunk as FSDP2 forward methods"),
     "lerobot.policies.pi05.modeling_pi05:PaliGemmaWithExpertModel.__init__": (
         "850503bd72de9977", "ConfigurableSizesMixin.__init__ re-states it (lerobot_vla_ext/backbones/pi_sizes.py)"),
     "lerobot.policies.pi05.modeling_pi05:PaliGemmaWithExpertModel.forward": (
-        "833edd58349ab944", "GateFlowPaliGemmaWithExpert.forward re-states its joint layer loop (modeling_gf_vla.py)"),
+        "833edd58349ab944", "ConfigurableSizesMixin.joint_forward re-states its joint branch (backbones/pi_sizes.py)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.__init__": (
         "d09f0a2ab6a744dc", "VLAExtPI05Pytorch.__init__ re-states it (pi_common.build_pi_backbone)"),
     "lerobot.policies.pi05.modeling_pi05:PI05Pytorch.forward": (
@@ -66,7 +76,7 @@ PINNED = {
     "lerobot.policies.pretrained:PreTrainedPolicy._load_weight_files": (
         "298c787d48f69aed", "ConfigurableSizesPolicy._load_as_safetensor is its single-file hook (pi_common.py)"),
     "lerobot.policies.pi_gemma:layernorm_forward": (
-        "22289f03e05599a5", "GateFlowPaliGemmaWithExpert.forward applies the final norms with it (modeling_gf_vla.py)"),
+        "22289f03e05599a5", "joint_forward applies the final norms with it; GF-VLA's gate input (pi_sizes.py)"),
     "lerobot.policies.factory:_make_pretrained_processors_from_policy_config": (
         "96815360f53428f3", "what our make_<type>_pre_post_processors_from_pretrained take (checkpoints.py)"),
     "lerobot.processor.factory:load_pretrained_policy_processors": (

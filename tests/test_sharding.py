@@ -133,16 +133,21 @@ STEP_RUNS = {  # a preset each, as users start; GF-VLA's gate on from step 0 wit
 }
 
 
+def _sharded_step(flags: list[str], dataset, tmp_path: Path, repo_id: str = "local/synthetic") -> Path:
+    out = tmp_path / "out"
+    command = [str(BIN / "torchrun"), "--nproc_per_node=2", str(HELPERS / "sharded_step.py"), str(out), *flags,
+               f"--dataset.repo_id={repo_id}", f"--dataset.root={dataset.root}", "--batch_size=2",
+               f"--output_dir={tmp_path / 'train'}"]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert done.returncode == 0, done.stderr[-4000:]
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", sorted(STEP_RUNS))
 def test_sharded_step_equals_one_process(policy_type, dataset, tmp_path):
     preset, *flags = STEP_RUNS[policy_type]
-    out = tmp_path / "out"
-    command = [str(BIN / "torchrun"), "--nproc_per_node=2", str(HELPERS / "sharded_step.py"), str(out),
-               f"--config_path={CONFIGS[0].parent / preset}", *flags, "--dataset.repo_id=local/synthetic",
-               f"--dataset.root={dataset.root}", "--batch_size=2", f"--output_dir={tmp_path / 'train'}"]  # fmt: skip
-    done = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    assert done.returncode == 0, done.stderr[-4000:]
+    out = _sharded_step([f"--config_path={CONFIGS[0].parent / preset}", *flags], dataset, tmp_path)
     units = json.loads((out / "units.json").read_text())
     sharded, reference = load_file(out / "sharded.safetensors"), load_file(out / "reference.safetensors")
     assert sharded.keys() == reference.keys()
@@ -153,6 +158,27 @@ def test_sharded_step_equals_one_process(policy_type, dataset, tmp_path):
         torch.testing.assert_close(sharded[name], expected, rtol=0, atol=1e-5, msg=f"{policy_type}: {name}")
     if policy_type == "gf_vla":  # the gate acted: GateFlow's E received gradients
         assert any(reference[name].abs().sum() > 0 for name in grads if ".gateflow." in name)
+    # the sharded run's checkpoints: pretrained_model/ (gathered) in one process, and the DCP model shards read into
+    # a policy built afresh and sharded, hold the sharded weights bit for bit; the loaded one plans the same chunk
+    loaded, resumed = load_file(out / "loaded.safetensors"), load_file(out / "resumed.safetensors")
+    weights = {name for name in sharded if name.startswith("weight.")}
+    assert weights == {name for name in loaded if name.startswith("weight.")} == set(resumed)
+    for name in sorted(weights):
+        torch.testing.assert_close(loaded[name], sharded[name], rtol=0, atol=0, msg=f"{policy_type}: saved {name}")
+        torch.testing.assert_close(resumed[name], sharded[name], rtol=0, atol=0, msg=f"{policy_type}: DCP {name}")
+    torch.testing.assert_close(loaded["actions"], sharded["actions"], rtol=0, atol=0)
+    assert (out / "pretrained_model" / "README.md").is_file()  # our card, by the main process
+
+
+@pytest.mark.slow
+def test_a_sharded_checkpoint_evaluates_with_lerobot_eval(metaworld_dataset, tmp_path):
+    """The gathered pretrained_model/ of a sharded run is an ordinary checkpoint: lerobot-eval runs it."""
+    from conftest import PI_TINY_FLAGS, eval_metaworld_cli
+
+    out = _sharded_step(["--policy.type=vla_ext_pi0", *PI_TINY_FLAGS], metaworld_dataset, tmp_path,
+                        repo_id="local/metaworld")  # fmt: skip
+    info, _ = eval_metaworld_cli(out / "pretrained_model", tmp_path / "eval")
+    assert info["overall"]["n_episodes"] == 2
 
 
 def test_a_pass_with_gradients_through_a_layers_own_forward_is_refused_when_sharded():

@@ -59,8 +59,18 @@ class JointLayer(nn.Module):
             layer.register_forward_hook(self._release_after_call)
 
     # --- what FSDP2, .to() and .train() traverse -----------------------------------------------------------------
+    @property
+    def vlm(self) -> nn.Module:
+        return self.layers[0]
+
+    @property
+    def expert(self) -> nn.Module:
+        return self.layers[1]
+
     def named_children(self) -> Iterator[tuple[str, nn.Module]]:
-        yield from zip(("vlm", "expert"), self.layers, strict=True)
+        """The two layers as `vlm` and `expert` (attributes too: torch's distributed state-dict API resolves the
+        names its traversal finds by attribute; the DCP optimizer shards are keyed by them)."""
+        yield from (("vlm", self.vlm), ("expert", self.expert))
 
     def named_modules(self, memo=None, prefix: str = "", remove_duplicate: bool = True):
         """`nn.Module.named_modules` through `named_children()`: FSDP2 finds the pair's parameters this way. From

@@ -123,8 +123,11 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
     def _save_pretrained(self, save_directory: Path) -> None:
         """LeRobot's files, plus the FAST tokenizer (`action_tokenizer/`) so the checkpoint carries what decodes
         its actions wherever it goes (another machine, the hub)."""
-        super()._save_pretrained(save_directory)
-        self.action_tokenizer.save_pretrained(Path(save_directory) / ACTION_TOKENIZER_DIR)
+        from lerobot.distributed import is_main_process
+
+        super()._save_pretrained(save_directory)  # every rank (a sharded save gathers), the main process writes
+        if is_main_process():
+            self.action_tokenizer.save_pretrained(Path(save_directory) / ACTION_TOKENIZER_DIR)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):

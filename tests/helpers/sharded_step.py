@@ -16,7 +16,10 @@ the plugin, the gloo device mesh and the process facts fsdp2_prepare_model reads
 
 Written to OUT_DIR by rank 0: sharded.safetensors and reference.safetensors, each with `loss`, `grad.<name>`,
 `weight.<name>` (after one AdamW step) and `actions` (a chunk from `predict_action_chunk`), and units.json
-(the wrap units: declared class names and the modules they became).
+(the wrap units: declared class names and the modules they became). Then the sharded run's checkpoints:
+pretrained_model/ (LeRobot's `save_pretrained`, gathered), dcp/ (LeRobot's DCP model and optimizer shards),
+loaded.safetensors (pretrained_model/ loaded in one process: its weights and the same chunk) and
+resumed.safetensors (dcp/'s model shards read into a policy built afresh and sharded: its weights).
 """
 
 
@@ -45,8 +48,10 @@ class ShardingAccelerator:
     """What `fsdp2_prepare_model` and `set_fsdp_wrap_modules` read from an `Accelerator`, on a gloo mesh."""
 
     def __init__(self, cfg, world_size: int):
+        from accelerate import PartialState
         from lerobot.configs.accelerator import _accelerate_parallelism_config
 
+        PartialState(cpu=True)  # accelerate's process state (its logging and checkpoint helpers read it)
         rank = dist.get_rank()
         cfg.parallelism.resolve(world_size)
         self.state = type("State", (), {"fsdp_plugin": cfg.accelerator.fsdp.build_plugin()})()
@@ -56,9 +61,12 @@ class ShardingAccelerator:
         self.device = torch.device("cpu")
         self.is_main_process, self.process_index, self.num_processes = rank == 0, rank, world_size
 
+    def wait_for_everyone(self) -> None:
+        dist.barrier()
+
 
 def build(flags: list[str]):
-    """(cfg, policy, preprocessor, dataset) as lerobot-train builds them from `flags`."""
+    """(cfg, policy, (preprocessor, postprocessor), dataset) as lerobot-train builds them from `flags`."""
     from lerobot.configs import parser
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets.factory import make_dataset
@@ -80,8 +88,8 @@ def build(flags: list[str]):
     torch.manual_seed(cfg.seed or 0)
     dataset = make_dataset(cfg)
     policy = make_policy(cfg=cfg.policy, ds_meta=dataset.meta)
-    preprocessor, _ = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
-    return cfg, policy, preprocessor, dataset
+    processors = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
+    return cfg, policy, processors, dataset
 
 
 def rank_slices(dataset, preprocessor, per_rank: int) -> list[dict]:
@@ -144,8 +152,8 @@ def main() -> None:
     dist.init_process_group("gloo")
     rank, world = dist.get_rank(), dist.get_world_size()
     flags = [*flags, f"--parallelism.dp_shard={world}"]
-    cfg, policy, preprocessor, dataset = build(flags)
-    slices = rank_slices(dataset, preprocessor, cfg.batch_size)
+    cfg, policy, processors, dataset = build(flags)
+    slices = rank_slices(dataset, processors[0], cfg.batch_size)
     reference = copy.deepcopy(policy) if rank == 0 else None
 
     # 1. sharded: LeRobot's wrap-unit resolution, accelerate's FSDP2 preparation, LeRobot's finalization
@@ -165,21 +173,50 @@ def main() -> None:
     optimizer.step()
     sharded.update({f"weight.{n}": full(p) for n, p in policy.named_parameters()})
     observation = current_frame(slices[0], cfg.policy)
-    sharded["actions"] = chunk(policy, observation)
 
     # 2. the same step in one process on the global batch (rank 0)
     if rank == 0:
-        optimizer = torch.optim.AdamW(reference.parameters(), lr=1e-3)
-        expected = {"loss": step(reference, optimizer, slices, list(range(world))).reshape(1)}
+        reference_optimizer = torch.optim.AdamW(reference.parameters(), lr=1e-3)
+        expected = {"loss": step(reference, reference_optimizer, slices, list(range(world))).reshape(1)}
         expected.update({f"grad.{n}": p.grad.detach().clone() for n, p in reference.named_parameters()
                          if p.grad is not None})  # fmt: skip
-        optimizer.step()
+        reference_optimizer.step()
         expected.update({f"weight.{n}": p.detach().clone() for n, p in reference.named_parameters()})
         expected["actions"] = chunk(reference, observation)
         out.mkdir(parents=True, exist_ok=True)
-        save_file({k: v.contiguous() for k, v in sharded.items()}, out / "sharded.safetensors")
         save_file({k: v.contiguous() for k, v in expected.items()}, out / "reference.safetensors")
         (out / "units.json").write_text(json.dumps({"declared": declared, "units": units}, indent=1))
+
+    # 3. the sharded run's checkpoints: LeRobot's gathered `pretrained_model/` (every rank gathers, the main
+    #    process writes) and its DCP resume channel (model and optimizer shards), the model shards read back into a
+    #    policy built afresh (other weights) and sharded the same way. (The optimizer shards are written but not
+    #    read back: torch's loader initializes a fresh optimizer's state for every trainable parameter, while the
+    #    saved state holds only those that had gradients, e.g. not pi0.5's unused lm_head; docs/multi_gpu.md.)
+    from lerobot.distributed.checkpoint import load_sharded_model, save_sharded_model, save_sharded_optimizer
+    from lerobot.policies.factory import get_policy_class, make_policy
+
+    saved = out / "pretrained_model"
+    policy.save_pretrained(saved)
+    if rank == 0:  # as lerobot-train: the main process writes the processors
+        for processor in processors:
+            processor.save_pretrained(saved)
+    save_sharded_model(accelerator, policy, out / "dcp")
+    save_sharded_optimizer(accelerator, optimizer, policy, out / "dcp")
+    torch.manual_seed(12345)
+    fresh = fsdp2_prepare_model(accelerator, make_policy(cfg=cfg.policy, ds_meta=dataset.meta))
+    load_sharded_model(accelerator, fresh, out / "dcp")
+    resumed = {f"weight.{n}": full(p) for n, p in fresh.named_parameters()}
+
+    # 4. a chunk from the sharded policy (last: FSDP2 keeps the root's parameters gathered after a forward without
+    #    backward, so the optimizer's sharded ones are not the module's until the next training step)
+    sharded["actions"] = chunk(policy, observation)
+    if rank == 0:
+        save_file({k: v.contiguous() for k, v in sharded.items()}, out / "sharded.safetensors")
+        loaded = get_policy_class(cfg.policy.type).from_pretrained(saved)  # one process, from the files
+        in_one_process = {f"weight.{n}": p.detach().clone() for n, p in loaded.named_parameters()}
+        in_one_process["actions"] = chunk(loaded, observation)
+        save_file({k: v.contiguous() for k, v in in_one_process.items()}, out / "loaded.safetensors")
+        save_file(resumed, out / "resumed.safetensors")
     dist.barrier()
     dist.destroy_process_group()
 
