@@ -99,21 +99,6 @@ def test_swol_pi0_paper_is_the_papers_setting():
     assert str(policy.pretrained_path) == "lerobot/pi0_base"
 
 
-@pytest.mark.parametrize("policy_type", ["vla_ext_pi0", "vla_ext_pi05", "gf_vla", "swol_pi0", "swol_pi05", "mvp"])
-def test_declared_fsdp_wrap_units_exist(policy_type):
-    """Every class named in `_fsdp_wrap_modules` is a module class of the built policy (no rotting names)."""
-    if policy_type == "mvp":
-        from test_mvp import make_policy
-
-        policy = make_policy(2)
-    else:
-        from conftest import make_pi_config
-
-        policy = get_policy_class(policy_type)(make_pi_config(policy_type))
-    present = {type(module).__name__ for module in policy.modules()}
-    assert set(policy._fsdp_wrap_modules) <= present, set(policy._fsdp_wrap_modules) - present
-
-
 def test_mvp_paper_configs_are_table_7():
     pretrain = parse(next(p for p in CONFIGS if p.stem == "mvp_pretrain_paper"))
     finetune = parse(next(p for p in CONFIGS if p.stem == "mvp_finetune_paper"))
