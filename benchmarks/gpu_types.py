@@ -2,6 +2,7 @@
 
     python benchmarks/gpu_types.py --output benchmarks/results/gpu_types/<card>.json      # one CUDA GPU, < 8 min
     python benchmarks/gpu_types.py --size tiny --device cpu --output /tmp/gpu_types.json  # the same path, tiny
+    torchrun --nproc_per_node=N benchmarks/gpu_types.py --sharded --output .../<card>_fsdp<N>.json   # N GPUs, FSDP2
 
 Random weights (nothing is downloaded: the backbones are built from their transformers configs, the prompt
 uses the offline byte tokenizer) in bfloat16, trained under bfloat16 autocast as `--accelerator.mixed_precision
@@ -16,6 +17,12 @@ run cut short keeps what it measured; types past `--budget-s` are listed as not 
 pi0-FAST on PaliGemma (Gemma 2B, SigLIP so400m/14 at 224 px) with the 300M expert, gradient checkpointing as
 the paper configs; OFT and MVP on DINOv2-L/14 with registers + SigLIP so400m/14 + Llama-2-7B (OFT with its
 LoRA rank 32, MVP with a DiT-B head). Batch `--batch-size` (default 8).
+
+`--sharded` (under torchrun): every rank builds the type, which is then sharded over all ranks as
+`lerobot-train --parallelism.dp_shard=N` shards it (`lerobot_vla_ext.sharding.shard`: LeRobot's wrap units,
+accelerate's FSDP2 preparation) under bf16 mixed precision (fp32 master weights, bf16 compute, fp32 gradient
+reduction); `--batch-size` is per rank, the times are rank 0's, the peak memory the
+largest rank's, and rank 0 writes the file. On a CPU it runs over gloo (`--size tiny --device cpu`: the path).
 """
 
 from __future__ import annotations
@@ -129,13 +136,22 @@ def measure(policy_type: str, args, dataset, fast_tokenizer: Path) -> dict:
     if not hasattr(config, "dtype"):  # OFT / MVP: bf16 weights (the pi types cast themselves, by `dtype`)
         policy.to(torch.bfloat16)
     policy.to(device)
+    if args.sharded:  # as `--parallelism.dp_shard=-1 --accelerator.mixed_precision=bf16`: fp32 master weights
+        from lerobot.configs.accelerator import AcceleratorConfig, FSDPConfig, MixedPrecisionPolicyConfig
+        from lerobot.configs.parallelism import ParallelismConfig
+
+        from lerobot_vla_ext.sharding import ShardingState, shard
+
+        bf16 = MixedPrecisionPolicyConfig(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
+        accelerator = AcceleratorConfig(mixed_precision="bf16", fsdp=FSDPConfig(mixed_precision_policy=bf16))
+        policy = shard(policy, ShardingState(ParallelismConfig(dp_shard=-1), accelerator, args.device))
     synchronize(device)
     build_s = time.perf_counter() - started
     preprocessor, _ = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
     delta = resolve_delta_timestamps(config, dataset.meta)
     frames = LeRobotDataset(dataset.repo_id, root=dataset.root, delta_timestamps=delta)
     loader = torch.utils.data.DataLoader(frames, batch_size=args.batch_size, shuffle=True, drop_last=True,
-                                         generator=torch.Generator().manual_seed(0))  # fmt: skip
+                                         generator=torch.Generator().manual_seed(rank()))  # fmt: skip
     batches = iter(loader)
     optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
     autocast = torch.autocast(device_type=device.type, dtype=torch.bfloat16)
@@ -151,7 +167,7 @@ def measure(policy_type: str, args, dataset, fast_tokenizer: Path) -> dict:
         synchronize(device)
         start = time.perf_counter()
         with autocast:
-            loss, _ = policy.forward(batch)
+            loss, _ = policy(batch)  # __call__, as lerobot-train: FSDP2 gathers in its hooks
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
@@ -194,9 +210,36 @@ def measure(policy_type: str, args, dataset, fast_tokenizer: Path) -> dict:
         train_steps_s=train,
         chunk_s=statistics.median(chunks),
         chunk_calls_s=chunks,
-        peak_memory_gib=round(torch.cuda.max_memory_allocated(device) / 2**30, 2) if device.type == "cuda" else None,
+        peak_memory_gib=round(peak_memory(device) / 2**30, 2) if device.type == "cuda" else None,
     )
     return result
+
+
+def past_budget(local: bool) -> bool:
+    """Rank 0's decision, on every rank (ranks of a sharded run must start the same types)."""
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        return local
+    decision = [local]
+    dist.broadcast_object_list(decision, src=0)
+    return decision[0]
+
+
+def rank() -> int:
+    import torch.distributed as dist
+
+    return dist.get_rank() if dist.is_initialized() else 0
+
+
+def peak_memory(device: torch.device) -> int:
+    """The largest rank's peak CUDA memory (this process's when not distributed)."""
+    import torch.distributed as dist
+
+    peak = torch.tensor(torch.cuda.max_memory_allocated(device), device=device)
+    if dist.is_initialized():
+        dist.all_reduce(peak, op=dist.ReduceOp.MAX)
+    return int(peak)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -210,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=3, help="timed training steps per type (after one warm-up)")
     parser.add_argument("--calls", type=int, default=3, help="timed chunk calls per type (after one warm-up)")
     parser.add_argument("--budget-s", type=float, default=420.0, help="types not started by then are not run")
+    parser.add_argument("--sharded", action="store_true", help="FSDP2 over the torchrun ranks (docstring)")
     args = parser.parse_args(argv)
     types = args.types.split(",")
     unknown = [t for t in types if t not in TYPES]
@@ -220,15 +264,26 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("batch_size", "steps", "calls"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 1")
+    if args.sharded:
+        import torch.distributed as dist
+
+        if "WORLD_SIZE" not in os.environ:
+            parser.error("--sharded: launch with torchrun --nproc_per_node=N (no WORLD_SIZE in the environment)")
+        if args.device.startswith("cuda"):
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+            args.device = f"cuda:{torch.cuda.current_device()}"
+        dist.init_process_group("nccl" if args.device.startswith("cuda") else "gloo")
     device = torch.device(args.device)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
-    report = dict(device=card, size=args.size, batch_size=args.batch_size, torch=torch.__version__, types={})
+    world = int(os.environ.get("WORLD_SIZE", 1)) if args.sharded else 1
+    report = dict(device=card, size=args.size, batch_size=args.batch_size, torch=torch.__version__,
+                  sharded=args.sharded, world_size=world, types={})  # fmt: skip
     started = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         dataset = make_dataset(Path(tmp) / "data", args.size)
         fast = fit_fast_tokenizer(dataset, Path(tmp) / "fast", CHUNK[args.size])
         for policy_type in types:
-            if time.monotonic() - started > args.budget_s:
+            if past_budget(time.monotonic() - started > args.budget_s):
                 report["types"][policy_type] = {"not_run": f"past --budget-s={args.budget_s}"}
             else:
                 print(f"{policy_type} ...", flush=True)
@@ -243,8 +298,14 @@ def main(argv: list[str] | None = None) -> int:
                     ours["train_step_ratio"] = ours["train_step_s"] / theirs["train_step_s"]
                     ours["chunk_ratio"] = ours["chunk_s"] / theirs["chunk_s"]
             report["wall_s"] = round(time.monotonic() - started, 1)
-            args.output.parent.mkdir(parents=True, exist_ok=True)
-            write_text_atomic(args.output, json.dumps(report, indent=2) + "\n")
+            if rank() == 0:
+                args.output.parent.mkdir(parents=True, exist_ok=True)
+                write_text_atomic(args.output, json.dumps(report, indent=2) + "\n")
+    if args.sharded:
+        import torch.distributed as dist
+
+        dist.barrier()
+        dist.destroy_process_group()
     return 0
 
 

@@ -13,6 +13,12 @@ CNN, any causal LM) build different block classes per config, so their units are
   those names (cached: every policy built with the same backbones shares one), since LeRobot reads the class
   (`lerobot.distributed.set_fsdp_wrap_modules`: `getattr(type(policy), "_fsdp_wrap_modules")`), not the
   instance. The subclass has the policy class's name, module and behaviour; only the declaration differs.
+
+`shard(policy, ...)` prepares a policy as `lerobot-train --parallelism.dp_shard=N` does, for scripts that shard
+outside lerobot-train (benchmarks/gpu_types.py --sharded, tests): LeRobot's wrap-unit resolution onto the FSDP2
+plugin LeRobot builds, accelerate's own `fsdp2_prepare_model`, LeRobot's `finalize_sharded_policy`. It hands
+accelerate a `ShardingState` instead of an `Accelerator`, which refuses a ParallelismConfig on a CPU; on GPUs
+the two prepare the same units. `save_weights` is LeRobot's save, safe for gathered views (below).
 """
 
 from __future__ import annotations
@@ -46,6 +52,47 @@ def declare_wrap_units(policy: nn.Module, names: list[str]) -> None:
                       "__qualname__": base.__qualname__, "__doc__": base.__doc__}  # fmt: skip
         _UNIT_CLASSES[key] = type(base.__name__, (base,), attributes)
     policy.__class__ = _UNIT_CLASSES[key]
+
+
+class ShardingState:
+    """What `fsdp2_prepare_model`, `set_fsdp_wrap_modules` and LeRobot's DCP helpers read from an `Accelerator`:
+    the FSDP2 plugin LeRobot builds from `accelerator_config` (an `AcceleratorConfig`), the device mesh of the
+    resolved `parallelism` (a `ParallelismConfig`), and the process facts. Needs an initialized process group."""
+
+    def __init__(self, parallelism, accelerator_config, device: str = "cpu"):
+        import torch.distributed as dist
+        from accelerate import PartialState
+        from lerobot.configs.accelerator import _accelerate_parallelism_config
+
+        PartialState(cpu=device == "cpu")  # accelerate's process state (its logging and checkpoint helpers)
+        world, rank = dist.get_world_size(), dist.get_rank()
+        parallelism.resolve(world)
+        self.state = type("State", (), {"fsdp_plugin": accelerator_config.fsdp.build_plugin()})()
+        self.parallelism_config = _accelerate_parallelism_config(parallelism)  # LeRobot's translation
+        self.torch_device_mesh = self.parallelism_config.build_device_mesh(torch.device(device).type)
+        self.mixed_precision = accelerator_config.mixed_precision
+        self.device = torch.device(device)
+        self.is_main_process, self.process_index, self.num_processes = rank == 0, rank, world
+        self.parallelism = parallelism
+
+    def wait_for_everyone(self) -> None:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def shard(policy: nn.Module, sharding: ShardingState) -> nn.Module:
+    """`policy` prepared as lerobot-train prepares it for a sharded run (module docstring); returns the sharded
+    policy (the same object, FSDP2 swaps its class)."""
+    from accelerate.utils.fsdp_utils import fsdp2_prepare_model
+    from lerobot.distributed import finalize_sharded_policy, set_fsdp_wrap_modules
+    from lerobot.distributed.parallel_dims import ParallelDims
+
+    set_fsdp_wrap_modules(sharding, policy)
+    policy = fsdp2_prepare_model(sharding, policy)
+    dims = ParallelDims.from_config(sharding.parallelism, sharding.num_processes, sharding.device.type)
+    finalize_sharded_policy(policy, dims)
+    return policy
 
 
 def _owns_its_storage(tensor: torch.Tensor) -> bool:

@@ -31,6 +31,28 @@ def test_gpu_script_measures_every_type_and_its_ratio_to_the_base(tmp_path):
     assert "train_step_ratio" not in report["types"]["vla_ext_pi05"]
 
 
+@pytest.mark.slow
+def test_gpu_script_sharded_over_two_ranks(tmp_path):
+    """The `--sharded` variant for a multi-GPU machine (torchrun, FSDP2 as lerobot-train shards), walked over two
+    gloo ranks at tiny size: each type trains and plans sharded, rank 0 writes the report."""
+    out = tmp_path / "sharded.json"
+    torchrun = Path(sys.executable).parent / "torchrun"
+    command = [str(torchrun), "--nproc_per_node=2", str(SCRIPT), "--sharded", "--size=tiny", "--device=cpu",
+               "--types=vla_ext_pi05,gf_vla,vla_ext_oft,mvp", "--steps=1", "--calls=1", "--batch-size=2",
+               f"--output={out}"]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert (report["sharded"], report["world_size"]) == (True, 2)
+    assert list(report["types"]) == ["vla_ext_pi05", "gf_vla", "vla_ext_oft", "mvp"]
+    for name, result in report["types"].items():
+        assert result["trainable"] > 0 and math.isfinite(result["train_step_s"]) and result["chunk_s"] > 0, name
+    assert report["types"]["gf_vla"]["train_step_ratio"] > 0
+    alone = subprocess.run([sys.executable, str(SCRIPT), "--sharded", "--device=cpu", f"--output={tmp_path / 'x'}"],
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert alone.returncode == 2 and "--sharded: launch with torchrun" in alone.stderr
+
+
 def test_gpu_script_refuses_a_missing_gpu_and_unknown_types(tmp_path):
     import torch
 

@@ -232,7 +232,7 @@ class GateFlow(nn.Module):
         directions: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """W between X (B, T, d) and the action side built from actions (B, L, A); () or (B,)."""
-        y = self.p_act(actions)  # Y = P_act(A), (B, L, d)
+        y = self.p_act(actions.to(self.p_act.weight.dtype)).float()  # Y = P_act(A), (B, L, d)
         if self.action_pooling == "batch_mean":  # the authors' code: the batch's chunks averaged step by step
             steps = torch.ones(y.shape[:2], dtype=y.dtype, device=y.device) if action_mask is None else action_mask
             steps = steps.to(y.dtype)[..., None]
@@ -284,7 +284,9 @@ class GateFlow(nn.Module):
     def _forward(self, hidden, actions, hidden_mask, action_mask, gamma, directions, random_gate, observed):
         batch = hidden.shape[0]
         observed = hidden if observed is None else observed
-        x = None if self.gate_mode == "off" else self.p_obs(observed)  # X = P_obs(H), (B, T, d); unused when off
+        # X = P_obs(H), (B, T, d); unused when off. In the weights' dtype: float32, or bfloat16 where FSDP2's mixed
+        # precision gathers them so (the projections then run in bfloat16, W below in float32 all the same)
+        x = None if self.gate_mode == "off" else self.p_obs(observed.to(self.p_obs.weight.dtype)).float()
         if self.gate_mode == "transport":
             w = self.transport_distance(x.float(), actions.float(), hidden_mask, action_mask, directions)
             gate = torch.exp(-w / self.temperature)  # g = exp(-W / tau), eq. 7
@@ -300,7 +302,8 @@ class GateFlow(nn.Module):
             gate_b = gate.reshape(-1, 1, 1) if gate.ndim else gate  # (B, 1, 1) or ()
             gate_b = gate_b.detach() if self.stop_gradient else gate_b
             source = x if self.enhance_input == "projected" else observed
-            enhancement = gamma * self.enhance(source * gate_b.to(source.dtype))  # gamma * E(X * g)
+            gated = (source * gate_b.to(source.dtype)).to(next(self.enhance.parameters()).dtype)
+            enhancement = gamma * self.enhance(gated)  # gamma * E(X * g)
         if hidden_mask is not None:
             enhancement = enhancement * hidden_mask[..., None].to(enhancement.dtype)  # padding stays as it was
         telemetry = {

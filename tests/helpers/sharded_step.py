@@ -7,12 +7,12 @@ Each rank builds the policy as lerobot-train does (LeRobot's own `make_dataset`,
 global batch (the dataset's first `--batch_size` x world-size samples, each rank's slice through its
 preprocessor) and keeps its slice. Rank 0 also keeps an unsharded deep copy as the reference.
 
-What of LeRobot's sharded path runs here: its wrap-unit resolution (`lerobot.distributed.set_fsdp_wrap_modules`)
-onto the FSDP2 plugin LeRobot builds (`cfg.accelerator.fsdp.build_plugin()`), accelerate's own FSDP2
+What of LeRobot's sharded path runs here (`lerobot_vla_ext.sharding.shard`): its wrap-unit resolution
+(`lerobot.distributed.set_fsdp_wrap_modules`) onto the FSDP2 plugin LeRobot builds, accelerate's own FSDP2
 preparation (`accelerate.utils.fsdp_utils.fsdp2_prepare_model`) and LeRobot's post-prepare protocol
 (`finalize_sharded_policy`: the FSDP forward methods). What does not: `Accelerator(...)` itself, which refuses a
-ParallelismConfig on CPU ("only compatible DistributedType.FSDP ... but got MULTI_CPU"), so a stand-in carries
-the plugin, the gloo device mesh and the process facts fsdp2_prepare_model reads.
+ParallelismConfig on CPU ("only compatible DistributedType.FSDP ... but got MULTI_CPU"); `ShardingState` carries
+the plugin, LeRobot's device mesh and the process facts fsdp2_prepare_model reads.
 
 Written to OUT_DIR by rank 0: sharded.safetensors and reference.safetensors, each with `loss`, `grad.<name>`,
 `weight.<name>` (after one AdamW step) and `actions` (a chunk from `predict_action_chunk`), and units.json
@@ -28,41 +28,12 @@ import copy
 import json
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 
 SEED = 1000  # each slice's forward draws (flow noise and time, diffusion steps) from SEED + its rank
-
-
-@dataclass
-class _Process:
-    is_main_process: bool
-    process_index: int
-    num_processes: int
-
-
-class ShardingAccelerator:
-    """What `fsdp2_prepare_model` and `set_fsdp_wrap_modules` read from an `Accelerator`, on a gloo mesh."""
-
-    def __init__(self, cfg, world_size: int):
-        from accelerate import PartialState
-        from lerobot.configs.accelerator import _accelerate_parallelism_config
-
-        PartialState(cpu=True)  # accelerate's process state (its logging and checkpoint helpers read it)
-        rank = dist.get_rank()
-        cfg.parallelism.resolve(world_size)
-        self.state = type("State", (), {"fsdp_plugin": cfg.accelerator.fsdp.build_plugin()})()
-        self.parallelism_config = _accelerate_parallelism_config(cfg.parallelism)  # LeRobot's translation
-        self.torch_device_mesh = self.parallelism_config.build_device_mesh("cpu")
-        self.mixed_precision = cfg.accelerator.mixed_precision
-        self.device = torch.device("cpu")
-        self.is_main_process, self.process_index, self.num_processes = rank == 0, rank, world_size
-
-    def wait_for_everyone(self) -> None:
-        dist.barrier()
 
 
 def build(flags: list[str]):
@@ -143,10 +114,9 @@ def full(tensor: torch.Tensor) -> torch.Tensor:
 
 
 def main() -> None:
-    from accelerate.utils.fsdp_utils import fsdp2_prepare_model
-    from lerobot.distributed import finalize_sharded_policy, set_fsdp_wrap_modules
-    from lerobot.distributed.parallel_dims import ParallelDims
     from safetensors.torch import save_file
+
+    from lerobot_vla_ext.sharding import ShardingState, shard
 
     out, flags = Path(sys.argv[1]), sys.argv[2:]
     dist.init_process_group("gloo")
@@ -157,11 +127,9 @@ def main() -> None:
     reference = copy.deepcopy(policy) if rank == 0 else None
 
     # 1. sharded: LeRobot's wrap-unit resolution, accelerate's FSDP2 preparation, LeRobot's finalization
-    accelerator = ShardingAccelerator(cfg, world)
-    set_fsdp_wrap_modules(accelerator, policy)
+    accelerator = ShardingState(cfg.parallelism, cfg.accelerator, "cpu")
+    policy = shard(policy, accelerator)
     declared = list(accelerator.state.fsdp_plugin.transformer_cls_names_to_wrap or [])
-    policy = fsdp2_prepare_model(accelerator, policy)
-    finalize_sharded_policy(policy, ParallelDims.from_config(cfg.parallelism, world, "cpu"))
     from torch.distributed.fsdp import FSDPModule
 
     units = [name for name, module in policy.named_modules() if isinstance(module, FSDPModule) and name]
@@ -203,7 +171,7 @@ def main() -> None:
     save_sharded_model(accelerator, policy, out / "dcp")
     save_sharded_optimizer(accelerator, optimizer, policy, out / "dcp")
     torch.manual_seed(12345)
-    fresh = fsdp2_prepare_model(accelerator, make_policy(cfg=cfg.policy, ds_meta=dataset.meta))
+    fresh = shard(make_policy(cfg=cfg.policy, ds_meta=dataset.meta), accelerator)
     load_sharded_model(accelerator, fresh, out / "dcp")
     resumed = {f"weight.{n}": full(p) for n, p in fresh.named_parameters()}
 
