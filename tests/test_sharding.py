@@ -124,13 +124,28 @@ def dataset(tmp_path_factory):
                                                         max_length=14, action_layout="xyz_gripper"))  # fmt: skip
 
 
-STEP_RUNS = {  # a preset each, as users start; GF-VLA's gate on from step 0 with E random, so it acts
+STEP_RUNS = {  # each type from its CPU preset, as users start; GF-VLA's gate on from step 0 with E random, so it acts
     "gf_vla": ["gf_vla_tiny_cpu.json", "--policy.enhance_init=default", "--policy.refinement_warmup_steps=0"],
+    "vla_ext_pi05": ["vla_ext_pi05_tiny_cpu.json"],
     "swol_pi05": ["swol_pi05_tiny_cpu.json"],
     "vla_ext_pi0": ["vla_ext_pi0_tiny_cpu.json"],
+    "swol_pi0": ["swol_pi0_tiny_cpu.json"],
+    "vla_ext_pi0fast": ["vla_ext_pi0fast_tiny_cpu.json"],
+    "swol_pi0fast": ["swol_pi0fast_tiny_cpu.json"],
     "vla_ext_oft": ["vla_ext_oft_tiny_cpu.json"],
+    "swol_oft": ["swol_oft_tiny_cpu.json"],
     "mvp": ["mvp_memory_cue_cpu.json"],
 }
+
+
+@pytest.fixture(scope="module")
+def fast_tokenizer(dataset, tmp_path_factory) -> Path:
+    """FAST fitted on the dataset at the pi0-FAST presets' chunk (10), as users fit theirs."""
+    from lerobot_vla_ext.tools.fast_tokenizer_cli import main
+
+    folder = tmp_path_factory.mktemp("fast") / "tokenizer"
+    assert main([f"--dataset.root={dataset.root}", "--chunk_size=10", "--vocab_size=256", f"--output_dir={folder}"]) == 0
+    return folder
 
 
 def _sharded_step(flags: list[str], dataset, tmp_path: Path, repo_id: str = "local/synthetic") -> Path:
@@ -145,8 +160,10 @@ def _sharded_step(flags: list[str], dataset, tmp_path: Path, repo_id: str = "loc
 
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", sorted(STEP_RUNS))
-def test_sharded_step_equals_one_process(policy_type, dataset, tmp_path):
+def test_sharded_step_equals_one_process(policy_type, dataset, tmp_path, request):
     preset, *flags = STEP_RUNS[policy_type]
+    if "pi0fast" in policy_type:
+        flags.append(f"--policy.action_tokenizer_name={request.getfixturevalue('fast_tokenizer')}")
     out = _sharded_step([f"--config_path={CONFIGS[0].parent / preset}", *flags], dataset, tmp_path)
     units = json.loads((out / "units.json").read_text())
     sharded, reference = load_file(out / "sharded.safetensors"), load_file(out / "reference.safetensors")
