@@ -144,7 +144,8 @@ def fast_tokenizer(dataset, tmp_path_factory) -> Path:
     from lerobot_vla_ext.tools.fast_tokenizer_cli import main
 
     folder = tmp_path_factory.mktemp("fast") / "tokenizer"
-    assert main([f"--dataset.root={dataset.root}", "--chunk_size=10", "--vocab_size=256", f"--output_dir={folder}"]) == 0
+    assert main([f"--dataset.root={dataset.root}", "--chunk_size=10", "--vocab_size=256",
+                 f"--output_dir={folder}"]) == 0  # fmt: skip
     return folder
 
 
