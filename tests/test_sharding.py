@@ -172,18 +172,24 @@ def test_sharded_step_equals_one_process(policy_type, dataset, tmp_path, request
     assert len(units["units"]) >= 2, units  # blocks were sharded, not only the root
     grads = [name for name in reference if name.startswith("grad.")]
     assert grads and all(reference[name].abs().sum() > 0 for name in ("loss", "actions"))
+    assert len(grads) == len(units["trainable"]), units["trainable"]  # every trainable tensor got a gradient
     for name, expected in reference.items():  # loss, every gradient (all-reduced), every updated weight, a chunk
         torch.testing.assert_close(sharded[name], expected, rtol=0, atol=1e-5, msg=f"{policy_type}: {name}")
     if policy_type == "gf_vla":  # the gate acted: GateFlow's E received gradients
         assert any(reference[name].abs().sum() > 0 for name in grads if ".gateflow." in name)
-    # the sharded run's checkpoints: pretrained_model/ (gathered) in one process, and the DCP model shards read into
-    # a policy built afresh and sharded, hold the sharded weights bit for bit; the loaded one plans the same chunk
+    # the sharded run's checkpoints: pretrained_model/ (gathered) in one process, and the DCP model and optimizer
+    # shards read into a policy built afresh and sharded, hold the sharded weights (and AdamW's moments) bit for bit;
+    # the loaded one plans the same chunk
     loaded, resumed = load_file(out / "loaded.safetensors"), load_file(out / "resumed.safetensors")
+    moments = load_file(out / "moments.safetensors")
     weights = {name for name in sharded if name.startswith("weight.")}
-    assert weights == {name for name in loaded if name.startswith("weight.")} == set(resumed)
+    assert weights == {name for name in loaded if name.startswith("weight.")}
+    assert set(resumed) == weights | set(moments) and len(moments) == len(grads)  # a moment for every gradient
     for name in sorted(weights):
         torch.testing.assert_close(loaded[name], sharded[name], rtol=0, atol=0, msg=f"{policy_type}: saved {name}")
         torch.testing.assert_close(resumed[name], sharded[name], rtol=0, atol=0, msg=f"{policy_type}: DCP {name}")
+    for name, moment in moments.items():
+        torch.testing.assert_close(resumed[name], moment, rtol=0, atol=0, msg=f"{policy_type}: DCP {name}")
     torch.testing.assert_close(loaded["actions"], sharded["actions"], rtol=0, atol=0)
     assert (out / "pretrained_model" / "README.md").is_file()  # our card, by the main process
 

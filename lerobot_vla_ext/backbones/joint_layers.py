@@ -6,10 +6,11 @@ layer's forward. FSDP2 gathers a unit's parameters in the unit's forward hooks, 
 of its own: the joint step has to be the forward of a module that holds both. `JointLayer` is that module.
 
 Names stay LeRobot's. A `JointLayer` holds its two layers without registering them, and the model's two layer
-lists keep them registered (`PairedLayers`): `named_modules()`, `named_parameters()`, `state_dict()` and so
-PEFT targets, checkpoints and `lerobot/pi05_base` keys are exactly LeRobot's. Only the traversals by
-`children()` (FSDP2's choice of what each unit manages, `.to()`, `.train()`, `.apply()`) reach the layers
-through their `JointLayer` instead, so that each layer is managed by its pair's unit and not by the root.
+lists keep them registered (`PairedLayers`): `named_modules()`, `named_parameters()`, `state_dict()`,
+`named_children()` (torch's distributed state-dict API, accelerate's wrap search) and so PEFT targets,
+checkpoints, DCP shards and `lerobot/pi05_base` keys are exactly LeRobot's. Only the traversals by `children()`
+(FSDP2's choice of what each unit manages, `.to()`, `.train()`, `.apply()`) reach the layers through their
+`JointLayer` instead, so that each layer is managed by its pair's unit and not by the root.
 
 The other passes, LeRobot's prefix-only pass (inference, with a KV cache) and suffix-only denoising steps, call
 the layers' own forward through transformers' layer loop. Sharded, each such call gathers its pair for the
@@ -35,10 +36,10 @@ PrefixTransform = Callable[[Tensor], Tensor]  # the prefix stream entering the l
 
 
 class PairedLayers(nn.ModuleList):
-    """A model's decoder layers when each belongs to a `JointLayer`: registered here (names, state dict, PEFT),
-    reached by `children()` through the pairs (module docstring)."""
+    """A model's decoder layers when each belongs to a `JointLayer`: registered here (names, state dict, PEFT,
+    `named_children`), reached by `children()` through the pairs (module docstring)."""
 
-    def named_children(self) -> Iterator[tuple[str, nn.Module]]:
+    def children(self) -> Iterator[nn.Module]:
         return iter(())
 
 
@@ -58,31 +59,21 @@ class JointLayer(nn.Module):
             layer.register_forward_pre_hook(self._gather_for_call)
             layer.register_forward_hook(self._release_after_call)
 
-    # --- what FSDP2, .to() and .train() traverse -----------------------------------------------------------------
-    @property
-    def vlm(self) -> nn.Module:
-        return self.layers[0]
-
-    @property
-    def expert(self) -> nn.Module:
-        return self.layers[1]
-
-    def named_children(self) -> Iterator[tuple[str, nn.Module]]:
-        """The two layers as `vlm` and `expert` (attributes too: torch's distributed state-dict API resolves the
-        names its traversal finds by attribute; the DCP optimizer shards are keyed by them)."""
-        yield from (("vlm", self.vlm), ("expert", self.expert))
+    # --- what FSDP2, .to() and .train() traverse (named_children() stays empty: the names are the lists') --------
+    def children(self) -> Iterator[nn.Module]:
+        yield from self.layers
 
     def named_modules(self, memo=None, prefix: str = "", remove_duplicate: bool = True):
-        """`nn.Module.named_modules` through `named_children()`: FSDP2 finds the pair's parameters this way. From
-        the model's root the layers come first under LeRobot's names, so these entries are duplicates (dropped
-        unless `remove_duplicate=False`)."""
+        """`nn.Module.named_modules` with the two layers (as `vlm`, `expert`): FSDP2 finds the pair's parameters
+        this way. From the model's root the layers come first under LeRobot's names, so these entries are
+        duplicates there (dropped unless `remove_duplicate=False`)."""
         memo = set() if memo is None else memo
         if self in memo:
             return
         if remove_duplicate:
             memo.add(self)
         yield prefix, self
-        for name, module in self.named_children():
+        for name, module in zip(("vlm", "expert"), self.layers, strict=True):
             yield from module.named_modules(memo, f"{prefix}.{name}" if prefix else name, remove_duplicate)
 
     # --- the joint step --------------------------------------------------------------------------------------------

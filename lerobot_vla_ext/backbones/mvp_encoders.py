@@ -139,6 +139,26 @@ class VisionEncoder(nn.Module):
             mean, std = PIXEL_STATS[self.kind]
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+        if self.kind != "cnn":
+            for parameter in self.unread_parameters():
+                parameter.requires_grad_(False)
+
+    def unread_parameters(self) -> list[nn.Parameter]:
+        """The tower's parts the patch tokens read here do not depend on, frozen at build: its pooling head
+        (SigLIP's `head`), DINOv2's `mask_token` (masked-image pre-training only), and with `feature_layer` k
+        other than the last the blocks after k and the final norm. No loss reaches them; left trainable they
+        sit in the optimizer without state (a sharded run's DCP optimizer resume refuses that) and need DDP's
+        unused-parameter search."""
+        model = self.model
+        unread = [getattr(model, "head", None)]
+        encoder = getattr(model, "encoder", None)
+        layers = getattr(encoder, "layer", None) or getattr(encoder, "layers", None)
+        if self.feature_layer != FEATURE_LAYER_LAST and isinstance(layers, nn.ModuleList):
+            read = self.feature_layer % (len(layers) + 1)  # hidden_states[k]: the output of the first k blocks
+            unread += [*layers[read:], getattr(model, "layernorm", None), getattr(model, "post_layernorm", None)]
+        parameters = [p for module in unread if isinstance(module, nn.Module) for p in module.parameters()]
+        mask_token = getattr(getattr(model, "embeddings", None), "mask_token", None)
+        return parameters + ([mask_token] if isinstance(mask_token, nn.Parameter) else [])
 
     def forward(self, images: Tensor) -> Tensor:
         if images.shape[-2:] != (self.image_size, self.image_size):

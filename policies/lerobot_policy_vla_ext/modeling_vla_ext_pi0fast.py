@@ -85,6 +85,10 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
     # are units themselves (one PiGemma model: one `_PiGemmaDecoderLayerBase` class), beside the SigLIP layers.
     _fsdp_wrap_modules: ClassVar[list[str]] = ["_PiGemmaDecoderLayerBase", "SiglipEncoderLayer"]
 
+    def never_trained(self) -> list:
+        """None: pi0-FAST decodes its action tokens through the lm_head, from the last layer's output."""
+        return []
+
     def __init__(self, config: VLAExtPI0FastConfig, **kwargs):
         super().__init__(config, **kwargs)
 

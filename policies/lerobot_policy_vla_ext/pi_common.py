@@ -100,6 +100,15 @@ def _without_patch_embedding_notes():
         root.removeFilter(note)
 
 
+def freeze_never_trained(policy) -> None:
+    """`requires_grad_(False)` on what `policy.never_trained()` names (its docstring says why), logged once."""
+    frozen = policy.never_trained()
+    for _, module in frozen:
+        module.requires_grad_(False)
+    if frozen:
+        logger.info("%s: not trained (no loss reaches them): %s", policy.name, ", ".join(name for name, _ in frozen))
+
+
 class ConfigurableSizesPolicy(CardMixin):
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
@@ -124,6 +133,7 @@ class ConfigurableSizesPolicy(CardMixin):
         self.config = config
         self.init_rtc_processor()
         self.model = self.build_model(config)
+        freeze_never_trained(self)
         if config.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
         self.model.to(config.device)
@@ -132,6 +142,29 @@ class ConfigurableSizesPolicy(CardMixin):
 
     def build_model(self, config) -> nn.Module:
         return self.model_class(config, rtc_processor=self.rtc_processor)
+
+    def reads_final_prefix_stream(self) -> bool:
+        """Whether a loss of this type reads the prefix stream leaving the last VLM layer (SWOL at layer L)."""
+        return False
+
+    def never_trained(self) -> list[tuple[str, nn.Module]]:
+        """The modules no loss of pi0 / pi0.5 reaches, frozen at build (`freeze_never_trained`): they decode no
+        text (both lm_heads), and the flow loss reads the suffix only, so the prefix stream leaving the last VLM
+        layer is discarded: that layer's attention output projection, post-attention norm and MLP, and the VLM's
+        final norm (its q / k / v stay: the suffix attends to its keys and values). LeRobot's PI0 / PI05 have the
+        same tensors without gradients; left trainable, they sit in the optimizer without state, which a sharded
+        run's DCP optimizer resume refuses, and need DDP's unused-parameter search."""
+        pwe = self.model.paligemma_with_expert
+        language_model = pwe.paligemma.model.language_model
+        last = len(language_model.layers) - 1
+        unused = [("paligemma.lm_head", pwe.paligemma.lm_head), ("gemma_expert.lm_head", pwe.gemma_expert.lm_head),
+                  ("language_model.norm", language_model.norm)]  # fmt: skip
+        if not self.reads_final_prefix_stream():
+            layer = language_model.layers[last]
+            unused += [(f"language_model.layers.{last}.{name}", getattr(layer, name))
+                       for name in ("post_attention_layernorm", "mlp")]  # fmt: skip
+            unused.append((f"language_model.layers.{last}.self_attn.o_proj", layer.self_attn.o_proj))
+        return unused
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):

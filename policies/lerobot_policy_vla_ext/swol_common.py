@@ -123,6 +123,10 @@ class SWOLPolicy:
         )
         self.model.swol_predictor = predictor.to(config.device)  # under `model.` like every PI0/PI05 weight
 
+    def reads_final_prefix_stream(self) -> bool:
+        """SWOL's input or target layer L is the prefix stream leaving the last VLM layer: that layer trains."""
+        return self.config.swol_vlm_depth in self.config.swol_layers
+
     @property
     def _tokens_per_image(self) -> int:
         """Prefix tokens of one camera image: SigLIP's (image_size / patch_size)^2 patches."""

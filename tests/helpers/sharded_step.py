@@ -19,7 +19,8 @@ Written to OUT_DIR by rank 0: sharded.safetensors and reference.safetensors, eac
 (the wrap units: declared class names and the modules they became). Then the sharded run's checkpoints:
 pretrained_model/ (LeRobot's `save_pretrained`, gathered), dcp/ (LeRobot's DCP model and optimizer shards),
 loaded.safetensors (pretrained_model/ loaded in one process: its weights and the same chunk) and
-resumed.safetensors (dcp/'s model shards read into a policy built afresh and sharded: its weights).
+resumed.safetensors (dcp/ read into a policy built afresh and sharded: its weights and AdamW first moments) and
+moments.safetensors (the sharded run's own first moments).
 """
 
 
@@ -153,14 +154,19 @@ def main() -> None:
         expected["actions"] = chunk(reference, observation)
         out.mkdir(parents=True, exist_ok=True)
         save_file({k: v.contiguous() for k, v in expected.items()}, out / "reference.safetensors")
-        (out / "units.json").write_text(json.dumps({"declared": declared, "units": units}, indent=1))
+        trainable = [n for n, p in reference.named_parameters() if p.requires_grad]
+        (out / "units.json").write_text(json.dumps({"declared": declared, "units": units, "trainable": trainable},
+                                                   indent=1))  # fmt: skip
 
     # 3. the sharded run's checkpoints: LeRobot's gathered `pretrained_model/` (every rank gathers, the main
-    #    process writes) and its DCP resume channel (model and optimizer shards), the model shards read back into a
-    #    policy built afresh (other weights) and sharded the same way. (The optimizer shards are written but not
-    #    read back: torch's loader initializes a fresh optimizer's state for every trainable parameter, while the
-    #    saved state holds only those that had gradients, e.g. not pi0.5's unused lm_head; docs/multi_gpu.md.)
-    from lerobot.distributed.checkpoint import load_sharded_model, save_sharded_model, save_sharded_optimizer
+    #    process writes) and its DCP resume channel (model and optimizer shards), read back into a policy built
+    #    afresh (other weights) and sharded the same way, with a fresh AdamW
+    from lerobot.distributed.checkpoint import (
+        load_sharded_model,
+        load_sharded_optimizer,
+        save_sharded_model,
+        save_sharded_optimizer,
+    )
     from lerobot.policies.factory import get_policy_class, make_policy
 
     saved = out / "pretrained_model"
@@ -170,10 +176,16 @@ def main() -> None:
             processor.save_pretrained(saved)
     save_sharded_model(accelerator, policy, out / "dcp")
     save_sharded_optimizer(accelerator, optimizer, policy, out / "dcp")
+    moments = {f"exp_avg.{n}": full(optimizer.state[p]["exp_avg"]) for n, p in policy.named_parameters()
+               if p in optimizer.state}  # fmt: skip
     torch.manual_seed(12345)
     fresh = shard(make_policy(cfg=cfg.policy, ds_meta=dataset.meta), accelerator)
+    fresh_optimizer = torch.optim.AdamW(fresh.parameters(), lr=1e-3)
     load_sharded_model(accelerator, fresh, out / "dcp")
+    load_sharded_optimizer(accelerator, fresh_optimizer, fresh, out / "dcp")
     resumed = {f"weight.{n}": full(p) for n, p in fresh.named_parameters()}
+    resumed.update({f"exp_avg.{n}": full(fresh_optimizer.state[p]["exp_avg"]) for n, p in fresh.named_parameters()
+                    if p in fresh_optimizer.state})  # fmt: skip
 
     # 4. a chunk from the sharded policy (last: FSDP2 keeps the root's parameters gathered after a forward without
     #    backward, so the optimizer's sharded ones are not the module's until the next training step)
@@ -185,6 +197,7 @@ def main() -> None:
         in_one_process["actions"] = chunk(loaded, observation)
         save_file({k: v.contiguous() for k, v in in_one_process.items()}, out / "loaded.safetensors")
         save_file(resumed, out / "resumed.safetensors")
+        save_file(moments, out / "moments.safetensors")
     dist.barrier()
     dist.destroy_process_group()
 
