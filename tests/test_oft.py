@@ -90,8 +90,10 @@ def test_trains_only_the_adapters_and_new_heads_and_loads_bit_exact(metaworld_da
     loss.backward()
     assert all(p.grad is not None for p in policy.parameters() if p.requires_grad)
     assert frozen.grad is None
-    full = _policy(metaworld_dataset.meta, lora_rank=0)
-    assert all(p.requires_grad for p in full.parameters()) and not any("lora_" in n for n, _ in full.named_parameters())
+    full = _policy(metaworld_dataset.meta, lora_rank=0)  # everything trains but what no loss reaches (the towers'
+    unread = {id(p) for encoder in full.model.visual.encoders for p in encoder.unread_parameters()}  # unread parts)
+    assert unread and all(p.requires_grad == (id(p) not in unread) for p in full.parameters())
+    assert not any("lora_" in n for n, _ in full.named_parameters())
 
     observation = _batch(policy, metaworld_dataset, with_action=False)
     chunk = policy.predict_action_chunk(observation)
