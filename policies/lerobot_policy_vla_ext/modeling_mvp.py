@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from typing import ClassVar
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -122,6 +123,9 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
     # and the LM's repeated blocks, whatever backbones the config names, and the DiT's blocks), see
     # lerobot_vla_ext/sharding.py. `--accelerator.fsdp.wrap_modules` still overrides them.
     DIT_BLOCK = "TransformerEncoderLayer"  # lerobot_vla_ext.methods.dit: torch's encoder layers
+    # The action queue `select_action` serves from, for LeRobot's drop_queued_actions / count_queued_actions; the
+    # memory of past frames and actions is not a queue of planned actions and is kept (as 0.7.1 asks).
+    _action_queue_attrs: ClassVar[tuple[str, ...]] = ("_queue",)
 
     def __init__(self, config: MVPConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)

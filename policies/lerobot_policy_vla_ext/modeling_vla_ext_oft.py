@@ -21,6 +21,7 @@ import contextvars
 import logging
 from collections import deque
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
@@ -211,6 +212,8 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
     name = "vla_ext_oft"
     # FSDP2 wrap units (`--parallelism.dp_shard`): resolved from the built model in __init__, the repeated blocks
     # of its towers and LM (DINOv2 with or without registers, SigLIP, Llama), see lerobot_vla_ext/sharding.py.
+    # The action queue `select_action` serves from, for LeRobot's drop_queued_actions / count_queued_actions.
+    _action_queue_attrs: ClassVar[tuple[str, ...]] = ("_queue",)
 
     def __init__(self, config: VLAExtOFTConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
