@@ -177,6 +177,9 @@ def test_policy_init_annotates_its_config_class(policy_type):
     policy_cls = get_policy_class(policy_type)
     hint = typing.get_type_hints(policy_cls.__init__)["config"]
     assert hint is policy_cls.config_class and policy_cls.config_class.get_choice_name(hint) == policy_type
+    # as LeRobot's policy tests read it: the signature's annotation itself, a class (not a postponed string)
+    annotation = inspect.signature(policy_cls.__init__).parameters["config"].annotation
+    assert isinstance(annotation, type) and issubclass(annotation, policy_cls.config_class), annotation
 
 
 @pytest.mark.parametrize("policy_type", ["vla_ext_pi0", "vla_ext_pi05", "gf_vla", "swol_pi0", "swol_pi05"])

@@ -17,7 +17,6 @@ every denoising step of refinement n gates its suffix tokens with a_{n-1}. Flow 
 noise, t = 0 the actions (the paper writes the other direction); nothing here depends on it.
 """
 
-from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager

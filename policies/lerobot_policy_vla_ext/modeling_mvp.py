@@ -10,7 +10,6 @@ At inference the batch holds the current frame only; past frames and executed ac
 policy's `HistoryBuffer`, so each step encodes one new frame.
 """
 
-from __future__ import annotations
 
 import logging
 from collections import deque

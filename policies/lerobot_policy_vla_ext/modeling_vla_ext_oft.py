@@ -15,7 +15,6 @@ those at the position before each slot (the last real prompt token, then slots 0
 training and inference slice them; under "slots" the slots' own.
 """
 
-from __future__ import annotations
 
 import contextvars
 import logging

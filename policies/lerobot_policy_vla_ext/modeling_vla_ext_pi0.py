@@ -1,6 +1,5 @@
 """`vla_ext_pi0`: LeRobot's PI0 model and policy with configurable backbone sizes (see modeling_vla_ext_pi05)."""
 
-from __future__ import annotations
 
 from typing import ClassVar
 

@@ -8,7 +8,6 @@ sampling, preprocessing and the key fixes for openpi checkpoints are inherited. 
 (pi_common.py).
 """
 
-from __future__ import annotations
 
 from typing import ClassVar
 

@@ -10,7 +10,6 @@ they are decoded as `chunk_size` actions and `select_action` executes the first 
 pi0 / pi0.5. Loading is strict (pi_common.py).
 """
 
-from __future__ import annotations
 
 from pathlib import Path
 from typing import ClassVar
