@@ -210,7 +210,7 @@ def test_a_pass_with_gradients_through_a_layers_own_forward_is_refused_when_shar
     from lerobot_vla_ext.backbones.joint_layers import JointLayer
 
     vlm, expert = nn.Linear(4, 4), nn.Linear(4, 4)
-    JointLayer(vlm, expert, compute=lambda *a, **k: None)  # hooks itself onto both layers
+    pair = JointLayer(vlm, expert, compute=lambda *a, **k: None)  # hooks itself onto both layers
     calls = []
     with mock.patch.object(JointLayer, "is_sharded", lambda self: True), \
             mock.patch.object(JointLayer, "unshard", lambda self: calls.append("unshard"), create=True), \
@@ -220,3 +220,4 @@ def test_a_pass_with_gradients_through_a_layers_own_forward_is_refused_when_shar
         assert calls == ["unshard", "reshard"]
         with pytest.raises(RuntimeError, match="Run it under torch.no_grad"):
             expert(torch.ones(1, 4))
+    assert not pair._modules and not list(pair.named_children())  # gathering never registers a layer under it

@@ -54,7 +54,7 @@ class JointLayer(nn.Module):
         super().__init__()
         object.__setattr__(self, "layers", (vlm_layer, expert_layer))  # held, not registered (module docstring)
         self.compute = compute
-        self._gathered_for: nn.Module | None = None  # the member layer whose own forward gathered this pair
+        self._set_gathered(None)
         for layer in self.layers:
             layer.register_forward_pre_hook(self._gather_for_call)
             layer.register_forward_hook(self._release_after_call)
@@ -88,7 +88,8 @@ class JointLayer(nn.Module):
         the layer in backward (LeRobot's gradient checkpointing, per layer as its own loop does); `options` are
         the base's `compute_layer_complete` options (pi0.5: fp32_attention, knowledge_insulation, ...).
         """
-        outer, self._gathered_for = self._gathered_for, self  # FSDP2's hooks gathered the pair for this forward
+        outer = self._gathered_for
+        self._set_gathered(self)  # FSDP2's hooks gathered the pair for this forward
         try:
             if prefix_transform is not None:
                 inputs_embeds = [prefix_transform(inputs_embeds[0]), inputs_embeds[1]]
@@ -100,9 +101,14 @@ class JointLayer(nn.Module):
                 )
             return self.compute(*args, **kwargs)
         finally:
-            self._gathered_for = outer
+            self._set_gathered(outer)
 
     # --- a member layer's own forward, or a read of its weights, outside the joint step ----------------------------
+    def _set_gathered(self, owner: nn.Module | None) -> None:
+        """Who gathered the pair now: itself (its forward, `gathered`), a member layer (its own forward), or None.
+        A plain reference (`nn.Module.__setattr__` would register a module value as a child)."""
+        object.__setattr__(self, "_gathered_for", owner)
+
     def is_sharded(self) -> bool:
         from torch.distributed.fsdp import FSDPModule
 
@@ -114,13 +120,13 @@ class JointLayer(nn.Module):
         if not self.is_sharded() or self._gathered_for is not None:
             yield
             return
-        self._gathered_for = self
+        self._set_gathered(self)
         self.unshard()
         try:
             yield
         finally:
             self.reshard()
-            self._gathered_for = None
+            self._set_gathered(None)
 
     def _gather_for_call(self, layer: nn.Module, args) -> None:
         if not self.is_sharded() or self._gathered_for is not None:
@@ -130,13 +136,13 @@ class JointLayer(nn.Module):
                 "A pass with gradients through a pi layer's own forward (not the joint prefix + suffix step) on an "
                 "FSDP2-sharded model: its gradients would not be reduced across ranks. Run it under torch.no_grad()."
             )
-        self._gathered_for = layer
+        self._set_gathered(layer)
         self.unshard()
 
     def _release_after_call(self, layer: nn.Module, args, output) -> None:
         if self._gathered_for is layer:
             self.reshard()
-            self._gathered_for = None
+            self._set_gathered(None)
 
 
 def pair_layers(language_model: nn.Module, expert_model: nn.Module, compute: Callable) -> nn.ModuleList:
