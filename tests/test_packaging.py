@@ -178,6 +178,7 @@ def test_the_sdist_holds_what_its_tests_need(tmp_path):
         "scripts/setup.sh",
         "scripts/test.sh",
         ".ci/run",
+        "docker/Dockerfile.hf-jobs",
     )
     for name in needed:
         assert name in names, name
