@@ -31,6 +31,7 @@ from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
+from torch.distributed.fsdp import FSDPModule
 
 PrefixTransform = Callable[[Tensor], Tensor]  # the prefix stream entering the layer (B, T, D) -> its replacement
 
@@ -110,9 +111,7 @@ class JointLayer(nn.Module):
         object.__setattr__(self, "_gathered_for", owner)
 
     def is_sharded(self) -> bool:
-        from torch.distributed.fsdp import FSDPModule
-
-        return isinstance(self, FSDPModule)
+        return isinstance(self, FSDPModule)  # fully_shard swaps the module's class
 
     @contextmanager
     def gathered(self) -> Iterator[None]:
