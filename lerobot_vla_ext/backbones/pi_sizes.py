@@ -185,10 +185,6 @@ class ConfigurableSizesMixin:
                 pair.layers[0].eval()
         return self
 
-    def joint_options(self, **call_options) -> dict:
-        """The base's `compute_layer_complete` options of a joint pass (none for pi0)."""
-        return {}
-
     def joint_forward(self, inputs_embeds: list[Tensor], attention_mask: Tensor, position_ids: Tensor,
                       adarms_cond: list[Tensor | None] | None, options: dict,
                       prefix_transforms: dict[int, PrefixTransform] | None = None):  # fmt: skip
