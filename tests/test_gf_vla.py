@@ -19,7 +19,7 @@ from lerobot_vla_ext.checks import ConfigError
 
 PALIGEMMA, BYTE = "google/paligemma-3b-pt-224", "lerobot_vla_ext/byte-tokenizer"
 GATEFLOW_KEYS = {
-    "model.train_steps",
+    "model.warmup.steps",
     "model.gateflow.directions",
     *(f"model.gateflow.{m}.{p}" for m in ("p_obs", "p_act", "enhance.0", "enhance.2") for p in ("weight", "bias")),
 }
@@ -421,8 +421,8 @@ def test_table_4s_ema_is_lerobots_and_the_retired_policy_field_names_its_replace
     gf.update()
     gf.eval()
     after = gf.state_dict()
-    assert all(torch.equal(before[k], after[k]) for k in before if k != "model.train_steps")
-    assert int(after["model.train_steps"]) == int(before["model.train_steps"]) + 1
+    assert all(torch.equal(before[k], after[k]) for k in before if k != "model.warmup.steps")
+    assert int(after["model.warmup.steps"]) == int(before["model.warmup.steps"]) + 1
 
 
 def test_a_0_1_0_checkpoint_with_its_own_ema_loads_without_it(tmp_path, caplog):

@@ -30,7 +30,7 @@ def pair(seed: int = 0, **overrides) -> tuple[VLAExtPI05Policy, GFVLAPolicy]:
     base = VLAExtPI05Policy(make_pi_config("vla_ext_pi05"))
     gf = GFVLAPolicy(make_pi_config("gf_vla", **overrides))
     missing, unexpected = gf.load_state_dict(base.state_dict(), strict=False)
-    assert all(k.startswith(("model.gateflow.", "model.train_steps")) for k in missing) and not unexpected
+    assert all(k.startswith(("model.gateflow.", "model.warmup.")) for k in missing) and not unexpected
     gf.model.train_steps.fill_(10_000)  # past the warmup: full gamma
     return base, gf
 

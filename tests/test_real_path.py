@@ -99,7 +99,7 @@ def test_start_from_a_base_checkpoint_trains_with_our_processors(
     new = re.search(r"Initialized (\d+) tensors new to the checkpoint: (.*)", output)
     assert new, output[-3000:]
     if policy_type == "gf_vla":
-        assert "model.gateflow.directions" in new.group(2) and "model.train_steps" in new.group(2)
+        assert "model.gateflow.directions" in new.group(2) and "model.warmup.steps" in new.group(2)
     else:
         assert "model.swol_predictor" in new.group(2)
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"

@@ -30,6 +30,12 @@ def resolve_policy(cfg: ConvertConfig) -> None:
         cfg.policy.pretrained_path = Path(path)
 
 
+def base_checkpoint(policy_cfg) -> str | None:
+    """What the weights come from: `--policy.pretrained_path`, or for the OFT types OpenVLA's `openvla_path`."""
+    base = policy_cfg.pretrained_path or getattr(policy_cfg, "openvla_path", None)
+    return str(base) if base else None
+
+
 def convert(cfg: ConvertConfig) -> Path:
     from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
@@ -43,8 +49,10 @@ def convert(cfg: ConvertConfig) -> Path:
     if not type(policy_cfg).__module__.startswith("lerobot_policy_vla_ext"):
         raise ConfigError(f"`--policy.type` {policy_cfg.type!r} is not one of lerobot_vla_ext's types; "
                           "LeRobot's own types need no conversion.")  # fmt: skip
-    if not policy_cfg.pretrained_path:
-        raise ConfigError("`--policy.pretrained_path` is not set: there is no checkpoint to convert.")
+    base = base_checkpoint(policy_cfg)
+    if not base:
+        raise ConfigError("`--policy.pretrained_path` is not set (nor, for the OFT types, `--policy.openvla_path`): "
+                          "there is no checkpoint to convert.")  # fmt: skip
     if cfg.convert_to is None:
         raise ConfigError("`--convert_to` is not set: give the folder to write the converted checkpoint to.")
     target = Path(cfg.convert_to).expanduser()
@@ -54,7 +62,6 @@ def convert(cfg: ConvertConfig) -> Path:
     check_writable(target, "`--convert_to`")
     root = local_dataset_root(cfg.dataset.root) if cfg.dataset.root else None
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root, revision=cfg.dataset.revision)
-    base = str(policy_cfg.pretrained_path)
     policy = make_policy(policy_cfg, ds_meta=meta, rename_map=cfg.rename_map)
     preprocessor, postprocessor = make_pre_post_processors(policy_cfg, dataset_stats=meta.stats)
 
@@ -78,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     @parser.wrap()
     def run(cfg: ConvertConfig) -> int:
         target = convert(cfg)
-        print(f"Wrote {target}: a `{cfg.policy.type}` checkpoint from {cfg.policy.pretrained_path}, with "
+        print(f"Wrote {target}: a `{cfg.policy.type}` checkpoint from {base_checkpoint(cfg.policy)}, with "
               f"{cfg.policy.type}'s processors. Train it with: lerobot-train --policy.path={target} "
               "<your --dataset.* and training flags>")  # fmt: skip
         return 0

@@ -27,7 +27,7 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 from lerobot.policies.pi_gemma import layernorm_forward
 from lerobot.policies.pretrained import RTCActionSelectKwargs
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
-from torch import Tensor
+from torch import Tensor, nn
 from transformers import DynamicCache
 
 from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert
@@ -38,6 +38,18 @@ from .configuration_gf_vla import GFVLAConfig
 from .modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch
 
 PrefixTransform = Callable[[Tensor, Tensor], Tensor]  # (H (B, T, D), real-token mask (B, T)) -> H^
+
+
+class StepCounter(nn.Module):
+    """The optimizer steps trained so far (`steps`, saved), which the warmups read. A module of its own, so that a
+    PEFT adapter saves it with the gate (`modules_to_save`) and a resumed adapter run continues the warmup."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+
+    def advance(self) -> None:
+        self.steps.add_(1)
 
 
 class GateFlowPaliGemmaWithExpert(ConfigurablePaliGemmaWithExpert):
@@ -113,8 +125,13 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
             transport_norm=config.transport_norm,
         )
         self.suffix_transform: PrefixTransform | None = None  # installed by `installed(...)` (suffix placement)
-        self.register_buffer("train_steps", torch.zeros((), dtype=torch.long))  # optimizer steps, for the warmup
+        self.warmup = StepCounter()  # optimizer steps, for the warmups
         self.refinement_telemetry: list[dict[str, Tensor]] = []  # of the last sample_actions, one per refinement
+
+    @property
+    def train_steps(self) -> Tensor:
+        """The optimizer steps trained so far (a 0-d long tensor, `warmup.steps`)."""
+        return self.warmup.steps
 
     @property
     def gamma(self) -> float:
@@ -330,7 +347,9 @@ class GFVLAPolicy(VLAExtPI05Policy):
     config_class = GFVLAConfig
     name = "gf_vla"
     model_class = GFVLAPytorch
-    new_parameter_prefixes = ("model.gateflow.", "model.train_steps")
+    new_parameter_prefixes = ("model.gateflow.", "model.warmup.")
+    method_modules = ("model.gateflow", "model.warmup")  # P_obs, P_act, E and the warmup's step count
+    renamed_keys = {"model.train_steps": "model.warmup.steps"}  # 0.2.0's name of the step count
     retired_prefixes = ("model.ema.",)  # 0.1.0's own weight EMA
     retired_note = "0.1.0's weight EMA; LeRobot's --ema.type=constant --ema.decay=0.999 replaces it"
 
@@ -361,4 +380,4 @@ class GFVLAPolicy(VLAExtPI05Policy):
 
     def update(self) -> None:
         """Called by lerobot-train after each optimizer step: advances the refinement warmup."""
-        self.model.train_steps += 1
+        self.model.warmup.advance()

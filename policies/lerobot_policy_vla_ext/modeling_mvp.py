@@ -20,6 +20,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
 
+from lerobot_vla_ext.adapters import PeftDefaults, backbone_adapter_targets, fully_trained_towers
 from lerobot_vla_ext.backbones.mvp_encoders import (
     adaptive_pool_grid,
     build_backbones,
@@ -40,6 +41,25 @@ from .configuration_mvp import MVPConfig
 logger = logging.getLogger(__name__)
 
 
+class CognitionToken(nn.Module):
+    """The learned token appended after the current frame (eq. 9) whose last hidden state is f_t. A module of its
+    own so that a PEFT adapter trains and saves it (`modules_to_save`); 0.2.0 saved it as `model.cognition`."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.embedding = nn.Parameter(torch.randn(width) * 0.02)  # (D,)
+
+    def forward(self) -> Tensor:
+        return self.embedding
+
+
+def _read_earlier_names(module, state_dict, prefix, *args) -> None:
+    """MVPModel's load-state-dict pre-hook: the cognition token saved as MVPModel's parameter (0.2.0) loads into
+    `CognitionToken.embedding`."""
+    if f"{prefix}cognition" in state_dict:
+        state_dict[f"{prefix}cognition.embedding"] = state_dict.pop(f"{prefix}cognition")
+
+
 class MVPModel(nn.Module):
     def __init__(self, config: MVPConfig):
         super().__init__()
@@ -48,7 +68,8 @@ class MVPModel(nn.Module):
         width = self.language_model.config.hidden_size
         action_dim = config.action_feature.shape[0]
         self.action_embed = nn.Sequential(nn.Linear(action_dim, width), nn.GELU(), nn.Linear(width, width))  # eq. 7
-        self.cognition = nn.Parameter(torch.randn(width) * 0.02)
+        self.cognition = CognitionToken(width)
+        self.register_load_state_dict_pre_hook(_read_earlier_names)  # 0.2.0's `model.cognition`
         self.head = DiTActionHead(
             action_dim,
             config.chunk_size,
@@ -100,7 +121,7 @@ class MVPModel(nn.Module):
         """f_t (B, D) of eq. 9, plus (attentions, segments, mask) when `output_attentions`."""
         language = self.language_model.get_input_embeddings()(tokens)
         embeddings, mask, segments = interleave(
-            language, token_mask, past_frames, self.action_embed(past_actions), history_mask, current, self.cognition
+            language, token_mask, past_frames, self.action_embed(past_actions), history_mask, current, self.cognition()
         )
         with eager_attention(self.language_model, enabled=output_attentions):
             out = self.language_model(inputs_embeds=embeddings, attention_mask=mask.long(), use_cache=False,
@@ -115,7 +136,7 @@ def _action_stats(dataset_stats, dataset_meta) -> dict | None:
     return stats.get(ACTION) if stats else None
 
 
-class MVPPolicy(CardMixin, PreTrainedPolicy):
+class MVPPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
     config_class = MVPConfig
     name = "mvp"
     # FSDP2 wrap units (`--parallelism.dp_shard`): resolved from the built model in __init__ (the vision towers'
@@ -165,6 +186,26 @@ class MVPPolicy(CardMixin, PreTrainedPolicy):
 
     def get_optim_params(self):
         return self.parameters()
+
+    def adapter_targets(self) -> str:
+        """`--peft` adapters on every linear layer of the LM and of the pretrained towers (as OFT's LoRA)."""
+        return backbone_adapter_targets(self)
+
+    def trained_in_full(self) -> list[str]:
+        """Under `--peft`, what MVP adds to its VLM trains in full: the projector (eq. 6), the memory's action
+        embedding (eq. 7), the cognition token (eq. 9) and the DiT head (eq. 11); a CNN tower too (not pretrained)."""
+        return ["model.visual.mlp", "model.action_embed", "model.cognition", "model.head", *fully_trained_towers(self)]
+
+    def chunk_inference_spec(self):
+        """Refused with a memory (LeRobot's chunk server and RTC call `predict_action_chunk` alone): the memory of
+        past pooled frames and executed actions advances in `select_action`, one control step at a time."""
+        if self.config.history_length:
+            raise ValueError(
+                f"`mvp` with --policy.history_length={self.config.history_length} cannot be served in chunks: its "
+                "memory of past frames and executed actions advances in `select_action`, one control step at a "
+                "time; run it with lerobot-eval or `lerobot-rollout --inference.type=sync`."
+            )
+        return super().chunk_inference_spec()
 
     def reset(self):
         """Clears the action queue and the memory (called by lerobot-eval at each rollout's start)."""

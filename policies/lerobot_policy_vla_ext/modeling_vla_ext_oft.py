@@ -28,6 +28,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_vla_ext.adapters import PeftDefaults, backbone_adapter_targets, fully_trained_towers
 from lerobot_vla_ext.backbones.mvp_encoders import build_backbones
 from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.build_notes import after_build, before_build
@@ -206,7 +207,7 @@ class OFTModel(nn.Module):
         return self.action_head(read)
 
 
-class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
+class VLAExtOFTPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
     config_class = VLAExtOFTConfig
     name = "vla_ext_oft"
     # FSDP2 wrap units (`--parallelism.dp_shard`): resolved from the built model in __init__, the repeated blocks
@@ -247,6 +248,32 @@ class VLAExtOFTPolicy(CardMixin, PreTrainedPolicy):
                 return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
             finally:
                 RESTORING.reset(restoring)
+
+    def adapter_targets(self) -> str:
+        """`--peft` adapters where OFT's own LoRA goes: every linear layer of the LM and of the towers."""
+        return backbone_adapter_targets(self)
+
+    def trained_in_full(self) -> list[str]:
+        """Under `--peft`, what OFT trains in full beside its LoRA: the projector, the proprio projector and the
+        action head (and a CNN tower, which is not pretrained)."""
+        proprio = ["model.proprio"] if self.model.proprio is not None else []
+        return ["model.visual.mlp", *proprio, "model.action_head", *fully_trained_towers(self)]
+
+    def _validate_peft_config(self, peft_config) -> None:
+        if self.config.lora_rank:
+            raise ConfigError(
+                f"--peft with --policy.lora_rank={self.config.lora_rank}: the policy already carries OFT's own LoRA "
+                "adapters; use one of the two: --policy.lora_rank=0 with --peft (LeRobot's adapter checkpoints), "
+                "or OFT's LoRA without --peft."
+            )
+        if not self.config.pretrained_path and self.config.openvla_path:
+            raise ConfigError(
+                f"--peft needs --policy.pretrained_path (LeRobot rebuilds an adapter's base from it), and "
+                f"--policy.openvla_path={self.config.openvla_path} is not a LeRobot checkpoint: write one with "
+                f"`lerobot-vla-convert --policy.type={self.name} --policy.openvla_path={self.config.openvla_path} "
+                "--policy.lora_rank=0 --convert_to=DIR <dataset flags>` and train with --policy.pretrained_path=DIR."
+            )
+        super()._validate_peft_config(peft_config)
 
     def get_optim_params(self):
         """The trainable parameters: LoRA adapters, projector, proprio projector and action head (all of them

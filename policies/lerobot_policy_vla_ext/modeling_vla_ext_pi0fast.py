@@ -88,6 +88,13 @@ class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
         """None: pi0-FAST decodes its action tokens through the lm_head, from the last layer's output."""
         return []
 
+    def adapter_targets(self) -> str:
+        """`--peft` default (LeRobot's PI0Fast has none): adapters on the language model's attention and MLP
+        projections, as openpi's pi0-FAST LoRA configs (`gemma_2b_lora`: attention and FFN); there is no expert,
+        so the LM is what decodes the action tokens. SigLIP and the embeddings stay frozen."""
+        language_model = r"model\.paligemma_with_expert\.paligemma\.model\.language_model"
+        return rf"{language_model}\.layers\.\d+\.(self_attn\.[qkvo]_proj|mlp\.(gate|up|down)_proj)"
+
     def __init__(self, config: VLAExtPI0FastConfig, **kwargs):
         super().__init__(config, **kwargs)
 

@@ -21,6 +21,7 @@ from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file
 from torch import nn
 
+from lerobot_vla_ext.adapters import PeftDefaults
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, reading_checkpoint
@@ -109,7 +110,7 @@ def freeze_never_trained(policy) -> None:
         logger.info("%s: not trained (no loss reaches them): %s", policy.name, ", ".join(name for name, _ in frozen))
 
 
-class ConfigurableSizesPolicy(CardMixin):
+class ConfigurableSizesPolicy(PeftDefaults, CardMixin):
     """Mixin placed before LeRobot's PI0Policy / PI05Policy in the bases."""
 
     model_class: ClassVar[type[nn.Module]]
@@ -122,6 +123,8 @@ class ConfigurableSizesPolicy(CardMixin):
     # Prefixes of tensors an earlier release saved that this one does not have (skipped with a warning).
     retired_prefixes: ClassVar[tuple[str, ...]] = ()
     retired_note: ClassVar[str] = ""
+    # Keys an earlier release saved under another name: {old: new}, renamed on loading.
+    renamed_keys: ClassVar[dict[str, str]] = {}
 
     def __init__(self, config, **kwargs):
         require_package("transformers", extra="pi")
@@ -189,6 +192,7 @@ class ConfigurableSizesPolicy(CardMixin):
         with _without_patch_embedding_notes():  # openpi / older LeRobot names
             state_dict = model._fix_pytorch_state_dict_keys(state_dict, model.config)
         state_dict = {key if key.startswith("model.") else f"model.{key}": value for key, value in state_dict.items()}
+        state_dict = {cls.renamed_keys.get(key, key): value for key, value in state_dict.items()}
         retired = sorted(key for key in state_dict if cls.retired_prefixes and key.startswith(cls.retired_prefixes))
         if retired:  # tensors an earlier release of ours saved and this one no longer has
             logger.warning("%s: %d tensors of an earlier lerobot_policy_vla_ext are not read (%s...): %s", model_file,

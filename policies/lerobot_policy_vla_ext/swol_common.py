@@ -14,6 +14,8 @@ tokens.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -102,15 +104,28 @@ class SWOLConfigFields:
         return resolve_layers(self.swol_mode, *layers, depth, self.swol_dwm_target)
 
     @property
-    def observation_delta_indices(self) -> list[int]:
-        """Frames t and t + c of every observation key (LeRobot adds `<key>_is_pad`)."""
+    def observation_delta_indices(self) -> list[int] | None:
+        """Frames t and t + c of every observation key (LeRobot adds `<key>_is_pad`); the base's (the current
+        frame) inside `current_frame_only()`."""
+        if self.__dict__.get("_current_frame_only"):
+            return super().observation_delta_indices
         return [0, self.chunk_size if self.swol_future_offset is None else self.swol_future_offset]
+
+    @contextmanager
+    def current_frame_only(self) -> Iterator[None]:
+        """Inside, the config samples what the base samples: t + c is a training target, never an input."""
+        self.__dict__["_current_frame_only"] = True
+        try:
+            yield
+        finally:
+            del self.__dict__["_current_frame_only"]
 
 
 class SWOLPolicy:
     """Mixin before a `vla_ext_pi0` / `vla_ext_pi05` policy: adds P_pred and the SWOL term to `forward`."""
 
     new_parameter_prefixes: ClassVar[tuple[str, ...]] = ("model.swol_predictor.",)
+    method_modules: ClassVar[tuple[str, ...]] = ("model.swol_predictor",)  # P_pred, trained in full under --peft
 
     def __init__(self, config, dataset_meta=None, **kwargs):
         super().__init__(config, **kwargs)
@@ -122,6 +137,13 @@ class SWOLPolicy:
             width, config.swol_predictor, config.swol_predictor_hidden_dim, config.swol_predictor_heads
         )
         self.model.swol_predictor = predictor.to(config.device)  # under `model.` like every PI0/PI05 weight
+
+    def chunk_inference_spec(self):
+        """Served as the base is (LeRobot's chunk server, RTC): the observation at t + c, which makes LeRobot's
+        default refuse (`observation_delta_indices` samples two frames), is SWOL's training target only;
+        `predict_action_chunk` is the base's on the current frame, and P_pred never runs there."""
+        with self.config.current_frame_only():
+            return super().chunk_inference_spec()
 
     def reads_final_prefix_stream(self) -> bool:
         """SWOL's input or target layer L is the prefix stream leaving the last VLM layer: that layer trains."""
