@@ -383,6 +383,29 @@ def test_oft_paper_configs_train_from_an_openvla_checkpoint(name, metaworld_data
 
 
 @pytest.mark.slow
+def test_an_openvla_start_converts_then_trains_lerobots_lora_adapter(metaworld_dataset, tmp_path):
+    """`--peft` needs a LeRobot checkpoint to rebuild the adapter's base from: lerobot-vla-convert writes one from
+    OpenVLA-7B (`--policy.openvla_path`, OFT's own LoRA off), and `lerobot-train --peft` trains an adapter on it."""
+    from hub_fixtures import openvla_checkpoint
+
+    folder, _ = openvla_checkpoint(tmp_path / "openvla-7b")
+    config = [f"--config_path={CONFIGS / 'vla_ext_oft_paper.json'}", f"--policy.openvla_path={folder}",
+              f"--policy.tokenizer_name={folder}", "--policy.lora_rank=0"]  # fmt: skip
+    converted = _cli([str(BIN / "lerobot-vla-convert"), *config, *_dataset_flags(metaworld_dataset),
+                      f"--convert_to={tmp_path / 'converted'}"], cwd=tmp_path)  # fmt: skip
+    assert converted.returncode == 0, converted.stderr[-3000:]
+    assert f"checkpoint from {folder}" in converted.stdout
+    trained = _cli([str(BIN / "lerobot-train"), f"--policy.path={tmp_path / 'converted'}", "--peft.method_type=LORA",
+                    "--peft.r=4",
+                    *_dataset_flags(metaworld_dataset), *_run_flags(tmp_path / "train")], cwd=tmp_path)  # fmt: skip
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    adapter = json.loads((checkpoint / "adapter_config.json").read_text())
+    assert adapter["base_model_name_or_path"] == str(tmp_path / "converted") and "model.action_head" in adapter[
+        "modules_to_save"]  # fmt: skip
+
+
+@pytest.mark.slow
 def test_mvp_paper_configs_pretrain_then_finetune_on_the_paper_backbones(tmp_path):
     from conftest import make_synthetic_config
     from hub_fixtures import dinov2_with_registers, llama, siglip

@@ -1,5 +1,6 @@
 """`lerobot-vla-convert`: a checkpoint of one of our types, ready for `lerobot-train --policy.path`, from a base
-checkpoint (LeRobot's pi0 / pi0.5, or one of ours) and the training dataset.
+checkpoint (LeRobot's pi0 / pi0.5, one of ours, or OpenVLA-7B for the OFT types: `--policy.openvla_path`) and the
+training dataset.
 
     lerobot-vla-convert --policy.type=swol_pi0 --policy.pretrained_path=lerobot/pi0_base \\
         --dataset.repo_id=HuggingFaceVLA/libero --convert_to=outputs/swol_pi0_init
