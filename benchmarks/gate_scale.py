@@ -58,7 +58,7 @@ def measure(model, hidden, pad, actions, action_mask) -> list[dict]:
 
 
 def real_size_rows(layers: list[int]) -> tuple[dict, float]:
-    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPytorch
+    from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPytorch
 
     started = time.perf_counter()
     cameras, batch, text = 2, 1, 48

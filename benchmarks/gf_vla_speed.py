@@ -37,8 +37,8 @@ TRANSPORT_DIM = {"gemma_tiny": 32, "gemma_small": 64}  # half the VLM width
 
 
 def make_policies(preset: dict):
-    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
-    from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+    from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPolicy
+    from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Policy
 
     size = preset["image_resolution"][0]
     torch.manual_seed(0)
@@ -53,7 +53,7 @@ def make_policies(preset: dict):
 
 def paper_scale_estimate(refinements: int = 2) -> dict[str, float]:
     """Matmul FLOPs per chunk prediction / training step at gemma_2b + gemma_300m + so400m, 2 cameras."""
-    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPytorch
+    from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPytorch
 
     config = make_policy_config("gf_vla", device="cpu", dtype=torch.float32, **features(224))
     with torch.device("meta"):

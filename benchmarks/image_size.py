@@ -33,7 +33,7 @@ ATTENTION_OPS = ("aten::bmm", "aten::_softmax", "aten::_softmax_backward_data")
 
 
 def make_policy(size: int):
-    from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+    from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Policy
 
     options = json.loads(PRESET.read_text())["policy"]
     options.pop("type")

@@ -42,7 +42,7 @@ def make_policy(history: int, n_action_steps: int):
     import torch
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.factory import make_policy_config
-    from lerobot_policy_vla_ext.modeling_mvp import MVPPolicy
+    from lerobot_policy_vla_ext.mvp.modeling_mvp import MVPPolicy
 
     options = json.loads(CONFIG.read_text())["policy"]
     options.pop("type")

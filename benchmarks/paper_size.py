@@ -153,8 +153,8 @@ def seconds(function, calls: int) -> float:
 def part_gf(args) -> dict:
     import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.policies.factory import make_policy_config
-    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
-    from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Pytorch
+    from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPolicy
+    from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Pytorch
 
     from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
@@ -195,8 +195,8 @@ def part_gf(args) -> dict:
 def part_gf_train(args) -> dict:
     import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.policies.factory import make_policy_config
-    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
-    from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+    from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPolicy
+    from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Policy
 
     from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
@@ -236,7 +236,7 @@ def training_rounds(forwards: dict, batch: dict, args, others: dict | None = Non
 def part_swol(args) -> dict:
     import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.policies.factory import get_policy_class, make_policy_config
-    from lerobot_policy_vla_ext.modeling_vla_ext_pi0 import VLAExtPI0Policy
+    from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi0 import VLAExtPI0Policy
 
     from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 
@@ -249,7 +249,7 @@ def part_swol(args) -> dict:
     drop_gradients(policy)
     batch = pi_batch(config.chunk_size, config.tokenizer_max_length, future=True)
 
-    from lerobot_policy_vla_ext.swol_common import split_future
+    from lerobot_policy_vla_ext.swol.swol_common import split_future
 
     cases = {"pi0": lambda b: VLAExtPI0Policy.forward(policy, b), "SWOL-pi0": policy.forward}
     future = split_future(batch)
@@ -281,7 +281,7 @@ def mvp_policy():
     import lerobot_policy_vla_ext  # noqa: F401
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.factory import make_policy_config
-    from lerobot_policy_vla_ext.modeling_mvp import MVPPolicy
+    from lerobot_policy_vla_ext.mvp.modeling_mvp import MVPPolicy
 
     from lerobot_vla_ext.backbones.tokenizers import BYTE_TOKENIZER
 

@@ -110,7 +110,7 @@ def paper_scale_estimate() -> float:
     """Training-step ratio from matmul FLOPs at pi0's size (gemma_2b + gemma_300m + SigLIP so400m, 2 cameras,
     48 text tokens, chunk 10, target layer 9 of 18): base step = 3 x forward (forward + backward), SWOL adds
     the forward of the vision tower and 9 VLM layers on o_{t+c}, and the predictor (3 x its forward)."""
-    from lerobot_policy_vla_ext.modeling_vla_ext_pi0 import VLAExtPI0Pytorch
+    from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi0 import VLAExtPI0Pytorch
 
     config = make_policy_config("swol_pi0", device="cpu", dtype=torch.float32, chunk_size=10, n_action_steps=10)
     with torch.device("meta"):

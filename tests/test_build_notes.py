@@ -49,7 +49,7 @@ def test_the_build_logs_its_size_and_device(caplog):
 def test_loading_our_checkpoint_prints_no_patch_embedding_notes(tmp_path, caplog):
     """LeRobot's key fixer warns about the patch embedding of every pi checkpoint; our loader drops that line
     (and only it: a key that does not fit is still refused by the strict loader)."""
-    from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+    from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Policy
 
     VLAExtPI05Policy(make_pi_config("vla_ext_pi05")).save_pretrained(tmp_path)
     with caplog.at_level(logging.WARNING):

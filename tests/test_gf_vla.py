@@ -8,9 +8,9 @@ import torch
 from conftest import PI_ACTION, PI_CHUNK, make_pi_batch, make_pi_config
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
-from lerobot_policy_vla_ext.configuration_gf_vla import GFVLAConfig
-from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy, GFVLAPytorch
-from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch
+from lerobot_policy_vla_ext.gf_vla.configuration_gf_vla import GFVLAConfig
+from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPolicy, GFVLAPytorch
+from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Policy, VLAExtPI05Pytorch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -440,7 +440,7 @@ def test_a_0_1_0_checkpoint_with_its_own_ema_loads_without_it(tmp_path, caplog):
 
 def test_each_refinement_gates_with_the_previous_prediction(monkeypatch):
     """Algorithm 2: refinement n's pseudo-target is a_{n-1} (padded dims zeroed), not a_0 and not noise."""
-    import lerobot_policy_vla_ext.modeling_gf_vla as modeling
+    import lerobot_policy_vla_ext.gf_vla.modeling_gf_vla as modeling
 
     _, gf = make_pair()
     activate_enhancement(gf)
@@ -527,7 +527,7 @@ def test_from_start_time_is_euler_from_s_to_0_at_the_full_step_size():
 
 
 def test_warm_start_refinement_renoises_the_previous_prediction_and_runs_fewer_steps(monkeypatch):
-    import lerobot_policy_vla_ext.modeling_gf_vla as modeling
+    import lerobot_policy_vla_ext.gf_vla.modeling_gf_vla as modeling
 
     _, gf = make_pair(refinement_start_time=0.5, num_inference_steps=4)
     activate_enhancement(gf)

@@ -10,8 +10,8 @@ import pytest
 import torch
 from conftest import PI_CHUNK, make_pi_batch, make_pi_config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
-from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
-from lerobot_policy_vla_ext.modeling_vla_ext_pi05 import VLAExtPI05Policy
+from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPolicy
+from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Policy
 from test_gf_vla import chunk, loss  # the same seeded training loss and refined chunk
 
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers

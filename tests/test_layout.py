@@ -81,3 +81,61 @@ def test_no_import_circles():
         if node not in state:
             visit(node, [node])
     assert not circles, f"import circles: {circles}"
+
+
+# --- the plugin: a folder per family, LeRobot's three files per type --------------------------------------------
+PLUGIN = PACKAGES["lerobot_policy_vla_ext"]
+FAMILY_TYPES = {
+    "pi": ["vla_ext_pi0", "vla_ext_pi05", "vla_ext_pi0fast"],
+    "gf_vla": ["gf_vla"],
+    "swol": ["swol_pi0", "swol_pi05", "swol_pi0fast", "swol_oft"],
+    "oft": ["vla_ext_oft"],
+    "mvp": ["mvp"],
+}
+SHARED = {"pi": ["pi_common", "pi_processors"], "swol": ["swol_common"]}
+
+
+def test_each_family_has_its_folder_with_its_types_files_and_a_readme():
+    assert sorted(p.name for p in PLUGIN.glob("*.py")) == ["__init__.py", "_moved.py"]  # nothing left flat
+    assert sorted(p.name for p in PLUGIN.iterdir() if p.is_dir() and p.name != "__pycache__") == sorted(FAMILY_TYPES)
+    for family, types in FAMILY_TYPES.items():
+        folder = PLUGIN / family
+        files = {f"{kind}_{name}.py" for name in types for kind in ("configuration", "modeling", "processor")}
+        files |= {f"{name}.py" for name in SHARED.get(family, [])} | {"__init__.py"}
+        assert {p.name for p in folder.glob("*.py")} == files, family
+        readme = (folder / "README.md").read_text()
+        assert all(f"`{name}`" in readme for name in types) and ".json" in readme, family  # its types and presets
+
+
+def test_every_type_registers_from_the_one_import_and_its_processors_are_its_configs_siblings():
+    """LeRobot 0.7 looks for a type's processor module beside its configuration module."""
+    import importlib
+
+    import lerobot_policy_vla_ext
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    for family, types in FAMILY_TYPES.items():
+        for name in types:
+            config_class = PreTrainedConfig.get_choice_class(name)
+            assert config_class.__module__ == f"lerobot_policy_vla_ext.{family}.configuration_{name}"
+            assert get_policy_class(name).__module__ == f"lerobot_policy_vla_ext.{family}.modeling_{name}"
+            processors = importlib.import_module(config_class.__module__.replace(".configuration_", ".processor_"))
+            assert hasattr(processors, f"make_{name}_pre_post_processors")
+    for name in lerobot_policy_vla_ext.__all__:  # the public names, from the package as before
+        assert getattr(lerobot_policy_vla_ext, name).__name__ == name
+
+
+def test_the_0_2_0_module_paths_import_the_moved_modules():
+    import importlib
+
+    from lerobot_policy_vla_ext._moved import MOVED
+
+    for name, family in MOVED.items():
+        old = importlib.import_module(f"lerobot_policy_vla_ext.{name}")
+        assert old is importlib.import_module(f"lerobot_policy_vla_ext.{family}.{name}")
+        assert old.__spec__.name == old.__name__ == f"lerobot_policy_vla_ext.{family}.{name}"
+    import lerobot_policy_vla_ext
+    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy  # as 0.2.0's docs wrote it
+
+    assert GFVLAPolicy is lerobot_policy_vla_ext.GFVLAPolicy

@@ -213,7 +213,7 @@ def test_gf_vla_refuses_sampler_inputs_it_does_not_know():
     """A LeRobot that passes new inputs to sample_actions gets an error naming them, not a silent drop."""
     import torch
     from conftest import make_pi_config
-    from lerobot_policy_vla_ext.modeling_gf_vla import GFVLAPolicy
+    from lerobot_policy_vla_ext.gf_vla.modeling_gf_vla import GFVLAPolicy
 
     model = GFVLAPolicy(make_pi_config("gf_vla")).model
     images, image_masks = [torch.zeros(1, 3, 32, 32)], [torch.ones(1, dtype=torch.bool)]

@@ -5,9 +5,9 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.factory import make_policy_config
-from lerobot_policy_vla_ext.configuration_mvp import MVPConfig
-from lerobot_policy_vla_ext.modeling_mvp import MVPPolicy
-from lerobot_policy_vla_ext.processor_mvp import make_mvp_pre_post_processors
+from lerobot_policy_vla_ext.mvp.configuration_mvp import MVPConfig
+from lerobot_policy_vla_ext.mvp.modeling_mvp import MVPPolicy
+from lerobot_policy_vla_ext.mvp.processor_mvp import make_mvp_pre_post_processors
 
 from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.methods.dit import DiTActionHead

@@ -94,7 +94,7 @@ def test_mvp_checkpoint_builds_its_backbones_without_them(backbones, tmp_path):
     unreachable): built from the configs, every weight from the checkpoint."""
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot_policy_vla_ext import MVPConfig
-    from lerobot_policy_vla_ext.modeling_mvp import MVPPolicy
+    from lerobot_policy_vla_ext.mvp.modeling_mvp import MVPPolicy
 
     names = [str(backbones["dinov2"]), str(backbones["siglip"])]
     features = dict(

@@ -183,7 +183,7 @@ def test_ofts_layout_and_the_hidden_states_its_head_reads(metaworld_dataset):
 
 
 def test_normalized_actions_and_state_are_clipped_to_ofts_bounds(metaworld_dataset):
-    from lerobot_policy_vla_ext.processor_vla_ext_oft import ClipNormalizedProcessorStep
+    from lerobot_policy_vla_ext.oft.processor_vla_ext_oft import ClipNormalizedProcessorStep
 
     stats = {key: dict(value) for key, value in metaworld_dataset.meta.stats.items()}
     for key in ("action", "observation.state"):  # narrow the quantiles so that some values fall beyond them

@@ -195,7 +195,7 @@ import lerobot_policy_vla_ext
 from lerobot.configs import PreTrainedConfig
 assert {"gf_vla", "swol_pi0", "mvp"} <= set(PreTrainedConfig.get_known_choices())
 from lerobot_policy_vla_ext import GFVLAPolicy
-for load, extra in ((lambda: __import__("lerobot_policy_vla_ext.modeling_mvp"), "mvp"),
+for load, extra in ((lambda: __import__("lerobot_policy_vla_ext.mvp.modeling_mvp"), "mvp"),
                     (lambda: __import__("lerobot_vla_ext.envs.metaworld_gym"), "metaworld")):
     try:
         load()

@@ -16,7 +16,7 @@ from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
 from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy, PI0FastPytorch
 from lerobot.utils.constants import ACTION_TOKEN_MASK, ACTION_TOKENS
 from lerobot_policy_vla_ext import VLAExtPI0FastConfig, VLAExtPI0FastPolicy
-from lerobot_policy_vla_ext.modeling_vla_ext_pi0fast import ACTION_TOKENIZER_DIR, VLAExtPI0FastPytorch
+from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi0fast import ACTION_TOKENIZER_DIR, VLAExtPI0FastPytorch
 from test_fast_tokenizer import smooth_chunks
 
 from lerobot_vla_ext.backbones.fast_tokenizer import FASTActionTokenizer

@@ -101,7 +101,7 @@ def test_a_layout_of_the_right_size_but_the_wrong_meaning_is_refused():
 
 
 def test_swol_refuses_a_future_offset_no_sample_reaches():
-    from lerobot_policy_vla_ext.swol_common import check_future_frames
+    from lerobot_policy_vla_ext.swol.swol_common import check_future_frames
 
     config = PreTrainedConfig.get_choice_class("swol_pi0")(
         paligemma_size="gemma_tiny", action_expert_size="gemma_tiny_expert", vision_variant="siglip_tiny",

@@ -233,7 +233,7 @@ def test_bad_swol_values_name_the_field(overrides, message):
 def test_defaults_are_the_papers_and_delta_indices():
     config = make_pi_config("swol_pi05")
     assert config.observation_delta_indices == [0, PI_CHUNK]
-    from lerobot_policy_vla_ext.configuration_swol_pi0 import SWOLPI0Config
+    from lerobot_policy_vla_ext.swol.configuration_swol_pi0 import SWOLPI0Config
 
     defaults = SWOLPI0Config()
     assert (defaults.swol_weight, defaults.swol_target_layer, defaults.swol_predictor) == (1e-4, 9, "mlp")

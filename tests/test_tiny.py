@@ -7,7 +7,7 @@ from lerobot.lerobot_types import TransitionKey
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, get_gemma_config
 from lerobot.processor import PolicyProcessorPipeline
-from lerobot_policy_vla_ext.processor_vla_ext_pi05 import TextPromptProcessorStep
+from lerobot_policy_vla_ext.pi.processor_vla_ext_pi05 import TextPromptProcessorStep
 
 from lerobot_vla_ext.backbones.pi_sizes import ConfigurablePaliGemmaWithExpert, check_architecture, gemma_config
 from lerobot_vla_ext.backbones.tokenizers import (
