@@ -7,8 +7,8 @@ from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data import make_metaworld_dataset
 from lerobot_vla_ext.data.cli import main as data_cli
 from lerobot_vla_ext.data.metaworld import MetaworldMakerConfig
-from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.envs.metaworld import resolve_tasks
+from lerobot_vla_ext.maker_record import read_maker_record
 
 
 def test_loads_with_declared_features(metaworld_dataset):

@@ -11,7 +11,7 @@ from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data import ACTION_FEATURE_NAMES, make_synthetic_dataset
 from lerobot_vla_ext.data import synthetic as synthetic_module
 from lerobot_vla_ext.data.cli import main as data_cli
-from lerobot_vla_ext.data.writer import read_maker_record
+from lerobot_vla_ext.maker_record import read_maker_record
 from lerobot_vla_ext.methods.action_layout import ACTION_LAYOUTS
 
 

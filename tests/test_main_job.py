@@ -182,7 +182,7 @@ def test_arguments_are_checked():
 def test_libero_data_must_not_start_from_the_evaluations_initial_states(tmp_path):
     """The data takes LIBERO's initial states 49, 48, ... (one per attempt), lerobot-eval 0, 1, ...: a made or
     reused dataset that reaches the evaluation's states is refused, naming the flags."""
-    from lerobot_vla_ext.data.writer import MAKER_RECORD
+    from lerobot_vla_ext.maker_record import MAKER_RECORD
     from lerobot_vla_ext.tools.main_job.job import MainJob
     from lerobot_vla_ext.tools.main_job.suites import SUITES
 
@@ -214,7 +214,7 @@ def test_libero_sampled_scenes_leave_every_fixed_state_to_the_evaluation(tmp_pat
     """Data from sampled placements (--libero-init-states=sampled: episodes with no fixed initial state) passes the
     check at 50 evaluation episodes; a dataset recorded before these options existed is reused as made with their
     defaults, and one made with another noise is refused."""
-    from lerobot_vla_ext.data.writer import MAKER_RECORD
+    from lerobot_vla_ext.maker_record import MAKER_RECORD
     from lerobot_vla_ext.tools.main_job.job import MainJob
     from lerobot_vla_ext.tools.main_job.suites import SUITES
 
@@ -471,7 +471,7 @@ def test_a_report_names_the_trials_trained_exactly_as_in_a_committed_table(tmp_p
     monkeypatch.setattr(runner, "run_logged", fake_eval_batch)
     monkeypatch.setattr(main_job.MainJob, "make_dataset", lambda job, dataset: {})
     monkeypatch.setattr(main_job.MainJob, "train", lambda job, trial: tmp_path / trial.name / "pretrained_model")
-    monkeypatch.setattr(main_job, "COMMITTED_RESULTS", tmp_path / "results")
+    monkeypatch.setattr(main_job.trials, "COMMITTED_RESULTS", tmp_path / "results")
     common = ["--runs=pi05,gf_vla", "--conditions=clean", "--steps=40"]
     main_job.MainJob(parse_args([*common, f"--output-dir={tmp_path / 'results' / 'table'}"]))()
     assert json.loads((tmp_path / "results" / "table" / "summary.json").read_text())["twins"] == []

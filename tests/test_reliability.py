@@ -22,8 +22,8 @@ from lerobot.configs import PreTrainedConfig
 
 from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.data import make_synthetic_dataset
-from lerobot_vla_ext.data.writer import MAKER_RECORD
 from lerobot_vla_ext.io import atomic_path, fingerprint, write_text_atomic
+from lerobot_vla_ext.maker_record import MAKER_RECORD
 from lerobot_vla_ext.methods.perturbation import PerturbationConfig
 from lerobot_vla_ext.tools.main_job import runner
 

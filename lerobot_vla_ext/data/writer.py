@@ -8,16 +8,14 @@ records how it was made (its options, per-episode seeds, success) in `meta/vla_e
 from __future__ import annotations
 
 import contextlib
-import json
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from lerobot_vla_ext.io import staged_folder, write_json_atomic
-
-MAKER_RECORD = Path("meta") / "vla_ext_maker.json"
+from lerobot_vla_ext.io import staged_folder
+from lerobot_vla_ext.maker_record import MAKER_RECORD, write_maker_record
 
 
 def check_replaceable(root: Path) -> None:
@@ -143,15 +141,6 @@ def task_summary(record: dict[str, Any], key: str, task: Any, description: str, 
         "success_rate": sum(outcomes) / max(len(outcomes), 1),
         "seconds": round(time.perf_counter() - started, 2),
     }
-
-
-def write_maker_record(dataset_root: Path, record: dict[str, Any]) -> Path:
-    """Write `record` as JSON to `<dataset_root>/meta/vla_ext_maker.json` (atomically)."""
-    return write_json_atomic(Path(dataset_root) / MAKER_RECORD, record)
-
-
-def read_maker_record(dataset_root: str | Path) -> dict[str, Any]:
-    return json.loads((Path(dataset_root) / MAKER_RECORD).read_text())
 
 
 def image_feature(height: int, width: int) -> dict[str, Any]:

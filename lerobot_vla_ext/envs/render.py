@@ -23,7 +23,7 @@ from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import ProcessorStep, ProcessorStepRegistry
 
 from lerobot_vla_ext.checks import ConfigError
-from lerobot_vla_ext.data.writer import MAKER_RECORD, read_maker_record
+from lerobot_vla_ext.maker_record import MAKER_RECORD, read_maker_record
 
 INFO_KEY = "vla_ext_render"  # the batch's info entry the env writes
 # maker option -> the env flag that renders it (lerobot-vla-data metaworld and --env.type=vla_ext_metaworld)

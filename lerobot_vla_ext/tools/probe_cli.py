@@ -222,7 +222,7 @@ def _main(argv: list[str] | None) -> int:
                          frame_stride=args.frame_stride)  # fmt: skip
     episodes = None
     if args.split == "instruction":
-        from lerobot_vla_ext.data.writer import read_maker_record
+        from lerobot_vla_ext.maker_record import read_maker_record
 
         try:
             episodes = read_maker_record(dataset.root)["episodes"]

@@ -22,16 +22,15 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from lerobot_vla_ext.checks import ConfigError
-from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.io import write_json_atomic
-from lerobot_vla_ext.tools.main_job import runner
+from lerobot_vla_ext.maker_record import read_maker_record
+from lerobot_vla_ext.tools.main_job import runner, trials
 from lerobot_vla_ext.tools.main_job.eval_batch import ARGS, RESULT
 from lerobot_vla_ext.tools.main_job.metrics import TRACKIO_FLAGS, read_training_metrics, store_dir
 from lerobot_vla_ext.tools.main_job.report import (
     lerobot_release,
     machine_description,
     outcomes_digest,
-    read_summary,
     write_report,
 )
 from lerobot_vla_ext.tools.main_job.runs import (
@@ -48,79 +47,6 @@ from lerobot_vla_ext.tools.main_job.suites import SUITES
 from lerobot_vla_ext.tools.train_configs import config_dir
 
 CONFIGS = config_dir()  # the packaged configs (lerobot_vla_ext/configs/), from a checkout or a wheel
-SPEC_KEYS = ("arm", "seed", "config", "flags", "steps", "dataset")  # what makes an imported trial this job's
-# Settings that do not change a trained model (evaluation, parallelism, the seeds of other trials, the record).
-NOT_TRAINING = ("eval_episodes", "eval_episode_length", "libero_eval_episodes", "libero_episode_length", "train_jobs",
-                "eval_jobs", "train_seeds", "expert")  # fmt: skip
-# The committed tables of a checkout (docs/results/*/summary.json), against which a report names twin trials.
-COMMITTED_RESULTS = Path(__file__).resolve().parents[3] / "docs" / "results"
-
-
-def config_sha256(config: str) -> str:
-    """The sha256 of a packaged config's content (`configs/<name>` in a summary's runs)."""
-    from lerobot_vla_ext.io import sha256_file
-
-    return sha256_file(CONFIGS / Path(config).name)
-
-
-def same_training(run: dict, settings: dict, other_run: dict, other_settings: dict) -> bool:
-    """Whether two trials are the same trained model: config, flags, steps, data, seed and LeRobot release (the
-    same spec trained on 0.6.1 and on 0.7.1 gave other models, docs/results/lerobot_0_7_cellpair.md); a data
-    setting one summary predates is not compared."""
-    keys = ("config", "flags", "steps", "dataset", "seed", "lerobot")
-    if any(run.get(key) != other_run.get(key) for key in keys):
-        return False
-    common = [key for key in settings if key in other_settings and key not in NOT_TRAINING]
-    return all(settings[key] == other_settings[key] for key in common)
-
-
-def _shown(path) -> str:
-    """A committed summary's path from the checkout's root (the same on every machine), others as given."""
-    try:
-        return str(Path(path).resolve().relative_to(COMMITTED_RESULTS.parents[1]))
-    except ValueError:
-        return str(path)
-
-
-def twin_trials(summary: dict, others: list[Path], skip: set[tuple[str, str]] = frozenset()) -> list[dict]:
-    """Trials of `summary` trained exactly as a trial of another summary (`same_training`): the same model, so
-    their outcomes are not independent evidence. `skip`: (source, trial) pairs already imported from there."""
-    skip = {(str(Path(source).resolve()), name) for source, name in skip}
-    twins, seen = [], set()
-    for path in others:
-        resolved = str(Path(path).resolve())
-        if resolved in seen:
-            continue
-        seen.add(resolved)
-        try:
-            other = json.loads(Path(path).read_text())
-        except (OSError, ValueError):
-            continue
-        for mine in summary["runs"]:
-            for run in other.get("runs", []):
-                if (resolved, mine["name"]) not in skip and same_training(
-                    mine, summary["settings"], run, other.get("settings", {})
-                ):
-                    twins.append({"trial": mine["name"], "source": _shown(path), "other": run["name"]})
-    return twins
-
-
-def _policy_takes(run: Run, flag: str) -> bool:
-    """Whether `run`'s policy type has the field a `--policy.<field>[.sub]=...` flag sets (other flags: True)."""
-    if not flag.startswith("--policy."):
-        return True
-    from dataclasses import fields
-
-    import lerobot_policy_vla_ext  # noqa: F401  (registers our policy types)
-    from lerobot.configs.policies import PreTrainedConfig
-
-    policy_type = json.loads((CONFIGS / run.config).read_text())["policy"]["type"]
-    name = flag.removeprefix("--policy.").split("=", 1)[0].split(".", 1)[0]
-    if name in ("path", "type"):  # draccus's own choice flags, not fields
-        return True
-    return name in {f.name for f in fields(PreTrainedConfig.get_choice_class(policy_type))}
-
-
 class MainJob:
     def __init__(self, args: argparse.Namespace):
         self.args = args
@@ -187,43 +113,13 @@ class MainJob:
         """The summary's record of a trial's spec (train_wall_s added by `summary`)."""
         run = trial.run
         return {"name": trial.name, "arm": run.name, "seed": trial.seed, "label": run.label, "dataset": run.dataset,
-                "config": f"configs/{run.config}", "config_sha256": config_sha256(run.config),
+                "config": f"configs/{run.config}", "config_sha256": trials.config_sha256(run.config),
                 "flags": [*run.flags, *self.train_flags(run)], "steps": self.steps(run), "base": run.base}  # fmt: skip
 
     def load_imports(self) -> dict[str, dict]:
-        """The trials of this job finished in earlier jobs (--import-summary): name -> {"run", "results",
-        "curves", "source"}. A trial is taken when its spec is the same and every condition of this job was
-        evaluated; the summaries' settings (data, steps, seeds, evaluation) must be this job's."""
-        imported: dict[str, dict] = {}
-        mine, wanted = self.settings(), [c.name for c in self.conditions]
-        trials = {trial.name: trial for trial in self.trials}
-        for path in self.args.import_summary:
-            summary = read_summary(path)
-            theirs = summary["settings"]
-            differ = sorted(k for k in mine if k != "train_seeds" and k in theirs and theirs[k] != mine[k])
-            if differ:
-                raise ValueError(f"--import-summary {path} was made with other settings: " + ", ".join(
-                    f"{k} {theirs[k]!r} (here {mine[k]!r})" for k in differ))  # fmt: skip
-            for entry in summary["runs"]:
-                trial = trials.get(entry["name"])
-                if trial is None or entry["name"] in imported:
-                    continue
-                spec = self.run_entry(trial)
-                keys = [*SPEC_KEYS, *(["config_sha256"] if "config_sha256" in entry else [])]
-                if "config_sha256" not in entry:
-                    print(f"    {trial.name}: {path} predates config digests; its config file's content is not "
-                          "compared", flush=True)  # fmt: skip
-                if changed := [k for k in keys if entry.get(k) != spec[k]]:
-                    listed = ", ".join(f"{k} {entry.get(k)!r} (here {spec[k]!r})" for k in changed)
-                    raise ValueError(f"--import-summary {path}: trial {trial.name} was trained with other {listed}.")
-                results = summary["results"].get(trial.name, {})
-                if missing := [c for c in wanted if c not in results]:
-                    print(f"    {trial.name}: not imported from {path} (no {', '.join(missing)})", flush=True)
-                    continue
-                imported[trial.name] = {"run": entry, "results": {c: results[c] for c in wanted},
-                                        "curves": summary.get("curves", {}).get(trial.name, []), "source": str(path),
-                                        "invocations": summary.get("invocations", [])}  # fmt: skip
-        return imported
+        """The trials of this job finished in earlier jobs (--import-summary), `trials.imported_trials`."""
+        conditions, by_name = [c.name for c in self.conditions], {trial.name: trial for trial in self.trials}
+        return trials.imported_trials(self.args.import_summary, self.settings(), conditions, by_name, self.run_entry)
 
     def jobs(self, wanted: int) -> int:
         """Processes at once for --train-jobs / --eval-jobs: at most one per trial."""
@@ -304,12 +200,12 @@ class MainJob:
     def train_flags(self, run: Run) -> list[str]:
         """The --train-flags `run` takes: all but `--policy.<field>` flags its policy type has no field for (an
         MVP-only flag is not given to a pi0.5 run of the same job; `check_train_flags` refuses one no run takes)."""
-        return [flag for flag in self.args.train_flags if _policy_takes(run, flag)]
+        return [flag for flag in self.args.train_flags if run.takes(flag)]
 
     def check_train_flags(self) -> None:
         """Refuse a --train-flags flag that no run's policy takes; name each run a flag skips."""
         for flag in self.args.train_flags:
-            skipped = [run.name for run in self.runs if not _policy_takes(run, flag)]
+            skipped = [run.name for run in self.runs if not run.takes(flag)]
             if len(skipped) == len(self.runs):
                 raise ConfigError(f"`--train-flags` {flag!r}: no run of this job has that policy field "
                                   f"(runs: {', '.join(skipped)}).")  # fmt: skip
@@ -320,7 +216,7 @@ class MainJob:
     def policy_field(self, run: Run, field: str):
         """`policy.<field>` as `run` trains it: its config's value (None if the config has none), overridden
         by the run's flags and then --train-flags, as in lerobot-train (a later flag wins)."""
-        value = json.loads((CONFIGS / run.config).read_text())["policy"].get(field)
+        value = run.policy_config().get(field)
         for flag in (*run.flags, *self.train_flags(run)):
             if flag.startswith(f"--policy.{field}="):
                 text = flag.split("=", 1)[1]
@@ -483,10 +379,11 @@ class MainJob:
                             "wall_s": summary["wall_s"]})  # fmt: skip
         write_json_atomic(record, invocations)
         summary["invocations"] = invocations
-        committed = sorted(COMMITTED_RESULTS.glob("*/summary.json")) if COMMITTED_RESULTS.is_dir() else []
+        results = trials.COMMITTED_RESULTS
+        committed = sorted(results.glob("*/summary.json")) if results.is_dir() else []
         others = [path for path in committed if path.resolve() != (self.out / "summary.json").resolve()]
         imported = {(entry["source"], name) for name, entry in self.imported.items()}
-        summary["twins"] = twin_trials(summary, [*others, *self.args.import_summary], skip=imported)
+        summary["twins"] = trials.twin_trials(summary, [*others, *self.args.import_summary], skip=imported)
         write_json_atomic(self.out / "summary.json", summary)
         report = write_report(self.out, summary)
         print(f"Report: {report} (wall time {summary['wall_s'] / 60:.1f} min)", flush=True)

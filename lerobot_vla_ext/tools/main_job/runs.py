@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 
@@ -21,6 +22,26 @@ class Run:
     # The run this one is compared with in the report's paired table, when the job ran it: a method's own base
     # (SWOL on PI0 against PI0, not against the first run of the table), or the arm an ablation takes away from.
     base: str | None = None
+
+    def policy_config(self) -> dict:
+        """The `policy` section of its packaged config (lerobot_vla_ext/configs/, from a checkout or a wheel)."""
+        from lerobot_vla_ext.tools.train_configs import config_dir
+
+        return json.loads((config_dir() / self.config).read_text())["policy"]
+
+    def takes(self, flag: str) -> bool:
+        """Whether its policy type has the field a `--policy.<field>[.sub]=...` flag sets (other flags: True)."""
+        if not flag.startswith("--policy."):
+            return True
+        from dataclasses import fields
+
+        import lerobot_policy_vla_ext  # noqa: F401  (registers our policy types)
+        from lerobot.configs.policies import PreTrainedConfig
+
+        name = flag.removeprefix("--policy.").split("=", 1)[0].split(".", 1)[0]
+        if name in ("path", "type"):  # draccus's own choice flags, not fields
+            return True
+        return name in {f.name for f in fields(PreTrainedConfig.get_choice_class(self.policy_config()["type"]))}
 
 
 @dataclass(frozen=True)
