@@ -133,9 +133,9 @@ def test_the_wheel_installs_and_runs_as_the_checkout(tmp_path, synthetic_dataset
     assert train.returncode == 0, train.stderr[-3000:]
 
 
-def readme_block(start: str, language: str) -> str:
-    """The first ```language block of the README after the line starting with `start`."""
-    text = (ROOT / "README.md").read_text()
+def readme_block(start: str, language: str, page: Path = ROOT / "README.md") -> str:
+    """The first ```language block of `page` (the README) after the line starting with `start`."""
+    text = page.read_text()
     after = text[text.index(start) :]
     return after.split(f"```{language}\n", 1)[1].split("```", 1)[0]
 
@@ -159,10 +159,10 @@ def test_the_readme_quickstart_runs_verbatim_from_the_wheel(tmp_path, wheel_venv
     assert {"config.json", "model.safetensors", "README.md", "policy_preprocessor.json"} <= {
         f.name for f in checkpoint.iterdir()
     }
-    example = readme_block("### From Python: one action from a checkpoint", "python") + "print(tuple(action.shape))\n"
+    example = readme_block("<!-- python-example", "python", ROOT / "docs" / "usage.md")
     acted = subprocess.run([str(venv / "bin" / "python"), "-c", example], cwd=tmp_path, env=env,
                            capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert acted.returncode == 0 and acted.stdout.strip().endswith("(1, 4)"), acted.stderr[-3000:]
+    assert acted.returncode == 0 and acted.stdout.strip().endswith("gf_vla (1, 4)"), acted.stderr[-3000:]
 
 
 def test_the_sdist_holds_what_its_tests_need(tmp_path):
