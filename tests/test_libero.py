@@ -153,41 +153,47 @@ def test_lerobot_libero_env_builds_and_steps_offline(suite):
         vector_env.close()
 
 
+# The expert reads the simulator's state, never the cameras: they render at the smallest size, which leaves the
+# physics (and so every outcome) as it is and saves a third of each step.
+EXPERT_IMAGE = 8
+
+
 @pytest.mark.slow
-def test_expert_succeeds_on_most_libero_object_tasks():
+@pytest.mark.parametrize("task_ids", [(0, 2, 4, 6, 8), (1, 3, 5, 7, 9)], ids=["even", "odd"])
+def test_expert_succeeds_on_most_libero_object_tasks(task_ids):
+    """At most one failure in each half (at most 2 of the 10 tasks; the cream cheese, task 1, fails:
+    docs/results/libero_expert.md)."""
     from lerobot_vla_ext.data.libero import make_env, rollout
 
     outcomes = {}
-    for task_id in range(10):
-        env = make_env("libero_object", task_id, IMAGE, 400)
+    for task_id in task_ids:
+        env = make_env("libero_object", task_id, EXPERT_IMAGE, 400)
         outcomes[task_id] = rollout(env, init_state=49, max_steps=400)[0]
         env.close()
-    assert sum(outcomes.values()) >= 8, outcomes
+    assert sum(outcomes.values()) >= len(task_ids) - 1, outcomes
 
 
 @pytest.mark.slow
-def test_expert_grasps_bowls_at_the_rim_and_succeeds_on_libero_spatial_tasks():
+@pytest.mark.parametrize("task_id", [0, 1, 3, 5])  # 4 (the bowl starts in a drawer) and 6 fail (libero_expert.md)
+def test_expert_grasps_bowls_at_the_rim_and_succeeds_on_libero_spatial_tasks(task_id):
     from lerobot_vla_ext.data.libero import PickPlaceExpert, make_env, pick_and_place, rollout
 
-    outcomes = {}
-    for task_id in (0, 1, 3, 5):  # 4 (the bowl starts in a drawer) and 6 fail (docs/results/libero_expert.md)
-        env = make_env("libero_spatial", task_id, IMAGE, 400)
-        if task_id == 0:  # the black bowl (~9.4 cm wide) is wider than the open gripper: grasped at its rim
-            env.init_state_id = 49
-            env.reset(seed=49)
-            expert = PickPlaceExpert(env._env.env, *pick_and_place(env._env.env))
-            assert expert.relation == "on" and expert.target == "plate_1"
-            assert abs(expert.offset @ expert._closing_axis()) == pytest.approx(0.047, abs=0.005)
-        outcomes[task_id] = rollout(env, init_state=49, max_steps=400)[0]
-        env.close()
-    assert sum(outcomes.values()) >= 3, outcomes
+    env = make_env("libero_spatial", task_id, EXPERT_IMAGE, 400)
+    if task_id == 0:  # the black bowl (~9.4 cm wide) is wider than the open gripper: grasped at its rim
+        env.init_state_id = 49
+        env.reset(seed=49)
+        expert = PickPlaceExpert(env._env.env, *pick_and_place(env._env.env))
+        assert expert.relation == "on" and expert.target == "plate_1"
+        assert abs(expert.offset @ expert._closing_axis()) == pytest.approx(0.047, abs=0.005)
+    assert rollout(env, init_state=49, max_steps=400)[0]
+    env.close()
 
 
 @pytest.mark.slow
 def test_expert_places_on_a_region_target_on_libero_goal():
     from lerobot_vla_ext.data.libero import make_env, pick_and_place, rollout
 
-    env = make_env("libero_goal", 1, IMAGE, 400)  # "put the bowl on the stove": the target is a site, no body
+    env = make_env("libero_goal", 1, EXPERT_IMAGE, 400)  # "put the bowl on the stove": the target is a site, no body
     env.init_state_id = 49
     env.reset(seed=49)
     _, target, relation = pick_and_place(env._env.env)
