@@ -247,13 +247,13 @@ def test_libero_sampled_scenes_leave_every_fixed_state_to_the_evaluation(tmp_pat
 
 @pytest.mark.slow
 def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
-    out = tmp_path / "main"
+    out, steps = tmp_path / "main", 12  # a checkpoint every 2 steps: killed at the first, resumed to the end
     command = [
         str(BIN / "lerobot-vla-main"),
         "--quick",
         "--runs=gf_vla",
         "--conditions=clean,cosine",
-        "--steps=40",
+        f"--steps={steps}",
         "--save-freq=2",
         f"--output-dir={out}",
         "--train-flags=--ema.type=constant --ema.decay=0.9",
@@ -267,7 +267,7 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     os.killpg(first.pid, signal.SIGKILL)  # the job and its lerobot-train, mid-training
     first.wait()
     interrupted_at = json.loads(state.read_text())["step"]
-    assert 2 <= interrupted_at < 40
+    assert 2 <= interrupted_at < steps
     maker_record = out / "datasets" / "metaworld" / "meta" / "vla_ext_maker.json"
     made_at = maker_record.stat().st_mtime_ns
 
@@ -276,16 +276,18 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     assert "reusing" in second.stdout.split("train gf_vla")[0]  # the dataset stage
     assert f"resuming from step {interrupted_at} (lerobot-train --resume=true)" in second.stdout
     assert maker_record.stat().st_mtime_ns == made_at
-    assert json.loads(state.read_text())["step"] == 40
+    assert json.loads(state.read_text())["step"] == steps
     summary = json.loads((out / "summary.json").read_text())
     # The curve, from the run's Trackio store: the resumed launch logged every step it ran, from the
     # checkpoint step on (resumed, not restarted), its rows replacing the interrupted launch's; every step
     # appears once. Rows the killed launch had not yet handed to disk are missing (SIGKILL stops Trackio's
     # writer too): a gap before the resume step, never a wrong or doubled step.
-    steps = [r["step"] for r in summary["curves"]["gf_vla"]]
-    assert steps == sorted(set(steps)) and set(range(interrupted_at + 1, 41)) <= set(steps) and steps[-1] == 40
+    logged_steps = [r["step"] for r in summary["curves"]["gf_vla"]]
+    assert logged_steps == sorted(set(logged_steps)) and logged_steps[-1] == steps
+    assert set(range(interrupted_at + 1, steps + 1)) <= set(logged_steps)
     logged = [step for step, metrics in read_rows(store_dir(out / "train" / "gf_vla")) if "train/loss" in metrics]
-    assert logged[-(40 - interrupted_at) :] == list(range(interrupted_at + 1, 41))  # the resumed launch, same store
+    resumed = list(range(interrupted_at + 1, steps + 1))
+    assert logged[-len(resumed) :] == resumed  # the resumed launch, same store
     assert all(logged.count(step) <= 1 for step in range(1, interrupted_at + 1))  # not restarted from step 1
     assert set(summary["results"]["gf_vla"]) == {"clean", "cosine"}
     assert summary["results"]["gf_vla"]["clean"]["episodes"] == 2
@@ -295,7 +297,7 @@ def test_interrupted_main_job_continues_from_the_last_finished_stage(tmp_path):
     third = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert third.returncode == 0, third.stdout[-3000:]
     reused = third.stdout.split("eval gf_vla")[0].split("train gf_vla")[1]
-    assert "reusing" in reused and "checkpoints/000040/pretrained_model_ema" in reused  # the averaged weights
+    assert "reusing" in reused and f"checkpoints/{steps:06d}/pretrained_model_ema" in reused  # the averaged weights
     assert "lerobot_vla_ext.tools.main_job.eval_batch" not in third.stdout  # nothing left to evaluate
     assert [path.stat().st_mtime_ns for path in results] == finished_at
 
