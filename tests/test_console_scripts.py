@@ -81,6 +81,13 @@ def test_configs_and_fast_tokenizer_run_from_a_shell(checkpoints, tmp_path):
     assert "gf_vla_tiny_cpu" in listed
     path = run_cli([str(BIN / "lerobot-vla-configs"), "gf_vla_tiny_cpu"], cwd=tmp_path).strip().splitlines()[-1]
     assert json.loads(Path(path).read_text())["policy"]["type"] == "gf_vla"
+    described = run_cli([str(BIN / "lerobot-vla-configs"), "--describe"], cwd=tmp_path).strip().splitlines()
+    from lerobot_vla_ext.tools.train_configs import config_names
+
+    assert [line.split()[0] for line in described] == config_names()
+    assert all(len(line.split()) > 3 for line in described)  # a description for every config
+    authors = [line for line in described if line.startswith("gf_vla_authors_reading.json")]
+    assert "authors' released code" in authors[0]
     folder = tmp_path / "fast"
     run_cli([str(BIN / "lerobot-vla-fast-tokenizer"), f"--dataset.root={dataset.root}", "--chunk_size=4",
              "--vocab_size=256", f"--output_dir={folder}"], cwd=tmp_path)  # fmt: skip

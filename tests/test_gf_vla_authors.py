@@ -15,13 +15,16 @@ from lerobot_policy_vla_ext.pi.modeling_vla_ext_pi05 import VLAExtPI05Policy
 from test_gf_vla import chunk, loss  # the same seeded training loss and refined chunk
 
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
+from lerobot_vla_ext.checks import ConfigError
 from lerobot_vla_ext.methods.gateflow import GateFlow
 
 CONFIGS = Path(__file__).parents[1] / "configs"
 AUTHORS = json.loads((CONFIGS / "gf_vla_authors_tiny_cpu.json").read_text())["policy"]
+# The authors' reading but its fresh noise per refinement (which makes even a zero enhancement re-sample the chunk)
 AUTHORS_FIELDS = {k: AUTHORS[k] for k in ("gate_placement", "gate_action_target", "gate_stop_gradient",
                                           "enhance_init", "enhance_layers", "transport_norm", "action_pooling",
-                                          "gamma", "temperature", "refinement_iterations")}  # fmt: skip
+                                          "gamma", "temperature", "refinement_iterations", "refinement_directions",
+                                          "inference_gate_scope", "pseudo_target_padding")}  # fmt: skip
 READINGS = {"paper": {}, "suffix": {"gate_placement": "suffix"}, "authors": AUTHORS_FIELDS}
 
 
@@ -55,7 +58,13 @@ def test_the_presets_set_the_authors_codes_values():
             "suffix", "action_encoder", True)  # fmt: skip
         shape = (policy["enhance_init"], policy["enhance_layers"], policy["transport_norm"])
         assert shape == ("default", 1, "layer_norm")
-        assert (policy["gamma"], policy["temperature"], policy["refinement_iterations"]) == (0.1, 2.0, 1)
+        # lambda 0.1; tau 1.0 as both released training scripts and the docs pass it (the model config says 2.0)
+        assert (policy["gamma"], policy["temperature"], policy["refinement_iterations"]) == (0.1, 1.0, 1)
+        # lambda constant from step 0, new noise and new directions at every refinement / denoising step, one
+        # observation at a time, the raw prediction encoded
+        assert (policy["refinement_warmup_steps"], policy["refinement_noise"]) == (0, "fresh")
+        assert (policy["refinement_directions"], policy["inference_gate_scope"]) == ("per_step", "sample")
+        assert policy["pseudo_target_padding"] == "raw"
     assert (gpu["policy"]["transport_dim"], AUTHORS["transport_dim"]) == (1024, 64)  # the gated tokens' widths
     paper = make_pi_config("gf_vla")
     assert (paper.gate_placement, paper.gate_action_target, paper.gate_stop_gradient) == ("prefix", "actions", False)
@@ -142,9 +151,9 @@ def test_the_authors_reading_refines_on_the_suffix_over_the_base_prefix_cache(mo
     base, gf = pair(**AUTHORS_FIELDS)
     batch = make_pi_batch()
     refined = chunk(gf, batch)
-    steps = gf.config.num_inference_steps
-    assert len(calls) == steps * gf.config.refinement_iterations  # a_0 ungated, then every step of refinement 1
-    assert all(c["hidden"].shape[1] == PI_CHUNK for c in calls)  # the chunk's action tokens
+    steps, samples = gf.config.num_inference_steps, batch["action"].shape[0]  # each sample gated alone
+    assert len(calls) == steps * gf.config.refinement_iterations * samples  # a_0 ungated, then refinement 1's steps
+    assert all(c["hidden"].shape[:2] == (1, PI_CHUNK) for c in calls)  # one sample's chunk of action tokens
     assert not torch.allclose(refined, chunk(base, batch), atol=1e-4)  # E is not zero: the gate acts
 
 
@@ -162,3 +171,62 @@ def test_the_authors_cpu_preset_trains_and_evaluates_through_lerobots_clis(metaw
     assert {k: saved[k] for k in AUTHORS_FIELDS} == AUTHORS_FIELDS
     info, _ = eval_metaworld_cli(checkpoint, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2
+
+
+def test_per_step_directions_are_drawn_at_every_denoising_step(monkeypatch):
+    """The authors' MPG draws u_k at every call; under the suffix placement every denoising step of a
+    refinement calls the gate, so per_step draws num_inference_steps sets per refinement, per_refinement one."""
+    drawn, directions, draw = {}, [], GateFlow.draw_directions
+
+    def recording(self, *args, **kwargs):
+        directions.append(draw(self, *args, **kwargs))
+        return directions[-1]
+
+    monkeypatch.setattr(GateFlow, "draw_directions", recording)
+    for mode in ("per_refinement", "per_step"):
+        _, gf = pair(**{**AUTHORS_FIELDS, "refinement_directions": mode, "refinement_iterations": 2})
+        directions.clear()
+        chunk(gf, make_pi_batch())
+        drawn[mode] = len({tuple(d.flatten()[:4].tolist()) for d in directions})
+    steps = make_pi_config("gf_vla").num_inference_steps
+    assert drawn == {"per_refinement": 2, "per_step": 2 * steps}
+
+
+def test_per_step_directions_need_the_suffix_placement():
+    with pytest.raises(ConfigError, match=r"refinement_directions=per_step.*gate_placement=suffix"):
+        make_pi_config("gf_vla", refinement_directions="per_step")
+
+
+@pytest.mark.parametrize("scope", ["sample", "batch"])
+def test_with_a_per_sample_inference_gate_a_samples_chunk_does_not_depend_on_its_batch_mates(scope):
+    """The authors run one observation at a time, so their batch-mean action side never mixes samples at
+    inference; `inference_gate_scope="sample"` gates each sample alone (the same chunk as in a batch of one),
+    "batch" pools the gate over the inference batch, as lerobot-eval batches envs."""
+    _, gf = pair(**{**AUTHORS_FIELDS, "inference_gate_scope": scope, "refinement_noise": "same"})
+    batch = make_pi_batch(batch_size=3)
+    gf.eval()
+    noise = torch.randn(3, PI_CHUNK, gf.config.max_action_dim, generator=torch.Generator().manual_seed(3))
+    torch.manual_seed(7)
+    together = gf.predict_action_chunk(batch, noise=noise)
+    torch.manual_seed(7)
+    alone = gf.predict_action_chunk({k: v[:1] for k, v in batch.items()}, noise=noise[:1])
+    same = torch.allclose(together[:1], alone, rtol=0, atol=1e-6)
+    assert same == (scope == "sample"), (together[:1] - alone).abs().max()
+
+
+@pytest.mark.parametrize("padding", ["zero", "raw"])
+def test_the_pseudo_target_is_zero_padded_or_the_raw_prediction(padding):
+    _, gf = pair(pseudo_target_padding=padding)
+    prediction = torch.randn(2, PI_CHUNK, gf.config.max_action_dim)
+    target = gf.model._pseudo_target(prediction)
+    action_dim = gf.config.output_features["action"].shape[0]
+    assert torch.equal(target[..., :action_dim], prediction[..., :action_dim])
+    assert torch.equal(target[..., action_dim:], prediction[..., action_dim:] if padding == "raw" else
+                       torch.zeros_like(prediction[..., action_dim:]))  # fmt: skip
+
+
+def test_the_authors_lambda_is_constant_from_the_first_step():
+    _, gf = pair(**AUTHORS_FIELDS, refinement_warmup_steps=AUTHORS["refinement_warmup_steps"])
+    gf.model.train_steps.fill_(0)
+    gf.train()
+    assert gf.model.gamma == AUTHORS["gamma"] == 0.1

@@ -38,6 +38,9 @@ GATE_PLACEMENTS = ("prefix", "suffix")
 GATE_ACTION_TARGETS = ("actions", "action_encoder")
 GATE_INPUT_NORMS = ("none", "input_norm", "rms")
 WARMUP_SCHEDULES = ("linear", "step")
+REFINEMENT_DIRECTIONS = ("per_refinement", "per_step")
+INFERENCE_GATE_SCOPES = ("batch", "sample")
+PSEUDO_TARGET_PADDINGS = ("zero", "raw")
 
 
 @PreTrainedConfig.register_subclass("gf_vla")
@@ -123,6 +126,21 @@ class GFVLAConfig(VLAExtPI05Config):
     # "same": every refinement integrates from the noise of a_0, so a_n differs from a_{n-1} only through the
     # gate (and a zero enhancement reproduces a_0 exactly); "fresh": new noise per refinement.
     refinement_noise: str = "same"
+    # The sliced-W directions u_k of a refinement under `gate_placement="suffix"`, whose gate acts at every
+    # denoising step: "per_refinement" (drawn once per refinement n: its Euler steps all compare with a_{n-1}
+    # along the same directions) or "per_step" (new u_k at every denoising step: the authors' MPG draws them at
+    # every call, Being-H `BeingH/model/layers.py` `SlicedWassersteinDistance`). The prefix placement gates once
+    # per refinement, where the two are the same; "per_step" is refused there.
+    refinement_directions: str = "per_refinement"
+    # The gate's point sets at inference: "batch" (those of the whole inference batch, as in training;
+    # lerobot-eval steps several envs in one batch) or "sample" (each observation gated alone: Algorithm 2 is
+    # written for one observation, and the authors' code runs one at a time, so with `action_pooling=
+    # "batch_mean"` a sample's chunk never depends on its batch-mates).
+    inference_gate_scope: str = "batch"
+    # The pseudo-target a_{n-1} on the action side: "zero" (its padded action dimensions zeroed, as A* has them
+    # in training: the paper reading) or "raw" (the raw prediction over all `max_action_dim` dimensions, as the
+    # authors' code encodes it: Being-H `BeingH/model/beingvla.py`).
+    pseudo_target_padding: str = "zero"
     # True: layers below `gate_layer` run once per observation and their key/value cache is reused; only the
     # layers from the gate up are recomputed per refinement. False: the whole prefix is recomputed (reference
     # for the benchmark; both give the same actions).
@@ -153,6 +171,9 @@ class GFVLAConfig(VLAExtPI05Config):
             ("gate_scope", GATE_SCOPES),
             ("enhance_input", ENHANCE_INPUTS),
             ("refinement_noise", REFINEMENT_NOISE),
+            ("refinement_directions", REFINEMENT_DIRECTIONS),
+            ("inference_gate_scope", INFERENCE_GATE_SCOPES),
+            ("pseudo_target_padding", PSEUDO_TARGET_PADDINGS),
             ("refinement_warmup_schedule", WARMUP_SCHEDULES),
             ("gate_input_norm", GATE_INPUT_NORMS),
             ("refinement_warmup_mode", ("gamma", "refinement")),
@@ -163,6 +184,12 @@ class GFVLAConfig(VLAExtPI05Config):
             ("transport_norm", TRANSPORT_NORMS),
         ]:
             check_choice(f"--policy.{name}", getattr(self, name), valid)
+        if self.refinement_directions == "per_step" and self.gate_placement != "suffix":
+            raise ConfigError(
+                "`--policy.refinement_directions=per_step` redraws u_k at every denoising step, where only "
+                f"`--policy.gate_placement=suffix` gates; with {self.gate_placement!r} the gate acts once per "
+                "refinement: use per_refinement."
+            )
         if self.gate_across_ranks and self.gate_scope != "batch":
             raise ConfigError(
                 f"`--policy.gate_across_ranks=true` needs `--policy.gate_scope=batch` (one gate over the global "

@@ -156,6 +156,21 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         telemetry["gateflow/hidden_norm"] = observed.detach().norm(dim=-1).mean()  # what W sees, in norm
         return enhanced.to(hidden.dtype), telemetry
 
+    def _inference_gate(self, hidden: Tensor, actions: Tensor, hidden_mask: Tensor, gamma: float,
+                        draws: dict) -> tuple[Tensor, dict]:  # fmt: skip
+        """`_gate` at inference, over the batch or each sample alone (`inference_gate_scope`); telemetry averaged
+        over the samples."""
+        if self.config.inference_gate_scope == "batch" or hidden.shape[0] == 1:
+            return self._gate(hidden, actions, hidden_mask, None, gamma, draws)
+        def own(draws: dict, i: int) -> dict:  # a per-sample random gate (B,) is sample i's alone
+            gate = draws.get("random_gate")
+            return {**draws, "random_gate": gate[i : i + 1]} if gate is not None and gate.ndim else draws
+
+        alone = [self._gate(hidden[i : i + 1], actions[i : i + 1], hidden_mask[i : i + 1], None, gamma, own(draws, i))
+                 for i in range(hidden.shape[0])]  # fmt: skip
+        telemetry = {name: torch.stack([values[name] for _, values in alone]).mean() for name in alone[0][1]}
+        return torch.cat([enhanced for enhanced, _ in alone]), telemetry
+
     def _action_side(self, actions: Tensor) -> Tensor:
         """What P_act reads (`gate_action_target`): the chunk itself, or the model's own action encoder of it."""
         if self.config.gate_action_target == "actions":
@@ -237,7 +252,10 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         return super()._apply_checkpoint(scoped, *args, **kwargs)
 
     def _pseudo_target(self, actions: Tensor) -> Tensor:
-        """a_{n-1} as the training targets look: padded action dims are zero in A*, so zero them here."""
+        """a_{n-1} as the action side reads it (`pseudo_target_padding`): as the training targets look, whose
+        padded action dims are zero in A* ("zero"), or the raw prediction ("raw")."""
+        if self.config.pseudo_target_padding == "raw":
+            return actions
         action_dim = self.config.output_features[ACTION].shape[0]
         target = actions.clone()
         target[..., action_dim:] = 0
@@ -315,11 +333,14 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         self.refinement_telemetry = []
         iterations = 0 if config.gate_mode == "off" else config.refinement_iterations
         if config.gate_placement == "suffix":  # the prefix stays the base's; each step's suffix is gated
+            per_step = config.refinement_directions == "per_step"  # new u_k at every denoising step
             for _ in range(iterations):
-                target, draws, telemetry = self._pseudo_target(actions), self._draws(batch, device), {}
+                target, telemetry = self._pseudo_target(actions), {}
+                draws = {} if per_step else self._draws(batch, device)
 
                 def transform(tokens: Tensor, mask: Tensor, target=target, draws=draws, telemetry=telemetry):
-                    enhanced, values = self._gate(tokens, target, mask, None, config.gamma, draws)
+                    step_draws = self._draws(batch, device) if per_step else draws
+                    enhanced, values = self._inference_gate(tokens, target, mask, config.gamma, step_draws)
                     telemetry.update(values)  # the last denoising step's
                     return enhanced
 
@@ -330,8 +351,8 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
                 self.refinement_telemetry.append(telemetry)
             return actions
         for _ in range(iterations):
-            enhanced, telemetry = self._gate(
-                hidden, self._pseudo_target(actions), prefix_pad_masks, None, config.gamma, self._draws(batch, device)
+            enhanced, telemetry = self._inference_gate(
+                hidden, self._pseudo_target(actions), prefix_pad_masks, config.gamma, self._draws(batch, device)
             )
             self.refinement_telemetry.append(telemetry)
             x_1 = noise if config.refinement_noise == "same" else self.sample_noise(noise.shape, device)
