@@ -24,8 +24,11 @@ AUTHORS = json.loads((CONFIGS / "gf_vla_authors_tiny_cpu.json").read_text())["po
 AUTHORS_FIELDS = {k: AUTHORS[k] for k in ("gate_placement", "gate_action_target", "gate_stop_gradient",
                                           "enhance_init", "enhance_layers", "transport_norm", "action_pooling",
                                           "gamma", "temperature", "refinement_iterations", "refinement_directions",
-                                          "inference_gate_scope", "pseudo_target_padding")}  # fmt: skip
-READINGS = {"paper": {}, "suffix": {"gate_placement": "suffix"}, "authors": AUTHORS_FIELDS}
+                                          "inference_gate_scope", "pseudo_target_padding", "gate_width",
+                                          "transport_dim")}  # fmt: skip
+# gamma 0 gives PI05 in each reading; the authors' round trip through the VLM width is no identity (tested below)
+READINGS = {"paper": {}, "suffix": {"gate_placement": "suffix"},
+            "authors": {k: v for k, v in AUTHORS_FIELDS.items() if k != "gate_width"}}  # fmt: skip
 
 
 def pair(seed: int = 0, **overrides) -> tuple[VLAExtPI05Policy, GFVLAPolicy]:
@@ -33,7 +36,8 @@ def pair(seed: int = 0, **overrides) -> tuple[VLAExtPI05Policy, GFVLAPolicy]:
     base = VLAExtPI05Policy(make_pi_config("vla_ext_pi05"))
     gf = GFVLAPolicy(make_pi_config("gf_vla", **overrides))
     missing, unexpected = gf.load_state_dict(base.state_dict(), strict=False)
-    assert all(k.startswith(("model.gateflow.", "model.warmup.")) for k in missing) and not unexpected
+    assert all(k.startswith(("model.gateflow.", "model.warmup.", "model.gate_up.", "model.gate_down."))
+               for k in missing) and not unexpected  # fmt: skip
     gf.model.train_steps.fill_(10_000)  # past the warmup: full gamma
     return base, gf
 
@@ -65,7 +69,9 @@ def test_the_presets_set_the_authors_codes_values():
         assert (policy["refinement_warmup_steps"], policy["refinement_noise"]) == (0, "fresh")
         assert (policy["refinement_directions"], policy["inference_gate_scope"]) == ("per_step", "sample")
         assert policy["pseudo_target_padding"] == "raw"
-    assert (gpu["policy"]["transport_dim"], AUTHORS["transport_dim"]) == (1024, 64)  # the gated tokens' widths
+    # the gate in the VLM's width (the round trip up and back down), the transport space of that width
+    assert gpu["policy"]["gate_width"] == AUTHORS["gate_width"] == "vlm"
+    assert (gpu["policy"]["transport_dim"], AUTHORS["transport_dim"]) == (2048, 128)
     paper = make_pi_config("gf_vla")
     assert (paper.gate_placement, paper.gate_action_target, paper.gate_stop_gradient) == ("prefix", "actions", False)
     assert (paper.enhance_init, paper.enhance_layers, paper.transport_norm) == ("zero", 2, "none")
@@ -230,3 +236,23 @@ def test_the_authors_lambda_is_constant_from_the_first_step():
     gf.model.train_steps.fill_(0)
     gf.train()
     assert gf.model.gamma == AUTHORS["gamma"] == 0.1
+
+
+def test_the_vlm_width_round_trip_projects_up_gates_and_projects_back_down(monkeypatch):
+    """gate_width="vlm": the suffix tokens go up to the VLM width (Xavier weights, zero bias), GateFlow runs in
+    that width, and H^ comes back down to the expert's width; a_0 is never gated, so never projected."""
+    calls = spy_gateflow(monkeypatch)
+    _, gf = pair(**AUTHORS_FIELDS)
+    vlm, expert = gf.config.vlm_gemma.width, gf.config.expert_gemma.width
+    assert (gf.model.gate_up.in_features, gf.model.gate_up.out_features) == (expert, vlm)
+    assert (gf.model.gate_down.in_features, gf.model.gate_down.out_features) == (vlm, expert)
+    assert not gf.model.gate_up.bias.any() and not gf.model.gate_down.bias.any()
+    assert gf.model.gateflow.p_obs.in_features == vlm
+    tokens = torch.randn(2, PI_CHUNK, expert)
+    enhanced, _ = gf.model._gate(tokens, torch.randn(2, PI_CHUNK, gf.config.max_action_dim),
+                                 torch.ones(2, PI_CHUNK, dtype=torch.bool), None, 0.0, gf.model._draws(2, "cpu"))
+    up = gf.model.gate_up(tokens)
+    assert calls[-1]["hidden"].shape[-1] == vlm and torch.allclose(calls[-1]["hidden"], up)
+    torch.testing.assert_close(enhanced, gf.model.gate_down(up))  # gamma 0: down(up(H)), the round trip alone
+    with pytest.raises(ConfigError, match=r"gate_width=vlm.*gate_placement=prefix"):
+        make_pi_config("gf_vla", gate_width="vlm")

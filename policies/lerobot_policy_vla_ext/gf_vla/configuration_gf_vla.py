@@ -41,6 +41,7 @@ WARMUP_SCHEDULES = ("linear", "step")
 REFINEMENT_DIRECTIONS = ("per_refinement", "per_step")
 INFERENCE_GATE_SCOPES = ("batch", "sample")
 PSEUDO_TARGET_PADDINGS = ("zero", "raw")
+GATE_WIDTHS = ("expert", "vlm")
 
 
 @PreTrainedConfig.register_subclass("gf_vla")
@@ -70,6 +71,12 @@ class GFVLAConfig(VLAExtPI05Config):
     # state token). Under "suffix", `gate_layer` and `gate_input_norm` do not apply (the code reads the tokens
     # as they are), and each denoising step of a refinement is gated.
     gate_placement: str = "prefix"
+    # Under `gate_placement="suffix"`, the width the gate runs in: "expert" (the suffix tokens' own width) or
+    # "vlm" (the authors' code, Being-H `BeingH/model/beingvla.py`: the tokens are projected up to the VLM width
+    # by `gate_up` (their `action_to_vlm_proj`: Xavier weights, zero bias), gated there, the transport space
+    # being of that width, and projected back down by `gate_down` (`vlm_to_action_proj`). The round trip runs in
+    # every gated pass, training and refinement, and not for a_0, which is never gated.
+    gate_width: str = "expert"
     # The action side A: "actions" (the paper's Algorithm 1: the normalized ground-truth chunk A*, padded to
     # max_action_dim) or "action_encoder" (the authors' code: the model's own action encoder of the clean
     # chunk at t = 0; pi0.5's is `action_in_proj`, which takes no time: its time enters through adaRMS, so
@@ -174,6 +181,7 @@ class GFVLAConfig(VLAExtPI05Config):
             ("refinement_directions", REFINEMENT_DIRECTIONS),
             ("inference_gate_scope", INFERENCE_GATE_SCOPES),
             ("pseudo_target_padding", PSEUDO_TARGET_PADDINGS),
+            ("gate_width", GATE_WIDTHS),
             ("refinement_warmup_schedule", WARMUP_SCHEDULES),
             ("gate_input_norm", GATE_INPUT_NORMS),
             ("refinement_warmup_mode", ("gamma", "refinement")),
@@ -184,6 +192,11 @@ class GFVLAConfig(VLAExtPI05Config):
             ("transport_norm", TRANSPORT_NORMS),
         ]:
             check_choice(f"--policy.{name}", getattr(self, name), valid)
+        if self.gate_width == "vlm" and self.gate_placement != "suffix":
+            raise ConfigError(
+                "`--policy.gate_width=vlm` projects the suffix tokens up to the VLM width; with "
+                f"`--policy.gate_placement={self.gate_placement}` the gated stream is the VLM's already: use expert."
+            )
         if self.refinement_directions == "per_step" and self.gate_placement != "suffix":
             raise ConfigError(
                 "`--policy.refinement_directions=per_step` redraws u_k at every denoising step, where only "

@@ -107,8 +107,15 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
         super().__init__(config, rtc_processor=rtc_processor, **kwargs)
         self.paligemma_with_expert.gate_layer = config.resolved_gate_layer
         expert_width = config.expert_gemma.width  # the suffix tokens' and the action encoder's width
+        up = config.gate_placement == "suffix" and config.gate_width == "vlm"
+        if up:  # the authors' round trip through the VLM width (config docs)
+            self.gate_up = nn.Linear(expert_width, config.vlm_gemma.width)
+            self.gate_down = nn.Linear(config.vlm_gemma.width, expert_width)
+            for projection in (self.gate_up, self.gate_down):
+                nn.init.xavier_uniform_(projection.weight)
+                nn.init.zeros_(projection.bias)
         self.gateflow = GateFlow(
-            model_dim=config.vlm_gemma.width if config.gate_placement == "prefix" else expert_width,
+            model_dim=config.vlm_gemma.width if config.gate_placement == "prefix" or up else expert_width,
             action_dim=config.max_action_dim if config.gate_action_target == "actions" else expert_width,
             transport_dim=config.transport_dim,
             num_projections=config.num_projections,
@@ -147,12 +154,15 @@ class GFVLAPytorch(VLAExtPI05Pytorch):
     def _gate(self, hidden: Tensor, actions: Tensor, hidden_mask: Tensor, action_mask: Tensor | None,
               gamma: float, draws: dict) -> tuple[Tensor, dict]:  # fmt: skip
         """GateFlow in float32 on H of any dtype; H^ in H's dtype (bfloat16 models keep bfloat16 streams)."""
-        prefix = self.config.gate_placement == "prefix"
-        observed = (self._gate_input(hidden) if prefix else hidden).float()
+        prefix, up = self.config.gate_placement == "prefix", hasattr(self, "gate_up")
+        stream = self.gate_up(hidden.to(self.gate_up.weight.dtype)) if up else hidden  # expert -> VLM width
+        observed = (self._gate_input(stream) if prefix else stream).float()
         enhanced, telemetry = self.gateflow(
-            hidden.float(), self._action_side(actions).float(), hidden_mask, action_mask, gamma=gamma,
+            stream.float(), self._action_side(actions).float(), hidden_mask, action_mask, gamma=gamma,
             observed=observed, **draws,
         )  # fmt: skip
+        if up:  # VLM -> expert width
+            enhanced = self.gate_down(enhanced.to(self.gate_down.weight.dtype))
         telemetry["gateflow/hidden_norm"] = observed.detach().norm(dim=-1).mean()  # what W sees, in norm
         return enhanced.to(hidden.dtype), telemetry
 
@@ -368,14 +378,20 @@ class GFVLAPolicy(VLAExtPI05Policy):
     config_class = GFVLAConfig
     name = "gf_vla"
     model_class = GFVLAPytorch
-    new_parameter_prefixes = ("model.gateflow.", "model.warmup.")
-    method_modules = ("model.gateflow", "model.warmup")  # P_obs, P_act, E and the warmup's step count
+    new_parameter_prefixes = ("model.gateflow.", "model.warmup.", "model.gate_up.", "model.gate_down.")
     renamed_keys = {"model.train_steps": "model.warmup.steps"}  # 0.2.0's name of the step count
     retired_prefixes = ("model.ema.",)  # 0.1.0's own weight EMA
     retired_note = "0.1.0's weight EMA; LeRobot's --ema.type=constant --ema.decay=0.999 replaces it"
 
     def __init__(self, config: GFVLAConfig, **kwargs):  # the annotation LeRobot's factory reads
         super().__init__(config, **kwargs)
+
+    @property
+    def method_modules(self) -> tuple[str, ...]:
+        """What GateFlow adds (trained in full under `--peft`): P_obs, P_act, E, the warmup's step count, and
+        under `gate_width="vlm"` the two projections of the round trip."""
+        round_trip = ("model.gate_up", "model.gate_down") if hasattr(self.model, "gate_up") else ()
+        return ("model.gateflow", "model.warmup", *round_trip)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """PI05's loss with the prefix gated by A*; the output dict adds W, g mean/min/max, the enhancement
