@@ -6,8 +6,8 @@ from lerobot.envs.factory import make_env, make_env_config
 from lerobot.envs.utils import env_to_policy_features, prepare_canonical_observation
 
 from lerobot_vla_ext.checks import ConfigError
-from lerobot_vla_ext.data.writer import read_maker_record
 from lerobot_vla_ext.envs import METAWORLD_ENV_TYPE
+from lerobot_vla_ext.maker_record import read_maker_record
 
 
 def _config(**overrides):

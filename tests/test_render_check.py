@@ -9,9 +9,9 @@ import torch
 from lerobot.processor import PolicyProcessorPipeline
 
 from lerobot_vla_ext.checks import ConfigError
-from lerobot_vla_ext.data.writer import write_maker_record
 from lerobot_vla_ext.envs.metaworld import VlaExtMetaworldEnvConfig
 from lerobot_vla_ext.envs.render import RenderCheckStep, render_options_of_the_data, with_render_check
+from lerobot_vla_ext.maker_record import write_maker_record
 
 
 def _batch() -> dict:
