@@ -445,3 +445,22 @@ def test_a_saved_checkpoint_from_openvla_no_longer_needs_it_and_bad_folders_are_
     (broken / "model.safetensors.index.json").write_text(json.dumps(index))
     with pytest.raises(ConfigError, match=r"does not load into vla_ext_oft by name: not placed: \['language_model"):
         _openvla_policy(metaworld_dataset.meta, broken)  # strictly by name: nothing is dropped unannounced
+
+
+def test_the_prompt_ends_in_the_empty_token_oft_reads_the_first_action_from(tmp_path, metaworld_dataset):
+    """OFT trains on "...\\nOut: " + actions, so Llama's tokenizer writes the empty "\u2581" token (Llama-2's 29871)
+    after the colon, and the first action is read there; 0.2.0's template stopped at the colon."""
+    from lerobot_policy_vla_ext.oft.configuration_vla_ext_oft import OPENVLA_PROMPT
+    from transformers import AutoTokenizer
+
+    folder = llama(tmp_path / "llama")
+    tokenizer = AutoTokenizer.from_pretrained(folder)
+    earlier = "In: What action should the robot take to {task}?\nOut:"
+    ends = {}
+    for template in (OPENVLA_PROMPT, earlier):
+        policy = _policy(metaworld_dataset.meta, tokenizer_name=str(folder), prompt_template=template,
+                         tokenizer_max_length=128)  # one token per character here
+        batch = _batch(policy, metaworld_dataset, count=1, with_action=False)
+        tokens, mask = batch["observation.language.tokens"][0], batch["observation.language.attention_mask"][0]
+        ends[template] = tokenizer.convert_ids_to_tokens(tokens[mask.bool()].tolist()[-2:])
+    assert ends[OPENVLA_PROMPT] == [":", "\u2581"] and ends[earlier][-1] == ":"

@@ -23,7 +23,10 @@ from lerobot_vla_ext.schedules import StepDecaySchedulerConfig
 
 ATTENTION_MODES = ("bidirectional", "causal_prefix")
 SEQUENCE_LAYOUTS = ("oft", "slots")
-OPENVLA_PROMPT = "In: What action should the robot take to {task}?\nOut:"
+# OpenVLA's prompt, with the space after "Out:" that OFT trains on: Llama-2 writes it as the empty "▁" token
+# (id 29871), from whose position OFT reads the first action, and OFT's inference appends 29871 when the prompt
+# lacks it "to match the inputs seen at training time" (openvla-oft `prismatic/extern/hf/modeling_prismatic.py`).
+OPENVLA_PROMPT = "In: What action should the robot take to {task}?\nOut: "
 
 
 @PreTrainedConfig.register_subclass("vla_ext_oft")
@@ -43,7 +46,8 @@ class VLAExtOFTConfig(PreTrainedConfig):
     language_model: str = "meta-llama/Llama-2-7b-hf"
     tokenizer_name: str = "meta-llama/Llama-2-7b-hf"  # or "lerobot_vla_ext/byte-tokenizer" (offline)
     tokenizer_max_length: int = 48
-    # OpenVLA's prompt ({task}: the instruction, lower-cased as OpenVLA does).
+    # OpenVLA's prompt ({task}: the instruction, lower-cased as OpenVLA does), ending in OFT's "▁" (above);
+    # 0.2.0's "...\nOut:" ended at the colon, one token short of OpenVLA-7B's pretraining sequence.
     prompt_template: str = OPENVLA_PROMPT
     vision_feature_layer: int = -2  # Prismatic reads the second-to-last block's patch features
     projector: str = "fused_mlp"  # Prismatic's fused-GELU-MLP projector (mvp_encoders.VisualFeatures)
