@@ -94,12 +94,14 @@ class PeftDefaults:
             )
 
 
-def backbone_adapter_targets(policy: nn.Module) -> str:
+def backbone_adapter_targets(policy: nn.Module, projector: bool = False) -> str:
     """`vla_ext_oft` / `mvp`: every nn.Linear of the LM (`model.language_model`) and of each pretrained tower
     (`model.visual.encoders.<i>.model`) that the patch tokens read (a tower's `unread_parameters` are left out),
-    as OFT's own LoRA (`add_lora`) adapts them."""
+    as OFT's own LoRA (`add_lora`) adapts them; with `projector`, the projector's (`model.visual.mlp`) too."""
     model = policy.model
     names = linear_layers(model.language_model, "model.language_model")
+    if projector:
+        names += linear_layers(model.visual.mlp, "model.visual.mlp")
     for index, encoder in enumerate(model.visual.encoders):
         if encoder.kind != "cnn":  # the CNN is not pretrained: it trains in full (`fully_trained_towers`)
             unread = {id(parameter) for parameter in encoder.unread_parameters()}

@@ -464,3 +464,22 @@ def test_the_prompt_ends_in_the_empty_token_oft_reads_the_first_action_from(tmp_
         tokens, mask = batch["observation.language.tokens"][0], batch["observation.language.attention_mask"][0]
         ends[template] = tokenizer.convert_ids_to_tokens(tokens[mask.bool()].tolist()[-2:])
     assert ends[OPENVLA_PROMPT] == [":", "\u2581"] and ends[earlier][-1] == ":"
+
+
+@pytest.mark.parametrize("targets", ["backbones", "all_linear"])
+def test_lora_targets_the_projector_as_ofts_all_linear_or_trains_it_in_full(targets, metaworld_dataset):
+    """OFT's finetune.py puts LoRA on every linear layer of the VLA, OpenVLA-7B's trained projector included
+    ("all_linear", the paper configs); "backbones" trains the projector in full (new beside separate backbones).
+    The proprio projector and the action head train in full either way."""
+    policy = _policy(metaworld_dataset.meta, lora_targets=targets)
+    trainable = {name for name, p in policy.named_parameters() if p.requires_grad}
+    projector = {name for name in trainable if name.startswith("model.visual.mlp.")}
+    if targets == "all_linear":
+        assert projector and all("lora_" in name for name in projector)  # its own weights frozen
+    else:
+        assert projector and not any("lora_" in name for name in projector)
+    assert any(name.startswith("model.action_head.") and "lora_" not in name for name in trainable)
+    from lerobot_vla_ext.tools.train_configs import config_path
+
+    paper = json.loads(config_path("vla_ext_oft_paper.json").read_text())["policy"]
+    assert paper["lora_targets"] == "all_linear"

@@ -22,6 +22,7 @@ from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.schedules import StepDecaySchedulerConfig
 
 ATTENTION_MODES = ("bidirectional", "causal_prefix")
+LORA_TARGETS = ("backbones", "all_linear")
 SEQUENCE_LAYOUTS = ("oft", "slots")
 # OpenVLA's prompt, with the space after "Out:" that OFT trains on: Llama-2 writes it as the empty "▁" token
 # (id 29871), from whose position OFT reads the first action, and OFT's inference appends 29871 when the prompt
@@ -85,10 +86,14 @@ class VLAExtOFTConfig(PreTrainedConfig):
     action_head_blocks: int = 2
 
     # --- LoRA (Table 6: rank 32; OFT's code: alpha min(rank, 16), dropout 0, Gaussian init) ------------------------
-    # Applied to every Linear of the vision towers and the LM (OFT's "all-linear"). The projector, proprio
-    # projector and action head train in full (the projector starts trained from `openvla_path`, new from the
-    # separate backbones). 0 = full fine-tuning of everything.
+    # Applied to every Linear of the vision towers and the LM; the proprio projector and the action head train in
+    # full. 0 = full fine-tuning of everything.
     lora_rank: int = 32
+    # Where LoRA goes besides: "backbones" (the towers and the LM; the projector trains in full: it is new when
+    # the backbones come separately, not from `openvla_path`) or "all_linear" (the projector's linear layers
+    # too, frozen under their adapters: OFT's `finetune.py`, PEFT's "all-linear" over the whole VLA, whose
+    # projector OpenVLA-7B has trained). The paper configs start from OpenVLA-7B and use "all_linear".
+    lora_targets: str = "backbones"
     lora_alpha: float | None = None  # null: min(rank, 16), OFT's
     lora_dropout: float = 0.0
 
@@ -126,6 +131,7 @@ class VLAExtOFTConfig(PreTrainedConfig):
         check_choice("--policy.attention_mode", self.attention_mode, ATTENTION_MODES)
         check_choice("--policy.sequence_layout", self.sequence_layout, SEQUENCE_LAYOUTS)
         check_choice("--policy.projector", self.projector, ("fused_mlp", "mlp"))
+        check_choice("--policy.lora_targets", self.lora_targets, LORA_TARGETS)
         check_number("--policy.vision_feature_layer", self.vision_feature_layer, integer=True)
         if self.vision_image_size is not None:
             check_number("--policy.vision_image_size (px; null = each backbone's own)", self.vision_image_size, 1,

@@ -147,7 +147,8 @@ class OFTModel(nn.Module):
             load_openvla_weights(self, openvla)
         if config.lora_rank:
             towers = [encoder.model for encoder in self.visual.encoders if encoder.kind != "cnn"]
-            for module in (self.language_model, *towers):  # a CNN preset is not pretrained: it trains in full
+            projector = [self.visual.mlp] if config.lora_targets == "all_linear" else []  # OFT's all-linear
+            for module in (self.language_model, *towers, *projector):  # a CNN preset is not pretrained: in full
                 add_lora(module, config.lora_rank, config.lora_scale_alpha, config.lora_dropout)
 
     def embed(self, images: list[Tensor], tokens: Tensor, token_mask: Tensor, state: Tensor | None) -> OFTSequence:
@@ -250,14 +251,16 @@ class VLAExtOFTPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
                 RESTORING.reset(restoring)
 
     def adapter_targets(self) -> str:
-        """`--peft` adapters where OFT's own LoRA goes: every linear layer of the LM and of the towers."""
-        return backbone_adapter_targets(self)
+        """`--peft` adapters where OFT's own LoRA goes: every linear layer of the LM and of the towers, and of the
+        projector under `lora_targets="all_linear"`."""
+        return backbone_adapter_targets(self, projector=self.config.lora_targets == "all_linear")
 
     def trained_in_full(self) -> list[str]:
-        """Under `--peft`, what OFT trains in full beside its LoRA: the projector, the proprio projector and the
-        action head (and a CNN tower, which is not pretrained)."""
+        """Under `--peft`, what OFT trains in full beside its LoRA: the proprio projector and the action head, the
+        projector unless `lora_targets="all_linear"` adapts it (and a CNN tower, which is not pretrained)."""
+        projector = [] if self.config.lora_targets == "all_linear" else ["model.visual.mlp"]
         proprio = ["model.proprio"] if self.model.proprio is not None else []
-        return ["model.visual.mlp", *proprio, "model.action_head", *fully_trained_towers(self)]
+        return [*projector, *proprio, "model.action_head", *fully_trained_towers(self)]
 
     def _validate_peft_config(self, peft_config) -> None:
         if self.config.lora_rank:
@@ -276,8 +279,8 @@ class VLAExtOFTPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
         super()._validate_peft_config(peft_config)
 
     def get_optim_params(self):
-        """The trainable parameters: LoRA adapters, projector, proprio projector and action head (all of them
-        with `lora_rank=0`)."""
+        """The trainable parameters: LoRA adapters, the projector (unless `lora_targets="all_linear"` adapts it),
+        proprio projector and action head (all of them with `lora_rank=0`)."""
         return [parameter for parameter in self.parameters() if parameter.requires_grad]
 
     def reset(self):
