@@ -44,9 +44,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     path = Path(path)
     check_writable(path, "writing")
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    tmp = Path(name)
+    tmp = _new_file(path.parent, f".{path.name}.", ".tmp")
     try:
         yield tmp
         with open(tmp, "rb") as written:
@@ -56,6 +54,21 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         tmp.unlink(missing_ok=True)
         raise
     _fsync_folder(path.parent)
+
+
+def _new_file(folder: Path, prefix: str, suffix: str) -> Path:
+    """A new, empty, uniquely named file in `folder` with the mode the umask gives (0644 under 022), as any other
+    file this user writes: `tempfile.mkstemp` makes it 0600, and the renamed file would keep that, unreadable to
+    another user training on a shared dataset."""
+    import secrets
+
+    while True:
+        name = folder / f"{prefix}{secrets.token_hex(6)}{suffix}"
+        try:
+            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # the umask applies
+            return name
+        except FileExistsError:
+            continue
 
 
 @contextmanager

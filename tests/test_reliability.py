@@ -662,3 +662,23 @@ def test_a_chunk_longer_than_every_episode_is_refused(synthetic_dataset, policy_
         make_policy(config, ds_meta=synthetic_dataset.meta)
     fits = make_pi_config(policy_type, chunk_size=longest, n_action_steps=1, input_features={}, output_features={})
     make_policy(fits, ds_meta=synthetic_dataset.meta)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_written_files_get_the_mode_the_umask_gives(umask, tmp_path):
+    """Our atomic writes (a dataset's maker record, a checkpoint's card, summaries) get the mode any file of this
+    user gets: 0644 under umask 022, so another user's lerobot-train reads a shared dataset."""
+    import stat
+
+    from lerobot_vla_ext.io import write_json_atomic, write_text_atomic
+    from lerobot_vla_ext.maker_record import write_maker_record
+
+    previous = os.umask(umask)
+    try:
+        written = [write_json_atomic(tmp_path / "summary.json", {"a": 1}),
+                   write_text_atomic(tmp_path / "README.md", "x"),
+                   write_maker_record(tmp_path / "data", {"episodes": []})]  # fmt: skip
+    finally:
+        os.umask(previous)
+    for path in written:
+        assert stat.S_IMODE(Path(path).stat().st_mode) == 0o666 & ~umask, path
