@@ -5,8 +5,8 @@ share it), written by the caller, flushed to disk (fsync) and renamed over the d
 temporary file is removed. The folder is fsynced after the rename so the new name survives a power loss.
 
 `staged_folder` writes a folder the same way (a hidden staging folder beside it, renamed into place), under
-`exclusive`: a lock file `.<name>.lock` beside the destination holding its owner's pid, so a second writer
-of the same destination fails at once, naming the first, and a killed writer's lock is taken over.
+`exclusive`: an flock on `.<name>.lock` beside the destination, which names its writers' pids, so a second
+writer of the same destination fails at once, naming the first, and a killed writer holds nothing.
 """
 
 from __future__ import annotations
@@ -71,40 +71,63 @@ def _new_file(folder: Path, prefix: str, suffix: str) -> Path:
             continue
 
 
+class Lock:
+    """A held `exclusive` lock: its file descriptor and the pids recorded in it (its writers)."""
+
+    def __init__(self, path: Path, fd: int):
+        self.path, self.fd, self.pids = path, fd, [os.getpid()]
+        self._write()
+
+    def add_writer(self, pid: int) -> None:
+        """Record a child process given `fd` (`subprocess.Popen(pass_fds=(lock.fd,))`): the kernel keeps the lock
+        while any holder of the descriptor lives, so a writer that outlives its launcher still holds it."""
+        self.pids.append(pid)
+        self._write()
+
+    def _write(self) -> None:
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, " ".join(map(str, self.pids)).encode(), 0)
+
+
 @contextmanager
-def exclusive(target: str | Path, owner: str, flag: str) -> Iterator[None]:
+def exclusive(target: str | Path, owner: str, flag: str) -> Iterator[Lock]:
     """Hold `<parent>/.<name>.lock` while `owner` (a program's name) writes `target`; another holder fails at once
-    with a FileExistsError naming its pid and `flag` (the option that chose `target`). The lock appears with its
-    owner's pid already in it (a hard link of a written file); a lock whose process is gone is taken over."""
+    with a FileExistsError naming the live writers' pids and `flag` (the option that chose `target`).
+
+    The lock is an `fcntl.flock` on that file, which the kernel releases when the last process holding it dies:
+    a killed writer leaves nothing held, and two processes can never both take it. The file names the writers'
+    pids (`Lock.add_writer`), for the message only."""
+    import fcntl
+
     target = Path(target).expanduser().absolute()
     check_writable(target, flag)
     target.parent.mkdir(parents=True, exist_ok=True)
-    lock = target.parent / f".{target.name}.lock"
-    mine = target.parent / f".{target.name}.lock.{os.getpid()}"
-    mine.write_text(str(os.getpid()))
+    path = target.parent / f".{target.name}.lock"
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            recorded = os.pread(fd, 4096, 0).decode(errors="replace").split()
+            os.close(fd)
+            live = [pid for pid in recorded if pid.isdigit() and _alive(int(pid))] or recorded
+            raise FileExistsError(
+                f"Another {owner} (pid {', '.join(live) or 'unknown'}) is writing {target}; wait for it or choose "
+                f"another {flag}."
+            ) from None
+        try:
+            current = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            break
+        os.close(fd)  # its last holder removed the file between our open and our lock: take the new one
+    lock = Lock(path, fd)
     try:
-        for _ in range(2):
-            try:
-                os.link(mine, lock)
-                break
-            except FileExistsError:
-                try:
-                    holder = int(lock.read_text())
-                except (OSError, ValueError):
-                    holder = 0
-                if holder and _alive(holder):
-                    raise FileExistsError(
-                        f"Another {owner} (pid {holder}) is writing {target}; wait for it or choose another {flag}."
-                    ) from None
-                lock.unlink(missing_ok=True)  # stale: its writer was killed
-        else:
-            raise FileExistsError(f"Could not take {lock}; remove it if no {owner} is running.")
+        yield lock
     finally:
-        mine.unlink(missing_ok=True)
-    try:
-        yield
-    finally:
-        lock.unlink(missing_ok=True)
+        path.unlink(missing_ok=True)  # while held: a process that opened this file takes the next one
+        os.close(fd)
 
 
 def _alive(pid: int) -> bool:

@@ -222,17 +222,105 @@ def test_overwrite_replaces_our_own_dataset(tmp_path):
 
 def test_a_second_maker_on_the_same_root_fails_clearly(tmp_path):
     root = tmp_path / "data"
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    try:
-        (tmp_path / ".data.lock").write_text(str(holder.pid))  # a live maker holds the root
-        with pytest.raises(FileExistsError, match=rf"Another maker \(pid {holder.pid}\) is writing"):
+    with writer_running(root, "maker") as pid:  # a live maker holds the root
+        with pytest.raises(FileExistsError, match=rf"Another maker \(pid {pid}\) is writing"):
             make_synthetic_dataset(make_synthetic_config(root))
         assert not root.exists()
-    finally:
-        holder.kill()
-        holder.wait()
-    make_synthetic_dataset(make_synthetic_config(root))  # the dead holder's lock is taken over
+    (tmp_path / ".data.lock").write_text(str(os.getpid()))  # a lock file a killed writer left: nothing holds it
+    make_synthetic_dataset(make_synthetic_config(root))
     assert not (tmp_path / ".data.lock").exists()
+
+
+def test_simultaneous_takeovers_of_a_left_lock_have_one_winner_each_time(tmp_path):
+    """150 rounds of 4 writers racing for a lock file a killed writer left: never two holders at once."""
+    import threading
+
+    from lerobot_vla_ext.io import exclusive
+
+    target, state, guard = tmp_path / "out", {"holding": 0, "most": 0, "won": 0}, threading.Lock()
+
+    def take(start: threading.Barrier) -> None:
+        start.wait()
+        try:
+            with exclusive(target, "writer", "--out"):
+                with guard:
+                    state["holding"] += 1
+                    state["most"], state["won"] = max(state["most"], state["holding"]), state["won"] + 1
+                time.sleep(0.002)
+                with guard:
+                    state["holding"] -= 1
+        except FileExistsError:
+            pass
+
+    for _ in range(150):
+        (tmp_path / ".out.lock").write_text("999999999")  # left behind by a writer that is gone
+        start = threading.Barrier(4)
+        threads = [threading.Thread(target=take, args=(start,)) for _ in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    assert state["most"] == 1 and state["won"] >= 150
+
+
+LAUNCHER = """import subprocess, sys, os
+from lerobot_vla_ext.io import exclusive
+with exclusive(sys.argv[1], "lerobot-train", "--output_dir") as lock:
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], pass_fds=(lock.fd,),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    lock.add_writer(child.pid)
+    print(child.pid, flush=True)
+    os._exit(0)  # killed: no release
+"""
+
+
+def test_a_lock_stays_held_while_a_child_given_it_still_writes(tmp_path):
+    """A main job killed mid-training: the lerobot-train it launched holds the lock it was given, so a rerun
+    refuses, naming that live writer, until it is gone."""
+    from lerobot_vla_ext.io import exclusive
+
+    target = tmp_path / "output"
+    done = subprocess.run([sys.executable, "-c", LAUNCHER, str(target)], capture_output=True, text=True, timeout=60)
+    child = int(done.stdout.split()[0])
+    try:
+        with pytest.raises(FileExistsError, match=rf"Another lerobot-train \(pid {child}\) is writing"):
+            with exclusive(target, "lerobot-train", "--output_dir"):
+                pass
+    finally:
+        os.kill(child, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+            time.sleep(0.1)
+        except ProcessLookupError:
+            break
+    with exclusive(target, "lerobot-train", "--output_dir"):
+        pass
+
+
+def test_lerobot_train_dies_with_the_main_job_that_launched_it(tmp_path):
+    """`kill -9` of the main job used to leave its lerobot-train running; the child now dies with it (Linux)."""
+    child_code = "import os, time; print(os.getpid(), flush=True); time.sleep(120)"
+    launcher = ("import sys, pathlib; from lerobot_vla_ext.tools.main_job.runner import run_logged; "
+                f"run_logged([sys.executable, '-c', {child_code!r}], pathlib.Path(sys.argv[1]))")  # fmt: skip
+    log = tmp_path / "train.log"
+    job = subprocess.Popen([sys.executable, "-c", launcher, str(log)], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while (not log.exists() or not log.read_text().strip()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    child = int(log.read_text().split()[0])
+    job.kill()
+    job.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(child, signal.SIGKILL)
+    pytest.fail(f"lerobot-train's stand-in (pid {child}) outlived the job that launched it")
 
 
 def test_a_replaced_folder_comes_back_when_the_new_one_cannot_be_put_in_place(tmp_path, monkeypatch):
@@ -274,7 +362,7 @@ def test_the_main_job_launches_lerobot_train_under_a_lock_on_its_output_dir(tmp_
 
     launched = []
 
-    def fake_lerobot_train(command, log_path, progress="", env=None):
+    def fake_lerobot_train(command, log_path, progress="", env=None, lock=None):
         out = Path(next(arg for arg in command if arg.startswith("--output_dir=")).split("=", 1)[1])
         with pytest.raises(FileExistsError, match=rf"Another lerobot-train \(pid {os.getpid()}\) is writing"):
             with exclusive(out, "lerobot-train", "--output_dir"):

@@ -7,12 +7,13 @@ import json
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from lerobot_vla_ext.io import exclusive, write_json_atomic
+from lerobot_vla_ext.io import Lock, exclusive, write_json_atomic
 from lerobot_vla_ext.tools.main_job.metrics import trackio_env
 
 # Off-screen rendering and no hub, unless the caller's environment says otherwise.
@@ -35,14 +36,34 @@ def console_script(name: str) -> str:
     return found
 
 
-def run_logged(command: list[str], log_path: Path, progress: str = "", env: dict[str, str] | None = None) -> None:
+def _death_signal():
+    """The child's pre-exec hook on Linux: SIGKILL when the thread that launched it dies (`PR_SET_PDEATHSIG`), so a
+    killed main job leaves no lerobot-train writing in its folders. libc is resolved here, in the parent: the
+    hook itself only makes the one C call, as a pre-exec hook in a threaded program must."""
+    if sys.platform != "linux":
+        return None
+    import ctypes
+
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    return lambda: prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG (linux/prctl.h)
+
+
+DIE_WITH_PARENT = _death_signal()
+
+
+def run_logged(command: list[str], log_path: Path, progress: str = "", env: dict[str, str] | None = None,
+               lock: Lock | None = None) -> None:  # fmt: skip
     """Run `command` with its output appended to `log_path`; raise with the log's tail if it fails.
     While it runs, the last logged training step is printed every 30 s (`progress`). `env` is added to
-    this process's environment."""
+    this process's environment. The child dies with this process (Linux), and holds `lock` with it."""
     print(f"    $ {shlex.join(command)}\n      log: {log_path}", flush=True)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})},
+                                   pass_fds=(lock.fd,) if lock else (),
+                                   preexec_fn=DIE_WITH_PARENT)  # fmt: skip
+        if lock is not None:
+            lock.add_writer(process.pid)
         last_report = time.monotonic()
         while process.poll() is None:
             time.sleep(1)
@@ -168,8 +189,8 @@ def train(run_dir: Path, spec: dict, flags: list[str], name: str, env: dict[str,
     started = time.monotonic()
     # lerobot-train's own check that --output_dir is new races (two runs on one folder both pass it): nothing we
     # launch shares a folder with a running lerobot-train of ours
-    with exclusive(train_dir, "lerobot-train", "--output_dir"):
-        run_logged(command, log, progress=f"train {name}", env={**(env or {}), **trackio_env(run_dir)})
+    with exclusive(train_dir, "lerobot-train", "--output_dir") as lock:  # held by lerobot-train as well
+        run_logged(command, log, progress=f"train {name}", env={**(env or {}), **trackio_env(run_dir)}, lock=lock)
     previous = json.loads(record.read_text())["wall_s"] if record.exists() else 0.0
     write_json_atomic(record, {"steps": steps, "wall_s": previous + time.monotonic() - started})
     newest = newest_checkpoint(train_dir / "checkpoints")
