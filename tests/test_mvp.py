@@ -444,3 +444,17 @@ def test_cameras_of_one_size_are_encoded_in_one_batch_with_the_same_tokens():
         torch.testing.assert_close(full[:, index * grid : (index + 1) * grid], camera_grid.flatten(1, 2),
                                    rtol=1e-5, atol=1e-6)  # fmt: skip
     assert pooled.shape[1] == 2 * 4  # 2 x 2 pooled tokens per camera
+
+
+def test_mvp_refuses_a_checkpoint_of_another_type(tmp_path):
+    """`mvp --policy.pretrained_path=<a vla_ext_pi05 checkpoint>` used to load no tensor (two WARNING lines) and
+    train from random weights while config.json named the pi0.5 path."""
+    from conftest import MVP_TINY_OPTIONS, make_pi_config, pi_features
+    from lerobot_policy_vla_ext import MVPConfig, MVPPolicy, VLAExtPI05Policy
+
+    from lerobot_vla_ext.checks import ConfigError
+
+    VLAExtPI05Policy(make_pi_config("vla_ext_pi05")).save_pretrained(tmp_path / "pi05")
+    config = MVPConfig(**MVP_TINY_OPTIONS, action_layout="xyz_gripper", **pi_features())
+    with pytest.raises(ConfigError, match=r"is a `vla_ext_pi05` checkpoint, and `mvp` shares no weights with it"):
+        MVPPolicy.from_pretrained(tmp_path / "pi05", config=config)

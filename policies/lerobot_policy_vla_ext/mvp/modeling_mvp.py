@@ -28,8 +28,8 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
 )
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
-from lerobot_vla_ext.checkpoints import keep_saved_backbone_configs, reading_checkpoint
-from lerobot_vla_ext.checks import check_chunk_fits_episodes
+from lerobot_vla_ext.checkpoints import checkpoint_config, keep_saved_backbone_configs, reading_checkpoint
+from lerobot_vla_ext.checks import ConfigError, check_chunk_fits_episodes
 from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
@@ -177,6 +177,14 @@ class MVPPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
         """PreTrainedPolicy's loading; a user's config takes the checkpoint's backbone configs. (The processors of
         a checkpoint with others than ours are rebuilt by `make_mvp_pre_post_processors_from_pretrained`.)"""
         with reading_checkpoint(pretrained_name_or_path):
+            saved = (checkpoint_config(pretrained_name_or_path, kwargs.get("revision")) or {}).get("type")
+            if saved not in (None, cls.name):  # no tensor of another type's checkpoint is MVP's: it would load none
+                raise ConfigError(
+                    f"--policy.pretrained_path={pretrained_name_or_path} is a `{saved}` checkpoint, and `mvp` shares "
+                    "no weights with it (it would train from random weights); start from an `mvp` checkpoint, or "
+                    "leave --policy.pretrained_path out and name the backbones (--policy.vision_backbones, "
+                    "--policy.language_model)."
+                )
             if config is not None:
                 keep_saved_backbone_configs(config, pretrained_name_or_path, kwargs.get("revision"))
             policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
