@@ -92,6 +92,28 @@ def install_command(extra: str) -> str:
     return f"pip install '<{DISTRIBUTION} checkout or wheel>[{extra}]' ({DISTRIBUTION}[{extra}] once on PyPI)"
 
 
+def check_training_dataset(config, dataset_meta) -> None:
+    """What a policy checks of the dataset lerobot-train gives it (`dataset_meta`, None at evaluation) before any
+    work: the chunk fits its episodes, and its statistics are finite."""
+    check_chunk_fits_episodes(config, dataset_meta)
+    check_finite_stats(dataset_meta)
+
+
+def check_finite_stats(dataset_meta) -> None:
+    """Refuse a dataset whose statistics hold NaN or inf (LeRobot computes them from the data, so the data does):
+    the normalizer would turn every batch into NaN and training would save a checkpoint of NaN weights."""
+    import numpy as np
+
+    for feature, stats in (getattr(dataset_meta, "stats", None) or {}).items():
+        for name, value in (stats or {}).items():
+            array = np.asarray(value.cpu() if hasattr(value, "cpu") else value, dtype=float)
+            if array.size and not np.isfinite(array).all():
+                raise ConfigError(
+                    f"The dataset's statistics of `{feature}` hold non-finite values ({name}: {array.tolist()}): its "
+                    f"`{feature}` data has NaN or inf; fix those frames (or leave the episodes out) and recompute."
+                )
+
+
 def check_chunk_fits_episodes(config, dataset_meta) -> None:
     """Refuse a `chunk_size` longer than every episode of the training dataset: every target chunk would run
     past its episode's end, so most of each target is padding (LeRobot's `action_is_pad`)."""

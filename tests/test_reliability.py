@@ -770,3 +770,21 @@ def test_written_files_get_the_mode_the_umask_gives(umask, tmp_path):
         os.umask(previous)
     for path in written:
         assert stat.S_IMODE(Path(path).stat().st_mode) == 0o666 & ~umask, path
+
+
+def test_a_dataset_with_non_finite_statistics_is_refused_before_training(synthetic_dataset):
+    """NaN actions in the data used to train to rc 0 with a NaN loss at every step and save NaN weights; LeRobot's
+    statistics of such data are NaN, and the policy refuses them at once, naming the feature."""
+    import copy
+
+    from conftest import make_pi_config
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_vla_ext.checks import ConfigError
+
+    meta = copy.copy(synthetic_dataset.meta)
+    meta.stats = copy.deepcopy(synthetic_dataset.meta.stats)
+    meta.stats["action"]["mean"] = meta.stats["action"]["mean"] * float("nan")
+    config = make_pi_config("vla_ext_pi05", input_features={}, output_features={})
+    with pytest.raises(ConfigError, match=r"statistics of `action` hold non-finite values \(mean: "):
+        make_policy(config, ds_meta=meta)

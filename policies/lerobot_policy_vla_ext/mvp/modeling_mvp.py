@@ -29,7 +29,7 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, keep_saved_backbone_configs, reading_checkpoint
-from lerobot_vla_ext.checks import ConfigError, check_chunk_fits_episodes
+from lerobot_vla_ext.checks import ConfigError, check_training_dataset
 from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
@@ -151,7 +151,7 @@ class MVPPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
         super().__init__(config)
         self.tag_for_the_hub(config)
         before_build(config)
-        check_chunk_fits_episodes(config, dataset_meta)
+        check_training_dataset(config, dataset_meta)
         config.validate_features()
         if dataset_meta is not None:  # lerobot-train's make_policy passes the training dataset's metadata
             longest = max(int(n) for n in dataset_meta.episodes["length"])

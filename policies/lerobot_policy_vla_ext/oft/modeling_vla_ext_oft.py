@@ -34,7 +34,7 @@ from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, keep_saved_backbone_configs, reading_checkpoint
-from lerobot_vla_ext.checks import ConfigError, check_chunk_fits_episodes, require_extra
+from lerobot_vla_ext.checks import ConfigError, check_training_dataset, require_extra
 from lerobot_vla_ext.observations import check_inference_batch
 from lerobot_vla_ext.sharding import declare_wrap_units, repeated_blocks
 
@@ -220,7 +220,7 @@ class VLAExtOFTPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
         super().__init__(config)
         self.tag_for_the_hub(config)
         before_build(config)
-        check_chunk_fits_episodes(config, dataset_meta)
+        check_training_dataset(config, dataset_meta)
         config.validate_features()
         self.config = config
         self.model = OFTModel(config)

@@ -25,7 +25,7 @@ from lerobot_vla_ext.adapters import PeftDefaults
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, reading_checkpoint
-from lerobot_vla_ext.checks import check_chunk_fits_episodes
+from lerobot_vla_ext.checks import check_training_dataset
 from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
@@ -131,7 +131,7 @@ class ConfigurableSizesPolicy(PeftDefaults, CardMixin):
         PreTrainedPolicy.__init__(self, config)  # LeRobot's __init__ would build its own model class
         self.tag_for_the_hub(config)
         before_build(config)
-        check_chunk_fits_episodes(config, kwargs.get("dataset_meta"))
+        check_training_dataset(config, kwargs.get("dataset_meta"))
         config.validate_features()
         self.config = config
         self.init_rtc_processor()
