@@ -17,6 +17,14 @@ from lerobot import __version__ as lerobot_version
 PINNED = {
     "lerobot.policies.pi05.modeling_pi05:compute_layer_complete": (
         "f8e8cea54b8db802", "JointLayer.forward calls it per layer pair (lerobot_vla_ext/backbones/joint_layers.py)"),
+    "lerobot.policies.pi0_fast.modeling_pi0_fast:PI0FastPytorch.sample_actions_fast": (
+        "3c62dba362fa5b2f", "appends a BOS to the prompt, which prompt_style=openpi leaves out (embed_prefix_fast)"),
+    "lerobot.policies.pi0_fast.modeling_pi0_fast:PI0FastPytorch.sample_actions_fast_kv_cache": (
+        "a30157254c1183c1", "appends a BOS to the prompt, which prompt_style=openpi leaves out (embed_prefix_fast)"),
+    "lerobot.policies.pi0_fast.modeling_pi0_fast:PI0FastPytorch.forward": (
+        "06098beb5b05d6ce", "its loss over the action tokens: openpi's prompt heads them with the prompt's last token"),
+    "lerobot.processor.tokenizer_processor:ActionTokenizerProcessorStep._tokenize_action": (
+        "207cd10d0a3897f9", "heads the action tokens with a BOS, which prompt_style=openpi replaces"),
     "lerobot.policies.pi0.modeling_pi0:compute_layer_complete": (
         "8dfa969645afc85a", "JointLayer.forward calls it per layer pair for pi0 (backbones/joint_layers.py)"),
     "lerobot.policies.pi0.modeling_pi0:PaliGemmaWithExpertModel.forward": (

@@ -251,3 +251,62 @@ def test_swol_pi0fast_trains_under_gradient_checkpointing_as_without(metaworld_d
         policy.forward(_swol_batch(policy, metaworld_dataset))[0].backward()
         grads.append(policy.model.swol_predictor.net[0].weight.grad)
     torch.testing.assert_close(grads[1], grads[0])
+
+
+def _sequences(policy_config, dataset) -> tuple[list[list[int]], list[list[int]]]:
+    """(the real prompt tokens, the real action tokens) of each training sample, as the model reads them."""
+    from lerobot.utils.constants import ACTION_TOKEN_MASK, ACTION_TOKENS
+
+    pre, _ = make_pre_post_processors(policy_config, dataset_stats=dataset.meta.stats)
+    batch = _batch(dataset, pre, count=2)
+    tokens, mask = batch["observation.language.tokens"], batch["observation.language.attention_mask"].bool()
+    actions, action_mask = batch[ACTION_TOKENS], batch[ACTION_TOKEN_MASK].bool()
+    return ([t[m].tolist() for t, m in zip(tokens, mask, strict=True)],
+            [a[m].tolist() for a, m in zip(actions, action_mask, strict=True)])  # fmt: skip
+
+
+def test_the_openpi_prompt_has_one_bos_a_lower_cased_task_and_the_postfix_right_after_it(metaworld_dataset,
+                                                                                       fast_folder):  # fmt: skip
+    """openpi (what pi0fast_base learned): [BOS, "Task: <task lower-cased>, State: ...;\\n", "Action: ", FAST, "|",
+    EOS]; LeRobot 0.7.1: the task as given, a second BOS before "Action: ". Under "openpi" the loss over the action
+    tokens predicts "Action" from the prompt's last token, which heads them."""
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_vla_ext.backbones.tokenizers import action_side_tokenizer
+
+    sequences = {}
+    for style in ("lerobot", "openpi"):
+        config = VLAExtPI0FastConfig(**{**TINY, "tokenizer_max_length": 160}, action_tokenizer_name=str(fast_folder),
+                                     prompt_style=style)  # the byte tokenizer: one token per character  # fmt: skip
+        policy = make_policy(config, ds_meta=metaworld_dataset.meta)
+        sequences[style] = _sequences(policy.config, metaworld_dataset)
+    tokenizer = action_side_tokenizer(TINY["text_tokenizer_name"])
+    bos = tokenizer.bos_token_id
+    for sample in range(2):
+        (prompt, actions), (openpi_prompt, openpi_actions) = (
+            [sequences[s][0][sample], sequences[s][1][sample]] for s in ("lerobot", "openpi"))  # fmt: skip
+        lerobot_seq, openpi_seq = prompt + actions, openpi_prompt + openpi_actions
+        assert lerobot_seq.count(bos) == 2 and openpi_seq.count(bos) == 1 and openpi_seq[0] == bos
+        assert openpi_actions[1:] == actions[1:] and openpi_actions[0] == openpi_seq[len(openpi_prompt)]
+        text, openpi_text = tokenizer.decode(prompt), tokenizer.decode(openpi_prompt + openpi_actions[:1])
+        task = text.split("Task: ", 1)[1].split(", State:", 1)[0]
+        assert task != task.lower() and openpi_text == text.replace(task, task.lower())  # only the task's case
+        assert tokenizer.decode(openpi_actions[1:]).startswith("Action: ")  # right after the prompt's ";\n"
+    from lerobot_vla_ext.tools.train_configs import config_path
+
+    assert json.loads(config_path("swol_pi0fast_paper.json").read_text())["policy"]["prompt_style"] == "openpi"
+
+
+def test_openpi_inference_decodes_from_the_prompts_last_token(fast_folder, metaworld_dataset):
+    """LeRobot's samplers append a BOS to the prompt before decoding; under "openpi" it is left out."""
+    from lerobot.policies.factory import make_policy
+
+    config = VLAExtPI0FastConfig(**TINY, action_tokenizer_name=str(fast_folder), prompt_style="openpi")
+    model = make_policy(config, ds_meta=metaworld_dataset.meta).model
+    images = [torch.rand(1, 3, 32, 32)]
+    masks = [torch.ones(1, dtype=torch.bool)]
+    tokens, pad = torch.randint(4, 200, (1, 6)), torch.ones(1, 6, dtype=torch.bool)
+    bos = torch.full((1, 1), model._require_paligemma_tokenizer().bos_token_id)
+    with_bos = model.embed_prefix_fast(images, masks, torch.cat([tokens, bos], 1), torch.cat([pad, pad[:, :1]], 1))
+    without = model.embed_prefix_fast(images, masks, tokens, pad)
+    assert all(torch.equal(a, b) for a, b in zip(with_bos[:3], without[:3], strict=True))

@@ -73,6 +73,9 @@ class SWOLFuturePromptStep(ProcessorStep):
     max_length: int = 200
     max_state_dim: int = 32
     prompt_format: str = "pi05"
+    # As the base's own prompt: pi0-FAST's openpi style lower-cases the task and left-pads the prompt.
+    lowercase_task: bool = False
+    padding_side: str = "right"
 
     def __post_init__(self):
         from lerobot.policies.pi0_fast.processor_pi0_fast import Pi0FastPrepareStateAndLanguageTokenizerProcessorStep
@@ -82,8 +85,9 @@ class SWOLFuturePromptStep(ProcessorStep):
                    "pi0_fast": Pi0FastPrepareStateAndLanguageTokenizerProcessorStep}  # fmt: skip
         check_choice("prompt_format", self.prompt_format, prompts)
         self._prompt = prompts[self.prompt_format](max_state_dim=self.max_state_dim)
+        check_choice("padding_side", self.padding_side, ("right", "left"))
         self._tokenize = make_tokenizer_step(
-            self.tokenizer_name, max_length=self.max_length, padding_side="right", padding="max_length"
+            self.tokenizer_name, max_length=self.max_length, padding_side=self.padding_side, padding="max_length"
         )
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
@@ -92,7 +96,9 @@ class SWOLFuturePromptStep(ProcessorStep):
             return transition
         future = transition.copy()
         future[TransitionKey.OBSERVATION] = {OBS_STATE: observation[FUTURE + OBS_STATE]}
-        future[TransitionKey.COMPLEMENTARY_DATA] = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        future[TransitionKey.COMPLEMENTARY_DATA] = data = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        if self.lowercase_task and isinstance(data.get("task"), list):
+            data["task"] = [task.lower() for task in data["task"]]
         tokens = self._tokenize(self._prompt(future))[TransitionKey.OBSERVATION]
         transition = transition.copy()
         transition[TransitionKey.OBSERVATION] = {
@@ -106,6 +112,8 @@ class SWOLFuturePromptStep(ProcessorStep):
         return {
             "tokenizer_name": self.tokenizer_name,
             "max_length": self.max_length,
+            "lowercase_task": self.lowercase_task,
+            "padding_side": self.padding_side,
             "max_state_dim": self.max_state_dim,
             "prompt_format": self.prompt_format,
         }

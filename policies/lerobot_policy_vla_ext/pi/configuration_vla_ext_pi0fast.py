@@ -36,6 +36,8 @@ from lerobot_vla_ext.backbones.tokenizers import (
 from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
 from lerobot_vla_ext.schedules import ScheduleFields
 
+PROMPT_STYLES = ("lerobot", "openpi")
+
 
 @PreTrainedConfig.register_subclass("vla_ext_pi0fast")
 @dataclass
@@ -43,8 +45,18 @@ class VLAExtPI0FastConfig(ScheduleFields, PI0FastConfig):
     # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
     processor_fields: ClassVar[tuple[str, ...]] = (
         "text_tokenizer_name", "tokenizer_max_length", "action_tokenizer_name", "max_action_tokens",
-        "fast_skip_tokens", "max_state_dim", "use_relative_actions", "relative_exclude_joints",
+        "fast_skip_tokens", "max_state_dim", "use_relative_actions", "relative_exclude_joints", "prompt_style",
     )  # fmt: skip
+
+    # The token sequence around the prompt. "lerobot" (LeRobot 0.7.1's pi0-FAST): [BOS, "Task: <task>, State:
+    # <bins>;\n", padding, BOS, "Action: ", FAST tokens, "|", EOS], the task as given. "openpi" (what
+    # `lerobot/pi0fast_base` was trained with: openpi `src/openpi/models/tokenizer.py` `FASTTokenizer`): [BOS,
+    # "Task: <task lower-cased>, State: <bins>;\n", "Action: ", FAST tokens, "|", EOS], one BOS and the postfix
+    # right after the prompt, which the loss predicts from the prompt's last token on. Here the prompt is then
+    # left-padded and its last token moved to the head of the action tokens, so that LeRobot's next-token loss
+    # (over the action tokens) predicts "Action" from it; at inference the BOS LeRobot's sampler appends is left
+    # out. Fine-tune `pi0fast_base` with "openpi".
+    prompt_style: str = "lerobot"
 
     # The VLM size: None = that of LeRobot's `paligemma_variant` (gemma_2b / gemma_300m); or one of the
     # project's GEMMA_VARIANTS ("gemma_tiny", "gemma_small"; any width, 8 query heads).
@@ -77,6 +89,7 @@ class VLAExtPI0FastConfig(ScheduleFields, PI0FastConfig):
     )
 
     def __post_init__(self):
+        check_choice("--policy.prompt_style", self.prompt_style, PROMPT_STYLES)
         check_choice("--policy.paligemma_variant", self.paligemma_variant, LEROBOT_GEMMA_VARIANTS)
         if self.paligemma_size is not None:
             check_choice("--policy.paligemma_size", self.paligemma_size, GEMMA_VARIANTS)

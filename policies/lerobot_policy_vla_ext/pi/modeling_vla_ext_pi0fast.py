@@ -73,6 +73,16 @@ class VLAExtPI0FastPytorch(PI0FastPytorch):
             self.sample_actions_fast = torch.compile(self.sample_actions_fast, mode=config.compile_mode)
             self.forward = torch.compile(self.forward, mode=config.compile_mode)
 
+    def embed_prefix_fast(self, images, img_masks, tokens, masks, fast_action_tokens=None, fast_action_masks=None):
+        """LeRobot's; under `prompt_style="openpi"` without the BOS LeRobot's samplers append to the prompt before
+        decoding (openpi's prompt is followed by "Action: " directly), so the first token is decoded from the
+        prompt's last one, as training predicts it (configuration_vla_ext_pi0fast.py)."""
+        if self.config.prompt_style == "openpi" and fast_action_tokens is None:
+            bos = self._require_paligemma_tokenizer().bos_token_id
+            if tokens.shape[1] > 1 and bool((tokens[:, -1] == bos).all()):
+                tokens, masks = tokens[:, :-1], masks[:, :-1]
+        return super().embed_prefix_fast(images, img_masks, tokens, masks, fast_action_tokens, fast_action_masks)
+
 
 class VLAExtPI0FastPolicy(ConfigurableSizesPolicy, PI0FastPolicy):
     """LeRobot's PI0FastPolicy around `model_class`, with our FAST tokenizer and an offline text tokenizer."""

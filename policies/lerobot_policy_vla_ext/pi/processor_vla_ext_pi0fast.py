@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.policies.pi0_fast.processor_pi0_fast import Pi0FastPrepareStateAndLanguageTokenizerProcessorStep
 from lerobot.processor import (
     ActionTokenizerProcessorStep,
@@ -16,13 +17,41 @@ from lerobot.processor import (
     ProcessorStepRegistry,
     make_default_policy_processor_steps,
 )
+from lerobot.utils.constants import ACTION_TOKENS, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_vla_ext.backbones.fast_tokenizer import load_action_tokenizer
 from lerobot_vla_ext.backbones.tokenizers import PALIGEMMA_TOKENIZER, action_side_tokenizer, make_tokenizer_step
 from lerobot_vla_ext.checkpoints import from_pretrained_hook
+from lerobot_vla_ext.methods.swol import FUTURE
 
 from .configuration_vla_ext_pi0fast import VLAExtPI0FastConfig
 from .pi_processors import pi_pipelines, relative_actions_step
+
+
+@ProcessorStepRegistry.register(name="lerobot_vla_ext_pi0fast_openpi_prompt")
+@dataclass
+class OpenPIPromptProcessorStep(Pi0FastPrepareStateAndLanguageTokenizerProcessorStep):
+    """LeRobot's pi0-FAST prompt ("Task: <task>, State: <bins>;\\n") with the task lower-cased, as openpi writes it
+    (`prompt_style="openpi"`, configuration_vla_ext_pi0fast.py)."""
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        data = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+        tasks = data.get(self.task_key)
+        if tasks is not None:
+            transition = {**transition, TransitionKey.COMPLEMENTARY_DATA: {
+                **data, self.task_key: [task.lower() for task in tasks] if isinstance(tasks, list) else tasks.lower()}}
+        return super().__call__(transition)
+
+
+def prompt_into_action_tokens(observation: dict, action_tokens, prefix: str = "") -> tuple[dict, Any]:
+    """openpi's sequence from LeRobot's: the left-padded prompt's last token (its last column) replaces the BOS that
+    heads the action tokens, so the next-token loss over the action tokens predicts "Action" from it."""
+    tokens, mask = observation[prefix + OBS_LANGUAGE_TOKENS], observation[prefix + OBS_LANGUAGE_ATTENTION_MASK]
+    shortened = {**observation, prefix + OBS_LANGUAGE_TOKENS: tokens[..., :-1],
+                 prefix + OBS_LANGUAGE_ATTENTION_MASK: mask[..., :-1]}  # fmt: skip
+    if action_tokens is None:
+        return shortened, None
+    return shortened, torch.cat([tokens[..., -1:], action_tokens[..., 1:]], dim=-1)
 
 
 @ProcessorStepRegistry.register(name="lerobot_vla_ext_fast_action_tokenizer")
@@ -39,9 +68,22 @@ class FASTActionTokenizerProcessorStep(ActionTokenizerProcessorStep):
 
     trust_remote_code: bool = False
     paligemma_tokenizer_name: str = PALIGEMMA_TOKENIZER
+    prompt_style: str = "lerobot"  # "openpi": the prompt's last token heads the action tokens (`prompt_into_...`)
 
     def __post_init__(self):
         self.action_tokenizer = self.action_tokenizer_input_object
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        transition = super().__call__(transition)
+        data = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+        if self.prompt_style != "openpi" or data.get(ACTION_TOKENS) is None:  # inference: the whole prompt is read
+            return transition
+        observation, action_tokens = prompt_into_action_tokens(transition[TransitionKey.OBSERVATION],
+                                                               data[ACTION_TOKENS])  # fmt: skip
+        if FUTURE + OBS_LANGUAGE_TOKENS in observation:  # SWOL's prompt at t + c: its perception tokens the same way
+            observation, _ = prompt_into_action_tokens(observation, None, FUTURE)
+        return {**transition, TransitionKey.OBSERVATION: observation,
+                TransitionKey.COMPLEMENTARY_DATA: {**data, ACTION_TOKENS: action_tokens}}  # fmt: skip
 
     def load_artifacts(self) -> None:
         """Load both tokenizers now (lerobot_vla_ext.checkpoints reads a temporary pipeline's files so)."""
@@ -55,7 +97,7 @@ class FASTActionTokenizerProcessorStep(ActionTokenizerProcessorStep):
         return super()._tokenize_action(action)
 
     def get_config(self) -> dict[str, Any]:
-        return {**super().get_config(), "fast_skip_tokens": self.fast_skip_tokens,
+        return {**super().get_config(), "fast_skip_tokens": self.fast_skip_tokens, "prompt_style": self.prompt_style,
                 "paligemma_tokenizer_name": self.paligemma_tokenizer_name}  # fmt: skip
 
     def save_artifacts(self, save_directory) -> dict[str, str]:
@@ -63,6 +105,13 @@ class FASTActionTokenizerProcessorStep(ActionTokenizerProcessorStep):
         folder the policy writes its own copy to as well), loaded first if no action has arrived yet."""
         self.load_artifacts()
         return super().save_artifacts(save_directory)
+
+
+def prompt_step(config: VLAExtPI0FastConfig) -> ProcessorStep:
+    """The prompt step of `config.prompt_style`: LeRobot's, or openpi's (the task lower-cased)."""
+    if config.prompt_style == "openpi":
+        return OpenPIPromptProcessorStep(max_state_dim=config.max_state_dim)
+    return Pi0FastPrepareStateAndLanguageTokenizerProcessorStep(max_state_dim=config.max_state_dim)
 
 
 def make_vla_ext_pi0fast_pre_post_processors(
@@ -81,11 +130,11 @@ def make_vla_ext_pi0fast_pre_post_processors(
         steps.add_batch_dim,
         relative_step,
         steps.normalize,
-        Pi0FastPrepareStateAndLanguageTokenizerProcessorStep(max_state_dim=config.max_state_dim),
+        prompt_step(config),
         make_tokenizer_step(
             config.text_tokenizer_name,
             max_length=config.tokenizer_max_length,
-            padding_side="right",
+            padding_side="left" if config.prompt_style == "openpi" else "right",
             padding="max_length",
         ),  # fmt: skip
         FASTActionTokenizerProcessorStep(
@@ -93,6 +142,7 @@ def make_vla_ext_pi0fast_pre_post_processors(
             max_action_tokens=config.max_action_tokens,
             fast_skip_tokens=config.fast_skip_tokens,
             paligemma_tokenizer_name=config.text_tokenizer_name,
+            prompt_style=config.prompt_style,
         ),
         steps.to_device,
     ]

@@ -256,6 +256,7 @@ def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt:
     steps = list(preprocessor.steps)
     index = next(i for i, step in enumerate(steps) if isinstance(step, NormalizerProcessorStep)) + 1
     ndims = {key: len(feature.shape) for key, feature in config.input_features.items()}
+    openpi = getattr(config, "prompt_style", "lerobot") == "openpi"
     new = [SWOLSplitFutureStep(feature_ndims=ndims)]
     if future_prompt:
         new.append(
@@ -264,6 +265,8 @@ def add_swol_steps(preprocessor: PolicyProcessorPipeline, config, future_prompt:
                 tokenizer_name=tokenizer_name or config.text_tokenizer_name,
                 max_length=config.tokenizer_max_length,
                 max_state_dim=config.max_state_dim,
+                lowercase_task=openpi,
+                padding_side="left" if openpi else "right",  # pi0-FAST's openpi prompt (its prompt_style)
             )
         )
     preprocessor.steps = steps[:index] + new + steps[index:]
