@@ -483,3 +483,35 @@ def test_lora_targets_the_projector_as_ofts_all_linear_or_trains_it_in_full(targ
 
     paper = json.loads(config_path("vla_ext_oft_paper.json").read_text())["policy"]
     assert paper["lora_targets"] == "all_linear"
+
+
+def test_a_chunk_past_its_episodes_end_is_left_out_of_the_loss_as_oft_drops_it(metaworld_dataset):
+    policy = _policy(metaworld_dataset.meta, drop_incomplete_chunks=True)
+    batch = _batch(policy, metaworld_dataset)
+    batch["action_is_pad"] = batch["action_is_pad"].clone()
+    batch["action_is_pad"][0, -1] = True  # sample 0's chunk runs past its episode's end
+    policy.train()
+    torch.manual_seed(0)
+    dropped, _ = policy.forward(batch)
+    rest = {key: value[1:] for key, value in batch.items() if isinstance(value, torch.Tensor)}
+    torch.manual_seed(0)
+    kept, _ = policy.forward(rest)
+    torch.testing.assert_close(dropped, kept, rtol=1e-5, atol=1e-6)
+    policy.config.drop_incomplete_chunks = False  # LeRobot's reading: its real steps count
+    assert not torch.allclose(policy.forward(batch)[0], kept, rtol=1e-5, atol=1e-6)
+
+
+def test_the_inference_centre_crop_is_ofts_and_only_at_inference(metaworld_dataset):
+    from lerobot_policy_vla_ext.oft.modeling_vla_ext_oft import center_crop_resized
+
+    images = torch.rand(2, 3, 8, 8)
+    torch.testing.assert_close(center_crop_resized(images, 1.0), images)
+    cropped = center_crop_resized(images, 0.5)  # the centre 4 x 4, resized back to 8 x 8
+    torch.testing.assert_close(cropped, torch.nn.functional.interpolate(images[..., 2:6, 2:6], size=(8, 8),
+                                                                         mode="bilinear", antialias=True))  # fmt: skip
+    plain, cropping = (_policy(metaworld_dataset.meta, inference_center_crop=side) for side in (None, 0.949))
+    observation = _batch(plain, metaworld_dataset, with_action=False)
+    assert not torch.allclose(plain.predict_action_chunk(observation), cropping.predict_action_chunk(observation))
+    batch = _batch(plain, metaworld_dataset)
+    plain.train(), cropping.train()
+    assert torch.equal(plain.forward(batch)[0], cropping.forward(batch)[0])  # training sees LeRobot's transforms

@@ -94,6 +94,17 @@ class VLAExtOFTConfig(PreTrainedConfig):
     # too, frozen under their adapters: OFT's `finetune.py`, PEFT's "all-linear" over the whole VLA, whose
     # projector OpenVLA-7B has trained). The paper configs start from OpenVLA-7B and use "all_linear".
     lora_targets: str = "backbones"
+
+    # --- OFT's data recipe, where LeRobot's pipeline allows it --------------------------------------------------
+    # True: a training sample whose chunk runs past its episode's end (any `action_is_pad` step) is left out of
+    # the loss, as OFT's data pipeline drops such chunks (openvla-oft `prismatic/vla/datasets`); False: its real
+    # steps count (LeRobot's padding, masked). The paper configs set True.
+    drop_incomplete_chunks: bool = False
+    # The side of the centre crop at inference, as a fraction of the image side (None: no crop). OFT trains with
+    # a random resized crop of 90 % of the area (the paper configs pass it as LeRobot's
+    # `--dataset.image_transforms`) and evaluates on the centre crop of that area, resized back (`center_crop`
+    # in openvla-oft's eval scripts): sqrt(0.9) = 0.949 of the side.
+    inference_center_crop: float | None = None
     lora_alpha: float | None = None  # null: min(rank, 16), OFT's
     lora_dropout: float = 0.0
 
@@ -132,6 +143,8 @@ class VLAExtOFTConfig(PreTrainedConfig):
         check_choice("--policy.sequence_layout", self.sequence_layout, SEQUENCE_LAYOUTS)
         check_choice("--policy.projector", self.projector, ("fused_mlp", "mlp"))
         check_choice("--policy.lora_targets", self.lora_targets, LORA_TARGETS)
+        if self.inference_center_crop is not None:
+            check_number("--policy.inference_center_crop (or null)", self.inference_center_crop, 0, 1, low_open=True)
         check_number("--policy.vision_feature_layer", self.vision_feature_layer, integer=True)
         if self.vision_image_size is not None:
             check_number("--policy.vision_image_size (px; null = each backbone's own)", self.vision_image_size, 1,

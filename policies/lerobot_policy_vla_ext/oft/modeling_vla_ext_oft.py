@@ -117,6 +117,17 @@ class OFTSequence:
 RESTORING = contextvars.ContextVar("vla_ext_oft_restoring", default=False)
 
 
+def center_crop_resized(images: Tensor, side: float) -> Tensor:
+    """The centre crop of `side` x each image side, resized back to the image's size: (B, 3, H, W) -> same."""
+    import torch.nn.functional as F
+
+    height, width = images.shape[-2:]
+    crop_h, crop_w = round(height * side), round(width * side)
+    top, left = (height - crop_h) // 2, (width - crop_w) // 2
+    crop = images[..., top : top + crop_h, left : left + crop_w]
+    return F.interpolate(crop, size=(height, width), mode="bilinear", align_corners=False, antialias=True)
+
+
 class OFTModel(nn.Module):
     def __init__(self, config: VLAExtOFTConfig):
         super().__init__()
@@ -289,6 +300,8 @@ class VLAExtOFTPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
     def _chunk(self, batch: dict[str, Tensor]) -> Tensor:
         state = batch[OBS_STATE] if self.config.use_proprio else None
         images = [batch[key] for key in self.config.image_features]
+        if self.config.inference_center_crop is not None and not self.training:  # OFT's evaluation crop
+            images = [center_crop_resized(image, self.config.inference_center_crop) for image in images]
         return self.model(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
@@ -298,6 +311,8 @@ class VLAExtOFTPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
         target = batch[ACTION]
         pad = batch.get(f"{ACTION}_is_pad")
         real = torch.ones(target.shape[:2], device=target.device) if pad is None else (~pad.bool()).float()
+        if self.config.drop_incomplete_chunks:  # OFT drops a chunk that runs past its episode's end
+            real = real * real.all(dim=1, keepdim=True)
         error = (prediction - target).abs().mean(dim=-1) * real  # (B, N)
         if reduction == "none":
             per_sample = error.sum(dim=1) / real.sum(dim=1).clamp(min=1)
