@@ -515,3 +515,36 @@ def test_the_inference_centre_crop_is_ofts_and_only_at_inference(metaworld_datas
     batch = _batch(plain, metaworld_dataset)
     plain.train(), cropping.train()
     assert torch.equal(plain.forward(batch)[0], cropping.forward(batch)[0])  # training sees LeRobot's transforms
+
+
+def test_ofts_gripper_stays_in_the_datas_units_and_constant_dimensions_become_zero(metaworld_dataset, tmp_path):
+    """OFT's normalization mask leaves the gripper unnormalized and sets dimensions the data holds constant to 0;
+    the postprocessor returns the gripper the model predicts as it is, and the saved processors keep the stats."""
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.processor import PolicyProcessorPipeline
+
+    stats = {key: dict(value) for key, value in metaworld_dataset.meta.stats.items()}
+    stats["action"] = {**stats["action"], "q01": stats["action"]["q01"].copy(), "q99": stats["action"]["q99"].copy()}
+    stats["action"]["q01"][1] = stats["action"]["q99"][1] = 0.25  # dimension 1 held constant
+    policy = _policy(metaworld_dataset.meta, raw_action_dims=[-1], zero_constant_dims=True, clip_normalized=False)
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
+    plain_pre, _ = make_pre_post_processors(_policy(metaworld_dataset.meta, clip_normalized=False).config,
+                                            dataset_stats=stats)  # fmt: skip
+    raw = torch.utils.data.default_collate([LeRobotDatasetFrames(metaworld_dataset)[i] for i in range(3)])
+    ours, plain = pre(dict(raw))["action"], plain_pre(dict(raw))["action"]
+    torch.testing.assert_close(ours[..., -1], raw["action"][..., -1])  # the gripper as the data has it
+    assert (ours[..., 1] == 0).all() and not (plain[..., 1] == 0).all()  # the constant dimension
+    torch.testing.assert_close(ours[..., [0, 2]], plain[..., [0, 2]])  # the others as LeRobot's normalizer
+    predicted = torch.randn(3, CHUNK, 4)
+    out = post(predicted.clone())
+    torch.testing.assert_close(out[..., -1], predicted[..., -1], rtol=1e-5, atol=1e-5)  # the model's own gripper
+    pre.save_pretrained(tmp_path / "pre")
+    loaded = PolicyProcessorPipeline.from_pretrained(tmp_path / "pre", config_filename="policy_preprocessor.json")
+    torch.testing.assert_close(loaded(dict(raw))["action"], ours)
+
+
+def LeRobotDatasetFrames(dataset):  # noqa: N802  (a factory: the frames with the chunk's delta timestamps)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(dataset.repo_id, root=dataset.root,
+                          delta_timestamps={"action": [i / dataset.fps for i in range(CHUNK)]})  # fmt: skip

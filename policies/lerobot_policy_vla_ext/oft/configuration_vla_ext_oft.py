@@ -34,8 +34,10 @@ OPENVLA_PROMPT = "In: What action should the robot take to {task}?\nOut: "
 @dataclass
 class VLAExtOFTConfig(PreTrainedConfig):
     # What the saved processors depend on (see VLAExtPI0Config.processor_fields).
-    processor_fields: ClassVar[tuple[str, ...]] = ("tokenizer_name", "tokenizer_max_length", "prompt_template",
-                                                   "clip_normalized")  # fmt: skip
+    processor_fields: ClassVar[tuple[str, ...]] = (
+        "tokenizer_name", "tokenizer_max_length", "prompt_template", "clip_normalized", "raw_action_dims",
+        "zero_constant_dims",
+    )  # fmt: skip
 
     n_obs_steps: int = 1
     chunk_size: int = 10  # Table 6: 10 for CALVIN (20 for the real-world tasks)
@@ -105,6 +107,12 @@ class VLAExtOFTConfig(PreTrainedConfig):
     # `--dataset.image_transforms`) and evaluates on the centre crop of that area, resized back (`center_crop`
     # in openvla-oft's eval scripts): sqrt(0.9) = 0.949 of the side.
     inference_center_crop: float | None = None
+    # Action dimensions left in the data's units, not normalized (OFT's normalization mask, which leaves the gripper
+    # out: [-1] for the last dimension; the model predicts them as they are). Empty: every dimension normalized.
+    raw_action_dims: list[int] = field(default_factory=list)
+    # True: action and state dimensions the dataset holds constant (q01 = q99) are set to 0 after normalization,
+    # as OFT's (LeRobot's normalizer maps them to -1). Both as a processor step (OFTActionDimensionsStep).
+    zero_constant_dims: bool = False
     lora_alpha: float | None = None  # null: min(rank, 16), OFT's
     lora_dropout: float = 0.0
 
@@ -185,6 +193,9 @@ class VLAExtOFTConfig(PreTrainedConfig):
         if self.use_proprio and self.robot_state_feature is None:
             raise ConfigError(f"`--policy.use_proprio=true` needs an `observation.state` input feature; the "
                               f"dataset has {sorted(self.input_features)}.")  # fmt: skip
+        dims = self.action_feature.shape[0]
+        for dim in self.raw_action_dims:
+            check_number(f"--policy.raw_action_dims ({dims}-D actions)", dim, -dims, dims - 1, integer=True)
 
     @property
     def lora_scale_alpha(self) -> float:
