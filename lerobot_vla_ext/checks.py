@@ -191,3 +191,25 @@ def hub_failure(flag: str, name: str, error: BaseException) -> ConfigError:
     else:
         why = f"{cause}: {' '.join(str(error).split())[:200]}"
     return ConfigError(f"`{flag}` {name}: not a local folder, and the hub repo could not be read ({why}).")
+
+
+def check_finite_loss(policy, loss_dict: dict, count: bool = True) -> None:
+    """Stop training at the first non-finite loss (`loss_dict["loss"]`, the float the policy logs), naming the
+    training batch of this process: the optimizer step would write NaN into every weight, and lerobot-train
+    would save it. Counts the policy's training batches (`_training_batches`; `count=False` for a second check
+    of the same batch, e.g. SWOL's total after its base's loss)."""
+    import math
+
+    if not policy.training:
+        return
+    if count:
+        policy._training_batches = getattr(policy, "_training_batches", 0) + 1
+    value = loss_dict.get("loss")
+    value = float(value.detach()) if hasattr(value, "detach") and value.numel() == 1 else value
+    if isinstance(value, float) and not math.isfinite(value):
+        terms = ", ".join(f"{k} {v}" for k, v in loss_dict.items() if isinstance(v, float) and k != "loss")
+        raise FloatingPointError(
+            f"`{policy.name}`: the training loss is {value} at training batch {policy._training_batches} of this "
+            f"run ({terms or 'no other terms'}); stopped before the optimizer step, so no weight became {value}. "
+            "Check the data (NaN or inf), the learning rate and the precision."
+        )

@@ -788,3 +788,22 @@ def test_a_dataset_with_non_finite_statistics_is_refused_before_training(synthet
     config = make_pi_config("vla_ext_pi05", input_features={}, output_features={})
     with pytest.raises(ConfigError, match=r"statistics of `action` hold non-finite values \(mean: "):
         make_policy(config, ds_meta=meta)
+
+
+@pytest.mark.parametrize("policy_type", ["vla_ext_pi05", "gf_vla", "swol_pi05"])
+def test_training_stops_at_the_first_non_finite_loss_naming_the_batch(policy_type):
+    """A NaN in a batch used to train on, writing NaN into every weight (125 of 133 tensors of the saved
+    checkpoint); the first non-finite loss now stops training before the optimizer step."""
+    from conftest import make_pi_batch, make_pi_config
+    from lerobot.policies.factory import get_policy_class
+
+    policy = get_policy_class(policy_type)(make_pi_config(policy_type))
+    policy.train()
+    batch = make_pi_batch()
+    if policy_type.startswith("swol"):
+        batch.update({f"swol_future.{k}": v for k, v in batch.items() if k.startswith("observation.")})
+    policy.forward(batch)  # a finite batch: training goes on
+    batch["action"] = batch["action"].clone()
+    batch["action"][0, 0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match=rf"`{policy_type}`: the training loss is nan at training batch 2 "):
+        policy.forward(batch)

@@ -29,7 +29,7 @@ from lerobot_vla_ext.backbones.mvp_encoders import (
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, keep_saved_backbone_configs, reading_checkpoint
-from lerobot_vla_ext.checks import ConfigError, check_training_dataset
+from lerobot_vla_ext.checks import ConfigError, check_finite_loss, check_training_dataset
 from lerobot_vla_ext.methods.action_layout import covering_affine
 from lerobot_vla_ext.methods.dit import DiTActionHead
 from lerobot_vla_ext.methods.memory import HistoryBuffer, interleave, shorter_history
@@ -259,9 +259,11 @@ class MVPPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
         output = {"history_steps": float(history_mask.float().sum(-1).mean()) if history_mask.numel() else 0.0}
         if reduction == "none":
             output["loss"] = per_sample.mean().item()
+            check_finite_loss(self, output)
             return per_sample, output
         loss = per_sample.mean()
         output["loss"] = loss.item()
+        check_finite_loss(self, output)
         return loss, output
 
     # --- inference ------------------------------------------------------------------------------------------

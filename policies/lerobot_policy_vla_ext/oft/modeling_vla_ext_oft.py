@@ -34,7 +34,7 @@ from lerobot_vla_ext.backbones.vlm_layers import run_vlm_layers
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, keep_saved_backbone_configs, reading_checkpoint
-from lerobot_vla_ext.checks import ConfigError, check_training_dataset, require_extra
+from lerobot_vla_ext.checks import ConfigError, check_finite_loss, check_training_dataset, require_extra
 from lerobot_vla_ext.observations import check_inference_batch
 from lerobot_vla_ext.sharding import declare_wrap_units, repeated_blocks
 
@@ -316,9 +316,13 @@ class VLAExtOFTPolicy(PeftDefaults, CardMixin, PreTrainedPolicy):
         error = (prediction - target).abs().mean(dim=-1) * real  # (B, N)
         if reduction == "none":
             per_sample = error.sum(dim=1) / real.sum(dim=1).clamp(min=1)
-            return per_sample, {"loss": per_sample.mean().item(), "l1_loss": per_sample.mean().item()}
+            output = {"loss": per_sample.mean().item(), "l1_loss": per_sample.mean().item()}
+            check_finite_loss(self, output)
+            return per_sample, output
         loss = error.sum() / real.sum().clamp(min=1)
-        return loss, {"loss": loss.item(), "l1_loss": loss.item()}
+        output = {"loss": loss.item(), "l1_loss": loss.item()}
+        check_finite_loss(self, output)
+        return loss, output
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

@@ -25,7 +25,7 @@ from lerobot_vla_ext.adapters import PeftDefaults
 from lerobot_vla_ext.build_notes import after_build, before_build
 from lerobot_vla_ext.cards import CardMixin
 from lerobot_vla_ext.checkpoints import checkpoint_config, reading_checkpoint
-from lerobot_vla_ext.checks import check_training_dataset
+from lerobot_vla_ext.checks import check_finite_loss, check_training_dataset
 from lerobot_vla_ext.observations import check_inference_batch
 
 logger = logging.getLogger(__name__)
@@ -145,6 +145,12 @@ class ConfigurableSizesPolicy(PeftDefaults, CardMixin):
 
     def build_model(self, config) -> nn.Module:
         return self.model_class(config, rtc_processor=self.rtc_processor)
+
+    def forward(self, batch, *args, **kwargs):
+        """The base's training loss, stopped at the first non-finite value (`check_finite_loss`)."""
+        loss, loss_dict = super().forward(batch, *args, **kwargs)
+        check_finite_loss(self, loss_dict)
+        return loss, loss_dict
 
     def reads_final_prefix_stream(self) -> bool:
         """Whether a loss of this type reads the prefix stream leaving the last VLM layer (SWOL at layer L)."""

@@ -25,7 +25,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import Tensor
 
 from lerobot_vla_ext.backbones.vlm_layers import prefix_attention, run_vlm_layers
-from lerobot_vla_ext.checks import ConfigError, check_choice, check_number
+from lerobot_vla_ext.checks import ConfigError, check_choice, check_finite_loss, check_number
 from lerobot_vla_ext.methods.swol import (
     DWM_TARGETS,
     MODES,
@@ -220,9 +220,11 @@ class SWOLPolicy:
         if reduction == "none":
             per_sample = base_loss + weight * swol_per_sample
             loss_dict["loss"] = per_sample.mean().item()
+            check_finite_loss(self, loss_dict, count=False)  # the base's loss was checked (and counted) already
             return per_sample, loss_dict
         loss = base_loss.mean() + weight * swol
         loss_dict["loss"] = loss.item()
+        check_finite_loss(self, loss_dict, count=False)
         return loss, loss_dict
 
 
