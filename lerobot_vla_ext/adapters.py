@@ -15,7 +15,8 @@ Per type (the docs/usage.md table says the same):
     vla_ext_pi0fast              LoRA on the LM's attention and MLP (openpi's `gemma_2b_lora`); no expert
     swol_pi0fast                 pi0-FAST's + model.swol_predictor
     vla_ext_oft / swol_oft       LoRA on every linear layer of the LM and the pretrained towers (OFT's own
-                                 LoRA, `add_lora`); in full: projector, proprio projector, action head (+ P_pred)
+                                 LoRA, `add_lora`; the projector's too under `lora_targets="all_linear"`); in
+                                 full: the projector otherwise, proprio projector, action head (+ P_pred)
     mvp                          LoRA as OFT's; in full: projector, action embedding, cognition token, DiT head
 """
 

@@ -255,3 +255,13 @@ def make_pi_batch(batch_size: int = 3, seed: int = 0) -> dict:
         "action": torch.randn(batch_size, PI_CHUNK, PI_ACTION, generator=generator),
         "action_is_pad": torch.zeros(batch_size, PI_CHUNK, dtype=torch.bool),
     }
+
+
+def observation_frame(dataset) -> dict:
+    """One frame of `dataset` as lerobot-eval hands a policy an observation (batch of one, no action)."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    frame = LeRobotDataset(dataset.repo_id, root=dataset.root)[0]
+    return {key: value.unsqueeze(0) if isinstance(value, torch.Tensor) else [value] for key, value in frame.items()
+            if key.startswith("observation.") or key == "task"}  # fmt: skip

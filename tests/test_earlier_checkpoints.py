@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import eval_metaworld_cli
+from conftest import eval_metaworld_cli, observation_frame
 from safetensors.torch import load_file
 
 SAVED = Path(__file__).parent / "fixtures" / "checkpoints_0_2_0"
@@ -19,7 +19,6 @@ MOVED = {"model.train_steps": "model.warmup.steps", "model.cognition": "model.co
 @pytest.mark.parametrize("policy_type", FAMILIES)
 def test_a_0_2_0_checkpoint_loads_every_tensor_and_its_processors(policy_type, metaworld_dataset):
     from lerobot.configs import PreTrainedConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot_policy_vla_ext._moved import MOVED as MODULES
 
@@ -36,9 +35,7 @@ def test_a_0_2_0_checkpoint_loads_every_tensor_and_its_processors(policy_type, m
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(folder))  # its saved JSON
     saved_steps = json.loads((folder / "policy_preprocessor.json").read_text())["steps"]
     assert len(preprocessor.steps) == len(saved_steps)
-    frame = LeRobotDataset(metaworld_dataset.repo_id, root=metaworld_dataset.root)[0]
-    batch = {key: value.unsqueeze(0) if isinstance(value, torch.Tensor) else [value] for key, value in frame.items()
-             if key.startswith("observation.") or key == "task"}  # fmt: skip
+    batch = observation_frame(metaworld_dataset)
     policy.eval()
     actions = postprocessor(policy.select_action(preprocessor(batch)))
     assert actions.shape == (1, 4) and torch.isfinite(actions).all()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import MVP_TINY_OPTIONS, eval_metaworld_cli, make_pi_config, pi_features
+from conftest import MVP_TINY_OPTIONS, eval_metaworld_cli, make_pi_config, observation_frame, pi_features
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -158,21 +158,11 @@ def test_peft_trains_the_methods_modules_and_the_adapter_merges(policy_type, tra
     policy = make_policy(config, ds_meta=metaworld_dataset.meta)
     assert type(policy).__name__ == "PeftModel"
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
-    batch = preprocessor(_frame(metaworld_dataset))
+    batch = preprocessor(observation_frame(metaworld_dataset))
     policy.eval()
     adapted = _chunk(policy, batch)
     merged = policy.merge_and_unload()
     torch.testing.assert_close(_chunk(merged, batch), adapted, rtol=1e-5, atol=1e-5)  # merged weights: rounding
-
-
-def _frame(dataset) -> dict:
-    """One frame of `dataset` as lerobot-eval hands a policy an observation (batch of one, no action)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    frame = LeRobotDataset(dataset.repo_id, root=dataset.root)[0]
-    batch = {key: value.unsqueeze(0) if isinstance(value, torch.Tensor) else [value] for key, value in frame.items()
-             if key.startswith("observation.") or key == "task"}  # fmt: skip
-    return batch
 
 
 def _chunk(policy, batch) -> torch.Tensor:
